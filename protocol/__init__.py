@@ -1,0 +1,1 @@
+"""stlfleet's wire protocol: key expressions, versioned message types and their codec."""

@@ -1,0 +1,147 @@
+"""Message types exchanged by stlfleet processes.
+
+Every message is a frozen dataclass; the codec (``protocol.codec``) wraps it in an envelope
+``{"v": SCHEMA_VERSION, "type": <name>, "body": {...}}``. Units are SI: metres, radians, seconds
+of mission time (``t``) unless a field says otherwise. Sequences are tuples so messages stay
+hashable and immutable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class RawPose:
+    """A motion-capture sample as a mocap system reports it (sim → gateway).
+
+    ``position`` in metres (x, y, z); ``quaternion`` (w, x, y, z); ``valid`` is False for an
+    untracked body (the position is then meaningless).
+    """
+
+    body: str
+    t: float
+    position: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float]
+    valid: bool = True
+    frame: int = 0
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A validated planar pose of one fleet body (gateway → agents): x, y in m, theta in rad."""
+
+    body: str
+    t: float
+    x: float
+    y: float
+    theta: float
+    frame: int = 0
+
+
+@dataclass(frozen=True)
+class CmdVel:
+    """Control input for one robot (agent → sim / driver). ``u`` follows the robot's dynamics:
+    unicycle (v m/s, ω rad/s), single integrator (vx, vy m/s)."""
+
+    agent: int
+    t: float
+    step: int
+    u: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class MValue:
+    """Step 1 of the exchange (Fig. 2): the ranking value M_i (eq. 22) of ``agent`` at ``step``,
+    with its position (for radius communication graphs) and the terms that made it."""
+
+    agent: int
+    step: int
+    t: float
+    m: float
+    x: float
+    y: float
+    terms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Step 2 of the exchange: the predicted positions p_i(t0 + kΔt), k = 0..N_p (eq. 24)."""
+
+    agent: int
+    step: int
+    t0: float
+    dt: float
+    xs: tuple[float, ...]
+    ys: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Bid:
+    """An agent's eq. 35 value for allocating one human command among "n agents" (Algorithm 1)."""
+
+    agent: int
+    command_id: str
+    t: float
+    m: float
+    terms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class HumanCommand:
+    """A human's text command (console → agents). Agents parse ``text`` with the same grammar the
+    console used; ``human`` is the tracked human position at ``t`` (None when not tracked)."""
+
+    command_id: str
+    t: float
+    text: str
+    human: tuple[float, float] | None = None
+    issuer: str = "console"
+
+
+@dataclass(frozen=True)
+class Ack:
+    """An agent's answer to a human command: accepted or not, why, and what it took on."""
+
+    agent: int
+    command_id: str
+    accepted: bool
+    reason: str = ""
+    took: bool = False
+    tasks: tuple[str, ...] = ()
+    bids: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """Per-step health and CBF values of one agent (agent → viewer / console)."""
+
+    agent: int
+    step: int
+    t: float
+    status: str
+    solve_ms: float
+    iterations: int
+    eps_h: float
+    eps_s: float
+    priority: int
+    m: float
+    cbf: dict[str, float] = field(default_factory=dict)
+    fallback: str = ""
+
+
+@dataclass(frozen=True)
+class Clock:
+    """Mission clock of the lockstep simulator: step k starts at t = k·dt."""
+
+    t: float
+    step: int
+    dt: float
+
+
+MESSAGE_TYPES: dict[str, type] = {
+    cls.__name__: cls
+    for cls in (RawPose, Pose, CmdVel, MValue, Plan, Bid, HumanCommand, Ack, Telemetry, Clock)
+}
