@@ -1,0 +1,457 @@
+"""The agent node: one robot's side of the two-step exchange (Fig. 2) and Algorithm 1.
+
+It is transport-free and clock-free: messages go in through :meth:`AgentNode.receive`, mission
+time comes in as an argument, and every step returns the messages to publish. The in-process
+simulator connects nodes with a memory bus; the agent process connects one node to Zenoh.
+
+A step has two halves, with a message exchange between them:
+
+1. :meth:`begin_step` — read the latest pose, compute M_i (eq. 22), take in queued human commands
+   (apply "all agents" / "agent i" commands, bid eq. 35 for "n agents" commands), and return the
+   ``MValue`` and ``Bid`` messages for the neighbours.
+2. :meth:`finish_step` — once every live neighbour's M-value for this step is in (or the shell's
+   deadline passed): order L^i by Definition 1, decide allocations (eq. 36), build tunnels from the
+   higher-priority neighbours' latest plans, solve P3 and return ``CmdVel``, ``Plan``,
+   ``Telemetry`` and any ``Ack``.
+
+Late and lost messages:
+
+* a neighbour whose M-value for this step did not arrive is ranked with its last known value if it
+  is at most ``mvalue_max_age`` old, else ranked *above* this agent (so this agent avoids it);
+* a neighbour's plan is used in absolute time; a plan older than ``plan_max_age`` is replaced by
+  the neighbour standing at its last reported position (still avoided, never ignored);
+* a pose older than ``pose_max_age`` (or missing) stops the robot: zero command, logged reason.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from planner.agent import AgentPlanner, StepResult
+from planner.allocation import TaskSets, allocate, apply_command, bid
+from planner.commands import CommandError, command_tasks, parse_command
+from planner.dynamics import make_dynamics
+from planner.priority import Rank, higher_priority, rank
+from planner.scenario import Scenario
+from planner.tunnel import PredictedPath
+from protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose, Telemetry
+
+Message = Any
+EventSink = Callable[[dict[str, Any]], None]
+
+
+@dataclass(frozen=True)
+class NodeTiming:
+    """Staleness bounds (s) of the information an agent acts on."""
+
+    pose_max_age: float = 0.5
+    plan_max_age: float = 1.0
+    mvalue_max_age: float = 0.5
+    bid_max_wait: float = 0.5
+
+
+@dataclass
+class _PendingAllocation:
+    command: HumanCommand
+    parsed: Any
+    human_tasks: Any
+    t_h: float
+    bids: dict[int, float]
+    terms: dict[str, float]
+    deadline: float
+
+
+@dataclass
+class AgentNode:
+    """One robot of ``scenario``; ``emit`` receives structured events (commands, allocations,
+    priority changes, fallbacks) for the run log."""
+
+    scenario: Scenario
+    agent_id: int
+    emit: EventSink = field(default=lambda e: None)
+    timing: NodeTiming = field(default_factory=NodeTiming)
+
+    def __post_init__(self) -> None:
+        sc, spec = self.scenario, self.scenario.agent(self.agent_id)
+        end = max(sc.mission_end(), sc.duration)
+        hard = sc.obstacle_tasks(end) + sc.human_task(end)
+        self.planner = AgentPlanner(
+            agent_id=self.agent_id,
+            dynamics=make_dynamics(spec.dynamics, spec.u_max),
+            tasks=TaskSets(hard, spec.tasks),
+            arena_inner=sc.arena.inner,
+            nmpc=sc.nmpc,
+            cbf=sc.cbf,
+            weights=sc.priority,
+            agent_safe=sc.agent_safe,
+        )
+        self.body = spec.body
+        self.live: set[int] = set()
+        self.poses: dict[str, Pose] = {}
+        self.prev_poses: dict[str, Pose] = {}
+        self.mvalues: dict[int, MValue] = {}
+        self.plans: dict[int, Plan] = {}
+        self.commands: list[HumanCommand] = []
+        self.pending: dict[str, _PendingAllocation] = {}
+        self.bids: dict[str, dict[int, Bid]] = {}
+        self.seen_commands: set[str] = set()
+        self.ranking: tuple[Rank, ...] = ()
+        self.step_index = -1
+        self.my_m = math.nan
+        self.my_terms: dict[str, float] = {}
+        self.last_result: StepResult | None = None
+        self.fallbacks = 0
+        self.solver_failures = 0
+
+    # -- inputs ------------------------------------------------------------------------------
+    def set_live(self, agent_id: int, alive: bool, t: float) -> None:
+        """Presence of another agent (its liveliness token appeared or went away)."""
+        if agent_id == self.agent_id:
+            return
+        if alive and agent_id not in self.live:
+            self.live.add(agent_id)
+            self.emit(
+                {"t": t, "kind": "neighbour_joined", "agent": self.agent_id, "neighbour": agent_id}
+            )
+        elif not alive and agent_id in self.live:
+            self.live.discard(agent_id)
+            self.mvalues.pop(agent_id, None)
+            self.plans.pop(agent_id, None)
+            self.emit(
+                {"t": t, "kind": "neighbour_lost", "agent": self.agent_id, "neighbour": agent_id}
+            )
+
+    def receive(self, msg: Message) -> None:
+        """Take in one decoded message from the bus (anything not for this agent is ignored)."""
+        if isinstance(msg, Pose):
+            if msg.body in self.poses:
+                self.prev_poses[msg.body] = self.poses[msg.body]
+            self.poses[msg.body] = msg
+        elif isinstance(msg, MValue) and msg.agent != self.agent_id:
+            self.mvalues[msg.agent] = msg
+        elif isinstance(msg, Plan) and msg.agent != self.agent_id:
+            self.plans[msg.agent] = msg
+        elif isinstance(msg, Bid) and msg.agent != self.agent_id:
+            self.bids.setdefault(msg.command_id, {})[msg.agent] = msg
+        elif isinstance(msg, HumanCommand) and msg.command_id not in self.seen_commands:
+            self.seen_commands.add(msg.command_id)
+            self.commands.append(msg)
+
+    # -- helpers -----------------------------------------------------------------------------
+    def neighbours(self) -> list[int]:
+        """N^i: live agents linked to this one in the communication graph."""
+        me = self.poses.get(self.body)
+        out = []
+        for j in sorted(self.live):
+            mj = self.mvalues.get(j)
+            pi = (me.x, me.y) if me else None
+            pj = (mj.x, mj.y) if mj else None
+            if self.scenario.communication.linked(self.agent_id, j, pi, pj):
+                out.append(j)
+        return out
+
+    def state(self, t: float) -> tuple[np.ndarray | None, str]:
+        pose = self.poses.get(self.body)
+        if pose is None:
+            return None, "no pose received"
+        if t - pose.t > self.timing.pose_max_age:
+            return None, f"pose is {t - pose.t:.2f} s old (limit {self.timing.pose_max_age} s)"
+        vals = (pose.x, pose.y, pose.theta)
+        if not all(math.isfinite(v) for v in vals):
+            return None, "pose is not finite"
+        return self.planner.dynamics.state_from_pose(*vals), ""
+
+    def human_path(self, t: float) -> PredictedPath | None:
+        human = self.scenario.human
+        if human is None or human.body not in self.poses:
+            return None
+        pose = self.poses[human.body]
+        if t - pose.t > 2.0:
+            return None
+        pos = np.array([pose.x, pose.y])
+        prev = self.prev_poses.get(human.body)
+        if human.predictor == "constant_velocity" and prev is not None and pose.t > prev.t:
+            vel = (pos - np.array([prev.x, prev.y])) / (pose.t - prev.t)
+            n = self.scenario.nmpc.horizon + 1
+            dt = self.scenario.nmpc.dt
+            pts = pos + vel * (dt * np.arange(n))[:, None]
+            return PredictedPath(human.body, pose.t, dt, pts)
+        return PredictedPath.stationary(human.body, pose.t, pos)
+
+    def neighbour_path(self, j: int, t: float) -> PredictedPath | None:
+        plan = self.plans.get(j)
+        if plan is not None and t - plan.t0 <= self.timing.plan_max_age:
+            return PredictedPath(f"agent{j}", plan.t0, plan.dt, np.c_[plan.xs, plan.ys])
+        if plan is not None:
+            return PredictedPath.stationary(f"agent{j}", t, (plan.xs[-1], plan.ys[-1]))
+        m = self.mvalues.get(j)
+        if m is not None:
+            return PredictedPath.stationary(f"agent{j}", t, (m.x, m.y))
+        pose = self.poses.get(f"agent{j}")
+        if pose is not None:
+            return PredictedPath.stationary(f"agent{j}", t, (pose.x, pose.y))
+        return None
+
+    # -- human commands ------------------------------------------------------------------------
+    def _ack(
+        self,
+        cmd: HumanCommand,
+        accepted: bool,
+        reason: str = "",
+        took: bool = False,
+        tasks: tuple[str, ...] = (),
+        bids: dict[str, float] | None = None,
+    ) -> Ack:
+        return Ack(self.agent_id, cmd.command_id, accepted, reason, took, tasks, bids or {})
+
+    def _apply(
+        self, cmd: HumanCommand, parsed: Any, ht: Any, t_h: float, takes: bool
+    ) -> tuple[str, ...]:
+        before = {t.uid for t in self.planner.tasks.all()}
+        sets, info = apply_command(
+            self.planner.tasks,
+            hard=ht.hard,
+            soft=ht.soft,
+            duration=ht.duration,
+            priority_kind=parsed.priority.kind,
+            at_time=parsed.priority.time,
+            t_h=t_h,
+            takes_soft=takes,
+            uid_prefix=f"{cmd.command_id}",
+        )
+        self.planner.tasks = sets
+        added = tuple(t.describe() for t in sets.all() if t.uid not in before)
+        self.emit(
+            {
+                "t": t_h,
+                "kind": "tasks_updated",
+                "agent": self.agent_id,
+                "command_id": cmd.command_id,
+                "text": cmd.text,
+                "took_soft": takes,
+                "added": list(added),
+                **info,
+            }
+        )
+        return added
+
+    def _take_commands(self, t: float, m22: float) -> list[Message]:
+        out: list[Message] = []
+        sc = self.scenario
+        for cmd in self.commands:
+            try:
+                parsed = parse_command(cmd.text, places=list(sc.places), agent_ids=sc.agent_ids)
+                ht = command_tasks(
+                    parsed, places=sc.place_table(), human_position=cmd.human, defaults=sc.defaults
+                )
+            except CommandError as exc:
+                self.emit(
+                    {
+                        "t": t,
+                        "kind": "command_rejected",
+                        "agent": self.agent_id,
+                        "command_id": cmd.command_id,
+                        "text": cmd.text,
+                        "reason": str(exc),
+                    }
+                )
+                out.append(self._ack(cmd, False, str(exc)))
+                continue
+            self.emit(
+                {
+                    "t": t,
+                    "kind": "command",
+                    "agent": self.agent_id,
+                    "command_id": cmd.command_id,
+                    "text": cmd.text,
+                    "understood": parsed.describe(),
+                }
+            )
+            subj = parsed.subject
+            if subj.kind == "count":
+                value, terms = bid(self.planner.tasks, m22, t, ht.duration, sc.priority)
+                self.pending[cmd.command_id] = _PendingAllocation(
+                    cmd, parsed, ht, t, {self.agent_id: value}, terms, t + self.timing.bid_max_wait
+                )
+                out.append(Bid(self.agent_id, cmd.command_id, t, value, terms))
+            else:
+                takes = subj.kind == "all" or self.agent_id in subj.agents
+                added = self._apply(cmd, parsed, ht, t, takes)
+                out.append(self._ack(cmd, True, "", takes, added))
+        self.commands.clear()
+        return out
+
+    def allocation_ready(self, t: float) -> bool:
+        nb = self.neighbours()
+        return all(
+            all(j in self.bids.get(cid, {}) for j in nb) or t >= p.deadline
+            for cid, p in self.pending.items()
+        )
+
+    def _decide_allocations(self, t: float, force: bool) -> list[Message]:
+        out: list[Message] = []
+        nb = self.neighbours()
+        for cid in list(self.pending):
+            p = self.pending[cid]
+            got = self.bids.get(cid, {})
+            if not force and not all(j in got for j in nb) and t < p.deadline:
+                continue
+            bids = dict(p.bids)
+            bids.update({j: b.m for j, b in got.items() if j in nb})
+            winners = allocate(bids, min(p.parsed.subject.count, len(bids)))
+            takes = self.agent_id in winners
+            self.emit(
+                {
+                    "t": t,
+                    "kind": "allocation",
+                    "agent": self.agent_id,
+                    "command_id": cid,
+                    "text": p.command.text,
+                    "winners": list(winners),
+                    "bids": {str(k): v for k, v in sorted(bids.items())},
+                    "terms": {str(j): b.terms for j, b in got.items()}
+                    | {str(self.agent_id): p.terms},
+                    "missing": [j for j in nb if j not in got],
+                }
+            )
+            added = self._apply(p.command, p.parsed, p.human_tasks, p.t_h, takes)
+            out.append(
+                self._ack(p.command, True, "", takes, added, {str(k): v for k, v in bids.items()})
+            )
+            del self.pending[cid]
+            self.bids.pop(cid, None)
+        return out
+
+    # -- the step ------------------------------------------------------------------------------
+    def begin_step(self, step: int, t: float) -> list[Message]:
+        """Step 1 of Fig. 2: compute and share M_i; take in human commands (bids, acks)."""
+        self.step_index = step
+        x, _why = self.state(t)
+        out: list[Message] = []
+        if x is not None:
+            self.my_m, self.my_terms = self.planner.m_value(t, x)
+            pos = self.planner.dynamics.position(x)
+        else:
+            self.my_m, self.my_terms = math.inf, {}
+            pos = np.array([math.nan, math.nan])
+        out += self._take_commands(t, self.my_m if math.isfinite(self.my_m) else 1e9)
+        if math.isfinite(pos[0]):
+            out.insert(
+                0,
+                MValue(
+                    self.agent_id,
+                    step,
+                    t,
+                    float(self.my_m) if math.isfinite(self.my_m) else 1e12,
+                    float(pos[0]),
+                    float(pos[1]),
+                    dict(self.my_terms),
+                ),
+            )
+        return out
+
+    def ready(self, t: float) -> bool:
+        """True once every live neighbour's M-value for this step (and every pending bid) is in."""
+        nb = self.neighbours()
+        have = all(j in self.mvalues and self.mvalues[j].step >= self.step_index for j in nb)
+        return have and self.allocation_ready(t)
+
+    def _order(self, t: float) -> tuple[Rank, ...]:
+        values: dict[int, float] = {self.agent_id: self.my_m if math.isfinite(self.my_m) else 1e12}
+        for j in self.neighbours():
+            m = self.mvalues.get(j)
+            if m is not None and t - m.t <= self.timing.mvalue_max_age:
+                values[j] = m.m
+            else:
+                values[j] = -math.inf  # unknown: rank it above us, so we avoid it
+        ranking = rank({k: (v if math.isfinite(v) else -1e12) for k, v in values.items()})
+        return ranking
+
+    def finish_step(self, step: int, t: float, *, force: bool = True) -> list[Message]:
+        """Step 2 of Fig. 2 and the NMPC: order, allocate, tunnels, P3, command."""
+        out: list[Message] = list(self._decide_allocations(t, force))
+        ranking = self._order(t)
+        order = [r.agent for r in ranking]
+        if order != [r.agent for r in self.ranking]:
+            self.emit(
+                {
+                    "t": t,
+                    "kind": "priority",
+                    "agent": self.agent_id,
+                    "order": order,
+                    "m": {str(r.agent): r.m for r in ranking},
+                }
+            )
+        self.ranking = ranking
+        x, why = self.state(t)
+        if x is None:
+            self.emit({"t": t, "kind": "stop", "agent": self.agent_id, "reason": why})
+            out.append(
+                CmdVel(self.agent_id, t, step, tuple(0.0 for _ in range(self.planner.dynamics.nu)))
+            )
+            return out
+        higher = [
+            p for j in higher_priority(self.agent_id, ranking) if (p := self.neighbour_path(j, t))
+        ]
+        bodies: dict[str, PredictedPath] = {}
+        if (hp := self.human_path(t)) is not None:
+            bodies[hp.body] = hp
+        for j in self.live:
+            if (pj := self.neighbour_path(j, t)) is not None:
+                bodies[pj.body] = pj
+        res = self.planner.step(t, x, higher, bodies)
+        self.last_result = res
+        if res.status != "ok":
+            self.fallbacks += 1
+            self.solver_failures += 1
+            self.emit(
+                {
+                    "t": t,
+                    "kind": "fallback",
+                    "agent": self.agent_id,
+                    "status": res.status,
+                    "solver_status": res.solver_status,
+                }
+            )
+        delta = next((r.delta for r in ranking if r.agent == self.agent_id), 0)
+        out.append(CmdVel(self.agent_id, t, step, tuple(float(v) for v in res.u)))
+        pos = res.plan.positions
+        out.append(
+            Plan(
+                self.agent_id,
+                step,
+                t,
+                res.plan.dt,
+                tuple(map(float, pos[:, 0])),
+                tuple(map(float, pos[:, 1])),
+            )
+        )
+        out.append(
+            Telemetry(
+                self.agent_id,
+                step,
+                t,
+                res.status,
+                res.solver_ms,
+                res.iterations,
+                _finite(res.eps_h),
+                _finite(res.eps_s),
+                delta,
+                float(self.my_m) if math.isfinite(self.my_m) else 1e12,
+                {k: _finite(v) for k, v in res.cbf.items()},
+                res.status if res.status != "ok" else "",
+            )
+        )
+        return out
+
+
+def _finite(v: float) -> float:
+    return float(v) if math.isfinite(v) else -1.0
+
+
+__all__ = ["AgentNode", "NodeTiming"]

@@ -1,0 +1,197 @@
+"""Control barrier functions for STL tasks: b_k = h_k(x) − γ_k(t) (eq. 6), the smooth min of
+eq. 7, switch functions o_k (eq. 8) and the switching sequence (eq. 9–10).
+
+Choices the paper leaves open (see docs/method.md):
+
+* γ_k is piecewise linear (ref. [8] of the paper): γ0 at the time t0 the task becomes engaged,
+  rising linearly to γ∞ at t* and constant afterwards. For F_[a,b] t* = a + 0.7(b − a), for
+  G_[a,b] t* = a, so b_k ≥ 0 on [t*, b] implies μ on [t*, b]. γ0 = h_k(x(t0)) − 0.1, so b_k > 0 when
+  the task engages; γ∞ = 0.05 m for reach predicates (0 < γ∞ < sup h = radius), 0.01 m for avoid
+  predicates (a clearance margin over the stated distance). For avoid predicates γ0 is at most
+  γ∞: a robot already clear of the disc keeps out of it from engagement on, instead of being held
+  to its initial distance by a slow ramp (which would stop it from approaching a person it must
+  later keep 0.35 m from).
+* Engagement: a reach task engages at the latest deadline b_j < b_k of the other reach tasks of its
+  set (the switching instant s_j before its own deadline, eq. 9), or when it is added, whichever is
+  later; avoid tasks engage when added. Before engagement γ_k = −∞ (the task does not constrain
+  yet). This keeps the conjunction of sequential goals feasible: with all ramps starting at t = 0 a
+  robot at shelf 11 at t = 30 would already have to be near shelf 2.
+* A task whose t* has passed when it engages while h_k < γ∞ (already violated, or inside the final
+  margin) gets a recovery ramp of ``recovery_time`` seconds from h_k − 0.1 instead of a step.
+* Smooth min sharpness η (eq. 7 with −(1/η) ln Σ o_k exp(−η b_k)): η = 1 under-approximates the min
+  of a dozen tasks by ln(12) ≈ 2.5 m, which makes any hard set infeasible. Default η = 10 for the
+  soft set (error ≤ ln(n)/10); hard tasks are imposed one constraint each (the exact min).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from planner.stl import Task
+
+INACTIVE = -1e3
+"""γ value meaning "this task does not constrain at this time" (o_k = 0 or not yet engaged)."""
+
+
+@dataclass(frozen=True)
+class CbfParams:
+    """Tuning of the γ_k ramps and the smooth min (all lengths in metres, times in seconds)."""
+
+    t_star_fraction: float = 0.7
+    gamma_inf_reach: float = 0.05
+    gamma_inf_avoid: float = 0.01
+    gamma0_margin: float = 0.1
+    recovery_time: float = 2.0
+    eta: float = 10.0
+
+
+@dataclass(frozen=True)
+class Gamma:
+    """γ_k(t) of eq. 6: γ0 at t0, linear to γ∞ at t*, γ∞ afterwards."""
+
+    t0: float
+    gamma0: float
+    t_star: float
+    gamma_inf: float
+
+    def __call__(self, t: np.ndarray | float) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        if self.t_star <= self.t0:
+            return np.full(t.shape, self.gamma_inf)
+        frac = np.clip((t - self.t0) / (self.t_star - self.t0), 0.0, 1.0)
+        return self.gamma0 + (self.gamma_inf - self.gamma0) * frac
+
+    def rate(self, t: float) -> float:
+        """dγ/dt at t (the ∂b/∂t = −dγ/dt term of Lemma 2)."""
+        if self.t_star <= self.t0 or not (self.t0 <= t < self.t_star):
+            return 0.0
+        return (self.gamma_inf - self.gamma0) / (self.t_star - self.t0)
+
+
+def nominal_t_star(task: Task, params: CbfParams) -> float:
+    if task.op == "G":
+        return task.a
+    return task.a + params.t_star_fraction * (task.b - task.a)
+
+
+def gamma_inf(task: Task, params: CbfParams) -> float:
+    if task.predicate.kind == "reach":
+        return min(params.gamma_inf_reach, 0.5 * task.predicate.radius)
+    return params.gamma_inf_avoid
+
+
+def design_gamma(task: Task, h0: float, t0: float, params: CbfParams) -> Gamma:
+    """The γ_k ramp for ``task`` engaged at ``t0`` with predicate value ``h0`` = h_k(x(t0))."""
+    g_inf = gamma_inf(task, params)
+    gamma0 = h0 - params.gamma0_margin
+    if task.predicate.kind == "avoid":
+        gamma0 = min(gamma0, g_inf)
+    t_star = nominal_t_star(task, params)
+    if t_star <= t0:
+        if h0 >= g_inf:  # already inside the set b ≥ 0 with the final margin: hold it
+            return Gamma(t0, g_inf, t0, g_inf)
+        t_star = t0 + params.recovery_time
+    return Gamma(t0, gamma0, t_star, g_inf)
+
+
+def switch_on(task: Task, t: np.ndarray | float, last_deadline: float) -> np.ndarray:
+    """o_k(t) of eq. 8: 0 after the task's deadline unless it has the set's last deadline."""
+    t = np.asarray(t, dtype=float)
+    if task.b >= last_deadline:
+        return np.ones(t.shape, dtype=bool)
+    return t <= task.b
+
+
+def next_switch(t: float, deadlines: Sequence[float]) -> float:
+    """s_{j+1} of eq. 9–10: the nearest deadline after t (∞ when none is left)."""
+    return min((b for b in deadlines if b - t > 0), default=math.inf)
+
+
+def engagement_time(task: Task, tasks: Sequence[Task]) -> float:
+    """When ``task``'s γ ramp starts (module docstring): for reach tasks the latest deadline of
+    the other reach tasks of its set that end before it, else when it was added."""
+    if task.predicate.kind != "reach":
+        return task.added
+    earlier = [o.b for o in tasks if o is not task and o.predicate.kind == "reach" and o.b < task.b]
+    return max([task.added, *earlier])
+
+
+def smooth_min(
+    b: np.ndarray, eta: float, on: np.ndarray | None = None, axis: int = -1
+) -> np.ndarray:
+    """Eq. 7: −(1/η) ln Σ_k o_k exp(−η b_k), evaluated stably by factoring out the minimum.
+
+    Satisfies min_k b_k − ln(n_on)/η ≤ result ≤ min_k b_k over the switched-on entries; with no
+    entry switched on the result is +∞ (an empty conjunction is true).
+    """
+    b = np.asarray(b, dtype=float)
+    on = np.ones(b.shape, dtype=bool) if on is None else np.asarray(on, dtype=bool)
+    masked = np.where(on, b, np.inf)
+    m = np.min(masked, axis=axis, keepdims=True)
+    finite_m = np.where(np.isfinite(m), m, 0.0)
+    s = np.sum(np.where(on, np.exp(-eta * (masked - finite_m)), 0.0), axis=axis, keepdims=True)
+    with np.errstate(divide="ignore"):
+        out = np.where(s > 0, finite_m - np.log(s) / eta, np.inf)
+    return np.squeeze(out, axis=axis)
+
+
+def smooth_min_sym(bs: Sequence[ca.SX], eta: float) -> ca.SX:
+    """Eq. 7 on CasADi expressions, shifted by the minimum for stability (the shift cancels
+    analytically, so the expression and its derivatives are those of eq. 7)."""
+    v = ca.vertcat(*bs)
+    m = ca.mmin(v)
+    return m - ca.log(ca.sum1(ca.exp(-eta * (v - m)))) / eta
+
+
+@dataclass
+class CbfSchedule:
+    """The γ_k(t) of every task of one agent, anchored when each task engages.
+
+    Stateful but clock-free: the owner passes mission time and the current position. A task
+    whose window changes (time shifting of section IV) is re-anchored from the current state.
+    """
+
+    params: CbfParams = field(default_factory=CbfParams)
+    _anchors: dict[tuple[str, float, float], Gamma] = field(default_factory=dict)
+
+    def gammas(
+        self,
+        tasks: Sequence[Task],
+        h_now: np.ndarray,
+        t_now: float,
+        times: np.ndarray,
+    ) -> np.ndarray:
+        """γ_k at each of ``times`` for each task (shape (len(tasks), len(times))), INACTIVE
+        where o_k = 0 (eq. 8) or the task is not engaged yet. ``h_now[k]`` is h_k(x(t_now)).
+        Tasks are assumed to form one set (Φ_H or Φ_S) for the switch functions."""
+        times = np.asarray(times, dtype=float)
+        out = np.full((len(tasks), times.size), INACTIVE)
+        if not tasks:
+            return out
+        last = max(t.b for t in tasks)
+        live_keys = set()
+        for k, task in enumerate(tasks):
+            key = (task.uid or repr(task), task.a, task.b)
+            live_keys.add(key)
+            e = engagement_time(task, tasks)
+            gamma = self._anchors.get(key)
+            if gamma is None:
+                if t_now >= e:
+                    gamma = design_gamma(task, float(h_now[k]), t_now, self.params)
+                    self._anchors[key] = gamma
+                else:  # provisional ramp for stage times after engagement, from today's state
+                    gamma = design_gamma(task, float(h_now[k]), e, self.params)
+            active = switch_on(task, times, last) & (times >= e - 1e-9)
+            out[k] = np.where(active, gamma(times), INACTIVE)
+        for key in list(self._anchors):
+            if key not in live_keys:
+                del self._anchors[key]
+        return out
+
+    def anchored(self, task: Task) -> Gamma | None:
+        return self._anchors.get((task.uid or repr(task), task.a, task.b))

@@ -1,0 +1,150 @@
+"""Robot dynamics ẋ = f(x) + g(x)u (eq. 1): the unicycle of eq. 37 and a single integrator.
+
+Each model is defined once with CasADi symbols; the NMPC uses the symbolic form and the simulator
+and fallbacks use the same functions on numbers. Units: metres, radians, seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """Control-affine model with box input bounds |u_j| ≤ u_max[j] (eq. 17)."""
+
+    name: str
+    nx: int
+    nu: int
+    u_max: tuple[float, ...]
+
+    def f_sym(self, x: ca.SX) -> ca.SX:  # drift f(x)
+        raise NotImplementedError
+
+    def g_sym(self, x: ca.SX) -> ca.SX:  # input matrix g(x), nx × nu
+        raise NotImplementedError
+
+    def state_from_pose(self, x: float, y: float, theta: float) -> np.ndarray:
+        raise NotImplementedError
+
+    @property
+    def max_speed(self) -> float:
+        """Largest planar speed the inputs allow (m/s), used to bound reachable positions."""
+        raise NotImplementedError
+
+    def rhs_sym(self, x: ca.SX, u: ca.SX) -> ca.SX:
+        return self.f_sym(x) + ca.mtimes(self.g_sym(x), u)
+
+    @cached_property
+    def _fg(self) -> ca.Function:
+        x = ca.SX.sym("x", self.nx)
+        return ca.Function("fg", [x], [self.f_sym(x), self.g_sym(x)])
+
+    def f_g(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Numeric f(x) (nx,) and g(x) (nx, nu)."""
+        f, g = self._fg(np.asarray(x, dtype=float))
+        return np.asarray(f).reshape(-1), np.asarray(g).reshape(self.nx, self.nu)
+
+    def rk4_sym(self, x: ca.SX, u: ca.SX, dt: float | ca.SX, substeps: int = 1) -> ca.SX:
+        """One RK4 step of length dt (zero-order hold on u), the NMPC's shooting map."""
+        h = dt / substeps
+        for _ in range(substeps):
+            k1 = self.rhs_sym(x, u)
+            k2 = self.rhs_sym(x + h / 2 * k1, u)
+            k3 = self.rhs_sym(x + h / 2 * k2, u)
+            k4 = self.rhs_sym(x + h * k3, u)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+    @cached_property
+    def _step(self) -> ca.Function:
+        x = ca.SX.sym("x", self.nx)
+        u = ca.SX.sym("u", self.nu)
+        dt = ca.SX.sym("dt")
+        return ca.Function("step", [x, u, dt], [self.rk4_sym(x, u, dt, substeps=4)])
+
+    def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """Integrate ẋ = f + g u over dt seconds with u held constant (4 RK4 substeps)."""
+        return np.asarray(self._step(np.asarray(x, float), np.asarray(u, float), dt)).reshape(-1)
+
+    def clip_u(self, u: np.ndarray) -> np.ndarray:
+        """Project u onto the input box (eq. 17); NaN becomes 0."""
+        lim = np.asarray(self.u_max)
+        return np.clip(np.nan_to_num(np.asarray(u, float), nan=0.0), -lim, lim)
+
+    @staticmethod
+    def position(x: np.ndarray) -> np.ndarray:
+        """Cartesian position p = (x, y): the first two states of every model."""
+        return np.asarray(x, float)[..., :2]
+
+    def heading(self, x: np.ndarray) -> float:
+        return 0.0
+
+
+@dataclass(frozen=True)
+class Unicycle(Dynamics):
+    """Eq. 37: x = (x, y, θ), u = (v, ω); ẋ = v cos θ, ẏ = v sin θ, θ̇ = ω."""
+
+    name: str = "unicycle"
+    nx: int = 3
+    nu: int = 2
+    u_max: tuple[float, ...] = (0.5, 0.5)
+
+    def f_sym(self, x: ca.SX) -> ca.SX:
+        return ca.SX.zeros(3)
+
+    def g_sym(self, x: ca.SX) -> ca.SX:
+        g = ca.SX.zeros(3, 2)
+        g[0, 0] = ca.cos(x[2])
+        g[1, 0] = ca.sin(x[2])
+        g[2, 1] = 1.0
+        return g
+
+    def state_from_pose(self, x: float, y: float, theta: float) -> np.ndarray:
+        return np.array([x, y, theta], dtype=float)
+
+    @property
+    def max_speed(self) -> float:
+        return float(self.u_max[0])
+
+    def heading(self, x: np.ndarray) -> float:
+        return float(np.asarray(x)[2])
+
+
+@dataclass(frozen=True)
+class SingleIntegrator(Dynamics):
+    """ṗ = u: x = (x, y), u = (vx, vy), holonomic robots (heading is not a state)."""
+
+    name: str = "single_integrator"
+    nx: int = 2
+    nu: int = 2
+    u_max: tuple[float, ...] = (0.5, 0.5)
+
+    def f_sym(self, x: ca.SX) -> ca.SX:
+        return ca.SX.zeros(2)
+
+    def g_sym(self, x: ca.SX) -> ca.SX:
+        return ca.SX.eye(2)
+
+    def state_from_pose(self, x: float, y: float, theta: float) -> np.ndarray:
+        return np.array([x, y], dtype=float)
+
+    @property
+    def max_speed(self) -> float:
+        return float(np.hypot(*self.u_max))
+
+
+def make_dynamics(name: str, u_max: tuple[float, ...] | None = None) -> Dynamics:
+    """The model called ``name`` ("unicycle" or "single_integrator") with optional input bounds."""
+    models: dict[str, type[Dynamics]] = {
+        "unicycle": Unicycle,
+        "single_integrator": SingleIntegrator,
+    }
+    if name not in models:
+        raise ValueError(f"unknown dynamics {name!r}; known: {', '.join(sorted(models))}")
+    cls = models[name]
+    return cls() if u_max is None else cls(u_max=tuple(float(v) for v in u_max))

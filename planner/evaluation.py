@@ -1,0 +1,59 @@
+"""Scoring a finished run: the robustness of every task on the recorded trajectories (Table I
+semantics, eq. 4–5), and the closest approaches to obstacles, other agents and the human.
+
+Pure post-processing on sampled trajectories, so a run from the in-process simulator, from the
+distributed fleet or from real robots is scored the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.stl import Task, Trace
+
+
+@dataclass(frozen=True)
+class TaskScore:
+    task: Task
+    robustness: float
+    satisfied: bool
+
+
+def score_tasks(
+    tasks: Sequence[Task], times: np.ndarray, own: np.ndarray, bodies: Mapping[str, np.ndarray]
+) -> list[TaskScore]:
+    """ρ(φ_k, x, 0) of every task on this agent's samples ``own`` (n, 2)."""
+    trace = Trace(times, own, dict(bodies))
+    out = []
+    for task in tasks:
+        rho = task.robustness(trace)
+        out.append(TaskScore(task, float(rho), bool(rho >= 0.0)))
+    return out
+
+
+def min_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Smallest centre-to-centre distance between two equally sampled paths (n, 2)."""
+    if a.size == 0 or b.size == 0:
+        return math.inf
+    return float(np.min(np.linalg.norm(np.asarray(a) - np.asarray(b), axis=-1)))
+
+
+def min_obstacle_distance(path: np.ndarray, centres: Sequence[Sequence[float]]) -> float:
+    if not centres:
+        return math.inf
+    c = np.asarray(centres, dtype=float)
+    d = np.linalg.norm(np.asarray(path)[:, None, :] - c[None, :, :], axis=-1)
+    return float(d.min())
+
+
+def percentiles(values: Sequence[float]) -> dict[str, float]:
+    """p50 / p90 / p99 / max of a sample (all NaN for an empty one)."""
+    v = np.asarray([x for x in values if math.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return {"p50": math.nan, "p90": math.nan, "p99": math.nan, "max": math.nan}
+    p50, p90, p99 = np.percentile(v, [50, 90, 99])
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(v.max())}

@@ -1,0 +1,333 @@
+"""The CBF-constrained NMPC P3 of eq. 26–30, built once in CasADi and solved every step.
+
+Multiple shooting over N_p stages of Δt (RK4, zero-order hold). Per stage k = 1..N_p:
+
+* hard CBFs (eq. 26): one constraint per hard slot, b_j(x_k, t_k) ≥ −ε_H,k — the exact min of
+  eq. 7 over Φ_H (obstacles, the human, tunnel tasks of eq. 24–25);
+* soft CBF (eq. 27): smooth min (eq. 7, sharpness η) over the soft slots ≥ −ε_S,k;
+* state bounds (eq. 16, the arena) as variable bounds, and input bounds (eq. 17);
+* the terminal set (eq. 30) is the stage-N_p instance of the same constraints plus the arena
+  bound φ' of eq. 14.
+
+Cost (eq. 28, integrated with step Δt): w_u1‖u_k‖² + w_u2‖(u_k − u_{k−1})/Δt‖² + w_εH ε_H,k² +
+w_εS ε_S,k², with u_{−1} the input applied last step, plus an exact-penalty term w_εH,1 ε_H,k: the
+quadratic penalty alone trades millimetres of hard-constraint violation for control effort.
+
+Every time-varying quantity — state, previous input, each slot's centre per stage (tunnels and
+moving bodies), γ_k(t_k) per stage (which also encodes o_k and engagement: INACTIVE switches a slot
+off), radius and predicate sign — is a parameter, so the solver is built once and warm-started
+from the shifted previous solution.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from planner.cbf import INACTIVE, smooth_min_sym
+from planner.dynamics import Dynamics
+
+
+@dataclass(frozen=True)
+class NmpcConfig:
+    """Horizon, weights (eq. 28) and solver settings of P3."""
+
+    dt: float = 0.1
+    horizon: int = 30
+    w_u1: float = 1.0
+    w_u2: float = 10.0
+    w_eps_h: float = 1e6
+    w_eps_s: float = 1e3
+    w_eps_h_l1: float = 1e4
+    eta: float = 10.0
+    n_hard: int = 16
+    n_soft: int = 6
+    solver: str = "ipopt"
+    max_iter: int = 100
+    tol: float = 1e-4
+
+
+@dataclass(frozen=True)
+class Slots:
+    """Numbers for a block of CBF slots over the horizon (n slots × N stages)."""
+
+    centers: np.ndarray  # (n, N, 2) metres
+    gamma: np.ndarray  # (n, N), INACTIVE where the slot does not constrain
+    radius: np.ndarray  # (n,)
+    sign: np.ndarray  # (n,) +1 reach, −1 avoid
+
+    @staticmethod
+    def empty(n: int, horizon: int) -> Slots:
+        return Slots(
+            centers=np.zeros((n, horizon, 2)),
+            gamma=np.full((n, horizon), INACTIVE),
+            radius=np.zeros(n),
+            sign=-np.ones(n),
+        )
+
+
+@dataclass(frozen=True)
+class NmpcInput:
+    x0: np.ndarray
+    u_prev: np.ndarray
+    hard: Slots
+    soft: Slots
+    pos_lo: np.ndarray  # (N, 2) lower position bound per stage
+    pos_hi: np.ndarray  # (N, 2)
+
+
+@dataclass(frozen=True)
+class NmpcSolution:
+    ok: bool
+    status: str
+    X: np.ndarray  # (N+1, nx)
+    U: np.ndarray  # (N, nu)
+    eps_h: np.ndarray  # (N,)
+    eps_s: np.ndarray  # (N,)
+    iterations: int
+    cost: float
+    solver_ms: float = 0.0
+
+
+_OK_STATUS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Succeeded"}
+
+
+@dataclass
+class NmpcSolver:
+    """P3 for one robot model, built once; :meth:`solve` warm-starts from the last solution."""
+
+    dynamics: Dynamics
+    config: NmpcConfig = field(default_factory=NmpcConfig)
+
+    def __post_init__(self) -> None:
+        self._build()
+        self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    # -- construction ----------------------------------------------------------------------
+    def _build(self) -> None:
+        d, c = self.dynamics, self.config
+        N, nx, nu, nH, nS = c.horizon, d.nx, d.nu, c.n_hard, c.n_soft
+        self._stage = nx + nu + 2  # x_k, u_k, ε_H,k+1, ε_S,k+1
+        p_x0 = ca.SX.sym("x0", nx)
+        p_up = ca.SX.sym("u_prev", nu)
+        p_hc = ca.SX.sym("hard_c", 2 * nH * N)
+        p_hg = ca.SX.sym("hard_g", nH * N)
+        p_hr = ca.SX.sym("hard_r", nH)
+        p_hs = ca.SX.sym("hard_s", nH)
+        p_sc = ca.SX.sym("soft_c", 2 * nS * N)
+        p_sg = ca.SX.sym("soft_g", nS * N)
+        p_sr = ca.SX.sym("soft_r", nS)
+        p_ss = ca.SX.sym("soft_s", nS)
+        params = [p_x0, p_up, p_hc, p_hg, p_hr, p_hs, p_sc, p_sg, p_sr, p_ss]
+
+        xs = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
+        us = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
+        ehs = [ca.SX.sym(f"eh{k}") for k in range(N)]
+        ess = [ca.SX.sym(f"es{k}") for k in range(N)]
+        w = []
+        for k in range(N):
+            w += [xs[k], us[k], ehs[k], ess[k]]
+        w.append(xs[N])
+
+        x_next = ca.SX.sym("xn", nx)
+        u_s = ca.SX.sym("us", nu)
+        shoot = ca.Function("F", [x_next, u_s], [d.rk4_sym(x_next, u_s, c.dt)])
+
+        def dist(p: ca.SX, cx: ca.SX, cy: ca.SX) -> ca.SX:
+            return ca.sqrt((p[0] - cx) ** 2 + (p[1] - cy) ** 2 + 1e-8)
+
+        g, self._g_kind = [], []
+        cost = 0
+        u_last = p_up
+        for k in range(N):
+            g.append(xs[k + 1] - shoot(xs[k], us[k]))
+            self._g_kind += ["eq"] * nx
+            if k == 0:
+                g.append(xs[0] - p_x0)
+                self._g_kind += ["eq"] * nx
+            p = xs[k + 1][:2]
+            for j in range(nH):
+                i = j * N + k
+                h = p_hs[j] * (p_hr[j] - dist(p, p_hc[2 * i], p_hc[2 * i + 1]))
+                g.append(h - p_hg[i] + ehs[k])
+                self._g_kind.append("ge")
+            if nS:
+                bs = []
+                for j in range(nS):
+                    i = j * N + k
+                    h = p_ss[j] * (p_sr[j] - dist(p, p_sc[2 * i], p_sc[2 * i + 1]))
+                    bs.append(h - p_sg[i])
+                g.append(smooth_min_sym(bs, c.eta) + ess[k])
+                self._g_kind.append("ge")
+            du = (us[k] - u_last) / c.dt
+            cost += c.dt * (
+                c.w_u1 * ca.sumsqr(us[k])
+                + c.w_u2 * ca.sumsqr(du)
+                + c.w_eps_h * ehs[k] ** 2
+                + c.w_eps_h_l1 * ehs[k]
+                + c.w_eps_s * ess[k] ** 2
+            )
+            u_last = us[k]
+
+        nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
+        if c.solver == "ipopt":
+            opts = {
+                "ipopt.print_level": 0,
+                "print_time": False,
+                "record_time": True,
+                "ipopt.sb": "yes",
+                "ipopt.max_iter": c.max_iter,
+                "ipopt.tol": c.tol,
+                "ipopt.acceptable_tol": 1e-3,
+                "ipopt.acceptable_iter": 5,
+                "ipopt.mu_strategy": "adaptive",
+                "ipopt.mu_init": 1e-3,
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.warm_start_bound_push": 1e-6,
+                "ipopt.warm_start_mult_bound_push": 1e-6,
+                "ipopt.warm_start_slack_bound_push": 1e-6,
+                "ipopt.linear_solver": "mumps",
+                "error_on_fail": False,
+            }
+        elif c.solver == "fatrop":
+            opts = {
+                "fatrop.print_level": 0,
+                "print_time": False,
+                "record_time": True,
+                "structure_detection": "auto",
+                "fatrop.max_iter": c.max_iter,
+                "fatrop.tol": c.tol,
+                "fatrop.mu_init": 1e-2,
+                "fatrop.bound_push": 1e-4,
+                "error_on_fail": False,
+                "equality": [k == "eq" for k in self._g_kind],
+            }
+        else:
+            raise ValueError(f"unknown NMPC solver {c.solver!r}; use 'ipopt' or 'fatrop'")
+        self._solver = ca.nlpsol("p3", c.solver, nlp, opts)
+        self._nw = int(nlp["x"].shape[0])
+        self._lbg = np.zeros(len(self._g_kind))
+        self._ubg = np.array([0.0 if k == "eq" else np.inf for k in self._g_kind])
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _param_vector(self, inp: NmpcInput) -> np.ndarray:
+        return np.concatenate(
+            [
+                np.asarray(inp.x0, float).reshape(-1),
+                np.asarray(inp.u_prev, float).reshape(-1),
+                inp.hard.centers.reshape(-1),
+                inp.hard.gamma.reshape(-1),
+                inp.hard.radius,
+                inp.hard.sign,
+                inp.soft.centers.reshape(-1),
+                inp.soft.gamma.reshape(-1),
+                inp.soft.radius,
+                inp.soft.sign,
+            ]
+        )
+
+    def _bounds(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray]:
+        d, N = self.dynamics, self.config.horizon
+        nx, nu = d.nx, d.nu
+        umax = np.asarray(d.u_max)
+        lbw, ubw = np.full(self._nw, -np.inf), np.full(self._nw, np.inf)
+        for k in range(N + 1):
+            o = k * self._stage
+            if k >= 1:
+                lbw[o : o + 2] = inp.pos_lo[k - 1]
+                ubw[o : o + 2] = inp.pos_hi[k - 1]
+            if k < N:
+                lbw[o + nx : o + nx + nu] = -umax
+                ubw[o + nx : o + nx + nu] = umax
+                lbw[o + nx + nu : o + nx + nu + 2] = 0.0
+        return lbw, ubw
+
+    def _split(self, w: np.ndarray) -> tuple[np.ndarray, ...]:
+        d, N = self.dynamics, self.config.horizon
+        nx, nu = d.nx, d.nu
+        stages = w[: N * self._stage].reshape(N, self._stage)
+        X = np.vstack([stages[:, :nx], w[N * self._stage :].reshape(1, nx)])
+        return X, stages[:, nx : nx + nu], stages[:, nx + nu], stages[:, nx + nu + 1]
+
+    def _initial_guess(self, inp: NmpcInput) -> np.ndarray:
+        N = self.config.horizon
+        w = np.zeros(self._nw)
+        for k in range(N + 1):
+            w[k * self._stage : k * self._stage + self.dynamics.nx] = inp.x0
+        return w
+
+    def _shifted_warm(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        if self._warm is None:
+            return None
+        w, lam_x, lam_g = self._warm
+        s, N = self._stage, self.config.horizon
+        w2 = w.copy()
+        w2[: (N - 1) * s] = w[s : N * s]
+        # last stage: keep the last input, integrate the dynamics one step from the end state
+        xN = w[N * s :]
+        last = w[(N - 1) * s : N * s].copy()
+        last[: self.dynamics.nx] = xN
+        w2[(N - 1) * s : N * s] = last
+        u_last = last[self.dynamics.nx : self.dynamics.nx + self.dynamics.nu]
+        w2[N * s :] = self.dynamics.step(xN, u_last, self.config.dt)
+        w2[: self.dynamics.nx] = inp.x0
+        return w2, lam_x, lam_g
+
+    # -- public ----------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the warm start (after a failure or a jump in the state)."""
+        self._warm = None
+
+    def solve(self, inp: NmpcInput) -> NmpcSolution:
+        """Solve P3 for ``inp``; never raises for numeric trouble — check ``ok``."""
+        p = self._param_vector(inp)
+        lbw, ubw = self._bounds(inp)
+        warm = self._shifted_warm(inp)
+        args = {"p": p, "lbx": lbw, "ubx": ubw, "lbg": self._lbg, "ubg": self._ubg}
+        if warm is not None:
+            w0, lam_x, lam_g = warm
+            args.update(x0=np.clip(w0, lbw, ubw), lam_x0=lam_x, lam_g0=lam_g)
+        else:
+            args["x0"] = np.clip(self._initial_guess(inp), lbw, ubw)
+        try:
+            sol = self._solver(**args)
+            stats = self._solver.stats()
+        except RuntimeError as exc:  # CasADi raises for evaluation errors (NaN in functions)
+            self._warm = None
+            N, d = self.config.horizon, self.dynamics
+            return NmpcSolution(
+                False,
+                f"exception: {exc}",
+                np.zeros((N + 1, d.nx)),
+                np.zeros((N, d.nu)),
+                np.zeros(N),
+                np.zeros(N),
+                0,
+                float("nan"),
+            )
+        w = np.asarray(sol["x"]).reshape(-1)
+        status = str(stats.get("return_status", "unknown"))
+        finite = bool(np.all(np.isfinite(w)))
+        ok = finite and (bool(stats.get("success", False)) or status in _OK_STATUS)
+        if ok:
+            self._warm = (
+                w,
+                np.asarray(sol["lam_x"]).reshape(-1),
+                np.asarray(sol["lam_g"]).reshape(-1),
+            )
+        else:
+            self._warm = None
+        X, U, eh, es = self._split(w if finite else np.zeros_like(w))
+        return NmpcSolution(
+            ok=ok,
+            status=status,
+            X=X,
+            U=U,
+            eps_h=eh,
+            eps_s=es,
+            iterations=int(stats.get("iter_count", 0)),
+            cost=float(np.asarray(sol["f"]).reshape(-1)[0]) if finite else float("nan"),
+            solver_ms=1e3 * float(stats.get("t_wall_total", 0.0)),
+        )
