@@ -43,7 +43,7 @@ class StepResult:
     eps_h: float
     eps_s: float
     cbf: dict[str, float]  # b_k(x, t) of every engaged non-tunnel task, by uid
-    b_hard: float  # min over hard slots (incl. tunnels) at the current state
+    b_hard: float  # min of the hard CBFs (incl. tunnels, eq. 24) at the current state and time
     dropped_slots: int
     unknown_bodies: tuple[str, ...]
 
@@ -132,9 +132,12 @@ class AgentPlanner:
 
     def _tunnel_slots(
         self, p: np.ndarray, t: float, times: np.ndarray, higher: Sequence[PredictedPath]
-    ) -> list:
+    ) -> tuple[list, list[float]]:
+        """Two slots per higher-priority neighbour (eq. 24 sampled at both ends of each step),
+        padded by ``tunnel_margin``; also returns each tunnel's CBF value now (unpadded)."""
         N, dt = self.nmpc.horizon, self.nmpc.dt
-        slots = []
+        radius = self.agent_safe + self.cbf.tunnel_margin
+        slots, now = [], []
         for path in higher:
             stage = tunnel_stage_centres(path, t, dt, N)  # (N, 2, 2)
             h0 = float(np.linalg.norm(p - path.at(t)[0]) - self.agent_safe)
@@ -146,10 +149,29 @@ class AgentPlanner:
                 hard=True,
                 added=t,
             )
-            g = design_gamma(probe, h0, t, self.cbf)(times)
-            slots.append((stage[:, 0, :], g, self.agent_safe, -1.0))
-            slots.append((stage[:, 1, :], g, self.agent_safe, -1.0))
-        return slots
+            gamma = design_gamma(probe, h0, t, self.cbf)
+            g = gamma(times)
+            slots.append((stage[:, 0, :], g, radius, -1.0))
+            slots.append((stage[:, 1, :], g, radius, -1.0))
+            now.append(h0 - float(gamma(t)))
+        return slots, now
+
+    @staticmethod
+    def _margin(slot: tuple[np.ndarray, np.ndarray, float, float], p: np.ndarray) -> np.ndarray:
+        """h − γ of a slot at the current position, per stage (inactive stages: +∞)."""
+        centres, g, radius, sign = slot
+        vals = sign * (radius - np.linalg.norm(p - centres, axis=-1)) - g
+        return np.where(g > INACTIVE, vals, np.inf)
+
+    def _may_bind(
+        self, slot: tuple[np.ndarray, np.ndarray, float, float], p: np.ndarray, lead: np.ndarray
+    ) -> bool:
+        """Whether a hard slot can constrain any stage: an avoid slot whose margin exceeds the
+        distance the robot can travel by that stage (v_max · kΔt) cannot, and is left out of P3."""
+        if slot[3] > 0:
+            return True
+        reach = self.dynamics.max_speed * lead + 0.05
+        return bool(np.any(self._margin(slot, p) <= reach))
 
     def _bounds(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x0, y0, x1, y1 = self.arena_inner
@@ -173,36 +195,41 @@ class AgentPlanner:
         x = np.asarray(x, dtype=float)
         p = self.dynamics.position(x)
         N, dt = self.nmpc.horizon, self.nmpc.dt
-        times = t + dt * np.arange(1, N + 1)
+        times_all = t + dt * np.arange(N + 1)  # now, then the stage times t_1..t_N
+        times = times_all[1:]
         unknown: set[str] = set()
 
         hard_tasks, soft_tasks = list(self.tasks.hard), list(self.tasks.soft)
         h_hard = self._h_now(hard_tasks, p, bodies, t)
         h_soft = self._h_now(soft_tasks, p, bodies, t)
-        g_hard = self.hard_schedule.gammas(hard_tasks, h_hard, t, times)
-        g_soft = self.soft_schedule.gammas(soft_tasks, h_soft, t, times)
+        g_hard_all = self.hard_schedule.gammas(hard_tasks, h_hard, t, times_all)
+        g_soft_all = self.soft_schedule.gammas(soft_tasks, h_soft, t, times_all)
+        g_hard, g_soft = g_hard_all[:, 1:], g_soft_all[:, 1:]
 
-        tunnel = self._tunnel_slots(p, t, times, higher)
+        tunnel, tunnel_now = self._tunnel_slots(p, t, times, higher)
         static = self._fill(hard_tasks, g_hard, times, bodies, unknown)
-        # nearest static tasks first when there are more than the solver has room for
-        static.sort(key=lambda s: s[3] * (s[2] - float(np.linalg.norm(p - s[0][0]))))
-        hard_slots = tunnel + static
+        hard_slots = [s for s in tunnel + static if self._may_bind(s, p, times - t)]
+        # most critical first when there are more than the solver has room for
+        hard_slots.sort(key=lambda s: float(np.min(self._margin(s, p))))
         dropped = max(0, len(hard_slots) - self.nmpc.n_hard)
         soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown)
+        soft_slots.sort(key=lambda s: int(np.argmax(s[1] > INACTIVE)))
         dropped += max(0, len(soft_slots) - self.nmpc.n_soft)
 
-        hard = self._pack(hard_slots, self.nmpc.n_hard, N)
-        soft = self._pack(soft_slots, self.nmpc.n_soft, N)
+        hard = self._pack(hard_slots, min(len(hard_slots), self.nmpc.n_hard), N)
+        soft = self._pack(soft_slots, min(len(soft_slots), self.nmpc.n_soft), N)
         lo, hi = self._bounds(p)
         inp = NmpcInput(x, self.u_prev, hard, soft, lo, hi)
         sol = self.solver.solve(inp)
 
-        cbf_now = {}
-        for tasks, h, g in ((hard_tasks, h_hard, g_hard), (soft_tasks, h_soft, g_soft)):
+        cbf_now, hard_now = {}, list(tunnel_now)
+        for tasks, h, g in ((hard_tasks, h_hard, g_hard_all), (soft_tasks, h_soft, g_soft_all)):
             for task, hk, gk in zip(tasks, h, g, strict=True):
                 if gk[0] > INACTIVE and hk < 1e3:
                     cbf_now[task.uid or task.label] = float(hk - gk[0])
-        b_hard = self._hard_value(hard, p)
+                    if task.hard:
+                        hard_now.append(float(hk - gk[0]))
+        b_hard = min(hard_now, default=float("inf"))
 
         status = "ok"
         if sol.ok:
@@ -237,11 +264,6 @@ class AgentPlanner:
         K = positions.shape[0]
         d = np.linalg.norm(positions[None, :, :] - s.centers[:, :K, :], axis=-1)
         return s.sign[:, None] * (s.radius[:, None] - d) - s.gamma[:, :K]
-
-    def _hard_value(self, s: Slots, p: np.ndarray) -> float:
-        vals = self._slot_values(s, p[None, :])[:, 0]
-        active = s.gamma[:, 0] > INACTIVE
-        return float(vals[active].min()) if np.any(active) else float("inf")
 
     def _fallback(
         self, t: float, x: np.ndarray, hard: Slots, lo: np.ndarray, hi: np.ndarray

@@ -18,6 +18,9 @@ Choices the paper leaves open (see docs/method.md):
   robot at shelf 11 at t = 30 would already have to be near shelf 2.
 * A task whose t* has passed when it engages while h_k < γ∞ (already violated, or inside the final
   margin) gets a recovery ramp of ``recovery_time`` seconds from h_k − 0.1 instead of a step.
+* Tunnels (eq. 24) are imposed in P3 with their radius padded by ``tunnel_margin`` (0.02 m):
+  with the parallel exchange a neighbour's plan is one step old, and its new plan may deviate
+  from it by a few millimetres; the pad keeps the tunnel CBF with the stated d_safe ≥ 0.
 * Smooth min sharpness η (eq. 7 with −(1/η) ln Σ o_k exp(−η b_k)): η = 1 under-approximates the min
   of a dozen tasks by ln(12) ≈ 2.5 m, which makes any hard set infeasible. Default η = 10 for the
   soft set (error ≤ ln(n)/10); hard tasks are imposed one constraint each (the exact min).
@@ -48,6 +51,7 @@ class CbfParams:
     gamma0_margin: float = 0.1
     recovery_time: float = 2.0
     eta: float = 10.0
+    tunnel_margin: float = 0.02
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,21 @@ class Slots:
     radius: np.ndarray  # (n,)
     sign: np.ndarray  # (n,) +1 reach, −1 avoid
 
+    def padded(self, n: int, horizon: int) -> Slots:
+        """These slots followed by inactive ones up to ``n``."""
+        extra = n - self.radius.size
+        if extra == 0:
+            return self
+        if extra < 0:
+            raise ValueError(f"{self.radius.size} slots do not fit in {n}")
+        e = Slots.empty(extra, horizon)
+        return Slots(
+            np.concatenate([self.centers.reshape(-1, horizon, 2), e.centers]),
+            np.concatenate([self.gamma.reshape(-1, horizon), e.gamma]),
+            np.concatenate([self.radius, e.radius]),
+            np.concatenate([self.sign, e.sign]),
+        )
+
     @staticmethod
     def empty(n: int, horizon: int) -> Slots:
         return Slots(
@@ -91,6 +106,15 @@ class NmpcSolution:
     solver_ms: float = 0.0
 
 
+@dataclass(frozen=True)
+class _Variant:
+    n_hard: int
+    n_soft: int
+    solver: ca.Function
+    lbg: np.ndarray
+    ubg: np.ndarray
+
+
 _OK_STATUS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Succeeded"}
 
 
@@ -102,14 +126,36 @@ class NmpcSolver:
     config: NmpcConfig = field(default_factory=NmpcConfig)
 
     def __post_init__(self) -> None:
-        self._build()
+        d, c = self.dynamics, self.config
+        self._stage = d.nx + d.nu + 2  # x_k, u_k, ε_H,k+1, ε_S,k+1
+        self._nw = c.horizon * self._stage + d.nx
+        self._variants: dict[tuple[int, int], _Variant] = {}
         self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._warm_key: tuple[int, int] | None = None
+
+    @staticmethod
+    def bucket(n: int, cap: int) -> int:
+        """Slot capacity used for ``n`` needed slots: the next of 0, 2, 4, 8, 12, 16, … (≤ cap)."""
+        if n > cap:
+            raise ValueError(f"{n} slots needed but the solver has room for {cap}")
+        for b in (0, 2, 4, 8):
+            if n <= b:
+                return min(b, cap)
+        return min(cap, 4 * -(-n // 4))
+
+    def variant(self, n_hard: int, n_soft: int) -> _Variant:
+        """The P3 instance with room for ``n_hard`` hard and ``n_soft`` soft slots, built on first
+        use (inequalities of slots that are never active still cost IPOPT time, so problems are
+        built in a few sizes and the smallest that fits is used)."""
+        key = (n_hard, n_soft)
+        if key not in self._variants:
+            self._variants[key] = self._build(n_hard, n_soft)
+        return self._variants[key]
 
     # -- construction ----------------------------------------------------------------------
-    def _build(self) -> None:
+    def _build(self, nH: int, nS: int) -> _Variant:
         d, c = self.dynamics, self.config
-        N, nx, nu, nH, nS = c.horizon, d.nx, d.nu, c.n_hard, c.n_soft
-        self._stage = nx + nu + 2  # x_k, u_k, ε_H,k+1, ε_S,k+1
+        N, nx, nu = c.horizon, d.nx, d.nu
         p_x0 = ca.SX.sym("x0", nx)
         p_up = ca.SX.sym("u_prev", nu)
         p_hc = ca.SX.sym("hard_c", 2 * nH * N)
@@ -138,21 +184,21 @@ class NmpcSolver:
         def dist(p: ca.SX, cx: ca.SX, cy: ca.SX) -> ca.SX:
             return ca.sqrt((p[0] - cx) ** 2 + (p[1] - cy) ** 2 + 1e-8)
 
-        g, self._g_kind = [], []
+        g, g_kind = [], []
         cost = 0
         u_last = p_up
         for k in range(N):
             g.append(xs[k + 1] - shoot(xs[k], us[k]))
-            self._g_kind += ["eq"] * nx
+            g_kind += ["eq"] * nx
             if k == 0:
                 g.append(xs[0] - p_x0)
-                self._g_kind += ["eq"] * nx
+                g_kind += ["eq"] * nx
             p = xs[k + 1][:2]
             for j in range(nH):
                 i = j * N + k
                 h = p_hs[j] * (p_hr[j] - dist(p, p_hc[2 * i], p_hc[2 * i + 1]))
                 g.append(h - p_hg[i] + ehs[k])
-                self._g_kind.append("ge")
+                g_kind.append("ge")
             if nS:
                 bs = []
                 for j in range(nS):
@@ -160,7 +206,7 @@ class NmpcSolver:
                     h = p_ss[j] * (p_sr[j] - dist(p, p_sc[2 * i], p_sc[2 * i + 1]))
                     bs.append(h - p_sg[i])
                 g.append(smooth_min_sym(bs, c.eta) + ess[k])
-                self._g_kind.append("ge")
+                g_kind.append("ge")
             du = (us[k] - u_last) / c.dt
             cost += c.dt * (
                 c.w_u1 * ca.sumsqr(us[k])
@@ -202,29 +248,35 @@ class NmpcSolver:
                 "fatrop.mu_init": 1e-2,
                 "fatrop.bound_push": 1e-4,
                 "error_on_fail": False,
-                "equality": [k == "eq" for k in self._g_kind],
+                "equality": [k == "eq" for k in g_kind],
             }
         else:
             raise ValueError(f"unknown NMPC solver {c.solver!r}; use 'ipopt' or 'fatrop'")
-        self._solver = ca.nlpsol("p3", c.solver, nlp, opts)
-        self._nw = int(nlp["x"].shape[0])
-        self._lbg = np.zeros(len(self._g_kind))
-        self._ubg = np.array([0.0 if k == "eq" else np.inf for k in self._g_kind])
+        return _Variant(
+            n_hard=nH,
+            n_soft=nS,
+            solver=ca.nlpsol(f"p3_{nH}_{nS}", c.solver, nlp, opts),
+            lbg=np.zeros(len(g_kind)),
+            ubg=np.array([0.0 if k == "eq" else np.inf for k in g_kind]),
+        )
 
     # -- helpers ---------------------------------------------------------------------------
-    def _param_vector(self, inp: NmpcInput) -> np.ndarray:
+    def _param_vector(self, inp: NmpcInput, var: _Variant) -> np.ndarray:
+        N = self.config.horizon
+        hard = inp.hard.padded(var.n_hard, N)
+        soft = inp.soft.padded(var.n_soft, N)
         return np.concatenate(
             [
                 np.asarray(inp.x0, float).reshape(-1),
                 np.asarray(inp.u_prev, float).reshape(-1),
-                inp.hard.centers.reshape(-1),
-                inp.hard.gamma.reshape(-1),
-                inp.hard.radius,
-                inp.hard.sign,
-                inp.soft.centers.reshape(-1),
-                inp.soft.gamma.reshape(-1),
-                inp.soft.radius,
-                inp.soft.sign,
+                hard.centers.reshape(-1),
+                hard.gamma.reshape(-1),
+                hard.radius,
+                hard.sign,
+                soft.centers.reshape(-1),
+                soft.gamma.reshape(-1),
+                soft.radius,
+                soft.sign,
             ]
         )
 
@@ -279,23 +331,32 @@ class NmpcSolver:
     def reset(self) -> None:
         """Forget the warm start (after a failure or a jump in the state)."""
         self._warm = None
+        self._warm_key = None
 
     def solve(self, inp: NmpcInput) -> NmpcSolution:
         """Solve P3 for ``inp``; never raises for numeric trouble — check ``ok``."""
-        p = self._param_vector(inp)
+        c = self.config
+        key = (
+            self.bucket(inp.hard.radius.size, c.n_hard),
+            self.bucket(inp.soft.radius.size, c.n_soft),
+        )
+        var = self.variant(*key)
+        p = self._param_vector(inp, var)
         lbw, ubw = self._bounds(inp)
         warm = self._shifted_warm(inp)
-        args = {"p": p, "lbx": lbw, "ubx": ubw, "lbg": self._lbg, "ubg": self._ubg}
+        args = {"p": p, "lbx": lbw, "ubx": ubw, "lbg": var.lbg, "ubg": var.ubg}
         if warm is not None:
             w0, lam_x, lam_g = warm
-            args.update(x0=np.clip(w0, lbw, ubw), lam_x0=lam_x, lam_g0=lam_g)
+            args.update(x0=np.clip(w0, lbw, ubw), lam_x0=lam_x)
+            if self._warm_key == key:  # constraint multipliers only fit the same problem size
+                args["lam_g0"] = lam_g
         else:
             args["x0"] = np.clip(self._initial_guess(inp), lbw, ubw)
         try:
-            sol = self._solver(**args)
-            stats = self._solver.stats()
+            sol = var.solver(**args)
+            stats = var.solver.stats()
         except RuntimeError as exc:  # CasADi raises for evaluation errors (NaN in functions)
-            self._warm = None
+            self.reset()
             N, d = self.config.horizon, self.dynamics
             return NmpcSolution(
                 False,
