@@ -445,13 +445,14 @@ class AgentNode:
                 float(self.my_m) if math.isfinite(self.my_m) else 1e12,
                 {k: _finite(v) for k, v in res.cbf.items()},
                 res.status if res.status != "ok" else "",
+                _finite(res.b_hard, 1e3),
             )
         )
         return out
 
 
-def _finite(v: float) -> float:
-    return float(v) if math.isfinite(v) else -1.0
+def _finite(v: float, default: float = -1.0) -> float:
+    return float(v) if math.isfinite(v) else default
 
 
 __all__ = ["AgentNode", "NodeTiming"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -57,3 +58,26 @@ def percentiles(values: Sequence[float]) -> dict[str, float]:
         return {"p50": math.nan, "p90": math.nan, "p99": math.nan, "max": math.nan}
     p50, p90, p99 = np.percentile(v, [50, 90, 99])
     return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(v.max())}
+
+
+def task_record(
+    task: Task, robustness: float | None = None, satisfied: bool | None = None
+) -> dict[str, Any]:
+    """A task as a JSON-ready record (the ``tasks.json`` format), with its score if known."""
+    pred: dict[str, Any] = {
+        "type": task.predicate.kind,
+        "center": [task.predicate.center[0], task.predicate.center[1]],
+        "radius": task.predicate.radius,
+    }
+    if task.predicate.body is not None:
+        pred["body"] = task.predicate.body
+    return {
+        "kind": task.op,
+        "predicate": pred,
+        "window": [task.a, task.b],
+        "hard": task.hard,
+        "origin": task.origin,
+        "label": task.label,
+        "robustness": robustness,
+        "satisfied": satisfied,
+    }

@@ -44,7 +44,7 @@ class NmpcConfig:
     eta: float = 10.0
     n_hard: int = 16
     n_soft: int = 6
-    solver: str = "ipopt"
+    solver: str = "fatrop"
     max_iter: int = 100
     tol: float = 1e-4
 
@@ -115,6 +115,16 @@ class _Variant:
     ubg: np.ndarray
 
 
+_FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
+
+
+def _status_name(raw: object) -> str:
+    """IPOPT reports names, fatrop integer codes (0 success, 1 iteration cap)."""
+    if isinstance(raw, int):
+        return _FATROP_STATUS.get(raw, f"fatrop_status_{raw}")
+    return str(raw)
+
+
 _OK_STATUS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Succeeded"}
 
 
@@ -127,8 +137,14 @@ class NmpcSolver:
 
     def __post_init__(self) -> None:
         d, c = self.dynamics, self.config
-        self._stage = d.nx + d.nu + 2  # x_k, u_k, ε_H,k+1, ε_S,k+1
-        self._nw = c.horizon * self._stage + d.nx
+        # stage-wise layout (what fatrop's structure detection needs, and fine for IPOPT):
+        # z_k = (x_k, u_{k-1}, ε_H,k, ε_S,k) for k = 0..N and v_k = (u_k, ε_H,k+1, ε_S,k+1)
+        # for k = 0..N-1; the previous input and the slacks are carried as states so that the
+        # Δu cost and the stage-k CBF constraints only involve stage k's variables.
+        self._nz = d.nx + d.nu + 2
+        self._nv = d.nu + 2
+        self._stride = self._nz + self._nv
+        self._nw = c.horizon * self._stride + self._nz
         self._variants: dict[tuple[int, int], _Variant] = {}
         self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm_key: tuple[int, int] | None = None
@@ -168,54 +184,55 @@ class NmpcSolver:
         p_ss = ca.SX.sym("soft_s", nS)
         params = [p_x0, p_up, p_hc, p_hg, p_hr, p_hs, p_sc, p_sg, p_sr, p_ss]
 
-        xs = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
-        us = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
-        ehs = [ca.SX.sym(f"eh{k}") for k in range(N)]
-        ess = [ca.SX.sym(f"es{k}") for k in range(N)]
+        zs = [ca.SX.sym(f"z{k}", self._nz) for k in range(N + 1)]
+        vs = [ca.SX.sym(f"v{k}", self._nv) for k in range(N)]
         w = []
         for k in range(N):
-            w += [xs[k], us[k], ehs[k], ess[k]]
-        w.append(xs[N])
+            w += [zs[k], vs[k]]
+        w.append(zs[N])
 
-        x_next = ca.SX.sym("xn", nx)
-        u_s = ca.SX.sym("us", nu)
-        shoot = ca.Function("F", [x_next, u_s], [d.rk4_sym(x_next, u_s, c.dt)])
+        xs_, us_ = ca.SX.sym("xs", nx), ca.SX.sym("us", nu)
+        shoot = ca.Function("F", [xs_, us_], [d.rk4_sym(xs_, us_, c.dt)])
 
         def dist(p: ca.SX, cx: ca.SX, cy: ca.SX) -> ca.SX:
             return ca.sqrt((p[0] - cx) ** 2 + (p[1] - cy) ** 2 + 1e-8)
 
-        g, g_kind = [], []
-        cost = 0
-        u_last = p_up
-        for k in range(N):
-            g.append(xs[k + 1] - shoot(xs[k], us[k]))
-            g_kind += ["eq"] * nx
-            if k == 0:
-                g.append(xs[0] - p_x0)
-                g_kind += ["eq"] * nx
-            p = xs[k + 1][:2]
+        g: list[ca.SX] = []
+        g_kind: list[str] = []
+
+        def path(k: int) -> ca.SX:
+            """CBF constraints of stage k ≥ 1 (state z_k, times t_k), and its slack cost."""
+            z = zs[k]
+            p, eh, es = z[:2], z[nx + nu], z[nx + nu + 1]
             for j in range(nH):
-                i = j * N + k
+                i = j * N + (k - 1)
                 h = p_hs[j] * (p_hr[j] - dist(p, p_hc[2 * i], p_hc[2 * i + 1]))
-                g.append(h - p_hg[i] + ehs[k])
+                g.append(h - p_hg[i] + eh)
                 g_kind.append("ge")
             if nS:
                 bs = []
                 for j in range(nS):
-                    i = j * N + k
+                    i = j * N + (k - 1)
                     h = p_ss[j] * (p_sr[j] - dist(p, p_sc[2 * i], p_sc[2 * i + 1]))
                     bs.append(h - p_sg[i])
-                g.append(smooth_min_sym(bs, c.eta) + ess[k])
+                g.append(smooth_min_sym(bs, c.eta) + es)
                 g_kind.append("ge")
-            du = (us[k] - u_last) / c.dt
-            cost += c.dt * (
-                c.w_u1 * ca.sumsqr(us[k])
-                + c.w_u2 * ca.sumsqr(du)
-                + c.w_eps_h * ehs[k] ** 2
-                + c.w_eps_h_l1 * ehs[k]
-                + c.w_eps_s * ess[k] ** 2
-            )
-            u_last = us[k]
+            return c.dt * (c.w_eps_h * eh**2 + c.w_eps_h_l1 * eh + c.w_eps_s * es**2)
+
+        cost = 0
+        for k in range(N):
+            z, v = zs[k], vs[k]
+            x, up, u = z[:nx], z[nx : nx + nu], v[:nu]
+            g.append(zs[k + 1] - ca.vertcat(shoot(x, u), u, v[nu], v[nu + 1]))
+            g_kind += ["eq"] * self._nz
+            if k == 0:  # initial condition (eq. 15) and the input applied last step
+                g.append(z - ca.vertcat(p_x0, p_up, 0, 0))
+                g_kind += ["eq"] * self._nz
+            else:
+                cost += path(k)
+            du = (u - up) / c.dt
+            cost += c.dt * (c.w_u1 * ca.sumsqr(u) + c.w_u2 * ca.sumsqr(du))
+        cost += path(N)  # terminal stage: the set C_F of eq. 30
 
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
         if c.solver == "ipopt":
@@ -282,52 +299,71 @@ class NmpcSolver:
 
     def _bounds(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray]:
         d, N = self.dynamics, self.config.horizon
-        nx, nu = d.nx, d.nu
+        nx, nu, nz = d.nx, d.nu, self._nz
         umax = np.asarray(d.u_max)
         lbw, ubw = np.full(self._nw, -np.inf), np.full(self._nw, np.inf)
         for k in range(N + 1):
-            o = k * self._stage
+            o = k * self._stride
             if k >= 1:
                 lbw[o : o + 2] = inp.pos_lo[k - 1]
                 ubw[o : o + 2] = inp.pos_hi[k - 1]
-            if k < N:
                 lbw[o + nx : o + nx + nu] = -umax
                 ubw[o + nx : o + nx + nu] = umax
-                lbw[o + nx + nu : o + nx + nu + 2] = 0.0
+                lbw[o + nx + nu : o + nz] = 0.0
+            if k < N:
+                lbw[o + nz : o + nz + nu] = -umax
+                ubw[o + nz : o + nz + nu] = umax
+                lbw[o + nz + nu : o + self._stride] = 0.0
         return lbw, ubw
 
     def _split(self, w: np.ndarray) -> tuple[np.ndarray, ...]:
         d, N = self.dynamics, self.config.horizon
-        nx, nu = d.nx, d.nu
-        stages = w[: N * self._stage].reshape(N, self._stage)
-        X = np.vstack([stages[:, :nx], w[N * self._stage :].reshape(1, nx)])
-        return X, stages[:, nx : nx + nu], stages[:, nx + nu], stages[:, nx + nu + 1]
+        nx, nu, nz = d.nx, d.nu, self._nz
+        blocks = w[: N * self._stride].reshape(N, self._stride)
+        Z = np.vstack([blocks[:, :nz], w[N * self._stride :].reshape(1, nz)])
+        X, U = Z[:, :nx], blocks[:, nz : nz + nu]
+        return X, U, Z[1:, nx + nu], Z[1:, nx + nu + 1]
+
+    def _z0(self, inp: NmpcInput) -> np.ndarray:
+        return np.concatenate(
+            [np.asarray(inp.x0, float), np.asarray(inp.u_prev, float), [0.0, 0.0]]
+        )
 
     def _initial_guess(self, inp: NmpcInput) -> np.ndarray:
-        N = self.config.horizon
+        N, nx = self.config.horizon, self.dynamics.nx
         w = np.zeros(self._nw)
         for k in range(N + 1):
-            w[k * self._stage : k * self._stage + self.dynamics.nx] = inp.x0
+            w[k * self._stride : k * self._stride + nx] = inp.x0
+        w[: self._nz] = self._z0(inp)
         return w
 
     def _shifted_warm(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The last solution moved one stage earlier (Theorem 1's candidate), extended at the end
+        by holding the last input for one more Δt."""
         if self._warm is None:
             return None
         w, lam_x, lam_g = self._warm
-        s, N = self._stage, self.config.horizon
+        s, N, nz, nx, nu = (
+            self._stride,
+            self.config.horizon,
+            self._nz,
+            self.dynamics.nx,
+            self.dynamics.nu,
+        )
         w2 = w.copy()
         w2[: (N - 1) * s] = w[s : N * s]
-        # last stage: keep the last input, integrate the dynamics one step from the end state
-        xN = w[N * s :]
-        last = w[(N - 1) * s : N * s].copy()
-        last[: self.dynamics.nx] = xN
-        w2[(N - 1) * s : N * s] = last
-        u_last = last[self.dynamics.nx : self.dynamics.nx + self.dynamics.nu]
-        w2[N * s :] = self.dynamics.step(xN, u_last, self.config.dt)
-        w2[: self.dynamics.nx] = inp.x0
+        zN = w[N * s :]
+        v_last = w[(N - 1) * s + nz : N * s]
+        w2[(N - 1) * s : (N - 1) * s + nz] = zN
+        w2[(N - 1) * s + nz : N * s] = v_last
+        u_last = v_last[:nu]
+        z_new = zN.copy()
+        z_new[:nx] = self.dynamics.step(zN[:nx], u_last, self.config.dt)
+        z_new[nx : nx + nu] = u_last
+        w2[N * s :] = z_new
+        w2[:nz] = self._z0(inp)
         return w2, lam_x, lam_g
 
-    # -- public ----------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the warm start (after a failure or a jump in the state)."""
         self._warm = None
@@ -369,7 +405,7 @@ class NmpcSolver:
                 float("nan"),
             )
         w = np.asarray(sol["x"]).reshape(-1)
-        status = str(stats.get("return_status", "unknown"))
+        status = _status_name(stats.get("return_status", "unknown"))
         finite = bool(np.all(np.isfinite(w)))
         ok = finite and (bool(stats.get("success", False)) or status in _OK_STATUS)
         if ok:

@@ -30,7 +30,9 @@ _BODY_RE = re.compile(_CHUNK)
 # Canonical decimal only ("7", not "07" or "+7"), bounded so int() stays cheap.
 _ID_RE = re.compile(r"0|[1-9][0-9]{0,8}")
 
-AGENT_TOPICS: frozenset[str] = frozenset({"mvalue", "plan", "cmd_vel", "telemetry", "ack", "bid"})
+AGENT_TOPICS: frozenset[str] = frozenset(
+    {"mvalue", "plan", "cmd_vel", "telemetry", "ack", "bid", "event", "tasks"}
+)
 """Per-agent topics under ``<fleet>/agent/<id>/``."""
 
 
@@ -128,6 +130,20 @@ class Keys:
         return self._agents("bid")
 
     # -- bodies ---------------------------------------------------------------------------------
+
+    def event(self, i: int) -> str:
+        """Structured log events of agent ``i`` (allocations, priority changes, fallbacks)."""
+        return self._agent(i, "event")
+
+    def events(self) -> str:
+        return self._agents("event")
+
+    def tasks(self, i: int) -> str:
+        """Agent ``i``'s current task sets, published whenever they change."""
+        return self._agent(i, "tasks")
+
+    def all_tasks(self) -> str:
+        return self._agents("tasks")
 
     def mocap_raw(self, body: str) -> str:
         """Raw mocap sample of tracked body ``body`` (e.g. ``agent1``, ``human``)."""

@@ -3,7 +3,8 @@
 Every message is a frozen dataclass; the codec (``protocol.codec``) wraps it in an envelope
 ``{"v": SCHEMA_VERSION, "type": <name>, "body": {...}}``. Units are SI: metres, radians, seconds
 of mission time (``t``) unless a field says otherwise. Sequences are tuples so messages stay
-hashable and immutable.
+immutable
+(fields typed ``dict`` are plain dicts: treat them as read-only).
 """
 
 from __future__ import annotations
@@ -130,6 +131,30 @@ class Telemetry:
     m: float
     cbf: dict[str, float] = field(default_factory=dict)
     fallback: str = ""
+    b_hard: float = 0.0
+    step_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class Event:
+    """A structured event of one agent for logs and consoles: a command taken in, an allocation
+    with the bids that decided it, a priority change, a solver fallback, a neighbour lost.
+    ``detail`` is a JSON object as text (its fields depend on ``kind``)."""
+
+    agent: int
+    t: float
+    kind: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class TaskList:
+    """Agent ``agent``'s task sets Φ_H, Φ_S at mission time ``t``, as a JSON list of task records
+    (the ``tasks.json`` format), published whenever they change."""
+
+    agent: int
+    t: float
+    tasks: str
 
 
 @dataclass(frozen=True)
@@ -143,5 +168,18 @@ class Clock:
 
 MESSAGE_TYPES: dict[str, type] = {
     cls.__name__: cls
-    for cls in (RawPose, Pose, CmdVel, MValue, Plan, Bid, HumanCommand, Ack, Telemetry, Clock)
+    for cls in (
+        RawPose,
+        Pose,
+        CmdVel,
+        MValue,
+        Plan,
+        Bid,
+        HumanCommand,
+        Ack,
+        Telemetry,
+        Event,
+        TaskList,
+        Clock,
+    )
 }

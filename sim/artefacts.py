@@ -16,14 +16,22 @@ import json
 import math
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
-from planner.evaluation import min_distance, min_obstacle_distance, percentiles, score_tasks
+from planner.evaluation import (
+    min_distance,
+    min_obstacle_distance,
+    percentiles,
+    score_tasks,
+    task_record,
+)
 from planner.scenario import Scenario
 from planner.stl import Task
+from protocol.messages import Telemetry
 
 
 def _jsonable(v: Any) -> Any:
@@ -36,26 +44,6 @@ def _jsonable(v: Any) -> Any:
     if isinstance(v, np.generic):
         return _jsonable(v.item())
     return v
-
-
-def task_record(task: Task, robustness: float, satisfied: bool) -> dict[str, Any]:
-    pred: dict[str, Any] = {
-        "type": task.predicate.kind,
-        "center": [task.predicate.center[0], task.predicate.center[1]],
-        "radius": task.predicate.radius,
-    }
-    if task.predicate.body is not None:
-        pred["body"] = task.predicate.body
-    return {
-        "kind": task.op,
-        "predicate": pred,
-        "window": [task.a, task.b],
-        "hard": task.hard,
-        "origin": task.origin,
-        "label": task.label,
-        "robustness": robustness,
-        "satisfied": satisfied,
-    }
 
 
 class RunRecorder:
@@ -87,9 +75,12 @@ class RunRecorder:
     def event(self, e: Mapping[str, Any]) -> None:
         self._events.write(json.dumps(_jsonable(dict(e)), sort_keys=True) + "\n")
 
-    def telemetry(self, record: Mapping[str, Any]) -> None:
-        """One agent step's telemetry (CBF values, slacks, status), one JSON object per line."""
-        self._telemetry.write(json.dumps(_jsonable(dict(record)), sort_keys=True) + "\n")
+    def telemetry(self, msg: Telemetry) -> None:
+        """One agent step's telemetry: kept for the summary and written as one JSON line."""
+        self.step_stats(
+            msg.agent, msg.solve_ms, msg.step_ms, msg.iterations, msg.status, msg.b_hard
+        )
+        self._telemetry.write(json.dumps(_jsonable(asdict(msg)), sort_keys=True) + "\n")
 
     def step_stats(
         self,

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -99,19 +99,8 @@ class InProcessFleet:
                 if isinstance(msg, CmdVel):
                     self.plant.command(msg.agent, msg.u, t)
                 elif isinstance(msg, Telemetry):
-                    res = node.last_result
-                    b_hard = res.b_hard if res else float("inf")
-                    self.rec.step_stats(
-                        i, msg.solve_ms, step_ms, msg.iterations, msg.status, b_hard
-                    )
-                    self.rec.telemetry(
-                        {
-                            **msg.__dict__,
-                            "step_ms": step_ms,
-                            "u": list(res.u) if res else [],
-                            "b_hard": b_hard,
-                        }
-                    )
+                    msg = replace(msg, step_ms=step_ms)
+                    self.rec.telemetry(msg)
                 elif isinstance(msg, Ack):
                     self.rec.event({"t": t, "kind": "ack", **msg.__dict__})
                 outbox.append((i, msg))
