@@ -117,6 +117,247 @@ def check(scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")])
     typer.echo(json.dumps(info, indent=1, ensure_ascii=False))
 
 
+# -- shared network options ----------------------------------------------------------------------
+
+FleetOpt = Annotated[
+    str,
+    typer.Option(
+        "--fleet", help="Key-expression prefix of the fleet (lets fleets share a network)."
+    ),
+]
+ConnectOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--connect", "-c", help="Zenoh endpoint to dial, e.g. tcp/192.168.1.10:7447 (repeatable)."
+    ),
+]
+ListenOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--listen", "-l", help="Zenoh endpoint to accept on, e.g. tcp/0.0.0.0:7447 (repeatable)."
+    ),
+]
+NoMulticastOpt = Annotated[
+    bool,
+    typer.Option("--no-multicast", help="Disable UDP multicast scouting (use explicit endpoints)."),
+]
+ZenohConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--zenoh-config", help="Zenoh JSON5 config file, applied before the flags."),
+]
+LeaseOpt = Annotated[
+    int,
+    typer.Option("--lease-ms", help="Link lease in ms: a silent peer is dropped after this long."),
+]
+
+
+def _transport(
+    connect: list[str] | None,
+    listen: list[str] | None,
+    no_multicast: bool,
+    zenoh_config: Path | None,
+    lease_ms: int,
+):
+    from protocol.transport import TransportOptions
+
+    try:
+        return TransportOptions(
+            connect=tuple(connect or ()),
+            listen=tuple(listen or ()),
+            config_file=str(zenoh_config) if zenoh_config else None,
+            multicast_scouting=not no_multicast,
+            lease_ms=lease_ms,
+        )
+    except ValueError as exc:
+        console.print(f"[red]network option error[/red] {exc}")
+        raise typer.Exit(2) from exc
+
+
+ScenarioOpt = Annotated[Path, typer.Option("--scenario", "-s", help="Scenario TOML file.")]
+
+
+@app.command()
+def agent(
+    id: Annotated[int, typer.Option("--id", help="Agent id in the scenario.")],
+    scenario: ScenarioOpt,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+) -> None:
+    """Run one robot: presence token, M-value and plan exchange with its neighbours, NMPC, cmd_vel.
+
+    Follows the fleet clock (<fleet>/clock) published by `stlfleet sim`; poses come from
+    `stlfleet gateway`. Start one per robot, on its own machine or not.
+    """
+    from agents.process import agent_main
+
+    _load(scenario)
+    raise typer.Exit(
+        agent_main(
+            str(scenario),
+            id,
+            fleet=fleet,
+            transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
+        )
+    )
+
+
+@app.command()
+def sim(
+    scenario: ScenarioOpt,
+    mode: Annotated[
+        str, typer.Option(help="lockstep (waits for every live agent each step) or realtime.")
+    ] = "lockstep",
+    steps: Annotated[
+        int | None, typer.Option(help="Steps to run (default: the scenario's duration).")
+    ] = None,
+    noise: Annotated[
+        float, typer.Option(help="Std of the position noise of mocap poses (m).")
+    ] = 0.0,
+    dropout: Annotated[
+        float, typer.Option(help="Probability that a mocap sample is untracked.")
+    ] = 0.0,
+    latency: Annotated[float, typer.Option(help="Mocap latency (s).")] = 0.0,
+    mocap_rate: Annotated[
+        float | None, typer.Option(help="Mocap rate in Hz (default 1/Δt).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the noise and dropouts.")] = 0,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+) -> None:
+    """Emulate the robots (eq. 37) and the human: integrate cmd_vel, publish mocap poses, clock."""
+    from sim.process import sim_main
+
+    _load(scenario)
+    if mode not in ("lockstep", "realtime"):
+        console.print(f"[red]--mode must be lockstep or realtime, not {mode!r}[/red]")
+        raise typer.Exit(2)
+    raise typer.Exit(
+        sim_main(
+            str(scenario),
+            fleet=fleet,
+            transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
+            mode=mode,
+            steps=steps,
+            mocap_rate=mocap_rate,
+            noise_std=noise,
+            dropout=dropout,
+            latency=latency,
+            seed=seed,
+        )
+    )
+
+
+@app.command(name="console")
+def console_cmd(
+    scenario: ScenarioOpt,
+    script: Annotated[
+        Path | None, typer.Option("--script", help="File of 'at T: command' lines.")
+    ] = None,
+    from_scenario: Annotated[
+        bool, typer.Option("--from-scenario", help="Send the scenario's scripted commands.")
+    ] = False,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+) -> None:
+    """Send timed human commands to the fleet (script mode).
+
+    Each command is checked with the agents' grammar first, sent when mission time reaches it
+    with the tracked human's position, and the agents' acknowledgements are logged.
+    """
+    import signal
+    import threading
+
+    from human_console.script import ScriptError, parse_script, run_script, scenario_script
+    from protocol.keys import Keys
+    from protocol.transport import ZenohBus
+
+    sc = _load(scenario)
+    if (script is None) == (not from_scenario):
+        console.print("[red]give exactly one of --script FILE or --from-scenario[/red]")
+        raise typer.Exit(2)
+    try:
+        cmds = parse_script(script.read_text().splitlines(), sc) if script else scenario_script(sc)
+    except (OSError, ScriptError) as exc:
+        console.print(f"[red]script error[/red] {exc}")
+        raise typer.Exit(2) from exc
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with ZenohBus(_transport(connect, listen, no_multicast, zenoh_config, lease_ms)) as bus:
+        raise typer.Exit(run_script(cmds, bus, Keys(fleet), stop))
+
+
+@app.command()
+def run(
+    scenario: Annotated[
+        Path, typer.Argument(help="Scenario TOML file, e.g. scenarios/vineyard.toml.")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Directory for the run artefacts and logs.")
+    ] = Path("runs/latest"),
+    realtime: Annotated[
+        bool, typer.Option("--realtime", help="Run in real time instead of lockstep.")
+    ] = False,
+    steps: Annotated[int | None, typer.Option(help="Stop after this many steps.")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Run the whole fleet as separate processes over Zenoh on this machine.
+
+    Starts sim, gateway, one process per agent and the scripted commands, and records the same
+    artefacts as `simulate` plus every process's log.
+
+    Exits 1 if the run did not pass.
+    """
+    import threading
+
+    from launcher.run import run_fleet
+
+    sc = _load(scenario)
+    n = sc.steps if steps is None else steps
+    stop = threading.Event()
+    with Progress(
+        TextColumn("[bold]run[/bold] {task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("steps"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=quiet,
+    ) as bar:
+        task = bar.add_task(sc.name, total=n)
+        try:
+            summary = run_fleet(
+                scenario,
+                sc,
+                out,
+                realtime=realtime,
+                steps=steps,
+                stop=stop,
+                progress=lambda k, _n: bar.update(task, completed=k),
+            )
+        except KeyboardInterrupt:
+            stop.set()
+            raise
+    console.print(_summary_table(summary))
+    if summary.get("failure"):
+        console.print(f"[red]{summary['failure']}[/red]")
+    console.print(f"artefacts and logs in {out}/")
+    if not summary["pass"]:
+        raise typer.Exit(1)
+
+
 def main() -> None:
     logging.basicConfig(
         level=logging.INFO,

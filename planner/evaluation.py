@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.stl import Task, Trace
+from planner.stl import Predicate, Task, Trace
 
 
 @dataclass(frozen=True)
@@ -81,3 +81,18 @@ def task_record(
         "robustness": robustness,
         "satisfied": satisfied,
     }
+
+
+def task_from_record(rec: Mapping[str, Any]) -> Task:
+    """The inverse of :func:`task_record` (scores are ignored); raises KeyError/ValueError."""
+    pred = rec["predicate"]
+    centre = (float(pred["center"][0]), float(pred["center"][1]))
+    return Task(
+        rec["kind"],
+        Predicate(pred["type"], centre, float(pred["radius"]), pred.get("body")),
+        float(rec["window"][0]),
+        float(rec["window"][1]),
+        hard=bool(rec["hard"]),
+        origin=str(rec.get("origin", "")),
+        label=str(rec.get("label", "")),
+    )

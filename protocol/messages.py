@@ -159,11 +159,14 @@ class TaskList:
 
 @dataclass(frozen=True)
 class Clock:
-    """Mission clock of the lockstep simulator: step k starts at t = k·dt."""
+    """The fleet clock: step k starts at mission time t = k·dt. ``lockstep`` is True when the
+    simulator waits for every live agent's command before the next step (agents may then take
+    their time), False in real time. ``step = -1`` announces the end of the mission."""
 
     t: float
     step: int
     dt: float
+    lockstep: bool = True
 
 
 MESSAGE_TYPES: dict[str, type] = {

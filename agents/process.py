@@ -1,0 +1,300 @@
+"""``stlfleet agent``: one robot as its own process on the Zenoh network.
+
+The process is a thin shell around :class:`agents.node.AgentNode`. Zenoh callbacks only enqueue;
+the main loop decodes, validates and feeds the node, and runs the NMPC on its own thread. Every
+step follows the fleet clock (``<fleet>/clock``, published by the simulator in both lockstep and
+real time, or by a robot-side clock source):
+
+1. wait for this robot's pose at the step time (bounded), then step 1 of Fig. 2: publish M_i;
+2. wait until every live neighbour's M-value for the step is in, and their plans of the previous
+   step (bounded by ``exchange_wait``: a late neighbour is ranked from its last value or, if that
+   is stale, above this agent — see ``agents.node``);
+3. solve P3 and publish the plan, the telemetry, then ``cmd_vel``.
+
+Presence is a liveliness token ``<fleet>/alive/agent/<id>``; neighbours appear and disappear with
+theirs (a killed process's token vanishes within milliseconds, a dead link within the lease).
+A message that does not decode, or whose sender does not match its key, is dropped, counted and
+logged once per (reason, key).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+from agents.node import AgentNode, NodeTiming
+from planner.evaluation import task_record
+from planner.scenario import Scenario, load_scenario
+from protocol.codec import DecodeError, DropCounter, decode
+from protocol.keys import Keys
+from protocol.messages import (
+    Ack,
+    Bid,
+    Clock,
+    CmdVel,
+    Event,
+    HumanCommand,
+    MValue,
+    Plan,
+    Pose,
+    TaskList,
+    Telemetry,
+)
+from protocol.transport import Inbox, TransportOptions, ZenohBus
+
+log = logging.getLogger("stlfleet.agent")
+
+_TOPIC_TYPES: dict[str, type] = {"mvalue": MValue, "plan": Plan, "bid": Bid}
+
+
+@dataclass(frozen=True)
+class AgentTiming:
+    """Wall-clock bounds of one step (s)."""
+
+    pose_wait: float = 0.2
+    exchange_wait: float = 2.0  # lockstep; in real time a fraction of Δt is used instead
+    idle_log: float = 10.0
+
+
+class AgentProcess:
+    """One robot's process: node + Zenoh bus + the step loop."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        agent_id: int,
+        bus: ZenohBus,
+        keys: Keys,
+        timing: AgentTiming | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.agent_id = agent_id
+        self.bus = bus
+        self.keys = keys
+        self.timing = timing or AgentTiming()
+        self.node = AgentNode(scenario, agent_id, emit=self._emit, timing=NodeTiming())
+        self.inbox = Inbox()
+        self.presence: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
+        self.drops = DropCounter()
+        self.clock: Clock | None = None
+        self.t = 0.0
+        self._tasks_sent: str = ""
+        self.steps_done = 0
+
+    # -- wiring ----------------------------------------------------------------------------------
+    def start(self) -> None:
+        k = self.keys
+        for expr in (k.poses(), k.mvalues(), k.plans(), k.bids(), k.human_command(), k.clock()):
+            self.bus.subscribe(expr, self.inbox.handler)
+        self.bus.watch_liveliness(
+            k.alive_agents(), lambda key, alive: self.presence.put((key, alive))
+        )
+        self.bus.declare_token(k.alive_agent(self.agent_id))
+        self._publish_tasks(0.0)
+        log.info(
+            "agent %d up on fleet %r (%d neighbours in scenario)",
+            self.agent_id,
+            k.fleet,
+            len(self.scenario.agents) - 1,
+        )
+
+    def _emit(self, event: dict[str, Any]) -> None:
+        kind = str(event.get("kind", "event"))
+        detail = {k: v for k, v in event.items() if k not in ("kind", "t", "agent")}
+        t = float(event.get("t", self.t))
+        log.info("t=%.1f %s %s", t, kind, json.dumps(detail, default=str)[:300])
+        self.bus.publish(
+            self.keys.event(self.agent_id),
+            Event(self.agent_id, t, kind, json.dumps(detail, default=str)),
+        )
+
+    def _publish_tasks(self, t: float) -> None:
+        records = [task_record(task) for task in self.node.planner.tasks.all()]
+        text = json.dumps(records)
+        if text != self._tasks_sent:
+            self.bus.publish(self.keys.tasks(self.agent_id), TaskList(self.agent_id, t, text))
+            self._tasks_sent = text
+
+    # -- inputs ------------------------------------------------------------------------------
+    def _drop(self, kind: str, key: str, detail: str) -> None:
+        if self.drops.drop(kind, key, detail):
+            log.warning(
+                "dropped message on %s: %s (%s); further drops of this kind are counted",
+                key,
+                kind,
+                detail,
+            )
+
+    def _accept(self, key: str, payload: bytes) -> None:
+        topic = self.keys.topic(key)
+        try:
+            msg = decode(payload)
+        except DecodeError as exc:
+            self._drop(getattr(exc, "kind", "malformed"), key, str(exc))
+            return
+        if isinstance(msg, Clock):
+            if key != self.keys.clock():
+                self._drop("wrong_key", key, "clock message on another key")
+                return
+            if self.clock is None or msg.step > self.clock.step or msg.step < 0:
+                self.clock = msg
+            return
+        if isinstance(msg, Pose):
+            if self.keys.body(key) != msg.body:
+                self._drop("wrong_key", key, f"pose of {msg.body!r} on this key")
+                return
+        elif isinstance(msg, HumanCommand):
+            if key != self.keys.human_command():
+                self._drop("wrong_key", key, "human command on another key")
+                return
+        else:
+            expected = _TOPIC_TYPES.get(topic or "")
+            sender = self.keys.agent_id(key)
+            if expected is None or not isinstance(msg, expected):
+                self._drop("wrong_type", key, f"{type(msg).__name__} on a {topic} key")
+                return
+            if getattr(msg, "agent", None) != sender:
+                self._drop(
+                    "wrong_sender", key, f"message of agent {msg.agent} on agent {sender}'s key"
+                )
+                return
+        self.node.receive(msg)
+
+    def pump(self) -> None:
+        """Feed everything that arrived to the node (presence first)."""
+        while True:
+            try:
+                key, alive = self.presence.get_nowait()
+            except queue.Empty:
+                break
+            j = self.keys.agent_id(key)
+            if j is not None and j in self.scenario.agent_ids:
+                self.node.set_live(j, alive, self.t)
+        for key, payload in self.inbox.drain():
+            self._accept(key, payload)
+
+    def _wait(self, until: float, done: Any) -> bool:
+        while True:
+            self.pump()
+            if done():
+                return True
+            remaining = until - time.monotonic()
+            if remaining <= 0:
+                return False
+            self.inbox.wait(min(remaining, 0.01))
+
+    # -- the step ----------------------------------------------------------------------------
+    def run_step(self, clock: Clock) -> None:
+        k, t = clock.step, clock.t
+        self.t = t
+        realtime_budget = 0.4 * clock.dt
+        start = time.monotonic()
+
+        def have_pose() -> bool:
+            pose = self.node.poses.get(self.node.body)
+            return pose is not None and pose.t >= t - 1e-6
+
+        self._wait(start + self.timing.pose_wait, have_pose)
+        t0 = time.perf_counter()
+        for msg in self.node.begin_step(k, t):
+            self._publish(msg)
+        wait = self.timing.exchange_wait if self.lockstep else realtime_budget
+
+        def exchanged() -> bool:
+            if not self.node.ready(t):
+                return False
+            return (
+                all(
+                    j not in self.node.plans or self.node.plans[j].step >= k - 1
+                    for j in self.node.neighbours()
+                )
+                if k > 0
+                else True
+            )
+
+        if not self._wait(time.monotonic() + wait, exchanged):
+            missing = [
+                j
+                for j in self.node.neighbours()
+                if j not in self.node.mvalues or self.node.mvalues[j].step < k
+            ]
+            log.warning("step %d: exchange deadline passed, missing M-values from %s", k, missing)
+        out = self.node.finish_step(k, t)
+        step_ms = 1e3 * (time.perf_counter() - t0)
+        # plans and telemetry first: once the simulator has every cmd_vel it starts the next step
+        for msg in sorted(out, key=lambda m: isinstance(m, CmdVel)):
+            if isinstance(msg, Telemetry):
+                msg = replace(msg, step_ms=step_ms)
+            self._publish(msg)
+        self._publish_tasks(t)
+        self.steps_done += 1
+
+    lockstep: bool = True  # from the latest clock message
+
+    def _publish(self, msg: Any) -> None:
+        k, i = self.keys, self.agent_id
+        key = {
+            MValue: k.mvalue(i),
+            Bid: k.bid(i),
+            Plan: k.plan(i),
+            Telemetry: k.telemetry(i),
+            CmdVel: k.cmd_vel(i),
+            Ack: k.ack(i),
+        }[type(msg)]
+        self.bus.publish(key, msg)
+
+    def run(self, stop: threading.Event) -> int:
+        """Follow the clock until the mission is over (clock step −1) or ``stop`` is set."""
+        last = -1
+        last_log = time.monotonic()
+        while not stop.is_set():
+            self.pump()
+            c = self.clock
+            if c is not None and c.step < 0:
+                log.info("mission over after %d steps", self.steps_done)
+                break
+            if c is not None and c.step > last:
+                if c.step > last + 1 and last >= 0:
+                    log.warning("skipped %d clock steps (computing too slowly?)", c.step - last - 1)
+                self.lockstep = c.lockstep
+                last = c.step
+                self.run_step(c)
+                continue
+            if time.monotonic() - last_log > self.timing.idle_log:
+                log.info("waiting for the fleet clock on %s", self.keys.clock())
+                last_log = time.monotonic()
+            self.inbox.wait(0.01)
+        if self.drops.total:
+            log.info("dropped messages: %s", self.drops.counts())
+        return 0
+
+
+def agent_main(
+    scenario_path: str,
+    agent_id: int,
+    *,
+    fleet: str = "stlfleet",
+    transport: TransportOptions | None = None,
+    timing: AgentTiming | None = None,
+    stop: threading.Event | None = None,
+) -> int:
+    """Run agent ``agent_id`` of the scenario until the mission ends or SIGINT/SIGTERM."""
+    scenario = load_scenario(scenario_path)
+    if agent_id not in scenario.agent_ids:
+        raise SystemExit(
+            f"agent {agent_id} is not in {scenario_path} (agents {scenario.agent_ids})"
+        )
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    with ZenohBus(transport or TransportOptions()) as bus:
+        proc = AgentProcess(scenario, agent_id, bus, Keys(fleet), timing)
+        proc.start()
+        return proc.run(stop)

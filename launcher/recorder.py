@@ -1,0 +1,101 @@
+"""The run recorder: a read-only Zenoh peer that turns what the fleet publishes into the same
+artefacts ``stlfleet simulate`` writes (``sim.artefacts``), so the two modes can be compared."""
+
+from __future__ import annotations
+
+import json
+import logging
+from typing import Any
+
+from planner.evaluation import task_from_record
+from planner.scenario import Scenario
+from protocol.codec import DecodeError, DropCounter, decode
+from protocol.keys import Keys
+from protocol.messages import Ack, Clock, Event, HumanCommand, Pose, TaskList, Telemetry
+from protocol.transport import Inbox, ZenohBus
+from sim.artefacts import RunRecorder
+
+log = logging.getLogger("stlfleet.recorder")
+
+
+class FleetRecorder:
+    """Subscribes to poses, telemetry, events, acks, task lists, commands and the clock."""
+
+    def __init__(
+        self, scenario: Scenario, bus: ZenohBus, keys: Keys, recorder: RunRecorder
+    ) -> None:
+        self.scenario, self.bus, self.keys, self.rec = scenario, bus, keys, recorder
+        self.inbox = Inbox(maxsize=200_000)
+        self.drops = DropCounter()
+        self.tasks: dict[int, list[dict[str, Any]]] = {}
+        self.clock: Clock | None = None
+        self.last_pose_t: dict[str, float] = {}
+        for expr in (
+            keys.poses(),
+            keys.telemetries(),
+            keys.events(),
+            keys.acks(),
+            keys.all_tasks(),
+            keys.human_command(),
+            keys.clock(),
+        ):
+            bus.subscribe(expr, self.inbox.handler)
+
+    def pump(self) -> None:
+        for key, payload in self.inbox.drain():
+            try:
+                msg = decode(payload)
+            except DecodeError as exc:
+                if self.drops.drop(getattr(exc, "kind", "malformed"), key, str(exc)):
+                    log.warning("dropped message on %s: %s", key, exc)
+                continue
+            self._record(msg)
+
+    def _record(self, msg: Any) -> None:
+        if isinstance(msg, Pose):
+            if msg.t > self.last_pose_t.get(msg.body, -1.0):  # one sample per body and time
+                self.last_pose_t[msg.body] = msg.t
+                self.rec.sample(msg.t, msg.body, msg.x, msg.y, msg.theta)
+        elif isinstance(msg, Telemetry):
+            self.rec.telemetry(msg)
+        elif isinstance(msg, Event):
+            try:
+                detail = json.loads(msg.detail)
+            except ValueError:
+                detail = {"detail": msg.detail}
+            self.rec.event(
+                {
+                    **(detail if isinstance(detail, dict) else {"detail": detail}),
+                    "t": msg.t,
+                    "kind": msg.kind,
+                    "agent": msg.agent,
+                }
+            )
+        elif isinstance(msg, Ack):
+            self.rec.event(
+                {"t": self.clock.t if self.clock else 0.0, "kind": "ack", **msg.__dict__}
+            )
+        elif isinstance(msg, TaskList):
+            try:
+                self.tasks[msg.agent] = json.loads(msg.tasks)
+            except ValueError:
+                log.warning("agent %d sent an unreadable task list", msg.agent)
+        elif isinstance(msg, HumanCommand):
+            self.rec.event(
+                {
+                    "t": msg.t,
+                    "kind": "command_sent",
+                    "command_id": msg.command_id,
+                    "text": msg.text,
+                    "human": list(msg.human) if msg.human else None,
+                }
+            )
+        elif isinstance(msg, Clock):
+            self.clock = msg
+
+    def finish(self) -> dict[str, Any]:
+        self.pump()
+        final = {}
+        for agent, records in self.tasks.items():
+            final[agent] = [task_from_record(r) for r in records]
+        return self.rec.finish(self.scenario, final)

@@ -1,0 +1,220 @@
+"""``stlfleet run``: the whole fleet as separate OS processes talking only over Zenoh.
+
+Starts the simulator, the mocap gateway, one process per agent and the scripted human commands,
+each with its own loopback endpoint and a connection to the launcher's (multicast scouting off,
+so nothing leaves the machine). The launcher itself is a read-only peer that records the run.
+It shows progress from the fleet clock, stops every process at the end of the mission or on
+Ctrl-C (SIGTERM, then SIGKILL after a grace period), and writes the artefacts of
+``stlfleet simulate`` plus each process's log under ``OUT/logs``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from launcher.recorder import FleetRecorder
+from planner.scenario import Scenario
+from protocol.keys import Keys
+from protocol.transport import TransportOptions, ZenohBus
+from sim.artefacts import RunRecorder
+
+log = logging.getLogger("stlfleet.run")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen[bytes] | None = None
+    _log: IO[bytes] | None = field(default=None, repr=False)
+
+    def start(self, env: dict[str, str]) -> None:
+        self._log = open(self.log_path, "wb")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, grace: float) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(grace)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self._log:
+            self._log.close()
+        return self.proc.returncode
+
+
+def transport_args(listen_port: int, hub_port: int) -> list[str]:
+    return [
+        "--listen",
+        f"tcp/127.0.0.1:{listen_port}",
+        "--connect",
+        f"tcp/127.0.0.1:{hub_port}",
+        "--no-multicast",
+    ]
+
+
+def plan_children(
+    scenario_path: Path,
+    scenario: Scenario,
+    out: Path,
+    fleet: str,
+    hub: int,
+    realtime: bool,
+    steps: int | None,
+) -> list[Child]:
+    py = [sys.executable, "-m", "stlfleet_cli"]
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    common = ["--fleet", fleet]
+    kids = [
+        Child(
+            f"agent{a.id}",
+            [
+                *py,
+                "agent",
+                "--id",
+                str(a.id),
+                "--scenario",
+                str(scenario_path),
+                *common,
+                *transport_args(free_port(), hub),
+            ],
+            logs / f"agent{a.id}.log",
+        )
+        for a in scenario.agents
+    ]
+    kids.append(
+        Child(
+            "gateway",
+            [
+                *py,
+                "gateway",
+                "--scenario",
+                str(scenario_path),
+                "--source",
+                "sim",
+                *common,
+                *transport_args(free_port(), hub),
+            ],
+            logs / "gateway.log",
+        )
+    )
+    kids.append(
+        Child(
+            "console",
+            [
+                *py,
+                "console",
+                "--scenario",
+                str(scenario_path),
+                "--from-scenario",
+                *common,
+                *transport_args(free_port(), hub),
+            ],
+            logs / "console.log",
+        )
+    )
+    sim = [
+        *py,
+        "sim",
+        "--scenario",
+        str(scenario_path),
+        *common,
+        *transport_args(free_port(), hub),
+        "--mode",
+        "realtime" if realtime else "lockstep",
+    ]
+    if steps is not None:
+        sim += ["--steps", str(steps)]
+    kids.append(Child("sim", sim, logs / "sim.log"))
+    return kids
+
+
+def run_fleet(
+    scenario_path: Path,
+    scenario: Scenario,
+    out: Path,
+    *,
+    realtime: bool = False,
+    steps: int | None = None,
+    fleet: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    stop: threading.Event | None = None,
+    startup_timeout: float = 60.0,
+    grace: float = 5.0,
+) -> dict[str, Any]:
+    """Run the scenario as a distributed fleet; returns the summary (also in ``out``)."""
+    out.mkdir(parents=True, exist_ok=True)
+    fleet = fleet or f"stlfleet-run-{os.getpid()}"
+    hub = free_port()
+    stop = stop or threading.Event()
+    n_steps = scenario.steps if steps is None else steps
+    opts = TransportOptions(listen=(f"tcp/127.0.0.1:{hub}",), multicast_scouting=False)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    kids = plan_children(scenario_path, scenario, out, fleet, hub, realtime, steps)
+    with ZenohBus(opts) as bus:
+        rec = FleetRecorder(scenario, bus, Keys(fleet), RunRecorder(out))
+        for kid in kids:
+            kid.start(env)
+            log.info("started %s (pid %d)", kid.name, kid.proc.pid if kid.proc else -1)
+        started = time.monotonic()
+        failed: str | None = None
+        try:
+            while not stop.is_set():
+                rec.pump()
+                c = rec.clock
+                if c is not None and c.step < 0:
+                    break
+                if progress and c is not None:
+                    progress(c.step, n_steps)
+                dead = [k for k in kids if not k.alive()]
+                if dead:
+                    failed = ", ".join(
+                        f"{k.name} (exit {k.proc.returncode if k.proc else '?'})" for k in dead
+                    )
+                    log.error("process ended before the mission: %s; see %s", failed, out / "logs")
+                    break
+                if c is None and time.monotonic() - started > startup_timeout:
+                    failed = "no fleet clock within the start-up timeout"
+                    log.error(failed)
+                    break
+                rec.inbox.wait(0.05)
+            time.sleep(0.3)  # let the last telemetry and task lists arrive
+            rec.pump()
+        finally:
+            for kid in reversed(kids):
+                kid.stop(grace)
+        summary = rec.finish()
+    if failed:
+        summary["pass"] = False
+        summary["failure"] = failed
+        (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    return summary
