@@ -71,14 +71,13 @@ class Child:
         return self.proc.returncode
 
 
-def transport_args(listen_port: int, hub_port: int) -> list[str]:
-    return [
-        "--listen",
-        f"tcp/127.0.0.1:{listen_port}",
-        "--connect",
-        f"tcp/127.0.0.1:{hub_port}",
-        "--no-multicast",
-    ]
+@dataclass(frozen=True)
+class Placement:
+    """Where a process runs: a Linux network namespace (None: the launcher's) and the address
+    it listens on there. Namespaces let one machine stand in for several hosts."""
+
+    netns: str | None = None
+    ip: str = "127.0.0.1"
 
 
 def plan_children(
@@ -86,75 +85,44 @@ def plan_children(
     scenario: Scenario,
     out: Path,
     fleet: str,
-    hub: int,
+    hub: tuple[str, int],
     realtime: bool,
     steps: int | None,
+    placements: dict[str, Placement] | None = None,
 ) -> list[Child]:
-    py = [sys.executable, "-m", "stlfleet_cli"]
+    """The processes of a run; each listens on its own port and dials the launcher (``hub``)."""
+    placements = placements or {}
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    common = ["--fleet", fleet]
-    kids = [
-        Child(
-            f"agent{a.id}",
-            [
-                *py,
-                "agent",
-                "--id",
-                str(a.id),
-                "--scenario",
-                str(scenario_path),
-                *common,
-                *transport_args(free_port(), hub),
-            ],
-            logs / f"agent{a.id}.log",
-        )
-        for a in scenario.agents
-    ]
-    kids.append(
-        Child(
-            "gateway",
-            [
-                *py,
-                "gateway",
-                "--scenario",
-                str(scenario_path),
-                "--source",
-                "sim",
-                *common,
-                *transport_args(free_port(), hub),
-            ],
-            logs / "gateway.log",
-        )
-    )
-    kids.append(
-        Child(
-            "console",
-            [
-                *py,
-                "console",
-                "--scenario",
-                str(scenario_path),
-                "--from-scenario",
-                *common,
-                *transport_args(free_port(), hub),
-            ],
-            logs / "console.log",
-        )
-    )
-    sim = [
-        *py,
-        "sim",
-        "--scenario",
-        str(scenario_path),
-        *common,
-        *transport_args(free_port(), hub),
-        "--mode",
-        "realtime" if realtime else "lockstep",
-    ]
+    hub_ip = hub[0]
+
+    def child(name: str, args: list[str]) -> Child:
+        where = placements.get(name, Placement(ip=hub_ip))
+        argv = [
+            sys.executable,
+            "-m",
+            "stlfleet_cli",
+            *args,
+            "--fleet",
+            fleet,
+            "--listen",
+            f"tcp/{where.ip}:{free_port()}",
+            "--connect",
+            f"tcp/{hub_ip}:{hub[1]}",
+            "--no-multicast",
+        ]
+        if where.netns:
+            argv = ["ip", "netns", "exec", where.netns, *argv]
+        return Child(name, argv, logs / f"{name}.log")
+
+    sc = ["--scenario", str(scenario_path)]
+    kids = [child(f"agent{a.id}", ["agent", "--id", str(a.id), *sc]) for a in scenario.agents]
+    kids.append(child("gateway", ["gateway", *sc, "--source", "sim"]))
+    kids.append(child("console", ["console", *sc, "--from-scenario"]))
+    sim = ["sim", *sc, "--mode", "realtime" if realtime else "lockstep"]
     if steps is not None:
         sim += ["--steps", str(steps)]
-    kids.append(Child("sim", sim, logs / "sim.log"))
+    kids.append(child("sim", sim))
     return kids
 
 
@@ -170,6 +138,8 @@ def run_fleet(
     stop: threading.Event | None = None,
     startup_timeout: float = 60.0,
     grace: float = 5.0,
+    hub_ip: str = "127.0.0.1",
+    placements: dict[str, Placement] | None = None,
 ) -> dict[str, Any]:
     """Run the scenario as a distributed fleet; returns the summary (also in ``out``)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -177,9 +147,11 @@ def run_fleet(
     hub = free_port()
     stop = stop or threading.Event()
     n_steps = scenario.steps if steps is None else steps
-    opts = TransportOptions(listen=(f"tcp/127.0.0.1:{hub}",), multicast_scouting=False)
+    opts = TransportOptions(listen=(f"tcp/{hub_ip}:{hub}",), multicast_scouting=False)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    kids = plan_children(scenario_path, scenario, out, fleet, hub, realtime, steps)
+    kids = plan_children(
+        scenario_path, scenario, out, fleet, (hub_ip, hub), realtime, steps, placements
+    )
     with ZenohBus(opts) as bus:
         rec = FleetRecorder(scenario, bus, Keys(fleet), RunRecorder(out))
         for kid in kids:
