@@ -255,6 +255,71 @@ def sim(
     )
 
 
+@app.command()
+def gateway(
+    scenario: ScenarioOpt,
+    source: Annotated[
+        str, typer.Option(help="Where poses come from: sim, qualisys or replay.")
+    ] = "sim",
+    qtm_host: Annotated[
+        str, typer.Option(help="Qualisys QTM host (source qualisys).")
+    ] = "127.0.0.1",
+    qtm_port: Annotated[int, typer.Option(help="QTM real-time port.")] = 22223,
+    qtm_frequency: Annotated[float, typer.Option(help="6D stream rate asked of QTM (Hz).")] = 100.0,
+    replay_file: Annotated[
+        Path | None, typer.Option(help="trajectories.csv to play (source replay).")
+    ] = None,
+    speed: Annotated[float, typer.Option(help="Replay speed factor.")] = 1.0,
+    loop: Annotated[bool, typer.Option(help="Replay in a loop.")] = False,
+    body_map: Annotated[
+        list[str] | None, typer.Option("--map", help="MOCAP=FLEET body name (repeatable).")
+    ] = None,
+    max_age: Annotated[float, typer.Option(help="Drop samples older than this (s).")] = 0.5,
+    max_speed: Annotated[float, typer.Option(help="Drop jumps faster than this (m/s).")] = 3.0,
+    rate_limit: Annotated[
+        float | None, typer.Option(help="Publish at most this rate per body (Hz).")
+    ] = None,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+) -> None:
+    """Feed validated poses to the fleet: the only way poses reach agents.
+
+    Maps mocap bodies to fleet bodies, drops untracked, non-finite, out-of-arena, stale and
+    jumping samples (counted by reason), converts rotations to headings and publishes
+    <fleet>/pose/<body>.
+    """
+    from mocap_gateway.gateway import gateway_main
+
+    _load(scenario)
+    try:
+        code = gateway_main(
+            str(scenario),
+            source,
+            fleet=fleet,
+            connect=tuple(connect or ()),
+            listen=tuple(listen or ()),
+            multicast_scouting=not no_multicast,
+            zenoh_config_file=str(zenoh_config) if zenoh_config else None,
+            qtm_host=qtm_host,
+            qtm_port=qtm_port,
+            qtm_frequency=qtm_frequency,
+            replay_file=replay_file,
+            speed=speed,
+            loop=loop,
+            body_map=body_map,
+            max_age=max_age,
+            max_speed=max_speed,
+            rate_limit=rate_limit,
+        )
+    except ValueError as exc:
+        console.print(f"[red]gateway error[/red] {exc}")
+        raise typer.Exit(2) from exc
+    raise typer.Exit(code)
+
+
 @app.command(name="console")
 def console_cmd(
     scenario: ScenarioOpt,

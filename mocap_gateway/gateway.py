@@ -1,0 +1,623 @@
+"""The stlfleet mocap gateway: the only way poses reach agents.
+
+A source (:mod:`mocap_gateway.sources`) yields raw samples; :class:`PoseFilter` (pure: no
+network, no clock) maps the mocap body name to a fleet body, validates the sample and turns it
+into a planar ``Pose`` (metres, heading θ in (−π, π]); :class:`Gateway` counts every rejection
+by reason (logged once per reason and body), rate-limits and publishes on ``<fleet>/pose/<body>``;
+:func:`gateway_main` wires a source, a Zenoh session and the scenario's arena together and runs
+until SIGINT/SIGTERM.
+
+Checks, in order (the first that fails names the rejection):
+
+===================  ======================================================================
+``bad_body``         the fleet body is not a valid key chunk (``[A-Za-z0-9_-]+``)
+``unknown_body``     not one of the expected fleet bodies (the scenario's agents and human)
+``untracked``        the feed flags the body as not tracked (``valid`` false, QTM NaN)
+``non_finite``       NaN, ±inf or a missing value in time, position (x, y, z) or rotation
+``bad_units``        position units other than ``m`` / ``mm``
+``bad_rotation``     no rotation, a non-unit quaternion / non-orthonormal matrix, or a body
+                     whose x axis points (nearly) vertically so its heading is undefined
+``outside_arena``    beyond the arena by more than ``arena_tolerance`` metres
+``stale``            older than ``max_age`` s relative to the newest accepted sample
+``future``           more than ``max_lead`` s ahead of the newest accepted sample
+``out_of_order``     not newer than the last accepted sample of the same body
+``jump``             faster than ``max_speed`` m/s (plus ``position_noise`` m) since the last
+                     accepted sample of the same body — a glitch, e.g. a swapped marker
+===================  ======================================================================
+
+Recovery, so one bad sample cannot lock a body out forever: after ``resync_after`` time
+rejections in a row (a restarted simulator counts from zero again) the filter forgets its clock;
+after ``reacquire_after`` jump rejections in a row of one body it accepts the new position.
+Both are logged as notices.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from mocap_gateway.sources import MissionClock, MocapSample, Source, SourceDrop, SourceItem
+from protocol.codec import DropCounter
+from protocol.keys import Keys
+from protocol.messages import Pose, RawPose
+
+__all__ = [
+    "MM_TO_M",
+    "REASONS",
+    "SOURCES",
+    "Gateway",
+    "PoseFilter",
+    "Rejection",
+    "gateway_main",
+    "heading_from_quaternion",
+    "heading_from_rotation",
+    "parse_body_map",
+    "run_gateway",
+]
+
+log = logging.getLogger("mocap_gateway")
+
+MM_TO_M = 1e-3
+SOURCES = ("sim", "qualisys", "replay")
+REASONS = (
+    "bad_body",
+    "unknown_body",
+    "untracked",
+    "non_finite",
+    "bad_units",
+    "bad_rotation",
+    "outside_arena",
+    "stale",
+    "future",
+    "out_of_order",
+    "jump",
+)
+"""Rejection reasons of :class:`PoseFilter`, in the order they are checked."""
+
+_UNIT_SCALE = {"m": 1.0, "mm": MM_TO_M}
+_UNIT_TOL = 0.1  # |‖q‖ − 1| and |‖column‖ − 1| beyond this: not a rotation
+_MIN_PLANAR = 0.1  # ‖(R00, R10)‖ below this: x axis near vertical, heading undefined
+_KEYS = Keys()
+
+
+# --------------------------------------------------------------------------------------------
+# rotation → planar heading
+
+
+def _short(name: object, limit: int = 40) -> str:
+    """A body name fit for a log line and a drop-counter key (names come from the network)."""
+    text = str(name)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _wrap(theta: float) -> float:
+    return math.atan2(math.sin(theta), math.cos(theta))
+
+
+def heading_from_quaternion(q: Sequence[float]) -> float | None:
+    """Heading θ (rad, yaw about z) of the unit quaternion ``q`` = (w, x, y, z).
+
+    θ = atan2(R10, R00) of the rotation matrix the quaternion stands for; None if ``q`` is not
+    (close to) unit length or the body's x axis points vertically.
+    """
+    if len(q) != 4 or not all(math.isfinite(v) for v in q):
+        return None
+    w, x, y, z = q
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if abs(norm - 1.0) > _UNIT_TOL:
+        return None
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    r00 = 1.0 - 2.0 * (y * y + z * z)
+    r10 = 2.0 * (x * y + w * z)
+    if math.hypot(r00, r10) < _MIN_PLANAR:
+        return None
+    return math.atan2(r10, r00)
+
+
+def heading_from_rotation(m: Sequence[float]) -> float | None:
+    """Heading θ = atan2(R[1,0], R[0,0]) of a 3×3 rotation given as 9 floats in column-major
+    order — the layout of QTM's 6D component (R00, R10, R20, R01, R11, R21, R02, R12, R22), as
+    qtm-rt returns it. None if the columns are not unit vectors or the x axis is vertical."""
+    if len(m) != 9 or not all(math.isfinite(v) for v in m):
+        return None
+    for c in range(3):
+        if abs(math.sqrt(m[3 * c] ** 2 + m[3 * c + 1] ** 2 + m[3 * c + 2] ** 2) - 1.0) > _UNIT_TOL:
+            return None
+    r00, r10 = m[0], m[1]
+    if math.hypot(r00, r10) < _MIN_PLANAR:
+        return None
+    return math.atan2(r10, r00)
+
+
+# --------------------------------------------------------------------------------------------
+# the filter (pure)
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """Why :meth:`PoseFilter.accept` refused a sample: ``reason`` (one of :data:`REASONS`),
+    ``body`` (the fleet body, or the mocap name if it has none) and a ``detail`` for the log."""
+
+    reason: str
+    body: str
+    detail: str = ""
+
+
+class ArenaLike(Protocol):
+    """What the filter needs of ``planner.scenario.Arena``."""
+
+    def contains(self, x: float, y: float, margin: float = 0.0) -> bool: ...
+
+
+def _positive(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+    return float(value)
+
+
+def _count(name: str, value: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    return value
+
+
+class PoseFilter:
+    """Validates mocap samples of one fleet and turns them into ``Pose`` (see the module doc for
+    the checks). Keeps only the last accepted sample per body; not thread-safe (one gateway loop).
+
+    ``body_map`` maps mocap names to fleet bodies (names not in it map to themselves);
+    ``bodies`` is the set of fleet bodies to accept (None: any valid name).
+    """
+
+    def __init__(
+        self,
+        *,
+        arena: ArenaLike | None = None,
+        arena_tolerance: float = 0.2,
+        max_age: float = 0.5,
+        max_speed: float = 3.0,
+        position_noise: float = 0.02,
+        max_lead: float = 5.0,
+        body_map: Mapping[str, str] | None = None,
+        bodies: Iterable[str] | None = None,
+        resync_after: int = 25,
+        reacquire_after: int = 10,
+    ) -> None:
+        if arena_tolerance < 0 or not math.isfinite(arena_tolerance):
+            raise ValueError(f"arena_tolerance must be >= 0, got {arena_tolerance!r}")
+        if position_noise < 0 or not math.isfinite(position_noise):
+            raise ValueError(f"position_noise must be >= 0, got {position_noise!r}")
+        self.arena = arena
+        self.arena_tolerance = float(arena_tolerance)
+        self.max_age = _positive("max_age", max_age)
+        self.max_speed = _positive("max_speed", max_speed)
+        self.max_lead = _positive("max_lead", max_lead)
+        self.position_noise = float(position_noise)
+        self.body_map = dict(body_map or {})
+        self.bodies = None if bodies is None else frozenset(bodies)
+        self.resync_after = _count("resync_after", resync_after)
+        self.reacquire_after = _count("reacquire_after", reacquire_after)
+        self._notices: list[str] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every body's last sample and the newest time (e.g. a new source)."""
+        self._newest: float | None = None
+        self._last: dict[str, tuple[float, float, float]] = {}
+        self._time_rejects = 0
+        self._jump_rejects: dict[str, int] = {}
+
+    def take_notices(self) -> list[str]:
+        """Recovery events (resync, reacquire) since the last call, for the log."""
+        notices, self._notices = self._notices, []
+        return notices
+
+    def fleet_body(self, mocap_name: str) -> str:
+        """The fleet body a mocap body name maps to."""
+        return self.body_map.get(mocap_name, mocap_name)
+
+    def accept(self, sample: MocapSample | RawPose) -> Pose | Rejection:
+        """Validate one sample: the ``Pose`` to publish, or why not."""
+        if isinstance(sample, RawPose):
+            sample = MocapSample.from_raw_pose(sample)
+        name = sample.body
+        body = self.fleet_body(name)
+        try:
+            _KEYS.pose(body)
+        except (ValueError, TypeError):
+            return Rejection(
+                "bad_body", _short(name), f"fleet body {_short(body)!r} is not a valid key chunk"
+            )
+        if self.bodies is not None and body not in self.bodies:
+            return Rejection(
+                "unknown_body", _short(body), f"mocap body {_short(name)!r} is not a fleet body"
+            )
+        if not sample.valid:
+            return Rejection("untracked", body, "the feed marks the body untracked")
+
+        t = sample.t
+        values = (t, *sample.position, *(sample.quaternion or ()), *(sample.rotation or ()))
+        if len(sample.position) != 3 or not all(
+            isinstance(v, int | float) and math.isfinite(v) for v in values
+        ):
+            return Rejection(
+                "non_finite", body, f"NaN, inf or missing value: t={t!r} pos={sample.position!r}"
+            )
+        scale = _UNIT_SCALE.get(sample.units)
+        if scale is None:
+            return Rejection("bad_units", body, f"unknown position units {sample.units!r}")
+
+        if sample.rotation is not None:
+            theta = heading_from_rotation(sample.rotation)
+        elif sample.quaternion is not None:
+            theta = heading_from_quaternion(sample.quaternion)
+        else:
+            theta = None
+        if theta is None:
+            return Rejection(
+                "bad_rotation",
+                body,
+                f"no planar heading from q={sample.quaternion!r} R={sample.rotation!r}",
+            )
+
+        x, y = sample.position[0] * scale, sample.position[1] * scale
+
+        if self.arena is not None and not self.arena.contains(x, y, self.arena_tolerance):
+            return Rejection(
+                "outside_arena",
+                body,
+                f"({x:.3f}, {y:.3f}) m is outside the arena (+{self.arena_tolerance} m)",
+            )
+
+        rejection = self._check_time(body, t)
+        if rejection is not None:
+            return rejection
+        rejection = self._check_jump(body, t, x, y)
+        if rejection is not None:
+            return rejection
+
+        self._time_rejects = 0
+        self._jump_rejects[body] = 0
+        self._last[body] = (t, x, y)
+        if self._newest is None or t > self._newest:
+            self._newest = t
+        return Pose(body=body, t=float(t), x=x, y=y, theta=_wrap(theta), frame=sample.frame)
+
+    def _check_time(self, body: str, t: float) -> Rejection | None:
+        rejection = None
+        newest = self._newest
+        last = self._last.get(body)
+        if newest is not None and t < newest - self.max_age:
+            rejection = Rejection(
+                "stale", body, f"t={t:.3f} is {newest - t:.3f} s older than the newest sample"
+            )
+        elif newest is not None and t > newest + self.max_lead:
+            rejection = Rejection(
+                "future", body, f"t={t:.3f} is {t - newest:.3f} s ahead of the newest sample"
+            )
+        elif last is not None and t <= last[0]:
+            rejection = Rejection(
+                "out_of_order", body, f"t={t:.3f} is not after the last sample t={last[0]:.3f}"
+            )
+        if rejection is None:
+            return None
+        self._time_rejects += 1
+        if self._time_rejects < self.resync_after:
+            return rejection
+        self._notices.append(
+            f"{self._time_rejects} samples in a row rejected for their time (last: {body} "
+            f"{rejection.reason}, {rejection.detail}): the feed's clock moved; resynchronising"
+        )
+        self.reset()
+        return None
+
+    def _check_jump(self, body: str, t: float, x: float, y: float) -> Rejection | None:
+        last = self._last.get(body)
+        if last is None:
+            return None
+        t0, x0, y0 = last
+        dist = math.hypot(x - x0, y - y0)
+        allowed = self.max_speed * (t - t0) + self.position_noise
+        if dist <= allowed:
+            return None
+        n = self._jump_rejects.get(body, 0) + 1
+        self._jump_rejects[body] = n
+        if n < self.reacquire_after:
+            return Rejection(
+                "jump",
+                body,
+                f"moved {dist:.3f} m in {t - t0:.3f} s (limit {self.max_speed} m/s)",
+            )
+        self._notices.append(f"{body}: {n} jumps in a row; reacquiring at ({x:.3f}, {y:.3f}) m")
+        return None
+
+
+# --------------------------------------------------------------------------------------------
+# the gateway: filter, count, rate-limit, publish
+
+
+class Gateway:
+    """Turns source items into published poses: every rejection is dropped, counted per
+    (reason, body) in :attr:`drops` and logged the first time; ``rate_limit`` (Hz, by sample
+    time) caps the poses published per body. Never raises on input."""
+
+    def __init__(
+        self,
+        pose_filter: PoseFilter,
+        publish: Callable[[Pose], None],
+        *,
+        rate_limit: float | None = None,
+        name: str = "gateway",
+    ) -> None:
+        self.filter = pose_filter
+        self._publish = publish
+        self.period = 0.0 if rate_limit is None else 1.0 / _positive("rate_limit", rate_limit)
+        self.name = name
+        self.drops = DropCounter()
+        self.published: collections.Counter[str] = collections.Counter()
+        self.throttled = 0
+        self._last_pub: dict[str, float] = {}
+
+    def _drop(self, reason: str, key: str, detail: str, count: int = 1) -> None:
+        first = False
+        for _ in range(max(count, 1)):
+            first = self.drops.drop(reason, key, detail) or first
+        if first:
+            log.warning(
+                "%s: dropping %s sample(s) of %s: %s (logged once; counted in the summary)",
+                self.name,
+                reason,
+                key,
+                detail,
+            )
+
+    def handle(self, item: SourceItem | None) -> Pose | None:
+        """Process one source item; the pose published, if any."""
+        if item is None:
+            return None
+        if isinstance(item, SourceDrop):
+            self._drop(item.reason, item.key, item.detail, item.count)
+            return None
+        try:
+            result = self.filter.accept(item)
+        except Exception as exc:  # a filter bug must not kill the gateway: count and go on
+            self._drop("internal", str(getattr(item, "body", "?")), f"{type(exc).__name__}: {exc}")
+            return None
+        for notice in self.filter.take_notices():
+            log.warning("%s: %s", self.name, notice)
+        if isinstance(result, Rejection):
+            self._drop(result.reason, result.body, result.detail)
+            return None
+        last = self._last_pub.get(result.body)
+        if self.period and last is not None and result.t - last < self.period - 1e-9:
+            self.throttled += 1
+            return None
+        try:
+            self._publish(result)
+        except Exception as exc:  # a closed session at shutdown, an encoder refusal
+            self._drop("publish_error", result.body, f"{type(exc).__name__}: {exc}")
+            return None
+        self._last_pub[result.body] = result.t
+        self.published[result.body] += 1
+        return result
+
+    def drop_totals(self) -> dict[str, int]:
+        """Drops per reason, summed over bodies."""
+        totals: collections.Counter[str] = collections.Counter()
+        for (reason, _key), n in self.drops.counts().items():
+            totals[reason] += n
+        return dict(sorted(totals.items()))
+
+    def summary(self) -> str:
+        """One line of counts: published per body, throttled, dropped per reason."""
+        pub = sum(self.published.values())
+        per_body = ", ".join(f"{b} {n}" for b, n in sorted(self.published.items()))
+        drops = self.drop_totals()
+        dropped = ", ".join(f"{r} {n}" for r, n in drops.items()) or "none"
+        return (
+            f"{self.name}: published {pub}"
+            + (f" ({per_body})" if per_body else "")
+            + f"; throttled {self.throttled}; dropped {sum(drops.values())}: {dropped}"
+        )
+
+
+def run_gateway(
+    source: Source,
+    gateway: Gateway,
+    stop: threading.Event,
+    *,
+    log_interval: float = 10.0,
+) -> None:
+    """Feed ``source`` through ``gateway`` until ``stop`` is set or the source ends, logging
+    :meth:`Gateway.summary` every ``log_interval`` seconds and once at the end."""
+    next_log = time.monotonic() + log_interval
+    items = source.samples(stop)
+    try:
+        for item in items:
+            gateway.handle(item)
+            now = time.monotonic()
+            if now >= next_log:
+                log.info("%s", gateway.summary())
+                next_log = now + log_interval
+            if stop.is_set():
+                break
+    finally:
+        items.close()
+        log.info("%s (final)", gateway.summary())
+
+
+# --------------------------------------------------------------------------------------------
+# the process
+
+
+def parse_body_map(spec: Mapping[str, str] | Sequence[str] | None) -> dict[str, str]:
+    """A mocap → fleet body table from a mapping or from ``"MOCAP=FLEET"`` strings (the
+    command line form; several may be comma-separated). Raises ValueError on a bad entry."""
+    if spec is None:
+        return {}
+    if isinstance(spec, Mapping):
+        items = list(spec.items())
+    else:
+        if isinstance(spec, str):
+            spec = [spec]
+        items = []
+        for entry in spec:
+            for part in str(entry).split(","):
+                if not part.strip():
+                    continue
+                mocap, sep, fleet = part.partition("=")
+                if not sep or not mocap.strip() or not fleet.strip():
+                    raise ValueError(f"body map entry must be MOCAP=FLEET, got {part!r}")
+                items.append((mocap.strip(), fleet.strip()))
+    out: dict[str, str] = {}
+    for mocap, fleet in items:
+        _KEYS.pose(fleet)  # ValueError names the bad fleet body
+        if mocap in out and out[mocap] != fleet:
+            raise ValueError(f"body map: {mocap!r} mapped to both {out[mocap]!r} and {fleet!r}")
+        out[mocap] = fleet
+    return out
+
+
+def _install_signal_handlers(stop: threading.Event) -> dict[int, Any]:
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("mocap_gateway: %s received, shutting down", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, on_signal)
+    return previous
+
+
+def gateway_main(
+    scenario_path: str | Path,
+    source: str = "sim",
+    *,
+    fleet: str = "stlfleet",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    multicast_scouting: bool = True,
+    zenoh_config_file: str | None = None,
+    qtm_host: str = "127.0.0.1",
+    qtm_port: int = 22223,
+    qtm_version: str = "1.25",
+    qtm_frequency: float = 100.0,
+    replay_file: str | Path | None = None,
+    speed: float = 1.0,
+    loop: bool = False,
+    body_map: Mapping[str, str] | Sequence[str] | None = None,
+    max_age: float = 0.5,
+    max_speed: float = 3.0,
+    arena_tolerance: float = 0.2,
+    rate_limit: float | None = None,
+    mission_start: float | None = None,
+    scenario_bodies_only: bool = True,
+    log_interval: float = 10.0,
+    stop: threading.Event | None = None,
+) -> int:
+    """Run the mocap gateway of one stlfleet fleet until SIGINT/SIGTERM (or ``stop``, or the end
+    of a replay without ``loop``); returns 0 after a clean shutdown.
+
+    ``source``: ``sim`` (RawPose on ``<fleet>/mocap/raw/*``), ``qualisys`` (QTM at
+    ``qtm_host:qtm_port`` streaming 6D at ``qtm_frequency`` Hz; reconnects with backoff) or
+    ``replay`` (``replay_file``, a ``trajectories.csv``, at ``speed`` × real time).
+    Poses are validated against the scenario's arena and bodies (``scenario_bodies_only``) and
+    published on ``<fleet>/pose/<body>``. ``mission_start`` (Unix time, default: now) is t = 0
+    for live feeds. Raises ValueError (ScenarioError) for bad arguments before opening anything.
+    """
+    from planner.scenario import load_scenario
+
+    if source not in SOURCES:
+        raise ValueError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
+    scenario = load_scenario(scenario_path)
+    keys = Keys(fleet)
+    mapping = parse_body_map(body_map)
+    bodies = None
+    if scenario_bodies_only:
+        bodies = {a.body for a in scenario.agents}
+        if scenario.human is not None:
+            bodies.add(scenario.human.body)
+    pose_filter = PoseFilter(
+        arena=scenario.arena,
+        arena_tolerance=arena_tolerance,
+        max_age=max_age,
+        max_speed=max_speed,
+        body_map=mapping,
+        bodies=bodies,
+    )
+    if rate_limit is not None:
+        _positive("rate_limit", rate_limit)
+    _positive("log_interval", log_interval)
+    clock = MissionClock(mission_start)
+
+    replay = None
+    if source == "replay":
+        from mocap_gateway.replay import ReplaySource
+
+        if replay_file is None:
+            raise ValueError("the replay source needs replay_file (a trajectories.csv)")
+        replay = ReplaySource(replay_file, speed=speed, loop=loop)
+
+    from protocol.transport import TransportOptions, ZenohBus
+
+    options = TransportOptions(
+        connect=tuple(connect),
+        listen=tuple(listen),
+        config_file=zenoh_config_file,
+        multicast_scouting=multicast_scouting,
+    )
+    stop = stop or threading.Event()
+    previous = _install_signal_handlers(stop)
+    try:
+        with ZenohBus(options) as bus:
+            feed: Source
+            if source == "sim":
+                from mocap_gateway.sources import SimSource
+
+                feed = SimSource(bus, keys)
+            elif source == "qualisys":
+                from mocap_gateway.qualisys import QualisysSource
+
+                feed = QualisysSource(
+                    qtm_host,
+                    qtm_port,
+                    version=qtm_version,
+                    frequency=qtm_frequency,
+                    mission_clock=clock,
+                )
+            else:
+                assert replay is not None
+                feed = replay
+
+            gateway = Gateway(
+                pose_filter,
+                lambda pose: bus.publish(keys.pose(pose.body), pose),
+                rate_limit=rate_limit,
+                name=f"mocap_gateway[{feed.name}]",
+            )
+            log.info(
+                "mocap_gateway: running source=%s fleet=%s scenario=%s bodies=%s map=%s zid=%s",
+                feed.name,
+                keys.fleet,
+                scenario.name,
+                ",".join(sorted(bodies)) if bodies is not None else "any",
+                mapping or "identity",
+                bus.zid(),
+            )
+            run_gateway(feed, gateway, stop, log_interval=log_interval)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    log.info("mocap_gateway: stopped")
+    return 0
