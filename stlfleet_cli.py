@@ -225,6 +225,15 @@ def sim(
         float | None, typer.Option(help="Mocap rate in Hz (default 1/Δt).")
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the noise and dropouts.")] = 0,
+    wait_agents: Annotated[
+        float, typer.Option(help="Wait this long (s) for every scenario agent before starting.")
+    ] = 30.0,
+    step_timeout: Annotated[
+        float, typer.Option(help="Lockstep: give up on a late agent's command after this long (s).")
+    ] = 10.0,
+    command_timeout: Annotated[
+        float, typer.Option(help="Stop a robot whose last command is older than this (s).")
+    ] = 0.5,
     fleet: FleetOpt = "stlfleet",
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
@@ -251,6 +260,9 @@ def sim(
             dropout=dropout,
             latency=latency,
             seed=seed,
+            wait_agents=wait_agents,
+            step_timeout=step_timeout,
+            command_timeout=command_timeout,
         )
     )
 
@@ -377,6 +389,16 @@ def run(
     ] = False,
     steps: Annotated[int | None, typer.Option(help="Stop after this many steps.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    hub_ip: Annotated[
+        str, typer.Option(help="Address the launcher listens on; every process dials it.")
+    ] = "127.0.0.1",
+    place: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Run a process in a Linux network namespace: NAME=NETNS:IP, e.g. "
+            "agent1=host-a:10.0.0.11 (repeatable; NAME is agentN, sim, gateway or console)."
+        ),
+    ] = None,
 ) -> None:
     """Run the whole fleet as separate processes over Zenoh on this machine.
 
@@ -387,9 +409,17 @@ def run(
     """
     import threading
 
-    from launcher.run import run_fleet
+    from launcher.run import Placement, run_fleet
 
     sc = _load(scenario)
+    placements = {}
+    for spec in place or []:
+        name, _, where = spec.partition("=")
+        netns, _, ip = where.partition(":")
+        if not (name and netns and ip):
+            console.print(f"[red]--place needs NAME=NETNS:IP, got {spec!r}[/red]")
+            raise typer.Exit(2)
+        placements[name] = Placement(netns, ip)
     n = sc.steps if steps is None else steps
     stop = threading.Event()
     with Progress(
@@ -407,6 +437,8 @@ def run(
                 scenario,
                 sc,
                 out,
+                hub_ip=hub_ip,
+                placements=placements,
                 realtime=realtime,
                 steps=steps,
                 stop=stop,

@@ -20,7 +20,9 @@ Late and lost messages:
   is at most ``mvalue_max_age`` old, else ranked *above* this agent (so this agent avoids it);
 * a neighbour's plan is used in absolute time; a plan older than ``plan_max_age`` is replaced by
   the neighbour standing at its last reported position (still avoided, never ignored);
-* a pose older than ``pose_max_age`` (or missing) stops the robot: zero command, logged reason.
+* a pose older than ``pose_max_age`` (or missing) stops the robot: zero command, logged reason;
+* a robot that mocap still sees but whose agent is not a live neighbour (it died, is cut off, or
+  was never started) is avoided as a robot standing at its tracked position.
 """
 
 from __future__ import annotations
@@ -197,6 +199,20 @@ class AgentNode:
             return PredictedPath.stationary(f"agent{j}", t, (pose.x, pose.y))
         return None
 
+    def silent_robots(self, t: float) -> list[PredictedPath]:
+        """Robots still tracked by motion capture whose agent is not a live neighbour (dead,
+        partitioned, not started): they stand where mocap sees them and are avoided like a
+        higher-priority neighbour standing still."""
+        nb = set(self.neighbours())
+        out = []
+        for a in self.scenario.agents:
+            if a.id == self.agent_id or a.id in nb:
+                continue
+            pose = self.poses.get(a.body)
+            if pose is not None and t - pose.t <= self.timing.pose_max_age:
+                out.append(PredictedPath.stationary(a.body, t, (pose.x, pose.y)))
+        return out
+
     # -- human commands ------------------------------------------------------------------------
     def _ack(
         self,
@@ -244,6 +260,7 @@ class AgentNode:
         out: list[Message] = []
         sc = self.scenario
         for cmd in self.commands:
+            t_h = command_time(cmd.t, t)
             try:
                 parsed = parse_command(cmd.text, places=list(sc.places), agent_ids=sc.agent_ids)
                 ht = command_tasks(
@@ -274,14 +291,20 @@ class AgentNode:
             )
             subj = parsed.subject
             if subj.kind == "count":
-                value, terms = bid(self.planner.tasks, m22, t, ht.duration, sc.priority)
+                value, terms = bid(self.planner.tasks, m22, t_h, ht.duration, sc.priority)
                 self.pending[cmd.command_id] = _PendingAllocation(
-                    cmd, parsed, ht, t, {self.agent_id: value}, terms, t + self.timing.bid_max_wait
+                    cmd,
+                    parsed,
+                    ht,
+                    t_h,
+                    {self.agent_id: value},
+                    terms,
+                    t + self.timing.bid_max_wait,
                 )
-                out.append(Bid(self.agent_id, cmd.command_id, t, value, terms))
+                out.append(Bid(self.agent_id, cmd.command_id, t_h, value, terms))
             else:
                 takes = subj.kind == "all" or self.agent_id in subj.agents
-                added = self._apply(cmd, parsed, ht, t, takes)
+                added = self._apply(cmd, parsed, ht, t_h, takes)
                 out.append(self._ack(cmd, True, "", takes, added))
         self.commands.clear()
         return out
@@ -398,6 +421,7 @@ class AgentNode:
         higher = [
             p for j in higher_priority(self.agent_id, ranking) if (p := self.neighbour_path(j, t))
         ]
+        higher += self.silent_robots(t)
         bodies: dict[str, PredictedPath] = {}
         if (hp := self.human_path(t)) is not None:
             bodies[hp.body] = hp
@@ -449,6 +473,17 @@ class AgentNode:
             )
         )
         return out
+
+
+COMMAND_CLOCK_TOLERANCE = 2.0
+"""s: a command stamped up to this long before the agent's clock is placed at its own time."""
+
+
+def command_time(stamp: float, now: float) -> float:
+    """The mission time t_h a human command is placed at: the time the console stamped it, so
+    every agent shifts and bids with the same t_h whichever step it arrives in; a stamp in the
+    future or older than :data:`COMMAND_CLOCK_TOLERANCE` is replaced by the agent's own time."""
+    return stamp if now - COMMAND_CLOCK_TOLERANCE <= stamp <= now + 1e-9 else now
 
 
 def _finite(v: float, default: float = -1.0) -> float:

@@ -11,6 +11,9 @@ real time, or by a robot-side clock source):
    is stale, above this agent — see ``agents.node``);
 3. solve P3 and publish the plan, the telemetry, then ``cmd_vel``.
 
+Telemetry carries ``exchange_ms`` (clock received → NMPC start: pose wait and the two-step
+exchange) and ``step_ms`` (clock received → command out).
+
 Presence is a liveliness token ``<fleet>/alive/agent/<id>``; neighbours appear and disappear with
 theirs (a killed process's token vanishes within milliseconds, a dead link within the lease).
 A message that does not decode, or whose sender does not match its key, is dropped, counted and
@@ -201,7 +204,6 @@ class AgentProcess:
             return pose is not None and pose.t >= t - 1e-6
 
         self._wait(start + self.timing.pose_wait, have_pose)
-        t0 = time.perf_counter()
         for msg in self.node.begin_step(k, t):
             self._publish(msg)
         wait = self.timing.exchange_wait if self.lockstep else realtime_budget
@@ -225,12 +227,13 @@ class AgentProcess:
                 if j not in self.node.mvalues or self.node.mvalues[j].step < k
             ]
             log.warning("step %d: exchange deadline passed, missing M-values from %s", k, missing)
+        exchange_ms = 1e3 * (time.monotonic() - start)
         out = self.node.finish_step(k, t)
-        step_ms = 1e3 * (time.perf_counter() - t0)
+        step_ms = 1e3 * (time.monotonic() - start)
         # plans and telemetry first: once the simulator has every cmd_vel it starts the next step
         for msg in sorted(out, key=lambda m: isinstance(m, CmdVel)):
             if isinstance(msg, Telemetry):
-                msg = replace(msg, step_ms=step_ms)
+                msg = replace(msg, step_ms=step_ms, exchange_ms=exchange_ms)
             self._publish(msg)
         self._publish_tasks(t)
         self.steps_done += 1
@@ -265,6 +268,7 @@ class AgentProcess:
                 self.lockstep = c.lockstep
                 last = c.step
                 self.run_step(c)
+                last_log = time.monotonic()
                 continue
             if time.monotonic() - last_log > self.timing.idle_log:
                 log.info("waiting for the fleet clock on %s", self.keys.clock())

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from typing import Any
 
 from planner.evaluation import task_from_record
@@ -69,6 +70,7 @@ class FleetRecorder:
                     "t": msg.t,
                     "kind": msg.kind,
                     "agent": msg.agent,
+                    "wall": time.time(),  # when the recorder got it (±50 ms), for fault timing
                 }
             )
         elif isinstance(msg, Ack):

@@ -140,37 +140,68 @@ def run_fleet(
     grace: float = 5.0,
     hub_ip: str = "127.0.0.1",
     placements: dict[str, Placement] | None = None,
+    delays: dict[str, float] | None = None,
+    extra_args: dict[str, list[str]] | None = None,
+    on_start: Callable[[list[Child]], None] | None = None,
 ) -> dict[str, Any]:
-    """Run the scenario as a distributed fleet; returns the summary (also in ``out``)."""
+    """Run the scenario as a distributed fleet; returns the summary (also in ``out``).
+
+    ``delays`` starts named processes (``"agent3"``) that many seconds late, ``extra_args`` adds
+    command-line arguments to named processes, and ``on_start`` receives the process handles —
+    the hooks fault-injection runs use. An agent process that dies does not end the run (the
+    others must carry on); the simulator, gateway or console dying does.
+    """
     out.mkdir(parents=True, exist_ok=True)
-    fleet = fleet or f"stlfleet-run-{os.getpid()}"
+    fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
     hub = free_port()
     stop = stop or threading.Event()
+    delays = delays or {}
     n_steps = scenario.steps if steps is None else steps
     opts = TransportOptions(listen=(f"tcp/{hub_ip}:{hub}",), multicast_scouting=False)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     kids = plan_children(
         scenario_path, scenario, out, fleet, (hub_ip, hub), realtime, steps, placements
     )
+    for kid in kids:
+        kid.argv += (extra_args or {}).get(kid.name, [])
     with ZenohBus(opts) as bus:
         rec = FleetRecorder(scenario, bus, Keys(fleet), RunRecorder(out))
-        for kid in kids:
-            kid.start(env)
-            log.info("started %s (pid %d)", kid.name, kid.proc.pid if kid.proc else -1)
         started = time.monotonic()
+        waiting = sorted((delays.get(k.name, 0.0), i) for i, k in enumerate(kids))
         failed: str | None = None
+        reported: set[str] = set()
         try:
             while not stop.is_set():
+                while waiting and time.monotonic() - started >= waiting[0][0]:
+                    kid = kids[waiting.pop(0)[1]]
+                    kid.start(env)
+                    log.info("started %s (pid %d)", kid.name, kid.proc.pid if kid.proc else -1)
+                    if not waiting and on_start:
+                        on_start(kids)
                 rec.pump()
                 c = rec.clock
                 if c is not None and c.step < 0:
                     break
                 if progress and c is not None:
                     progress(c.step, n_steps)
-                dead = [k for k in kids if not k.alive()]
-                if dead:
+                dead = [
+                    k
+                    for k in kids
+                    if k.proc is not None
+                    and not k.alive()
+                    and k.proc.returncode != 0  # 0: it saw the mission end first
+                    and k.name not in reported
+                ]
+                for k in dead:
+                    reported.add(k.name)
+                    code = k.proc.returncode if k.proc else "?"
+                    log.warning(
+                        "%s ended during the mission (exit %s); see %s", k.name, code, k.log_path
+                    )
+                fatal = [k for k in dead if not k.name.startswith("agent")]
+                if fatal:
                     failed = ", ".join(
-                        f"{k.name} (exit {k.proc.returncode if k.proc else '?'})" for k in dead
+                        f"{k.name} (exit {k.proc.returncode if k.proc else '?'})" for k in fatal
                     )
                     log.error("process ended before the mission: %s; see %s", failed, out / "logs")
                     break
@@ -185,8 +216,12 @@ def run_fleet(
             for kid in reversed(kids):
                 kid.stop(grace)
         summary = rec.finish()
+    lost = sorted(reported)
+    if lost:
+        summary["ended_early"] = lost
     if failed:
         summary["pass"] = False
         summary["failure"] = failed
+    if lost or failed:
         (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary

@@ -3,8 +3,9 @@ its task sets, M-value (eq. 22/35), the hard/soft CBF slots of P3 including the 
 eq. 24–25, the NMPC solve (eq. 26–30) and the fallback chain.
 
 Fallbacks when P3 fails (never a NaN or an out-of-bounds input):
-1. the previous plan shifted by the steps since it was made, if it still keeps every hard
-   constraint of this step (Theorem 1's candidate solution);
+1. the previous plan shifted by the steps since it was made, if the robot is within 5 cm of where
+   that plan put it and the plan still keeps every hard constraint of this step (Theorem 1's
+   candidate solution);
 2. the CBF-QP of Lemma 2 (eq. 18) on the hard tasks and the arena walls;
 3. stop (zero input).
 
@@ -28,6 +29,7 @@ from planner.stl import Predicate, Task
 from planner.tunnel import PredictedPath, tunnel_stage_centres
 
 _SHIFT_TOLERANCE = 5e-3  # m: a shifted plan may violate a hard CBF by at most this much
+_PLAN_DRIFT = 0.05  # m: a shifted plan is only used if the robot is where it predicted
 
 
 @dataclass(frozen=True)
@@ -272,7 +274,12 @@ class AgentPlanner:
         if self._last is not None:
             t_sol, sol = self._last
             age = round((t - t_sol) / dt)
-            if 1 <= age < N:
+            drift = float(
+                np.linalg.norm(
+                    self.dynamics.position(sol.X[min(age, N)]) - self.dynamics.position(x)
+                )
+            )
+            if 1 <= age < N and drift <= _PLAN_DRIFT:
                 X = np.vstack([sol.X[age:], np.repeat(sol.X[-1:], age, axis=0)])
                 U = np.vstack([sol.U[age:], np.zeros((age, nu))])
                 future = self.dynamics.position(X[1:])

@@ -73,11 +73,16 @@ def solve_cbf_qp(
     if c <= 0.0:
         return QpResult(np.zeros(nu), True, bf.value)
     best = np.sign(a) * lim  # maximises a·u over the box
-    if a @ best < c - 1e-12:
+    if a @ best < c:
         return QpResult(best, False, bf.value)
+    # a·clip(λa) is continuous and non-decreasing in λ and reaches a·best ≥ c: bisect on λ
     lo, hi = 0.0, 1.0
-    while a @ np.clip(hi * a, -lim, lim) < c:
+    for _ in range(200):
+        if a @ np.clip(hi * a, -lim, lim) >= c:
+            break
         hi *= 2.0
+    else:
+        return QpResult(best, True, bf.value)
     for _ in range(60):
         mid = 0.5 * (lo + hi)
         if a @ np.clip(mid * a, -lim, lim) >= c:

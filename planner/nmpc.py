@@ -364,6 +364,13 @@ class NmpcSolver:
         w2[:nz] = self._z0(inp)
         return w2, lam_x, lam_g
 
+    def _failed(self, status: str) -> NmpcSolution:
+        N, d = self.config.horizon, self.dynamics
+        z = np.zeros
+        return NmpcSolution(
+            False, status, z((N + 1, d.nx)), z((N, d.nu)), z(N), z(N), 0, float("nan")
+        )
+
     def reset(self) -> None:
         """Forget the warm start (after a failure or a jump in the state)."""
         self._warm = None
@@ -388,22 +395,20 @@ class NmpcSolver:
                 args["lam_g0"] = lam_g
         else:
             args["x0"] = np.clip(self._initial_guess(inp), lbw, ubw)
+        if not (
+            np.all(np.isfinite(p))
+            and np.all(np.isfinite(inp.pos_lo))
+            and np.all(np.isfinite(inp.pos_hi))
+        ):
+            # a NaN state or parameter would send the solver on a long, pointless search
+            self.reset()
+            return self._failed("non-finite input")
         try:
             sol = var.solver(**args)
             stats = var.solver.stats()
         except RuntimeError as exc:  # CasADi raises for evaluation errors (NaN in functions)
             self.reset()
-            N, d = self.config.horizon, self.dynamics
-            return NmpcSolution(
-                False,
-                f"exception: {exc}",
-                np.zeros((N + 1, d.nx)),
-                np.zeros((N, d.nu)),
-                np.zeros(N),
-                np.zeros(N),
-                0,
-                float("nan"),
-            )
+            return self._failed(f"exception: {exc}")
         w = np.asarray(sol["x"]).reshape(-1)
         status = _status_name(stats.get("return_status", "unknown"))
         finite = bool(np.all(np.isfinite(w)))
@@ -414,8 +419,9 @@ class NmpcSolver:
                 np.asarray(sol["lam_x"]).reshape(-1),
                 np.asarray(sol["lam_g"]).reshape(-1),
             )
+            self._warm_key = key
         else:
-            self._warm = None
+            self.reset()
         X, U, eh, es = self._split(w if finite else np.zeros_like(w))
         return NmpcSolution(
             ok=ok,

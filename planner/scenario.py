@@ -428,9 +428,14 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
             if not (
                 isinstance(wp, list)
                 and len(wp) == 3
-                and all(isinstance(v, int | float) and not isinstance(v, bool) for v in wp)
+                and all(
+                    isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                    for v in wp
+                )
             ):
-                raise ScenarioError(f"human.path[{i}]", f"expected [t, x, y], got {wp!r}", source)
+                raise ScenarioError(
+                    f"human.path[{i}]", f"expected [t, x, y] of finite numbers, got {wp!r}", source
+                )
             if path and wp[0] <= path[-1][0]:
                 raise ScenarioError(f"human.path[{i}]", "waypoint times must increase", source)
             if not arena.contains(wp[1], wp[2]):
@@ -464,7 +469,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
             if not (
                 isinstance(e, list)
                 and len(e) == 2
-                and all(isinstance(v, int) and v in ids for v in e)
+                and all(isinstance(v, int) and not isinstance(v, bool) and v in ids for v in e)
             ):
                 raise ScenarioError(
                     f"communication.edges[{i}]", f"expected [i, j] of agent ids, got {e!r}", source
@@ -476,6 +481,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
     nmpc = _dataclass_from(NmpcConfig, root.table("nmpc"))
     if nmpc.dt <= 0 or nmpc.horizon < 2:
         raise ScenarioError("nmpc", "dt must be > 0 and horizon ≥ 2", source)
+    if nmpc.solver not in ("fatrop", "ipopt"):
+        raise ScenarioError("nmpc.solver", f"must be 'fatrop' or 'ipopt', got {nmpc.solver!r}", source)
     cbf = _dataclass_from(CbfParams, root.table("cbf"))
     prio = _dataclass_from(PriorityWeights, root.table("priority"))
     defaults = _dataclass_from(CommandDefaults, root.table("commands_defaults"))

@@ -1,8 +1,11 @@
-"""The paper's section V experiment, end to end in one process, judged from the artefacts alone."""
+"""The paper's section V experiment end to end — in one process (``stlfleet simulate``) and as a
+fleet of processes over Zenoh (``stlfleet run``) — judged from the artefacts alone."""
 
 import csv
 import json
 import math
+import subprocess
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -16,10 +19,21 @@ ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("vineyard")
-    simulate(load_scenario(VINEYARD), out)
+@pytest.fixture(scope="module", params=["simulate", "run"])
+def run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp(f"vineyard-{request.param}")
+    if request.param == "simulate":
+        simulate(load_scenario(VINEYARD), out)
+    else:  # sim, gateway, three agents and the console as separate processes over Zenoh
+        r = subprocess.run(
+            [sys.executable, "-m", "stlfleet_cli", "run", str(VINEYARD), "--out", str(out), "-q"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert (out / "logs" / "agent1.log").exists()
     return out
 
 
@@ -103,7 +117,9 @@ def test_hard_cbfs_stay_non_negative(run: Path) -> None:
             worst[r["agent"]] = min(worst[r["agent"]], r["b_hard"])
     assert set(worst) == {1, 2, 3}
     for agent, b in worst.items():
-        assert b >= -1e-6, (agent, b)  # solver tolerance
+        # ≥ 0 up to the NMPC's convergence tolerance (1e-4): the plant integrates more finely than
+        # the solver's shooting map and, over Zenoh, poses pass through the mocap gateway
+        assert b >= -1e-4, (agent, b)
 
 
 @pytest.mark.scenario

@@ -1,0 +1,236 @@
+"""One agent's control step (AgentPlanner): P3 with its CBF slots, and the fallback chain when the
+solver fails — shifted previous plan, then the CBF-QP of Lemma 2, then stop; never a NaN."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from planner.agent import AgentPlanner
+from planner.allocation import TaskSets
+from planner.dynamics import SingleIntegrator, Unicycle
+from planner.nmpc import NmpcConfig, NmpcSolution
+from planner.stl import Predicate, Task
+from planner.tunnel import PredictedPath
+
+N = 10
+DT = 0.1
+ARENA = (0.1, 0.1, 3.7, 4.5)  # the vineyard's inner box
+POLE = Task("G", Predicate("avoid", (1.2, 1.0), 0.4), 0.0, 100.0, hard=True, uid="pole")
+GOAL = Task("F", Predicate("reach", (3.0, 1.0), 0.2), 5.0, 10.0, uid="goal")
+
+
+def planner(dynamics=None, hard=(POLE,), soft=(GOAL,), **cfg):
+    config = NmpcConfig(horizon=N, dt=DT, **({"n_hard": 4, "n_soft": 2} | cfg))
+    return AgentPlanner(1, dynamics or SingleIntegrator(), TaskSets(hard, soft), ARENA, nmpc=config)
+
+
+def failed(nx: int):
+    """A solver stand-in that always fails and returns NaN everywhere."""
+
+    def solve(_inp):
+        nan = math.nan
+        return NmpcSolution(
+            ok=False,
+            status="forced failure",
+            X=np.full((N + 1, nx), nan),
+            U=np.full((N, 2), nan),
+            eps_h=np.full(N, nan),
+            eps_s=np.full(N, nan),
+            iterations=0,
+            cost=nan,
+        )
+
+    return solve
+
+
+def assert_bounded(u, lim=0.5):
+    assert np.all(np.isfinite(u))
+    assert np.all(np.abs(u) <= lim + 1e-9)
+
+
+def test_step_returns_bounded_input_and_full_plan():
+    ap = planner()
+    r = ap.step(0.0, np.array([0.3, 1.0]))
+    assert r.status == "ok"
+    assert_bounded(r.u)
+    assert r.plan.positions.shape == (N + 1, 2)
+    assert np.all(np.isfinite(r.plan.positions))
+    assert r.plan.t0 == 0.0 and r.plan.dt == DT and r.plan.body == "agent1"
+    assert r.plan.positions[0] == pytest.approx([0.3, 1.0], abs=1e-8)
+    # the goal lies along +x (and the pole too, 0.9 m away: 0.5 m of clearance left)
+    assert r.u[0] > 0.0
+    assert np.all(np.isfinite([r.eps_h, r.eps_s]))
+
+
+def test_step_reports_cbf_values_by_hand():
+    ap = planner()
+    r = ap.step(0.0, np.array([0.3, 1.0]))
+    # pole: h = ‖(0.3, 1) − (1.2, 1)‖ − 0.4 = 0.5; γ = γ∞ = 0.01 (already safe) → b = 0.49
+    # goal F[5,10]: h = 0.2 − 2.7 = −2.5, γ0 = h − 0.1 → b = 0.1 at engagement
+    assert r.cbf == pytest.approx({"pole": 0.49, "goal": 0.1})
+    assert r.b_hard == pytest.approx(0.49)
+    assert r.dropped_slots == 0
+    assert r.unknown_bodies == ()
+
+
+def test_m_value_by_hand():
+    ap = planner()
+    # (0.3, 1.0) → goal (3.0, 1.0): 100 · 2.7² = 729; no motion yet → no smoothness term
+    m, terms = ap.m_value(0.0, np.array([0.3, 1.0]))
+    assert m == pytest.approx(729.0)
+    assert terms["smoothness"] == 0.0
+
+
+def test_unicycle_step_is_bounded():
+    ap = planner(Unicycle())
+    r = ap.step(0.0, np.array([0.3, 1.0, 0.0]))
+    assert r.status == "ok"
+    assert_bounded(r.u)
+    assert r.plan.positions.shape == (N + 1, 2)
+    assert r.u[0] > 0.0  # facing the goal: drives forward
+
+
+def test_body_tasks_use_given_predictions_and_report_unknown_bodies():
+    human = Task(
+        "G",
+        Predicate("avoid", (0.0, 0.0), 0.35, body="human"),
+        0.0,
+        100.0,
+        hard=True,
+        uid="human:avoid",
+    )
+    ap = planner(hard=(POLE, human))
+    r = ap.step(0.0, np.array([0.3, 1.0]))
+    assert r.unknown_bodies == ("human",)
+    assert "human:avoid" not in r.cbf
+    ap = planner(hard=(POLE, human))
+    seen = {"human": PredictedPath.stationary("human", 0.0, (0.3, 2.0))}
+    r = ap.step(0.0, np.array([0.3, 1.0]), bodies=seen)
+    assert r.unknown_bodies == ()
+    # h = ‖(0.3, 1) − (0.3, 2)‖ − 0.35 = 0.65, γ = 0.01 → b = 0.64
+    assert r.cbf["human:avoid"] == pytest.approx(0.64)
+
+
+def test_too_many_hard_slots_are_counted_as_dropped():
+    # three poles 0.5–0.7 m away, room for two in P3: one is dropped
+    poles = tuple(
+        Task("G", Predicate("avoid", c, 0.3), 0.0, 100.0, hard=True, uid=f"p{i}")
+        for i, c in enumerate([(0.8, 1.0), (0.3, 1.6), (0.3, 0.4)])
+    )
+    ap = planner(hard=poles, n_hard=2)
+    r = ap.step(0.0, np.array([0.3, 1.0]))
+    assert r.dropped_slots == 1
+    assert_bounded(r.u)
+
+
+def test_failure_after_a_good_step_uses_the_shifted_plan(monkeypatch):
+    ap = planner()
+    x = np.array([0.3, 1.0])
+    good = ap.step(0.0, x)
+    assert good.status == "ok"
+    x1 = ap.dynamics.step(x, good.u, DT)
+    monkeypatch.setattr(ap.solver, "solve", failed(2))
+    r = ap.step(DT, x1)
+    assert r.status == "fallback:shifted"
+    assert_bounded(r.u)
+    assert math.isnan(r.eps_h) and math.isnan(r.eps_s)
+    # the shifted plan is the previous one moved one stage: X'[k] = X[k+1], the end held
+    assert r.plan.positions[:-1] == pytest.approx(good.plan.positions[1:], abs=1e-9)
+    assert r.plan.positions[-1] == pytest.approx(good.plan.positions[-1], abs=1e-9)
+    assert r.plan.t0 == pytest.approx(DT)
+    # and a second failure in a row shifts by two stages
+    r2 = ap.step(2 * DT, ap.dynamics.step(x1, r.u, DT))
+    assert r2.status == "fallback:shifted"
+    assert r2.plan.positions[:-2] == pytest.approx(good.plan.positions[2:], abs=1e-9)
+
+
+def test_failure_with_no_plan_left_uses_the_cbf_qp(monkeypatch):
+    ap = planner()
+    x = np.array([0.3, 1.0])
+    assert ap.step(0.0, x).status == "ok"
+    monkeypatch.setattr(ap.solver, "solve", failed(2))
+    # 5 s later the old plan (1 s long) is used up
+    r = ap.step(5.0, x)
+    assert r.status == "fallback:cbf_qp"
+    assert_bounded(r.u)
+    assert np.all(np.isfinite(r.plan.positions))
+    # far from the pole (b = 0.49) and the walls (≥ 0.2 m): nothing binds → u = 0
+    assert r.u == pytest.approx([0.0, 0.0])
+
+
+def test_failure_at_the_first_step_uses_the_cbf_qp(monkeypatch):
+    ap = planner()
+    monkeypatch.setattr(ap.solver, "solve", failed(2))
+    r = ap.step(0.0, np.array([0.3, 1.0]))
+    assert r.status == "fallback:cbf_qp"
+    assert_bounded(r.u)
+    assert r.plan.positions.shape == (N + 1, 2)
+
+
+def test_shifted_plan_that_breaks_a_new_tunnel_is_rejected(monkeypatch):
+    ap = planner()
+    x = np.array([0.3, 1.0])
+    good = ap.step(0.0, x)
+    x1 = ap.dynamics.step(x, good.u, DT)
+    # a higher-priority neighbour now comes down the line y = 1 from (1.5, 1) to (0.4, 1) within
+    # the horizon; the old plan (x from 0.3 to ≈ 0.49) runs into it: at stage 8 the neighbour is
+    # at 1.5 − 0.11 · 8 = 0.62, the shifted plan at x < 0.5 → closer than d_safe = 0.4
+    neighbour = PredictedPath("agent2", DT, DT, np.linspace([1.5, 1.0], [0.4, 1.0], N + 1))
+    monkeypatch.setattr(ap.solver, "solve", failed(2))
+    r = ap.step(DT, x1, higher=[neighbour])
+    assert r.status == "fallback:cbf_qp"
+    assert_bounded(r.u)
+
+
+def test_cbf_qp_pushes_out_of_a_pole_clearance(monkeypatch):
+    ap = planner(soft=())
+    monkeypatch.setattr(ap.solver, "solve", failed(2))
+    x = np.array([1.0, 1.0])  # 0.2 m from the pole centre, inside its 0.4 m clearance
+    r = ap.step(0.0, x)
+    assert r.status == "fallback:cbf_qp"
+    # By hand: h = 0.2 − 0.4 = −0.2; recovery ramp γ(t) = −0.3 + (0.01 + 0.3) t / 2 (from h − 0.1
+    # to γ∞ = 0.01 in 2 s). At the first stage γ(0.1) = −0.2845 → b = −0.2 + 0.2845 = 0.0845;
+    # ∂b/∂t = −0.31/2 = −0.155; ∇b = (−1, 0) (away from the pole, which is at +x).
+    # c = −b − ∂b/∂t = −0.0845 + 0.155 = 0.0705 → u = (−0.0705, 0). The walls (b ≥ 0.9) add
+    # softmax weight e^(−10 · 0.8155) ≈ 3e−4: below 2e−4 in u.
+    assert r.u == pytest.approx([-0.0705, 0.0], abs=2e-4)
+    x_next = ap.dynamics.step(x, r.u, DT)
+    # distance grows from 0.2 to 0.2 + 0.1 · 0.0705 = 0.20705
+    assert np.linalg.norm(x_next - [1.2, 1.0]) == pytest.approx(0.20705, abs=2e-5)
+    assert np.linalg.norm(x_next - [1.2, 1.0]) > 0.2
+
+
+def test_cbf_qp_infeasible_for_unicycle_sideways_stops(monkeypatch):
+    # heading +y with the pole straight to the right: v moves along y only, which cannot increase
+    # the distance to (1.2, 1) to first order → QP infeasible → stop with u = 0, never NaN
+    ap = planner(Unicycle(), soft=())
+    monkeypatch.setattr(ap.solver, "solve", failed(3))
+    r = ap.step(0.0, np.array([1.0, 1.0, math.pi / 2]))
+    assert r.status == "fallback:stop"
+    assert r.u == pytest.approx([0.0, 0.0])
+    assert np.all(np.isfinite(r.plan.positions))
+
+
+def test_nmpc_inside_clearance_does_not_go_deeper():
+    # without forcing a failure the P3 recovery ramp also moves the robot out, never in
+    ap = planner(soft=())
+    x = np.array([1.0, 1.0])
+    r = ap.step(0.0, x)
+    assert_bounded(r.u)
+    x_next = ap.dynamics.step(x, r.u, DT)
+    assert np.linalg.norm(x_next - [1.2, 1.0]) >= 0.2 - 1e-6
+
+
+def test_shifted_plan_is_not_used_after_a_state_jump(monkeypatch):
+    ap = planner()
+    x = np.array([0.3, 1.0])
+    assert ap.step(0.0, x).status == "ok"
+    monkeypatch.setattr(ap.solver, "solve", failed(2))
+    jumped = np.array([1.0, 1.0])  # 0.2 m from the pole centre: inside its 0.4 m clearance
+    r = ap.step(DT, jumped)
+    assert r.plan.positions[0] == pytest.approx(jumped, abs=1e-6)
+    x_next = ap.dynamics.step(jumped, r.u, DT)
+    assert np.linalg.norm(x_next - [1.2, 1.0]) >= 0.2
