@@ -146,7 +146,8 @@ def run_fleet(
 ) -> dict[str, Any]:
     """Run the scenario as a distributed fleet; returns the summary (also in ``out``).
 
-    ``delays`` starts named processes (``"agent3"``) that many seconds late, ``extra_args`` adds
+    ``delays`` starts named processes (``"agent3"``) once mission time reaches that many seconds
+    (the simulator must not wait for them: pass it ``--wait-agents``), ``extra_args`` adds
     command-line arguments to named processes, and ``on_start`` receives the process handles —
     the hooks fault-injection runs use. An agent process that dies does not end the run (the
     others must carry on); the simulator, gateway or console dying does.
@@ -172,7 +173,8 @@ def run_fleet(
         reported: set[str] = set()
         try:
             while not stop.is_set():
-                while waiting and time.monotonic() - started >= waiting[0][0]:
+                now = rec.clock.t if rec.clock is not None else 0.0
+                while waiting and (waiting[0][0] <= 0.0 or now >= waiting[0][0]):
                     kid = kids[waiting.pop(0)[1]]
                     kid.start(env)
                     log.info("started %s (pid %d)", kid.name, kid.proc.pid if kid.proc else -1)

@@ -482,7 +482,9 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
     if nmpc.dt <= 0 or nmpc.horizon < 2:
         raise ScenarioError("nmpc", "dt must be > 0 and horizon ≥ 2", source)
     if nmpc.solver not in ("fatrop", "ipopt"):
-        raise ScenarioError("nmpc.solver", f"must be 'fatrop' or 'ipopt', got {nmpc.solver!r}", source)
+        raise ScenarioError(
+            "nmpc.solver", f"must be 'fatrop' or 'ipopt', got {nmpc.solver!r}", source
+        )
     cbf = _dataclass_from(CbfParams, root.table("cbf"))
     prio = _dataclass_from(PriorityWeights, root.table("priority"))
     defaults = _dataclass_from(CommandDefaults, root.table("commands_defaults"))

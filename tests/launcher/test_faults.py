@@ -103,7 +103,7 @@ def test_late_agent_is_picked_up(tmp_path: Path) -> None:
         sc,
         tmp_path,
         steps=300,
-        delays={"agent3": 8.0},
+        delays={"agent3": 5.0},  # mission seconds
         extra_args={"sim": ["--wait-agents", "2"]},
     )
     assert "ended_early" not in summary
