@@ -133,6 +133,7 @@ class Telemetry:
     fallback: str = ""
     b_hard: float = 0.0
     step_ms: float = 0.0
+    exchange_ms: float = 0.0
 
 
 @dataclass(frozen=True)
