@@ -78,6 +78,7 @@ def task_record(
         "hard": task.hard,
         "origin": task.origin,
         "label": task.label,
+        "uid": task.uid,
         "robustness": robustness,
         "satisfied": satisfied,
     }
@@ -95,4 +96,5 @@ def task_from_record(rec: Mapping[str, Any]) -> Task:
         hard=bool(rec["hard"]),
         origin=str(rec.get("origin", "")),
         label=str(rec.get("label", "")),
+        uid=str(rec.get("uid", "")),
     )
