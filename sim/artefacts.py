@@ -5,6 +5,7 @@
 * ``events.jsonl`` — commands, allocations (with the M-values that decided them), priority
   changes, solver fallbacks, one JSON object per line;
 * ``telemetry.jsonl`` — every agent step: status, slacks, solve time, δ, M and CBF values;
+* ``scenario.toml`` — a copy of the scenario the run used;
 * ``summary.json`` — per agent: tasks met, closest approaches, NMPC solve-time percentiles,
   failures and fallbacks; and the overall ``pass``.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict
@@ -157,5 +159,12 @@ class RunRecorder:
             "pass": bool(ok),
         }
         (self.out / "tasks.json").write_text(json.dumps(_jsonable({"agents": tasks_out}), indent=1))
+        src = Path(scenario.source) if scenario.source else None
+        if (
+            src is not None
+            and src.is_file()
+            and src.resolve() != (self.out / "scenario.toml").resolve()
+        ):
+            shutil.copyfile(src, self.out / "scenario.toml")  # the run's own copy, for reports
         (self.out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))
         return summary
