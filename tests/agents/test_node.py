@@ -1,0 +1,115 @@
+"""The agent node's handling of late, lost and bad inputs (no network: messages passed in)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.node import AgentNode, command_time
+from planner.scenario import load_scenario
+from protocol.messages import Ack, CmdVel, HumanCommand, MValue, Plan, Pose
+from tests.agents.paths import VINEYARD
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario(VINEYARD)
+
+
+def node_at(scenario, agent: int = 2, events: list | None = None) -> AgentNode:
+    sink = events if events is not None else []
+    node = AgentNode(scenario, agent, emit=sink.append)
+    for j in scenario.agent_ids:
+        node.set_live(j, True, 0.0)
+    return node
+
+
+def feed_poses(node: AgentNode, t: float, where: dict[str, tuple[float, float, float]]) -> None:
+    for body, (x, y, th) in where.items():
+        node.receive(Pose(body, t, x, y, th))
+
+
+START = {
+    "agent1": (0.5, 2.3, 0.0),
+    "agent2": (0.5, 0.9, math.pi / 2),
+    "agent3": (0.9, 1.25, 0.0),
+    "human": (3.5, 4.4, 0.0),
+}
+
+
+def test_missing_m_value_ranks_the_neighbour_above_and_it_is_avoided(scenario) -> None:
+    node = node_at(scenario)
+    feed_poses(node, 0.0, START)
+    node.begin_step(0, 0.0)
+    # agent 1 sent its M-value, agent 3 did not: agent 3 is ranked above us (unknown = avoid it)
+    node.receive(MValue(1, 0, 0.0, 778.0, 0.5, 2.3))
+    assert not node.ready(0.0)
+    node.finish_step(0, 0.0)
+    order = [r.agent for r in node.ranking]
+    assert order.index(3) < order.index(2)
+    assert order.index(2) < order.index(1)  # 442 < 778 (eq. 22)
+
+
+def test_old_plans_are_read_in_absolute_time_and_stale_ones_stand_still(scenario) -> None:
+    node = node_at(scenario)
+    xs = tuple(0.5 + 0.05 * k for k in range(31))
+    ys = tuple(2.3 for _ in range(31))
+    node.receive(Plan(1, 9, 0.9, 0.1, xs, ys))  # made one step ago
+    path = node.neighbour_path(1, 1.0)
+    assert path is not None
+    assert path.at(1.0)[0] == pytest.approx([0.55, 2.3])  # shifted by one step
+    stale = node.neighbour_path(1, 0.9 + node.timing.plan_max_age + 0.2)
+    assert stale is not None and stale.positions.shape == (1, 2)
+    assert stale.at(5.0)[0] == pytest.approx([xs[-1], ys[-1]])  # standing at its last position
+
+
+def test_stale_pose_stops_the_robot_and_says_why(scenario) -> None:
+    events: list[dict] = []
+    node = node_at(scenario, events=events)
+    feed_poses(node, 0.0, START)
+    node.begin_step(10, 1.0)
+    out = node.finish_step(10, 1.0)
+    cmd = next(m for m in out if isinstance(m, CmdVel))
+    assert cmd.u == (0.0, 0.0)
+    stop = [e for e in events if e["kind"] == "stop"]
+    assert stop and "old" in stop[0]["reason"]
+
+
+def test_bad_command_is_rejected_with_position_and_nothing_changes(scenario) -> None:
+    node = node_at(scenario)
+    feed_poses(node, 0.0, START)
+    before = node.planner.tasks
+    node.receive(HumanCommand("c1", 0.0, "agent 2 go to shelf 13 now", (3.5, 4.4)))
+    out = node.begin_step(0, 0.0)
+    ack = next(m for m in out if isinstance(m, Ack))
+    assert not ack.accepted and "shelf 13" in ack.reason and "^" in ack.reason
+    assert node.planner.tasks == before
+
+
+def test_command_for_other_agents_keeps_own_soft_tasks(scenario) -> None:
+    node = node_at(scenario, agent=3)
+    feed_poses(node, 45.0, START)
+    soft_before = node.planner.tasks.soft
+    node.receive(HumanCommand("c2", 45.0, "agent 1 and 2 go to my position now", (3.2, 4.0)))
+    out = node.begin_step(450, 45.0)
+    ack = next(m for m in out if isinstance(m, Ack))
+    assert ack.accepted and not ack.took
+    assert node.planner.tasks.soft == soft_before
+
+
+def test_silent_robots_are_avoided_where_mocap_sees_them(scenario) -> None:
+    node = node_at(scenario)
+    feed_poses(node, 0.0, START)
+    node.set_live(3, False, 0.0)  # agent 3's process died, its robot is still tracked
+    silent = node.silent_robots(0.0)
+    assert [p.body for p in silent] == ["agent3"]
+    assert silent[0].at(3.0)[0] == pytest.approx([0.9, 1.25])
+
+
+def test_command_time_uses_the_console_stamp_within_tolerance() -> None:
+    assert command_time(45.0, 45.1) == 45.0  # arrived a step late: placed where it was issued
+    assert command_time(50.0, 45.1) == 45.1  # stamped in the future: the agent's own time
+    assert command_time(10.0, 45.1) == 45.1  # far too old
+    assert np.isfinite(command_time(0.0, 0.0))
