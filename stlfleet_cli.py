@@ -455,6 +455,26 @@ def run(
         raise typer.Exit(1)
 
 
+@app.command()
+def report(
+    run_dir: Annotated[
+        Path, typer.Argument(help="A run's artefact directory (from run or simulate).")
+    ],
+    scenario: Annotated[
+        Path | None,
+        typer.Option("--scenario", "-s", help="Scenario file (default: DIR/scenario.toml)."),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Report directory (default DIR/report).")
+    ] = None,
+) -> None:
+    """Turn run artefacts into a report: tasks met with their robustness, closest approaches,
+    allocation decisions, solver health, and PNG plots of the trajectories and CBFs (Fig. 4)."""
+    from report import report_main
+
+    raise typer.Exit(report_main(run_dir, scenario_path=scenario, out=out))
+
+
 def main() -> None:
     logging.basicConfig(
         level=logging.INFO,
