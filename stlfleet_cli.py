@@ -336,11 +336,20 @@ def gateway(
 def console_cmd(
     scenario: ScenarioOpt,
     script: Annotated[
-        Path | None, typer.Option("--script", help="File of 'at T: command' lines.")
+        Path | None, typer.Option("--script", help="File of 'at T: command' lines (script mode).")
     ] = None,
     from_scenario: Annotated[
         bool, typer.Option("--from-scenario", help="Send the scenario's scripted commands.")
     ] = False,
+    stdin: Annotated[
+        bool, typer.Option("--stdin", help="Read commands from standard input (for piping).")
+    ] = False,
+    ack_timeout: Annotated[
+        float, typer.Option(help="Warn when an agent has not answered a command after this (s).")
+    ] = 3.0,
+    history: Annotated[
+        Path | None, typer.Option(help="History file of the interactive console.")
+    ] = None,
     fleet: FleetOpt = "stlfleet",
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
@@ -348,22 +357,39 @@ def console_cmd(
     zenoh_config: ZenohConfigOpt = None,
     lease_ms: LeaseOpt = 2000,
 ) -> None:
-    """Send timed human commands to the fleet (script mode).
+    """Steer the fleet with text commands ("agent 1 and 2 go to my position now").
 
-    Each command is checked with the agents' grammar first, sent when mission time reaches it
-    with the tracked human's position, and the agents' acknowledgements are logged.
+    Interactive by default: tab completion of the command grammar, an echo of the STL tasks each
+    command becomes (windows in mission time) before it is sent, the agents' acknowledgements
+    and allocations, and `status`, `tasks AGENT`, `help`, `quit`. With --stdin it reads commands
+    from standard input; with --script FILE or --from-scenario it sends timed commands.
     """
     import signal
     import threading
 
-    from human_console.script import ScriptError, parse_script, run_script, scenario_script
     from protocol.keys import Keys
     from protocol.transport import ZenohBus
 
     sc = _load(scenario)
-    if (script is None) == (not from_scenario):
-        console.print("[red]give exactly one of --script FILE or --from-scenario[/red]")
+    transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
+    if script is not None and from_scenario:
+        console.print("[red]give at most one of --script FILE or --from-scenario[/red]")
         raise typer.Exit(2)
+    if script is None and not from_scenario:
+        from human_console.repl import console_main
+
+        raise typer.Exit(
+            console_main(
+                str(scenario),
+                fleet=fleet,
+                transport=transport,
+                stdin_mode=stdin,
+                ack_timeout=ack_timeout,
+                history_path=history,
+            )
+        )
+    from human_console.script import ScriptError, parse_script, run_script, scenario_script
+
     try:
         cmds = parse_script(script.read_text().splitlines(), sc) if script else scenario_script(sc)
     except (OSError, ScriptError) as exc:
@@ -372,7 +398,7 @@ def console_cmd(
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    with ZenohBus(_transport(connect, listen, no_multicast, zenoh_config, lease_ms)) as bus:
+    with ZenohBus(transport) as bus:
         raise typer.Exit(run_script(cmds, bus, Keys(fleet), stop))
 
 

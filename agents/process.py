@@ -53,6 +53,8 @@ from protocol.transport import Inbox, TransportOptions, ZenohBus
 
 log = logging.getLogger("stlfleet.agent")
 
+TASKS_EVERY = 50  # steps between unconditional task-list publications
+
 _TOPIC_TYPES: dict[str, type] = {"mvalue": MValue, "plan": Plan, "bid": Bid}
 
 
@@ -117,10 +119,12 @@ class AgentProcess:
             Event(self.agent_id, t, kind, json.dumps(detail, default=str)),
         )
 
-    def _publish_tasks(self, t: float) -> None:
+    def _publish_tasks(self, t: float, force: bool = False) -> None:
+        """Publish the task sets when they change, and every ``TASKS_EVERY`` steps for consoles
+        and viewers that join late."""
         records = [task_record(task) for task in self.node.planner.tasks.all()]
         text = json.dumps(records)
-        if text != self._tasks_sent:
+        if force or text != self._tasks_sent:
             self.bus.publish(self.keys.tasks(self.agent_id), TaskList(self.agent_id, t, text))
             self._tasks_sent = text
 
@@ -235,7 +239,7 @@ class AgentProcess:
             if isinstance(msg, Telemetry):
                 msg = replace(msg, step_ms=step_ms, exchange_ms=exchange_ms)
             self._publish(msg)
-        self._publish_tasks(t)
+        self._publish_tasks(t, force=k % TASKS_EVERY == 0)
         self.steps_done += 1
 
     lockstep: bool = True  # from the latest clock message

@@ -1,0 +1,776 @@
+"""What the interactive console knows about the fleet, and what it decides before sending.
+
+:class:`FleetState` is fed from Zenoh (a pump thread drains an :class:`~protocol.transport.Inbox`
+and calls :meth:`FleetState.on_sample` / :meth:`FleetState.on_liveliness`) but is pure itself:
+no zenoh import, no thread of its own, wall time injected. It keeps the live agents (liveliness
+tokens), the latest Telemetry, TaskList, human Pose and Clock, and the acknowledgements and
+allocation events of every command id.
+
+:func:`understand` is the console's check of a typed command before anything is sent: the
+planner's parser and Table II mapping (:mod:`planner.commands`), then the live fleet (the
+addressed agents must be live, "my position" needs a fresh human pose), then the windows in
+*mission* time by the priority rules of section IV (:func:`planner.allocation.shift_for`).
+:class:`CommandTracker` follows a sent command until every live agent answered or the
+acknowledgement timeout passed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from planner.allocation import shift_for, work_end
+from planner.commands import CommandError, HumanTasks, ParsedCommand, command_tasks, parse_command
+from planner.evaluation import task_from_record
+from planner.scenario import Scenario
+from planner.stl import Task
+from protocol.codec import DecodeError, DropCounter, decode
+from protocol.keys import Keys
+from protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
+
+__all__ = [
+    "AckNotice",
+    "AgentHealth",
+    "AgentTasks",
+    "Allocation",
+    "AllocationNotice",
+    "CommandTracker",
+    "FleetState",
+    "LiveNotice",
+    "MissionOverNotice",
+    "Notice",
+    "PlacedTask",
+    "SentCommand",
+    "Understood",
+    "human_words",
+    "understand",
+]
+
+HUMAN_MAX_AGE = 2.0
+"""s: a human pose older than this (wall time since received, or mission time behind the clock)
+is not a tracked human (the agents' own limit for the human's prediction)."""
+
+_SUBSCRIBED = (Telemetry, TaskList, Ack, Event, Pose, Clock)
+
+
+# --- records -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AgentTasks:
+    """Φ_H^i, Φ_S^i of one agent as last published (``source="agent"``), or as the scenario
+    starts it (``source="scenario"``) until the agent publishes its list."""
+
+    agent: int
+    t: float
+    tasks: tuple[Task, ...]
+    source: Literal["agent", "scenario"]
+    received: float = 0.0
+
+    @property
+    def soft(self) -> tuple[Task, ...]:
+        return tuple(t for t in self.tasks if not t.hard)
+
+    @property
+    def hard(self) -> tuple[Task, ...]:
+        return tuple(t for t in self.tasks if t.hard)
+
+
+@dataclass(frozen=True)
+class AgentHealth:
+    """Solver health of one agent as seen by this console (counts since the console started)."""
+
+    steps: int = 0
+    not_ok: int = 0
+    fallbacks: int = 0
+    last_fallback: str = ""
+
+
+@dataclass(frozen=True)
+class Allocation:
+    """One agent's allocation decision for an "n agents" command (its ``allocation`` event):
+    the winners and the eq. 35 bids and their terms that decided it."""
+
+    agent: int
+    t: float
+    command_id: str
+    winners: tuple[int, ...]
+    bids: Mapping[int, float]
+    terms: Mapping[int, Mapping[str, float]]
+    missing: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class AckNotice:
+    ack: Ack
+
+
+@dataclass(frozen=True)
+class AllocationNotice:
+    allocation: Allocation
+
+
+@dataclass(frozen=True)
+class LiveNotice:
+    agent: int
+    alive: bool
+
+
+@dataclass(frozen=True)
+class MissionOverNotice:
+    t: float
+
+
+Notice = AckNotice | AllocationNotice | LiveNotice | MissionOverNotice
+
+
+def _scenario_tasks(scenario: Scenario, agent_id: int) -> tuple[Task, ...]:
+    """The task sets an agent starts with (as :class:`agents.node.AgentNode` builds them)."""
+    end = max(scenario.mission_end(), scenario.duration)
+    hard = scenario.obstacle_tasks(end) + scenario.human_task(end)
+    return hard + scenario.agent(agent_id).tasks
+
+
+def _float_map(raw: Any) -> dict[str, float]:
+    out: dict[str, float] = {}
+    if isinstance(raw, Mapping):
+        for k, v in raw.items():
+            if isinstance(v, int | float) and not isinstance(v, bool):
+                out[str(k)] = float(v)
+    return out
+
+
+def _int_keys(raw: Mapping[str, Any]) -> dict[int, Any]:
+    out: dict[int, Any] = {}
+    for k, v in raw.items():
+        try:
+            out[int(k)] = v
+        except (TypeError, ValueError):
+            continue
+    return out
+
+
+def parse_allocation(event: Event) -> Allocation | None:
+    """The :class:`Allocation` in an ``allocation`` event, None if it is not one or is garbled."""
+    if event.kind != "allocation":
+        return None
+    try:
+        detail = json.loads(event.detail)
+    except ValueError:
+        return None
+    if not isinstance(detail, dict) or not isinstance(detail.get("command_id"), str):
+        return None
+    try:
+        winners = tuple(int(w) for w in detail.get("winners", ()))
+        missing = tuple(int(w) for w in detail.get("missing", ()))
+    except (TypeError, ValueError):
+        return None
+    terms_raw = detail.get("terms", {})
+    terms = {
+        k: _float_map(v)
+        for k, v in _int_keys(terms_raw if isinstance(terms_raw, dict) else {}).items()
+    }
+    return Allocation(
+        agent=event.agent,
+        t=event.t,
+        command_id=detail["command_id"],
+        winners=winners,
+        bids=_int_keys(_float_map(detail.get("bids", {}))),
+        terms=terms,
+        missing=missing,
+    )
+
+
+# --- the fleet as the console sees it ------------------------------------------------------
+
+
+class FleetState:
+    """The console's picture of the fleet; thread-safe, pure (``now`` is a monotonic clock).
+
+    Feed it with :meth:`on_liveliness` and :meth:`on_sample` (or :meth:`on_message` for decoded
+    messages); each returns the :data:`Notice` items worth telling the person.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        keys: Keys | None = None,
+        human_max_age: float = HUMAN_MAX_AGE,
+        now: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.scenario = scenario
+        self.keys = keys or Keys()
+        self.human_max_age = human_max_age
+        self.human_body = scenario.human.body if scenario.human is not None else "human"
+        self._now = now
+        self._lock = threading.RLock()
+        self._live: set[int] = set()
+        self._ever_live: set[int] = set()
+        self._telemetry: dict[int, Telemetry] = {}
+        self._telemetry_at: dict[int, float] = {}
+        self._health: dict[int, AgentHealth] = {}
+        self._tasks: dict[int, AgentTasks] = {
+            a: AgentTasks(a, 0.0, _scenario_tasks(scenario, a), "scenario")
+            for a in scenario.agent_ids
+        }
+        self._human: Pose | None = None
+        self._human_at = 0.0
+        self._clock: Clock | None = None
+        self._clock_at = 0.0
+        self._mission_over = False
+        self._acks: dict[str, dict[int, Ack]] = {}
+        self._allocations: dict[str, dict[int, Allocation]] = {}
+        self.drops = DropCounter()
+
+    # -- feeding -----------------------------------------------------------------------------
+
+    def on_liveliness(self, key: str, alive: bool) -> list[Notice]:
+        """A liveliness token ``<fleet>/alive/agent/<id>`` appeared (True) or went (False)."""
+        agent = self.keys.agent_id(key)
+        if agent is None or agent not in self.scenario.agent_ids:
+            return []
+        return self.set_live(agent, alive)
+
+    def set_live(self, agent: int, alive: bool) -> list[Notice]:
+        with self._lock:
+            if alive == (agent in self._live):
+                return []
+            if alive:
+                self._live.add(agent)
+                self._ever_live.add(agent)
+            else:
+                self._live.discard(agent)
+        return [LiveNotice(agent, alive)]
+
+    def on_sample(self, key: str, payload: bytes) -> list[Notice]:
+        """Decode one Zenoh sample and apply it; undecodable payloads are counted, not raised."""
+        try:
+            msg = decode(payload, _SUBSCRIBED)
+        except DecodeError as exc:
+            self.drops.drop(exc.kind, key, str(exc))
+            return []
+        return self.on_message(key, msg)
+
+    def on_message(self, key: str, msg: object) -> list[Notice]:
+        """Apply one decoded message received on ``key`` (a sender that does not match its key,
+        or a message on the wrong key, is dropped)."""
+        k = self.keys
+        if isinstance(msg, Clock):
+            if key != k.clock():
+                self.drops.drop("wrong_key", key)
+                return []
+            return self._on_clock(msg)
+        if isinstance(msg, Pose):
+            if k.body(key) != msg.body or not key.startswith(f"{k.fleet}/pose/"):
+                self.drops.drop("wrong_key", key)
+                return []
+            if msg.body == self.human_body:
+                with self._lock:
+                    self._human, self._human_at = msg, self._now()
+            return []
+        sender, topic = k.agent_id(key), k.topic(key)
+        agent = getattr(msg, "agent", None)
+        if sender is None or agent != sender or sender not in self.scenario.agent_ids:
+            self.drops.drop("wrong_sender", key)
+            return []
+        expected = {"telemetry": Telemetry, "tasks": TaskList, "ack": Ack, "event": Event}
+        if not isinstance(msg, expected.get(topic or "", ())):
+            self.drops.drop("wrong_type", key)
+            return []
+        if isinstance(msg, Telemetry):
+            self._on_telemetry(msg)
+            return []
+        if isinstance(msg, TaskList):
+            self._on_tasks(msg, key)
+            return []
+        if isinstance(msg, Ack):
+            with self._lock:
+                self._acks.setdefault(msg.command_id, {})[msg.agent] = msg
+            return [AckNotice(msg)]
+        assert isinstance(msg, Event)
+        return self._on_event(msg)
+
+    def _on_clock(self, msg: Clock) -> list[Notice]:
+        with self._lock:
+            self._clock, self._clock_at = msg, self._now()
+            if msg.step < 0 and not self._mission_over:
+                self._mission_over = True
+                return [MissionOverNotice(msg.t)]
+            if msg.step >= 0:
+                self._mission_over = False
+        return []
+
+    def _on_telemetry(self, msg: Telemetry) -> None:
+        with self._lock:
+            self._telemetry[msg.agent] = msg
+            self._telemetry_at[msg.agent] = self._now()
+            h = self._health.get(msg.agent, AgentHealth())
+            self._health[msg.agent] = AgentHealth(
+                steps=h.steps + 1,
+                not_ok=h.not_ok + (msg.status != "ok"),
+                fallbacks=h.fallbacks + bool(msg.fallback),
+                last_fallback=msg.fallback or h.last_fallback,
+            )
+
+    def _on_tasks(self, msg: TaskList, key: str) -> None:
+        try:
+            records = json.loads(msg.tasks)
+            if not isinstance(records, list):
+                raise ValueError("not a list")
+            tasks = tuple(task_from_record(r) for r in records)
+        except (ValueError, KeyError, TypeError, IndexError) as exc:
+            self.drops.drop("bad_tasks", key, str(exc))
+            return
+        with self._lock:
+            self._tasks[msg.agent] = AgentTasks(msg.agent, msg.t, tasks, "agent", self._now())
+
+    def _on_event(self, msg: Event) -> list[Notice]:
+        alloc = parse_allocation(msg)
+        if alloc is None:
+            return []
+        with self._lock:
+            self._allocations.setdefault(alloc.command_id, {})[alloc.agent] = alloc
+        return [AllocationNotice(alloc)]
+
+    # -- queries -----------------------------------------------------------------------------
+
+    @property
+    def live(self) -> tuple[int, ...]:
+        """Agents whose liveliness token is present, by id."""
+        with self._lock:
+            return tuple(sorted(self._live))
+
+    def is_live(self, agent: int) -> bool:
+        with self._lock:
+            return agent in self._live
+
+    @property
+    def clock(self) -> Clock | None:
+        with self._lock:
+            return self._clock
+
+    @property
+    def mission_over(self) -> bool:
+        with self._lock:
+            return self._mission_over
+
+    def mission_time(self) -> float | None:
+        """The latest fleet clock's mission time (s), None before any clock message."""
+        with self._lock:
+            return None if self._clock is None else self._clock.t
+
+    def clock_age(self) -> float | None:
+        """Wall seconds since the last clock message."""
+        with self._lock:
+            return None if self._clock is None else self._now() - self._clock_at
+
+    @property
+    def human_pose(self) -> Pose | None:
+        """The latest human pose, fresh or not."""
+        with self._lock:
+            return self._human
+
+    def human_age(self) -> float | None:
+        """How stale the latest human pose is (s): the larger of the wall time since it came and
+        how far its stamp lags the fleet clock; None if no pose was ever received."""
+        with self._lock:
+            if self._human is None:
+                return None
+            age = self._now() - self._human_at
+            if self._clock is not None and self._clock.step >= 0:
+                age = max(age, self._clock.t - self._human.t)
+            return age
+
+    def human_position(self) -> tuple[float, float] | None:
+        """The tracked human (x, y) m if its pose is fresh, else None."""
+        with self._lock:
+            age = self.human_age()
+            if self._human is None or age is None or age > self.human_max_age:
+                return None
+            return (self._human.x, self._human.y)
+
+    def telemetry(self, agent: int) -> Telemetry | None:
+        with self._lock:
+            return self._telemetry.get(agent)
+
+    def telemetry_age(self, agent: int) -> float | None:
+        with self._lock:
+            at = self._telemetry_at.get(agent)
+            return None if at is None else self._now() - at
+
+    def health(self, agent: int) -> AgentHealth:
+        with self._lock:
+            return self._health.get(agent, AgentHealth())
+
+    def tasks(self, agent: int) -> AgentTasks:
+        """The agent's task sets (the scenario's until the agent published its own)."""
+        with self._lock:
+            return self._tasks[agent]
+
+    def work_end(self, agent: int, t_h: float) -> float:
+        """Δt_φ^i: the end of the agent's own soft work (max b of Φ_S^i), at least ``t_h``."""
+        return work_end(self.tasks(agent).soft, t_h)
+
+    def acks(self, command_id: str) -> dict[int, Ack]:
+        with self._lock:
+            return dict(self._acks.get(command_id, {}))
+
+    def allocations(self, command_id: str) -> dict[int, Allocation]:
+        with self._lock:
+            return dict(self._allocations.get(command_id, {}))
+
+
+# --- understanding a command before it is sent ---------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlacedTask:
+    """One task of the command with its window in mission time, and the agents it would go to
+    with that window."""
+
+    task: Task
+    agents: tuple[int, ...]
+
+    def describe(self) -> str:
+        return self.task.describe()
+
+
+@dataclass(frozen=True)
+class Understood:
+    """What the console understood of a command, checked against the live fleet.
+
+    ``takers`` are the live agents that may take the soft tasks Ψ_S (the listed agents, every
+    live agent, or the candidates of an "n agents" allocation); ``receivers`` every live agent
+    (each takes the hard tasks Ψ_H and answers). ``starts`` is, per agent, the mission time the
+    command's windows start at (section IV rules i–iii).
+    """
+
+    text: str
+    parsed: ParsedCommand
+    human_tasks: HumanTasks
+    t_h: float
+    human: tuple[float, float] | None
+    takers: tuple[int, ...]
+    receivers: tuple[int, ...]
+    starts: Mapping[int, float]
+    placed: tuple[PlacedTask, ...]
+    notes: tuple[str, ...] = ()
+    clock_known: bool = True
+
+    @property
+    def subject(self) -> str:
+        subj = self.parsed.subject
+        live = ", ".join(map(str, self.receivers))
+        if subj.kind == "all":
+            return f"all agents (live: {live})"
+        if subj.kind == "agents":
+            return subj.describe()
+        return (
+            f"{subj.describe()}, allocated among the live agents {live} "
+            "by the eq. 35 bids (lowest wins)"
+        )
+
+    @property
+    def priority(self) -> str:
+        p = self.parsed.priority
+        d = self.human_tasks.duration
+        if p.kind == "now":
+            return (
+                f"now: from t={self.t_h:g} s; the taker's unfinished soft tasks move {d:g} s later"
+            )
+        if p.kind == "later":
+            ends = ", ".join(f"agent {a}: {self.starts[a]:g} s" for a in self.takers)
+            return f"later: after each agent's current work ({ends})"
+        assert p.time is not None
+        start = max(p.time, self.t_h)
+        past = f" (t={p.time:g} s has passed: from now)" if p.time < self.t_h else ""
+        return (
+            f"at t={p.time:g} s: from t={start:g} s{past}; "
+            f"the taker's soft tasks ending after it move {d:g} s later"
+        )
+
+    @property
+    def addressed(self) -> tuple[int, ...]:
+        """The live agents the command is addressed to (whose answer the person waits for)."""
+        return self.takers
+
+
+def human_words(cmd: ParsedCommand) -> bool:
+    """Whether the command refers to the tracked human (my position, me, the human, follow)."""
+    return any(
+        a.verb in ("follow", "bring") or (a.target is not None and a.target.kind == "human")
+        for a in cmd.atoms()
+    )
+
+
+def _id_position(text: str, upto: int, agent: int) -> int:
+    """Offset of agent id ``agent`` in the subject part of ``text`` (before offset ``upto``)."""
+    m = re.search(rf"(?<![\w.]){agent}(?![\w.])", text[:upto])
+    return m.start() if m else 0
+
+
+def _live_list(live: Sequence[int]) -> str:
+    return ", ".join(map(str, live)) if live else "none"
+
+
+def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
+    """Check ``text`` as the agents will read it and against the live fleet; place its windows
+    in mission time. Raises :class:`CommandError` (message, position, hint) when the command
+    must not be sent: it does not parse, names an unknown agent or place, addresses an agent
+    that is not live, needs the human without a fresh human pose, or no agent is live."""
+    parsed = parse_command(text, places=list(scenario.places), agent_ids=scenario.agent_ids)
+    live = state.live
+    first_task = parsed.atoms()[0].start if parsed.atoms() else len(text)
+    if not live:
+        raise CommandError(
+            "no agent is live",
+            text,
+            0,
+            "no liveliness token is present: start the agents (stlfleet agent --id N) and check "
+            "--fleet and --connect",
+        )
+    subj = parsed.subject
+    if subj.kind == "agents":
+        for a in subj.agents:
+            if a not in live:
+                raise CommandError(
+                    f"agent {a} is not live (live: {_live_list(live)})",
+                    text,
+                    _id_position(text, first_task, a),
+                    "wait for it to come up (see the toolbar), or address a live agent",
+                )
+    elif subj.kind == "count" and subj.count > len(live):
+        raise CommandError(
+            f"{subj.count} agents requested but only {len(live)} live (live: {_live_list(live)})",
+            text,
+            0,
+            f"ask for at most {len(live)}, or wait for more agents",
+        )
+    for atom in parsed.atoms():
+        t = atom.target
+        if t is not None and t.kind == "agent" and t.agent is not None and t.agent not in live:
+            raise CommandError(
+                f"agent {t.agent} is not live (live: {_live_list(live)})",
+                text,
+                t.start,
+                "a robot that is not live shares no trajectory to avoid",
+            )
+    human = state.human_position()
+    try:
+        ht = command_tasks(
+            parsed, places=scenario.place_table(), human_position=human, defaults=scenario.defaults
+        )
+    except CommandError as exc:
+        age = state.human_age()
+        if exc.message.startswith("no tracked human") and age is not None:
+            raise CommandError(
+                exc.message,
+                text,
+                exc.position,
+                f"the last human pose is {age:.1f} s old (limit {state.human_max_age:g} s): "
+                "is the person still tracked? Or use a place or a point like '(1.2, 3.4)'",
+            ) from None
+        raise
+
+    t_now = state.mission_time()
+    t_h = 0.0 if t_now is None else t_now
+    takers = tuple(a for a in subj.agents if a in live) if subj.kind == "agents" else live
+    prio = parsed.priority
+    starts: dict[int, float] = {}
+    for a in live:
+        shift = shift_for(prio.kind, prio.time, t_h, state.tasks(a).soft, ht.duration)
+        starts[a] = shift.start
+    placed = _place(ht.soft, takers, starts) + _place(ht.hard, live, starts)
+    notes: list[str] = []
+    if ht.hard:
+        notes.append("hard tasks (Ψ_H) go to every agent")
+    if human is not None and human_words(parsed):
+        notes.append(f"human at ({human[0]:.2f}, {human[1]:.2f}) m, fixed at the command time")
+    if t_now is None:
+        notes.append("no fleet clock seen yet: mission time unknown, 0 assumed")
+    if prio.kind == "later":
+        guessed = [a for a in takers if state.tasks(a).source == "scenario"]
+        if guessed:
+            notes.append(
+                f"no task list received yet from agent{'s' if len(guessed) > 1 else ''} "
+                f"{_live_list(guessed)}: work end taken from the scenario"
+            )
+    absent = [a for a in scenario.agent_ids if a not in live]
+    if absent:
+        notes.append(f"not live (will not hear it): {_live_list(absent)}")
+    return Understood(
+        text=text,
+        parsed=parsed,
+        human_tasks=ht,
+        t_h=t_h,
+        human=human,
+        takers=tuple(takers),
+        receivers=live,
+        starts=starts,
+        placed=tuple(placed),
+        notes=tuple(notes),
+        clock_known=t_now is not None,
+    )
+
+
+def _place(
+    tasks: Sequence[Task], agents: Iterable[int], starts: Mapping[int, float]
+) -> list[PlacedTask]:
+    """The tasks shifted to each agent's start: agents with the same start together, grouped
+    by agent first, then in the command's order."""
+    by_start: dict[float, list[int]] = {}
+    for a in agents:
+        by_start.setdefault(starts[a], []).append(a)
+    groups = sorted(by_start.items(), key=lambda kv: kv[1][0])
+    return [PlacedTask(t.shifted(start), tuple(ids)) for start, ids in groups for t in tasks]
+
+
+# --- following sent commands -----------------------------------------------------------------
+
+
+@dataclass
+class SentCommand:
+    """A command this console sent, and how far its answers are."""
+
+    command_id: str
+    understood: Understood
+    sent_at: float
+    expected: frozenset[int]
+    addressed: frozenset[int]
+    acks: dict[int, Ack] = field(default_factory=dict)
+    allocation: Allocation | None = None
+    disagreements: list[Allocation] = field(default_factory=list)
+    timed_out: bool = False
+
+    @property
+    def text(self) -> str:
+        return self.understood.text
+
+    @property
+    def is_allocation(self) -> bool:
+        return self.understood.parsed.subject.kind == "count"
+
+    @property
+    def missing(self) -> frozenset[int]:
+        return frozenset(self.expected - set(self.acks))
+
+    @property
+    def complete(self) -> bool:
+        """Every expected agent answered (and an "n agents" command was allocated)."""
+        return not self.missing and (not self.is_allocation or self.allocation is not None)
+
+    @property
+    def settled(self) -> bool:
+        """Nothing more to wait for: complete, or timed out."""
+        return self.complete or self.timed_out
+
+    @property
+    def ok(self) -> bool:
+        """Every addressed agent answered and none rejected it."""
+        return all(a in self.acks for a in self.addressed) and all(
+            ack.accepted for ack in self.acks.values()
+        )
+
+    @property
+    def takers(self) -> tuple[int, ...]:
+        return tuple(sorted(a for a, ack in self.acks.items() if ack.took))
+
+
+@dataclass(frozen=True)
+class Timeout:
+    """A command whose acknowledgement time passed with agents still silent."""
+
+    command: SentCommand
+    missing_addressed: tuple[int, ...]
+    missing_others: tuple[int, ...]
+
+
+class CommandTracker:
+    """The commands this console sent, matched with the answers as they arrive."""
+
+    def __init__(self, ack_timeout: float = 3.0, now: Callable[[], float] = time.monotonic):
+        if not (math.isfinite(ack_timeout) and ack_timeout > 0):
+            raise ValueError(f"ack_timeout must be a positive number of seconds, not {ack_timeout}")
+        self.ack_timeout = ack_timeout
+        self._now = now
+        self._lock = threading.Lock()
+        self._sent: dict[str, SentCommand] = {}
+
+    def add(self, command_id: str, understood: Understood) -> SentCommand:
+        sent = SentCommand(
+            command_id,
+            understood,
+            self._now(),
+            expected=frozenset(understood.receivers),
+            addressed=frozenset(understood.addressed),
+        )
+        with self._lock:
+            self._sent[command_id] = sent
+        return sent
+
+    def get(self, command_id: str) -> SentCommand | None:
+        with self._lock:
+            return self._sent.get(command_id)
+
+    def on_ack(self, ack: Ack) -> SentCommand | None:
+        """Record an answer to one of our commands (None: not ours)."""
+        with self._lock:
+            sent = self._sent.get(ack.command_id)
+            if sent is not None:
+                sent.acks[ack.agent] = ack
+            return sent
+
+    def on_allocation(self, alloc: Allocation) -> tuple[SentCommand | None, bool]:
+        """Record an allocation event; returns the command and whether it is the first one
+        seen for it (later ones are checked for agreement)."""
+        with self._lock:
+            sent = self._sent.get(alloc.command_id)
+            if sent is None:
+                return None, False
+            if sent.allocation is None:
+                sent.allocation = alloc
+                return sent, True
+            if set(alloc.winners) != set(sent.allocation.winners):
+                sent.disagreements.append(alloc)
+            return sent, False
+
+    def on_lost(self, agent: int) -> None:
+        """An agent's token went: stop waiting for its answers."""
+        with self._lock:
+            for sent in self._sent.values():
+                if agent in sent.expected and agent not in sent.acks and not sent.settled:
+                    sent.expected = sent.expected - {agent}
+
+    def due(self) -> list[Timeout]:
+        """Commands whose time is up with answers missing (each is reported once)."""
+        now = self._now()
+        out: list[Timeout] = []
+        with self._lock:
+            for sent in self._sent.values():
+                if sent.settled or now - sent.sent_at < self.ack_timeout:
+                    continue
+                sent.timed_out = True
+                missing = sent.missing
+                out.append(
+                    Timeout(
+                        sent,
+                        tuple(sorted(missing & sent.addressed)),
+                        tuple(sorted(missing - sent.addressed)),
+                    )
+                )
+        return out
+
+    def pending(self) -> list[SentCommand]:
+        with self._lock:
+            return [s for s in self._sent.values() if not s.settled]
+
+    def all(self) -> list[SentCommand]:
+        with self._lock:
+            return list(self._sent.values())

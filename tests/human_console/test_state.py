@@ -1,0 +1,299 @@
+"""FleetState: the console's picture of the fleet, fed message by message (no Zenoh)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from human_console.state import (
+    AckNotice,
+    AllocationNotice,
+    CommandTracker,
+    FleetState,
+    LiveNotice,
+    MissionOverNotice,
+    parse_allocation,
+    understand,
+)
+from planner.evaluation import task_record
+from planner.scenario import load_scenario
+from planner.stl import Predicate, Task
+from protocol.codec import encode
+from protocol.keys import Keys
+from protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
+
+ROOT = Path(__file__).resolve().parents[2]
+SC = load_scenario(ROOT / "scenarios" / "vineyard.toml")
+KEYS = Keys("testfleet")
+
+
+class FakeClock:
+    """A monotonic clock the test moves by hand (s)."""
+
+    def __init__(self, t: float = 1000.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def make_state(
+    live: tuple[int, ...] = (1, 2, 3),
+    t: float | None = 45.0,
+    human: tuple[float, float] | None = (3.2, 4.0),
+) -> tuple[FleetState, FakeClock]:
+    clock = FakeClock()
+    state = FleetState(SC, keys=KEYS, now=clock)
+    for a in live:
+        state.on_liveliness(KEYS.alive_agent(a), True)
+    if t is not None:
+        state.on_message(KEYS.clock(), Clock(t, round(t * 10), 0.1, lockstep=False))
+    if human is not None:
+        state.on_message(KEYS.pose("human"), Pose("human", t or 0.0, *human, 0.0))
+    return state, clock
+
+
+def telemetry(agent: int, **kw: object) -> Telemetry:
+    base: dict[str, object] = dict(
+        agent=agent,
+        step=450,
+        t=45.0,
+        status="ok",
+        solve_ms=12.5,
+        iterations=9,
+        eps_h=0.0,
+        eps_s=0.01,
+        priority=agent,
+        m=100.0 * agent,
+        cbf={"a1:s1": 0.05, "obstacle:pole 1": 0.3},
+        fallback="",
+        b_hard=0.3,
+    )
+    base.update(kw)
+    return Telemetry(**base)  # type: ignore[arg-type]
+
+
+# --- liveliness ------------------------------------------------------------------------------
+
+
+def test_liveliness_tokens_make_agents_live_and_gone() -> None:
+    state, _ = make_state(live=())
+    assert state.live == ()
+    assert state.on_liveliness(KEYS.alive_agent(2), True) == [LiveNotice(2, True)]
+    assert state.on_liveliness(KEYS.alive_agent(2), True) == []  # no change, no notice
+    assert state.on_liveliness(KEYS.alive_agent(1), True) == [LiveNotice(1, True)]
+    assert state.live == (1, 2)
+    assert state.on_liveliness(KEYS.alive_agent(2), False) == [LiveNotice(2, False)]
+    assert state.live == (1,) and not state.is_live(2)
+
+
+def test_liveliness_of_other_fleets_and_unknown_agents_is_ignored() -> None:
+    state, _ = make_state(live=())
+    assert state.on_liveliness(Keys("other").alive_agent(1), True) == []
+    assert state.on_liveliness(KEYS.alive_agent(9), True) == []  # not in the scenario
+    assert state.on_liveliness("testfleet/alive/agent/x", True) == []
+    assert state.live == ()
+
+
+# --- clock and human ---------------------------------------------------------------------------
+
+
+def test_clock_gives_mission_time_and_announces_the_end() -> None:
+    state, clock = make_state(t=None)
+    assert state.mission_time() is None and state.clock is None
+    state.on_message(KEYS.clock(), Clock(12.3, 123, 0.1, lockstep=False))
+    assert state.mission_time() == pytest.approx(12.3)
+    clock.t += 0.5
+    assert state.clock_age() == pytest.approx(0.5)
+    assert state.on_message(KEYS.clock(), Clock(12.4, -1, 0.1)) == [MissionOverNotice(12.4)]
+    assert state.mission_over
+    assert state.on_message(KEYS.clock(), Clock(12.4, -1, 0.1)) == []  # told once
+
+
+def test_clock_on_another_key_is_dropped() -> None:
+    state, _ = make_state(t=None)
+    state.on_message(KEYS.pose("human"), Clock(5.0, 50, 0.1))
+    assert state.mission_time() is None
+    assert state.drops.total == 1
+
+
+def test_human_position_is_tracked_only_while_the_pose_is_fresh() -> None:
+    state, clock = make_state(t=45.0, human=(3.2, 4.0))
+    assert state.human_position() == (3.2, 4.0)
+    clock.t += 1.0
+    assert state.human_position() == (3.2, 4.0)
+    clock.t += 1.5  # 2.5 s without a pose: the person is no longer tracked
+    assert state.human_position() is None
+    assert state.human_age() == pytest.approx(2.5)
+    state.on_message(KEYS.pose("human"), Pose("human", 45.0, 3.0, 3.9, 0.0))
+    assert state.human_position() == (3.0, 3.9)
+    # the wall clock says fresh, but the stamp lags the fleet clock by 3 s
+    state.on_message(KEYS.clock(), Clock(48.0, 480, 0.1, lockstep=False))
+    assert state.human_position() is None and state.human_age() == pytest.approx(3.0)
+
+
+def test_poses_of_robots_or_on_a_wrong_key_do_not_move_the_human() -> None:
+    state, _ = make_state(human=None)
+    state.on_message(KEYS.pose("agent1"), Pose("agent1", 45.0, 1.0, 1.0, 0.0))
+    state.on_message(KEYS.pose("agent1"), Pose("human", 45.0, 1.0, 1.0, 0.0))  # key mismatch
+    assert state.human_pose is None and state.human_position() is None
+
+
+# --- per-agent messages ---------------------------------------------------------------------------
+
+
+def test_telemetry_is_kept_per_agent_with_fallback_counts() -> None:
+    state, clock = make_state()
+    state.on_message(KEYS.telemetry(1), telemetry(1))
+    state.on_message(KEYS.telemetry(1), telemetry(1, step=451, status="fallback", fallback="qp"))
+    state.on_message(KEYS.telemetry(1), telemetry(1, step=452))
+    tel = state.telemetry(1)
+    assert tel is not None and tel.step == 452 and tel.priority == 1
+    h = state.health(1)
+    assert (h.steps, h.not_ok, h.fallbacks, h.last_fallback) == (3, 1, 1, "qp")
+    assert state.telemetry(2) is None and state.health(2).steps == 0
+    clock.t += 4.0
+    assert state.telemetry_age(1) == pytest.approx(4.0)
+
+
+def test_a_message_whose_sender_does_not_match_its_key_is_dropped() -> None:
+    state, _ = make_state()
+    state.on_message(KEYS.telemetry(2), telemetry(1))  # agent 1's telemetry on agent 2's key
+    state.on_message(KEYS.ack(1), telemetry(1))  # telemetry on the ack key
+    state.on_message(Keys("other").telemetry(1), telemetry(1))
+    assert state.telemetry(1) is None and state.telemetry(2) is None
+    assert state.drops.total == 3
+
+
+def test_garbage_payloads_are_counted_not_raised() -> None:
+    state, _ = make_state()
+    assert state.on_sample(KEYS.telemetry(1), b"\x00\xffnot msgpack") == []
+    assert state.on_sample(KEYS.telemetry(1), encode(telemetry(1))) == []
+    assert state.telemetry(1) is not None
+    assert state.drops.total == 1
+
+
+def test_task_lists_replace_the_scenario_tasks() -> None:
+    state, _ = make_state()
+    initial = state.tasks(2)
+    assert initial.source == "scenario"
+    # the agent's own start: 9 poles and the human (hard), shelf 2 and shelf 9 (soft)
+    assert len(initial.hard) == 10 and [t.label for t in initial.soft] == ["shelf 2", "shelf 9"]
+    assert [t.uid for t in initial.soft] == ["a2:s0", "a2:s1"]
+    assert state.work_end(2, 45.0) == 60.0 and state.work_end(2, 70.0) == 70.0
+    extra = Task("F", Predicate("reach", (3.2, 4.0), 0.6), 60.0, 75.0, label="human", uid="c:s:0")
+    records = [task_record(t) for t in (*initial.tasks, extra)]
+    state.on_message(KEYS.tasks(2), TaskList(2, 46.0, json.dumps(records)))
+    now = state.tasks(2)
+    assert now.source == "agent" and now.t == 46.0 and len(now.tasks) == 13
+    assert state.work_end(2, 45.0) == 75.0
+    # a garbled list is dropped and the last good one kept
+    state.on_message(KEYS.tasks(2), TaskList(2, 47.0, "[{not json"))
+    state.on_message(KEYS.tasks(2), TaskList(2, 47.0, json.dumps([{"kind": "F"}])))
+    assert state.tasks(2).t == 46.0 and state.drops.total == 2
+
+
+def test_acks_and_allocations_are_kept_per_command() -> None:
+    state, _ = make_state()
+    ack = Ack(2, "c-1", True, "", True, ("F[60,75] reach human r=0.6 (soft)",), {"2": 10.0})
+    assert state.on_message(KEYS.ack(2), ack) == [AckNotice(ack)]
+    detail = {
+        "command_id": "c-1",
+        "text": "one agent follow me later",
+        "winners": [2],
+        "bids": {"1": 30.0, "2": 10.0, "3": 20.0},
+        "terms": {"2": {"m22": 5.0, "fairness": 1200.0, "total_time": 75.0}},
+        "missing": [],
+    }
+    event = Event(3, 45.1, "allocation", json.dumps(detail))
+    notices = state.on_message(KEYS.event(3), event)
+    assert len(notices) == 1 and isinstance(notices[0], AllocationNotice)
+    alloc = notices[0].allocation
+    assert alloc.agent == 3 and alloc.winners == (2,) and alloc.bids == {1: 30.0, 2: 10.0, 3: 20.0}
+    assert alloc.terms[2]["fairness"] == 1200.0
+    assert state.acks("c-1") == {2: ack}
+    assert state.allocations("c-1") == {3: alloc}
+    # other events are not allocations
+    assert state.on_message(KEYS.event(1), Event(1, 45.0, "priority", "{}")) == []
+    assert parse_allocation(Event(1, 45.0, "allocation", "not json")) is None
+    assert parse_allocation(Event(1, 45.0, "allocation", '{"winners": [1]}')) is None
+
+
+# --- following commands ----------------------------------------------------------------------
+
+
+def test_tracker_settles_when_every_live_agent_answered() -> None:
+    state, clock = make_state()
+    tracker = CommandTracker(3.0, now=clock)
+    u = understand("agent 1 go to shelf 4 now", SC, state)
+    sent = tracker.add("c-1", u)
+    assert sent.expected == {1, 2, 3} and sent.addressed == {1}
+    assert tracker.on_ack(Ack(1, "c-1", True, "", True, ("x",))) is sent
+    assert tracker.on_ack(Ack(1, "someone-else", True)) is None
+    assert not sent.complete and tracker.pending() == [sent]
+    tracker.on_ack(Ack(2, "c-1", True))
+    tracker.on_ack(Ack(3, "c-1", True))
+    assert sent.complete and sent.ok and sent.takers == (1,) and tracker.pending() == []
+
+
+def test_tracker_reports_silent_agents_once_after_the_timeout() -> None:
+    state, clock = make_state()
+    tracker = CommandTracker(3.0, now=clock)
+    sent = tracker.add("c-1", understand("agent 1 go to shelf 4 now", SC, state))
+    tracker.on_ack(Ack(2, "c-1", True))
+    clock.t += 2.9
+    assert tracker.due() == []
+    clock.t += 0.2
+    (timeout,) = tracker.due()
+    assert timeout.command is sent
+    assert timeout.missing_addressed == (1,) and timeout.missing_others == (3,)
+    assert tracker.due() == [] and sent.settled and not sent.ok
+
+
+def test_tracker_stops_waiting_for_an_agent_that_went_away() -> None:
+    state, clock = make_state()
+    tracker = CommandTracker(3.0, now=clock)
+    sent = tracker.add("c-1", understand("all agents go to shelf 4 now", SC, state))
+    tracker.on_ack(Ack(1, "c-1", True, took=True))
+    tracker.on_ack(Ack(2, "c-1", True, took=True))
+    tracker.on_lost(3)
+    assert sent.complete
+
+
+def test_tracker_needs_the_allocation_of_an_n_agents_command() -> None:
+    state, clock = make_state()
+    tracker = CommandTracker(3.0, now=clock)
+    sent = tracker.add("c-1", understand("one agent follow me later", SC, state))
+    for a in (1, 2, 3):
+        tracker.on_ack(Ack(a, "c-1", True, took=a == 2))
+    assert not sent.complete
+    detail = json.dumps({"command_id": "c-1", "winners": [2], "bids": {"2": 1.0}})
+    alloc = parse_allocation(Event(1, 45.0, "allocation", detail))
+    assert alloc is not None
+    assert tracker.on_allocation(alloc) == (sent, True)
+    assert sent.complete
+    other = parse_allocation(Event(3, 45.0, "allocation", detail.replace("[2]", "[3]")))
+    assert other is not None
+    assert tracker.on_allocation(other) == (sent, False)
+    assert sent.disagreements == [other]
+
+
+def test_ack_timeout_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="ack_timeout"):
+        CommandTracker(0.0)
+
+
+def test_state_and_render_load_no_transport() -> None:
+    check = (
+        "import sys, human_console.state, human_console.render\n"
+        "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] == 'zenoh')))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", check], capture_output=True, text=True, cwd=ROOT, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ""
