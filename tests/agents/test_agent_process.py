@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -16,16 +15,11 @@ from protocol.codec import DecodeError, decode
 from protocol.keys import Keys
 from protocol.messages import Clock, CmdVel, MValue, Plan, Pose, Telemetry
 from protocol.transport import Inbox, TransportOptions, ZenohBus
+from tests.support import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
 pytestmark = pytest.mark.network
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def start_agent(agent_id: int, fleet: str, hub: int) -> subprocess.Popen[bytes]:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +18,7 @@ import pexpect
 import pytest
 
 from planner.scenario import load_scenario
+from tests.support import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
@@ -27,12 +27,6 @@ pytestmark = [pytest.mark.network, pytest.mark.timeout(60)]
 # CSI (incl. private modes), OSC, charset and keypad-mode escape sequences
 _ESC = re.compile(r"\x1b(?:\[[0-?]*[ -/]*[@-~]|\][^\x07\x1b]*(?:\x07|\x1b\\)|[()][0-9A-Za-z]|[=>])")
 _CTRL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def stop_process(proc: subprocess.Popen[bytes], grace: float = 5.0) -> None:

@@ -9,13 +9,9 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import os
 import queue
 import signal
 import socket
-import subprocess
-import sys
-import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -30,6 +26,7 @@ from protocol.keys import Keys
 from protocol.messages import SCHEMA_VERSION, Pose, RawPose
 from protocol.transport import TransportOptions, ZenohBus
 from tests.mocap_gateway.qtm_server import FakeBody, FakeQTMServer
+from tests.support import PythonChild
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIO = REPO / "scenarios" / "vineyard.toml"
@@ -58,62 +55,11 @@ def quat(theta: float) -> tuple[float, float, float, float]:
     return (math.cos(theta / 2), 0.0, 0.0, math.sin(theta / 2))
 
 
-class Gateway:
-    """The gateway process; its merged stdout/stderr lines are read on a thread."""
+class Gateway(PythonChild):
+    """The gateway process (see tests.support)."""
 
     def __init__(self, **kwargs: Any) -> None:
-        env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", GATEWAY_CHILD, json.dumps(kwargs)],
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self._queue: queue.Queue[str | None] = queue.Queue()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self._queue.put(line.rstrip("\n"))
-        self._queue.put(None)
-
-    def expect(self, text: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                line = self._queue.get(timeout=max(deadline - time.monotonic(), 0.0))
-            except queue.Empty:
-                pytest.fail(f"gateway timed out before {text!r}; output: {self.lines}")
-            if line is None:
-                pytest.fail(f"gateway exited before {text!r}; output: {self.lines}")
-            self.lines.append(line)
-            if text in line:
-                return line
-
-    def finish(self, timeout: float = 5.0) -> int:
-        rc = self.proc.wait(timeout=timeout)
-        self._reader.join(timeout=5.0)
-        while True:
-            try:
-                line = self._queue.get_nowait()
-            except queue.Empty:
-                break
-            if line is not None:
-                self.lines.append(line)
-        return rc
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(timeout=10)
-        self._reader.join(timeout=5)
-        assert self.proc.stdout is not None
-        self.proc.stdout.close()
+        super().__init__(GATEWAY_CHILD, json.dumps(kwargs), name="gateway")
 
 
 @pytest.fixture

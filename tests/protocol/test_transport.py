@@ -11,8 +11,6 @@ import os
 import queue
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -33,6 +31,7 @@ from protocol.transport import (
     validate_endpoint,
     zenoh_config,
 )
+from tests.support import PythonChild
 
 REPO = Path(__file__).resolve().parents[2]
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
@@ -380,53 +379,8 @@ with ZenohBus(opts) as bus:
 """
 
 
-class Child:
-    """A python -c child process whose merged stdout/stderr lines are read on a thread."""
-
-    def __init__(self, code: str, *args: str) -> None:
-        env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", code, *args],
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.seen: list[str] = []
-        self._lines: queue.Queue[str | None] = queue.Queue()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self._lines.put(line.rstrip("\n"))
-        self._lines.put(None)
-
-    def expect(self, prefix: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        while True:
-            remaining = deadline - time.monotonic()
-            try:
-                line = self._lines.get(timeout=max(remaining, 0.0))
-            except queue.Empty:
-                line = None
-                remaining = -1.0
-            if line is None:
-                why = "timed out" if remaining <= 0 else "exited"
-                pytest.fail(f"child {why} before {prefix!r}; output: {self.seen}")
-            self.seen.append(line)
-            if line.startswith(prefix):
-                return line
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(timeout=10)
-        self._reader.join(timeout=5)
-        assert self.proc.stdout is not None
-        self.proc.stdout.close()
+class Child(PythonChild):
+    """A python -c child process (see tests.support)."""
 
 
 @pytest.fixture
@@ -467,7 +421,7 @@ def test_subscriber_in_another_process_receives(spawn: Callable[..., Child]) -> 
             bus.publish(keys.clock(), msg)
             done.wait(0.05)
         waiter.join(timeout=1.0)
-        assert result, f"child output: {child.seen}"
+        assert result, f"child output: {child.lines}"
         assert result[0] == f"GOT {keys.clock()} {msg!r}"
         assert child.proc.wait(timeout=5.0) == 0
 

@@ -10,12 +10,9 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import queue
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -33,6 +30,7 @@ from protocol.keys import Keys
 from protocol.messages import Clock, CmdVel, RawPose
 from protocol.transport import TransportOptions, ZenohBus
 from sim.process import MISSION_OVER, SimProcess, raw_pose
+from tests.support import PythonChild
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIO = REPO / "scenarios" / "vineyard.toml"
@@ -77,74 +75,8 @@ def fresh_keys() -> Keys:
     return Keys(f"test-{uuid.uuid4().hex[:12]}")
 
 
-class Child:
-    """A Python child process; its merged stdout/stderr lines are read on a thread."""
-
-    def __init__(self, code: str, *args: str) -> None:
-        env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", code, *args],
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self._queue: queue.Queue[str | None] = queue.Queue()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self._queue.put(line.rstrip("\n"))
-        self._queue.put(None)
-
-    def _take(self) -> None:
-        while True:
-            try:
-                line = self._queue.get_nowait()
-            except queue.Empty:
-                return
-            if line is not None:
-                self.lines.append(line)
-
-    def expect(self, text: str, timeout: float) -> str:
-        """The first output line (read so far or within ``timeout`` s) containing ``text``."""
-        self._take()
-        for line in self.lines:
-            if text in line:
-                return line
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                line = self._queue.get(timeout=max(deadline - time.monotonic(), 0.0))
-            except queue.Empty:
-                pytest.fail(f"child timed out before {text!r}; output: {self.lines}")
-            if line is None:
-                pytest.fail(f"child exited before {text!r}; output: {self.lines}")
-            self.lines.append(line)
-            if text in line:
-                return line
-
-    def output(self) -> str:
-        self._take()
-        return "\n".join(self.lines)
-
-    def finish(self, timeout: float = 5.0) -> int:
-        rc = self.proc.wait(timeout=timeout)
-        self._reader.join(timeout=5.0)
-        self._take()
-        return rc
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(timeout=10)
-        self._reader.join(timeout=5)
-        assert self.proc.stdout is not None
-        self.proc.stdout.close()
+class Child(PythonChild):
+    """A Python child process (see tests.support)."""
 
 
 @pytest.fixture
