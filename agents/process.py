@@ -34,7 +34,7 @@ from typing import Any
 from agents.node import AgentNode, NodeTiming
 from planner.evaluation import task_record
 from planner.scenario import Scenario, load_scenario
-from protocol.codec import DecodeError, DropCounter, decode
+from protocol.codec import DropCounter
 from protocol.keys import Keys
 from protocol.messages import (
     Ack,
@@ -140,10 +140,8 @@ class AgentProcess:
 
     def _accept(self, key: str, payload: bytes) -> None:
         topic = self.keys.topic(key)
-        try:
-            msg = decode(payload)
-        except DecodeError as exc:
-            self._drop(getattr(exc, "kind", "malformed"), key, str(exc))
+        msg = self.drops.decode(payload, key, log=log)
+        if msg is None:
             return
         if isinstance(msg, Clock):
             if key != self.keys.clock():

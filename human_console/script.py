@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from planner.commands import CommandError, parse_command
 from planner.scenario import Scenario
-from protocol.codec import DecodeError, decode
+from protocol.codec import DropCounter
 from protocol.keys import Keys
 from protocol.messages import Ack, Clock, HumanCommand, Pose
 from protocol.transport import Inbox, ZenohBus
@@ -71,16 +71,15 @@ def run_script(
     inbox = Inbox()
     for expr in (keys.clock(), keys.pose(human_body), keys.acks()):
         bus.subscribe(expr, inbox.handler)
+    drops = DropCounter()
     pending = list(commands)
     human: Pose | None = None
     sent = 0
     while not stop.is_set():
         inbox.wait(0.05)
         for key, payload in inbox.drain():
-            try:
-                msg = decode(payload, (Clock, Pose, Ack))
-            except DecodeError as exc:
-                log.warning("dropped message on %s: %s", key, exc)
+            msg = drops.decode(payload, key, (Clock, Pose, Ack), log=log)
+            if msg is None:
                 continue
             if isinstance(msg, Pose) and msg.body == human_body:
                 human = msg

@@ -10,7 +10,7 @@ from typing import Any
 
 from planner.evaluation import task_from_record
 from planner.scenario import Scenario
-from protocol.codec import DecodeError, DropCounter, decode
+from protocol.codec import DropCounter
 from protocol.keys import Keys
 from protocol.messages import Ack, Clock, Event, HumanCommand, Pose, TaskList, Telemetry
 from protocol.transport import Inbox, ZenohBus
@@ -44,13 +44,9 @@ class FleetRecorder:
 
     def pump(self) -> None:
         for key, payload in self.inbox.drain():
-            try:
-                msg = decode(payload)
-            except DecodeError as exc:
-                if self.drops.drop(getattr(exc, "kind", "malformed"), key, str(exc)):
-                    log.warning("dropped message on %s: %s", key, exc)
-                continue
-            self._record(msg)
+            msg = self.drops.decode(payload, key, log=log)
+            if msg is not None:
+                self._record(msg)
 
     def _record(self, msg: Any) -> None:
         if isinstance(msg, Pose):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import math
 import threading
 import types
@@ -481,3 +482,21 @@ class DropCounter:
         """Number of drops counted so far."""
         with self._lock:
             return self._total
+
+    def decode(
+        self,
+        payload: bytes,
+        key: str,
+        expected: type | tuple[type, ...] | None = None,
+        log: logging.Logger | None = None,
+    ) -> Any | None:
+        """:func:`decode` ``payload`` that arrived on ``key``; on a :class:`DecodeError` count
+        the drop under the error's kind, log it the first time, and return None."""
+        try:
+            return decode(payload, expected)
+        except DecodeError as exc:
+            if self.drop(exc.kind, key, str(exc)) and log is not None:
+                log.warning(
+                    "dropped message on %s: %s; further drops like it are counted", key, exc
+                )
+            return None
