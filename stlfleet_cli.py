@@ -332,6 +332,43 @@ def gateway(
     raise typer.Exit(code)
 
 
+@app.command()
+def view(
+    scenario: ScenarioOpt,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Open a native Rerun viewer.")] = False,
+    serve: Annotated[
+        bool,
+        typer.Option("--serve", help="Serve the stream over gRPC for `rerun <url>` or a browser."),
+    ] = False,
+    save: Annotated[
+        Path | None, typer.Option("--save", help="Write the stream to FILE.rrd.")
+    ] = None,
+    grpc_port: Annotated[int, typer.Option(help="gRPC port of --serve.")] = 9876,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+) -> None:
+    """Watch the fleet in Rerun: map, robots, plans, tunnels, CBFs (Fig. 4), M-values, slacks,
+    solve times, commands and allocations, on mission and wall-clock timelines."""
+    from viewer.live import view_main
+
+    _load(scenario)
+    raise typer.Exit(
+        view_main(
+            str(scenario),
+            fleet=fleet,
+            transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
+            spawn=spawn,
+            serve=serve,
+            save=str(save) if save else None,
+            grpc_port=grpc_port,
+        )
+    )
+
+
 @app.command(name="console")
 def console_cmd(
     scenario: ScenarioOpt,
@@ -418,6 +455,12 @@ def run(
     hub_ip: Annotated[
         str, typer.Option(help="Address the launcher listens on; every process dials it.")
     ] = "127.0.0.1",
+    live_view: Annotated[
+        bool, typer.Option("--view", help="Also open a live Rerun viewer.")
+    ] = False,
+    record: Annotated[
+        bool, typer.Option("--record/--no-record", help="Record OUT/run.rrd for Rerun.")
+    ] = True,
     place: Annotated[
         list[str] | None,
         typer.Option(
@@ -466,6 +509,8 @@ def run(
                 hub_ip=hub_ip,
                 placements=placements,
                 realtime=realtime,
+                record=record,
+                live_view=live_view,
                 steps=steps,
                 stop=stop,
                 progress=lambda k, _n: bar.update(task, completed=k),

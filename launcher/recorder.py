@@ -6,13 +6,24 @@ from __future__ import annotations
 import json
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 from planner.evaluation import task_from_record
 from planner.scenario import Scenario
 from protocol.codec import DropCounter
 from protocol.keys import Keys
-from protocol.messages import Ack, Clock, Event, HumanCommand, Pose, TaskList, Telemetry
+from protocol.messages import (
+    Ack,
+    Bid,
+    Clock,
+    Event,
+    HumanCommand,
+    Plan,
+    Pose,
+    TaskList,
+    Telemetry,
+)
 from protocol.transport import Inbox, ZenohBus
 from sim.artefacts import RunRecorder
 
@@ -20,10 +31,17 @@ log = logging.getLogger("stlfleet.recorder")
 
 
 class FleetRecorder:
-    """Subscribes to poses, telemetry, events, acks, task lists, commands and the clock."""
+    """Subscribes to poses, telemetry, events, acks, task lists, commands and the clock; with
+    ``rrd`` it also logs everything (plans included) to a Rerun recording saved there, from the
+    first step on, with the viewer's own logger and blueprint."""
 
     def __init__(
-        self, scenario: Scenario, bus: ZenohBus, keys: Keys, recorder: RunRecorder
+        self,
+        scenario: Scenario,
+        bus: ZenohBus,
+        keys: Keys,
+        recorder: RunRecorder,
+        rrd: Path | None = None,
     ) -> None:
         self.scenario, self.bus, self.keys, self.rec = scenario, bus, keys, recorder
         self.inbox = Inbox(maxsize=200_000)
@@ -39,13 +57,25 @@ class FleetRecorder:
             keys.all_tasks(),
             keys.human_command(),
             keys.clock(),
+            *((keys.plans(), keys.bids()) if rrd is not None else ()),
         ):
             bus.subscribe(expr, self.inbox.handler)
+        self.rerun: Any = None
+        if rrd is not None:
+            from viewer.live import FleetLogger, _attach_sinks, make_recording
+
+            rec = make_recording(keys.fleet)
+            _attach_sinks(rec, scenario, spawn=False, serve=False, save=str(rrd), grpc_port=0)
+            self.rerun = FleetLogger(scenario, rec)
 
     def pump(self) -> None:
         for key, payload in self.inbox.drain():
             msg = self.drops.decode(payload, key, log=log)
-            if msg is not None:
+            if msg is None:
+                continue
+            if self.rerun is not None:
+                self.rerun.log(msg)
+            if not isinstance(msg, Plan | Bid):
                 self._record(msg)
 
     def _record(self, msg: Any) -> None:
@@ -93,6 +123,9 @@ class FleetRecorder:
 
     def finish(self) -> dict[str, Any]:
         self.pump()
+        if self.rerun is not None:
+            self.rerun.rec.flush()
+            self.rerun.rec.disconnect()
         final = {}
         for agent, records in self.tasks.items():
             final[agent] = [task_from_record(r) for r in records]

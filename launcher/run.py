@@ -89,6 +89,8 @@ def plan_children(
     realtime: bool,
     steps: int | None,
     placements: dict[str, Placement] | None = None,
+    record: bool = True,
+    live_view: bool = False,
 ) -> list[Child]:
     """The processes of a run; each listens on its own port and dials the launcher (``hub``)."""
     placements = placements or {}
@@ -119,6 +121,8 @@ def plan_children(
     kids = [child(f"agent{a.id}", ["agent", "--id", str(a.id), *sc]) for a in scenario.agents]
     kids.append(child("gateway", ["gateway", *sc, "--source", "sim"]))
     kids.append(child("console", ["console", *sc, "--from-scenario"]))
+    if live_view:  # the recording itself is written by the launcher, from the first step
+        kids.append(child("viewer", ["view", *sc, "--spawn"]))
     sim = ["sim", *sc, "--mode", "realtime" if realtime else "lockstep"]
     if steps is not None:
         sim += ["--steps", str(steps)]
@@ -143,6 +147,8 @@ def run_fleet(
     delays: dict[str, float] | None = None,
     extra_args: dict[str, list[str]] | None = None,
     on_start: Callable[[list[Child]], None] | None = None,
+    record: bool = True,
+    live_view: bool = False,
 ) -> dict[str, Any]:
     """Run the scenario as a distributed fleet; returns the summary (also in ``out``).
 
@@ -150,7 +156,9 @@ def run_fleet(
     (the simulator must not wait for them: pass it ``--wait-agents``), ``extra_args`` adds
     command-line arguments to named processes, and ``on_start`` receives the process handles —
     the hooks fault-injection runs use. An agent process that dies does not end the run (the
-    others must carry on); the simulator, gateway or console dying does.
+    others must carry on), nor does the viewer; the simulator, gateway or console dying does.
+    With ``record`` the launcher writes ``out/run.rrd`` for Rerun; ``live_view`` also starts a
+    viewer process that opens Rerun live.
     """
     out.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
@@ -161,12 +169,23 @@ def run_fleet(
     opts = TransportOptions(listen=(f"tcp/{hub_ip}:{hub}",), multicast_scouting=False)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     kids = plan_children(
-        scenario_path, scenario, out, fleet, (hub_ip, hub), realtime, steps, placements
+        scenario_path,
+        scenario,
+        out,
+        fleet,
+        (hub_ip, hub),
+        realtime,
+        steps,
+        placements,
+        record,
+        live_view,
     )
     for kid in kids:
         kid.argv += (extra_args or {}).get(kid.name, [])
     with ZenohBus(opts) as bus:
-        rec = FleetRecorder(scenario, bus, Keys(fleet), RunRecorder(out))
+        rec = FleetRecorder(
+            scenario, bus, Keys(fleet), RunRecorder(out), rrd=out / "run.rrd" if record else None
+        )
         started = time.monotonic()
         waiting = sorted((delays.get(k.name, 0.0), i) for i, k in enumerate(kids))
         failed: str | None = None
@@ -200,7 +219,7 @@ def run_fleet(
                     log.warning(
                         "%s ended during the mission (exit %s); see %s", k.name, code, k.log_path
                     )
-                fatal = [k for k in dead if not k.name.startswith("agent")]
+                fatal = [k for k in dead if not k.name.startswith(("agent", "viewer"))]
                 if fatal:
                     failed = ", ".join(
                         f"{k.name} (exit {k.proc.returncode if k.proc else '?'})" for k in fatal

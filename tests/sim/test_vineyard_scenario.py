@@ -159,3 +159,21 @@ def test_go_to_my_position_shifts_unfinished_tasks(run: Path) -> None:
     # agent 3 was not addressed: its windows are unchanged
     w3 = sorted(tuple(t["window"]) for t in tasks["3"] if not t["hard"])
     assert w3 == [(15.0, 30.0), (45.0, 60.0), (90.0, 120.0), (120.0, 150.0)]
+
+
+@pytest.mark.scenario
+@pytest.mark.parametrize("run", ["run"], indirect=True)  # stlfleet run records one; simulate not
+def test_run_records_a_rerun_recording(run: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = defaultdict(int)
+    for chunk in RrdReader(str(run / "run.rrd")).stream():
+        rows[chunk.entity_path] += chunk.num_rows
+    steps = load_scenario(VINEYARD).steps
+    for a in (1, 2, 3):
+        assert rows[f"/stats/{a}/solve_ms"] >= steps  # one sample per control step, from step 0
+        assert rows[f"/world/agents/{a}/plan"] >= steps
+        assert rows[f"/world/agents/{a}/pose"] >= steps
+    assert rows["/world/poles"] >= 1 and rows["/world/shelves"] >= 1
+    assert any(k.startswith("/cbf/2/soft_human/") for k in rows)  # agent 2's human tasks
+    assert rows["/log/commands"] >= 2
