@@ -62,10 +62,10 @@ class FleetRecorder:
             bus.subscribe(expr, self.inbox.handler)
         self.rerun: Any = None
         if rrd is not None:
-            from viewer.live import FleetLogger, _attach_sinks, make_recording
+            from viewer import FleetLogger, attach_sinks, make_recording, save_batcher_config
 
-            rec = make_recording(keys.fleet)
-            _attach_sinks(rec, scenario, spawn=False, serve=False, save=str(rrd), grpc_port=0)
+            rec = make_recording(keys.fleet, batcher_config=save_batcher_config())
+            attach_sinks(rec, scenario, spawn=False, serve=False, save=str(rrd), grpc_port=0)
             self.rerun = FleetLogger(scenario, rec)
 
     def pump(self) -> None:

@@ -9,6 +9,7 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+import msgpack
 import pytest
 import rerun as rr
 import rerun.blueprint as rrb
@@ -359,7 +360,7 @@ def test_commands_acks_and_allocations(recorded) -> None:
     assert any("agent 1 accepted, took F[2,17] reach human" in t for t in texts)
     events = [t[0] for t in column(chunks["/log/events"], "TextLog:text")]
     assert any("priority order 2 > 3 > 1" in t for t in events)
-    assert any("fallback:shifted" in t for t in events)
+    assert any("agent 3 NMPC fallback: shifted (solver: Maximum_Iterations" in t for t in events)
     assert any("lost neighbour 3" in t for t in events)
     assert any("mission over" in t for t in events)
     levels = [v[0] for v in column(chunks["/log/events"], "TextLog:level")]
@@ -400,13 +401,12 @@ def test_blueprint_frames_the_arena_and_lists_every_agent(scenario: Scenario) ->
     assert kinds["Spatial2DView"] == 1 and kinds["TextLogView"] == 1
     assert kinds["TimeSeriesView"] >= 6
     world = next(v for v in found if isinstance(v, rrb.Spatial2DView))
-    assert world.origin == "/world"
+    assert world.origin == "/"
     contents = " ".join(
         " ".join(v.contents) if isinstance(v.contents, list) else str(v.contents) for v in found
     )
     for aid in scenario.agent_ids:
-        for group in ("soft_original", "soft_human", "hard_obstacle", "hard_human",
-                      "hard_agent"):
+        for group in ("soft_original", "soft_human", "hard_obstacle", "hard_human", "hard_agent"):
             assert f"/cbf/{aid}/{group}/**" in contents
         for stat in ("solve_ms", "eps_h", "eps_s", "priority", "m"):
             assert f"/stats/{aid}/{stat}" in contents
@@ -462,6 +462,9 @@ def test_garbage_on_every_key_is_dropped_and_the_viewer_goes_on(
         b"\x00\xff garbage \xc1",
         bytes(range(256)) * 8,
         b"\x93\x01\x02\x03",
+        msgpack.packb({"v": 1, "type": "NoSuchMessage", "body": {}}),
+        msgpack.packb({"v": 99, "type": "Pose", "body": {}}),
+        msgpack.packb({"v": 1, "type": "Pose", "body": {"body": "agent1", "t": 0.0}}),
         encode(MValue(1, 0, 0.0, 1.0, 0.5, 0.5)),  # a real message on the wrong key
     ]
     n = 0
@@ -478,7 +481,16 @@ def test_garbage_on_every_key_is_dropped_and_the_viewer_goes_on(
     viewer.accept(keys.tasks(1), encode(TaskList(1, 0.0, "{{{")))
     assert viewer.drops.total == n + 6
     kinds = {kind for kind, _key in viewer.drops.counts()}
-    assert {"malformed", "unknown_type", "wrong_key", "wrong_sender", "invalid"} <= kinds
+    assert {
+        "malformed",
+        "unknown_type",
+        "unknown_version",
+        "missing_field",
+        "wrong_key",
+        "wrong_type",
+        "wrong_sender",
+        "invalid",
+    } <= kinds
     assert not viewer.logger.mission_over
     # and real traffic still gets through
     viewer.accept(keys.pose("agent1"), encode(Pose("agent1", 0.0, 0.5, 2.3, 0.0)))
@@ -489,3 +501,35 @@ def test_garbage_on_every_key_is_dropped_and_the_viewer_goes_on(
     rec.disconnect()
     rows, _chunks, _static = read_rrd(rrd)
     assert rows["/world/agents/1/pose"] == 1
+
+
+def test_task_lists_are_logged_when_the_tasks_change(scenario: Scenario, tmp_path: Path) -> None:
+    rrd = tmp_path / "tasks.rrd"
+    rec = make_recording("test-tasks", "test-tasks-recording")
+    rec.save(rrd)
+    logger = FleetLogger(scenario, rec)
+    records = task_lists(scenario)[2]
+    assert logger.log(TaskList(2, 0.0, json.dumps(records)))
+    # agents republish when windows shift: the same uids again are not news
+    shifted = [{**r, "window": [r["window"][0] + 5, r["window"][1] + 5]} for r in records]
+    assert logger.log(TaskList(2, 5.0, json.dumps(shifted)))
+    assert logger.tasks[2]["a2:s0"]["window"] == [20.0, 35.0]
+    follow = task_record(
+        Task(
+            "F",
+            Predicate("reach", (3.2, 4.0), 0.6),
+            75,
+            90,
+            origin="one agent follow me later",
+            label="human",
+            uid="script-2:s:0",
+        )
+    )
+    assert logger.log(TaskList(2, 45.0, json.dumps([*records, follow])))
+    assert logger.group_of(2, "script-2:s:0") == "soft_human"
+    rec.flush()
+    rec.disconnect()
+    _rows, chunks, _static = read_rrd(rrd)
+    texts = [t[0] for t in column(chunks["/log/events"], "TextLog:text")]
+    assert len(texts) == 2
+    assert texts[1].endswith("added F[75,90] human")

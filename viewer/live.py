@@ -1,0 +1,1123 @@
+"""``stlfleet view``: a read-only Zenoh peer that streams an stlfleet fleet to Rerun.
+
+Two layers:
+
+* :class:`FleetLogger` turns decoded stlfleet messages (``protocol.messages``) into Rerun
+  entities on one :class:`rerun.RecordingStream`. It knows nothing about Zenoh, so tests and the
+  artefact replay (:mod:`viewer.from_artefacts`) feed it messages directly.
+* :func:`view_main` wires ``ZenohBus`` → ``Inbox`` → ``FleetLogger``: Zenoh callbacks only
+  enqueue; the main loop decodes, checks key/sender consistency and logs. It never publishes.
+
+Entity layout (every path under one recording, application id ``stlfleet``)::
+
+    world                             static transform: y up (Rerun's 2D views draw y down)
+    world/arena                       arena outline (static), world/arena/margin: wall margin
+    world/poles                       pole centres with names (static)
+    world/poles/clearance             clearance circles of eq. 38 (static)
+    world/shelves                     shelf centres with names (static)
+    world/shelves/names               shelf names, under each goal circle (static)
+    world/shelves/goal                goal circles of eq. 39 (static)
+    world/agents/<id>/pose            robot position, labelled "agent <id> δ=<priority>"
+    world/agents/<id>/label           the label, drawn light on the dark map
+    world/agents/<id>/heading         heading arrow
+    world/agents/<id>/trail           recent path (last ``trail_seconds`` of mission time)
+    world/agents/<id>/plan            predicted positions p_i(t0 + kΔt) (eq. 24)
+    world/agents/<id>/tunnel          d_safe circles around the plan points (see below)
+    world/human                       tracked human, world/human/{label,heading,trail,safe}
+    world/bodies/<body>               any other tracked body
+    cbf/<id>/<group>/<task uid>       b_k(x, t) of every engaged task (Fig. 4)
+    stats/<id>/<name>                 eps_h, eps_s, solve_ms, step_ms, exchange_ms,
+                                      iterations, m, priority, b_hard
+    log/commands                      human commands, bids, allocations (with M-values), acks
+    log/events                        priority orders, fallbacks, neighbours, presence, mission
+
+CBF groups (``cbf/<id>/<group>/…``), from the agent's latest TaskList record of the uid:
+soft & origin "scenario" → ``soft_original``; soft & other origin (a human command) →
+``soft_human``; hard & predicate body = the tracked human → ``hard_human``; hard & body
+``agent<j>`` → ``hard_agent``; any other hard task (poles, static regions from "avoid …"
+commands) → ``hard_obstacle``. Before an agent's TaskList is known the uid's pattern decides
+(``obstacle:…``, ``human:…``, ``a<i>:s<k>``, ``<command>:s:<k>``, ``<command>:h:<k>``).
+
+Agent avoidance: the agents' tunnel CBFs are not in their telemetry (it carries non-tunnel tasks
+only), so the viewer logs ``cbf/<i>/hard_agent/agent<j>`` = ‖p_i − p_j‖ − d_safe from the
+tracked positions at the telemetry time, for every j ranked above i in i's latest ``priority``
+event (else by the δ in telemetry) — the hierarchy of Fig. 4e (the top agent has none).
+
+Safe tunnel: ``world/agents/<id>/tunnel`` draws circles of radius ``scenario.agent_safe``
+around every ``tunnel_stride``-th point of agent <id>'s own plan, labelled with its δ. Every
+lower-priority agent must keep its position out of them (eq. 24–25); which agents that is
+depends on each agent's view of the ranking, so the viewer shows every agent's circles instead
+of recomputing each agent's tunnel set.
+
+Timelines: ``mission`` (duration, the message's mission time), ``step`` (sequence: the
+message's step, else round(t / Δt)) and ``wall`` (timestamp of reception; off in replays).
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import math
+import queue
+import re
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from datetime import timedelta
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import rerun as rr
+
+from planner.scenario import Scenario, ScenarioError, load_scenario
+from protocol.codec import DecodeError, DropCounter, decode
+from protocol.keys import Keys
+from protocol.messages import (
+    Ack,
+    Bid,
+    Clock,
+    Event,
+    HumanCommand,
+    Plan,
+    Pose,
+    TaskList,
+    Telemetry,
+)
+from protocol.transport import Inbox, TransportOptions, ZenohBus
+from viewer.blueprint import (
+    ARENA_COLOUR,
+    CLEARANCE_COLOUR,
+    GOAL_COLOUR,
+    HUMAN_COLOUR,
+    LABEL_COLOUR,
+    MARGIN_COLOUR,
+    POLE_COLOUR,
+    SHELF_COLOUR,
+    SHELF_LABEL_COLOUR,
+    agent_colour,
+    fleet_blueprint,
+)
+
+__all__ = [
+    "APPLICATION_ID",
+    "FleetLogger",
+    "FleetViewer",
+    "attach_sinks",
+    "classify_task",
+    "classify_uid",
+    "make_recording",
+    "recording_id_for",
+    "save_batcher_config",
+    "view_main",
+]
+
+log = logging.getLogger("stlfleet.viewer")
+
+APPLICATION_ID = "stlfleet"
+"""Rerun application id of every stlfleet recording (blueprints are stored per application)."""
+
+FLUSH_TIMEOUT = 10.0
+"""Seconds the viewer waits at exit for its sinks to take the last data."""
+
+_CIRCLE_SEGMENTS = 48
+_AGENT_BODY_RE = re.compile(r"agent([0-9]{1,9})")
+_SCENARIO_SOFT_RE = re.compile(r"a[0-9]+:s[0-9]+")
+_M_SENTINEL = 1e11  # agents send M = 1e12 when they have no pose
+_B_HARD_SENTINEL = 1e3  # telemetry b_hard when no hard CBF is engaged
+
+
+# -- task classification ------------------------------------------------------------------------
+
+
+def classify_task(record: Mapping[str, Any], human_body: str = "human") -> str:
+    """The Fig. 4 group of one TaskList record (the ``tasks.json`` format).
+
+    soft → ``soft_original`` (origin "scenario") or ``soft_human`` (origin: a command's text);
+    hard → ``hard_human`` (its predicate tracks ``human_body``), ``hard_agent`` (tracks
+    ``agent<j>``) or ``hard_obstacle`` (a static region: poles, "avoid …" commands).
+    """
+    pred = record.get("predicate")
+    body = pred.get("body") if isinstance(pred, Mapping) else None
+    if not record.get("hard", False):
+        return "soft_original" if record.get("origin", "scenario") == "scenario" else "soft_human"
+    if body == human_body:
+        return "hard_human"
+    if isinstance(body, str) and _AGENT_BODY_RE.fullmatch(body):
+        return "hard_agent"
+    return "hard_obstacle"
+
+
+def classify_uid(uid: str) -> str:
+    """The Fig. 4 group of a task uid when no TaskList record is known, from the uid patterns of
+    ``planner.scenario`` and ``planner.allocation``: ``obstacle:<name>``, ``human:avoid``,
+    ``a<i>:s<k>`` (scenario soft), ``<command>:s:<k>`` / ``<command>:h:<k>`` (human)."""
+    if uid.startswith("obstacle:"):
+        return "hard_obstacle"
+    if uid.startswith("human:"):
+        return "hard_human"
+    if _SCENARIO_SOFT_RE.fullmatch(uid):
+        return "soft_original"
+    if ":h:" in uid:
+        return "hard_obstacle"
+    if ":s:" in uid:
+        return "soft_human"
+    return "soft_original"
+
+
+# -- geometry helpers -----------------------------------------------------------------------------
+
+
+def _circle(cx: float, cy: float, r: float, n: int = _CIRCLE_SEGMENTS) -> np.ndarray:
+    a = np.linspace(0.0, 2.0 * math.pi, n + 1)
+    return np.c_[cx + r * np.cos(a), cy + r * np.sin(a)].astype(np.float32)
+
+
+def _rectangle(x0: float, y0: float, x1: float, y1: float) -> list[list[float]]:
+    return [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _fmt_bids(bids: Mapping[str, Any], winners: Iterable[Any] = ()) -> str:
+    win = {str(w) for w in winners}
+    parts = []
+    for k in sorted(bids, key=lambda s: (len(str(s)), str(s))):
+        v = bids[k]
+        star = " ★" if str(k) in win else ""
+        parts.append(f"agent {k}: {v:.1f}{star}" if isinstance(v, int | float) else f"{k}: {v}")
+    return ", ".join(parts)
+
+
+# -- the logger ----------------------------------------------------------------------------------
+
+
+class FleetLogger:
+    """Logs stlfleet messages of ``scenario``'s fleet to the Rerun recording ``rec``.
+
+    ``log(msg)`` takes any decoded message (Pose, Plan, Telemetry, Event, TaskList, Ack, Bid,
+    HumanCommand, Clock; others are ignored) and never raises: a message it cannot use (e.g. a
+    TaskList whose JSON does not parse) is counted in ``drops`` under kind ``invalid``.
+    The static scene is logged on construction (``log_scene=False`` to skip).
+
+    ``wall_clock``: also stamp the ``wall`` timeline with the reception time (off for replays).
+    ``trail_seconds``: mission seconds of path kept in the trails. ``tunnel_stride``: draw a
+    d_safe circle around every n-th plan point (and the last).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        rec: rr.RecordingStream,
+        *,
+        drops: DropCounter | None = None,
+        wall_clock: bool = True,
+        trail_seconds: float = 15.0,
+        tunnel_stride: int = 3,
+        log_scene: bool = True,
+    ) -> None:
+        self.scenario = scenario
+        self.rec = rec
+        self.drops = drops if drops is not None else DropCounter()
+        self.wall_clock = wall_clock
+        self.trail_seconds = float(trail_seconds)
+        self.tunnel_stride = max(1, int(tunnel_stride))
+        self.human_body = scenario.human.body if scenario.human is not None else "human"
+        self.t = 0.0
+        self.step = 0
+        self.mission_over = False
+        self.counts: collections.Counter[str] = collections.Counter()
+        self.tasks: dict[int, dict[str, dict[str, Any]]] = {}
+        self.priority: dict[int, int] = {}
+        self.order: dict[int, list[int]] = {}
+        self.history: dict[str, collections.deque[tuple[float, float, float]]] = {}
+        self._styled: set[tuple[str, ...]] = set()
+        if log_scene:
+            self.log_scene()
+
+    # -- time ---------------------------------------------------------------------------------
+    def _at(self, t: float, step: int | None = None, wall: float | None = None) -> None:
+        """Set the three timelines for what is logged next."""
+        t = float(t)
+        if step is None:
+            step = round(t / self.scenario.dt) if self.scenario.dt > 0 else 0
+        self.t = max(self.t, t)
+        self.step = max(self.step, step)
+        self.rec.set_time("mission", duration=t)
+        self.rec.set_time("step", sequence=int(step))
+        if self.wall_clock:
+            self.rec.set_time("wall", timestamp=time.time() if wall is None else wall)
+
+    # -- static scene ---------------------------------------------------------------------------
+    def log_scene(self) -> None:
+        """Arena, poles with clearance circles, shelves with goal circles (static)."""
+        sc, rec = self.scenario, self.rec
+        a = sc.arena
+        # Rerun's 2D views draw y downwards; the arena's y axis points up (mocap frame, the
+        # paper's figures): mirror the whole world once, data stay in scenario coordinates
+        rec.log(
+            "world",
+            rr.Transform3D(translation=[0.0, a.height, 0.0], scale=[1.0, -1.0, 1.0]),
+            static=True,
+        )
+        rec.log(
+            "world/arena",
+            rr.LineStrips2D(
+                [_rectangle(0.0, 0.0, a.width, a.height)],
+                colors=[ARENA_COLOUR],
+                radii=0.012,
+                labels=[f"{sc.name}: {a.width:g} × {a.height:g} m"],
+                show_labels=False,
+                draw_order=1.0,
+            ),
+            static=True,
+        )
+        rec.log(
+            "world/arena/margin",
+            rr.LineStrips2D(
+                [_rectangle(*a.inner)], colors=[MARGIN_COLOUR], radii=0.004, draw_order=1.0
+            ),
+            static=True,
+        )
+        if sc.obstacles:
+            rec.log(
+                "world/poles",
+                rr.Points2D(
+                    [o.center for o in sc.obstacles],
+                    radii=0.035,
+                    colors=[POLE_COLOUR],
+                    labels=[o.name for o in sc.obstacles],
+                    show_labels=False,
+                    draw_order=5.0,
+                ),
+                static=True,
+            )
+            rec.log(
+                "world/poles/clearance",
+                rr.LineStrips2D(
+                    [_circle(*o.center, o.clearance) for o in sc.obstacles],
+                    colors=[CLEARANCE_COLOUR],
+                    radii=0.006,
+                    labels=[f"{o.name}: clearance {o.clearance:g} m" for o in sc.obstacles],
+                    show_labels=False,
+                    draw_order=2.0,
+                ),
+                static=True,
+            )
+        if sc.places:
+            places = list(sc.places.values())
+            rec.log(
+                "world/shelves",
+                rr.Points2D(
+                    [p.center for p in places],
+                    radii=0.03,
+                    colors=[SHELF_COLOUR],
+                    labels=[p.name for p in places],
+                    show_labels=False,
+                    draw_order=4.0,
+                ),
+                static=True,
+            )
+            rec.log(
+                "world/shelves/names",
+                rr.Points2D(
+                    [(p.center[0], p.center[1] - p.radius - 0.07) for p in places],
+                    radii=0.001,
+                    colors=[SHELF_LABEL_COLOUR],
+                    labels=[p.name for p in places],
+                    show_labels=True,
+                    draw_order=4.0,
+                ),
+                static=True,
+            )
+            rec.log(
+                "world/shelves/goal",
+                rr.LineStrips2D(
+                    [_circle(*p.center, p.radius) for p in places],
+                    colors=[GOAL_COLOUR],
+                    radii=0.005,
+                    labels=[f"{p.name}: goal r={p.radius:g} m" for p in places],
+                    show_labels=False,
+                    draw_order=2.0,
+                ),
+                static=True,
+            )
+
+    # -- dispatch -------------------------------------------------------------------------------
+    def log(self, msg: Any, *, wall_time: float | None = None) -> bool:
+        """Log one decoded message; True if it was used, False if ignored or dropped."""
+        handler = self._HANDLERS.get(type(msg))
+        if handler is None:
+            return False
+        try:
+            handler(self, msg, wall_time)
+        except Exception as exc:  # a message we cannot use must never stop the viewer
+            name = type(msg).__name__
+            if self.drops.drop("invalid", name, f"{type(exc).__name__}: {exc}"):
+                log.warning("cannot log a %s: %s: %s (counted)", name, type(exc).__name__, exc)
+            return False
+        self.counts[type(msg).__name__] += 1
+        return True
+
+    def presence(self, agent_id: int, alive: bool, *, wall_time: float | None = None) -> None:
+        """An agent's liveliness token appeared (``alive``) or went away."""
+        self._at(self.t, self.step, wall_time)
+        if alive:
+            self._text("log/events", f"agent {agent_id} is up (liveliness token)", "INFO")
+        else:
+            self._text("log/events", f"agent {agent_id} is gone (liveliness token lost)", "WARN")
+
+    def _text(self, path: str, text: str, level: str = "INFO") -> None:
+        self.rec.log(path, rr.TextLog(text, level=level))
+
+    def _style(self, path: Sequence[str], colour: Any, name: str, width: float = 1.5) -> None:
+        key = tuple(path)
+        if key not in self._styled:
+            self._styled.add(key)
+            self.rec.log(
+                list(path),
+                rr.SeriesLines(colors=[colour], names=[name], widths=[width]),
+                static=True,
+            )
+
+    def _scalar(
+        self, path: Sequence[str], value: float, colour: Any, name: str, width: float = 1.5
+    ) -> None:
+        self._style(path, colour, name, width)
+        self.rec.log(list(path), rr.Scalars(float(value)))
+
+    # -- bodies -----------------------------------------------------------------------------------
+    def _agent_of_body(self, body: str) -> int | None:
+        for a in self.scenario.agents:
+            if a.body == body:
+                return a.id
+        m = _AGENT_BODY_RE.fullmatch(body)
+        return int(m.group(1)) if m else None
+
+    def _body_path(self, body: str) -> tuple[str, str, Any]:
+        """(entity root, label, colour) of a tracked body."""
+        aid = self._agent_of_body(body)
+        if aid is not None:
+            d = self.priority.get(aid)
+            label = f"agent {aid}" + (f" δ={d}" if d is not None else "")
+            return f"world/agents/{aid}", label, agent_colour(aid)
+        if body == self.human_body:
+            return "world/human", "human", HUMAN_COLOUR
+        return f"world/bodies/{body}", body, (200, 200, 200, 255)
+
+    def _position_at(self, body: str, t: float, tolerance: float = 0.25) -> tuple[float, float]:
+        hist = self.history.get(body)
+        if not hist:
+            raise LookupError(body)
+        best = min(hist, key=lambda s: abs(s[0] - t))
+        if abs(best[0] - t) > tolerance:
+            raise LookupError(body)
+        return best[1], best[2]
+
+    @staticmethod
+    def _trail(
+        hist: collections.deque[tuple[float, float, float]], x: float, y: float
+    ) -> np.ndarray:
+        """The trail polyline: the history thinned to at most ~60 points, ending at (x, y)."""
+        stride = max(1, len(hist) // 60)
+        pts = [(hx, hy) for _, hx, hy in list(hist)[::stride]]
+        pts.append((x, y))
+        return np.asarray(pts, dtype=np.float32)
+
+    def _on_pose(self, msg: Pose, wall: float | None) -> None:
+        self._at(msg.t, None, wall)
+        root, label, colour = self._body_path(msg.body)
+        hist = self.history.setdefault(msg.body, collections.deque())
+        if hist and msg.t < hist[-1][0] - 1e-9:
+            hist.clear()  # time went backwards: a new run on the same fleet
+        if (
+            not hist
+            or msg.t - hist[-1][0] >= 0.05 - 1e-9
+            or math.dist(hist[-1][1:], (msg.x, msg.y)) > 0.01
+        ):
+            hist.append((msg.t, msg.x, msg.y))
+        while hist and hist[0][0] < msg.t - self.trail_seconds:
+            hist.popleft()
+        point = root if root == "world/human" else f"{root}/pose"
+        is_agent = root.startswith("world/agents/")
+        self.rec.log(
+            point,
+            rr.Points2D(
+                [[msg.x, msg.y]],
+                radii=0.09 if is_agent else 0.08,
+                colors=[colour],
+                labels=[label],
+                show_labels=False,
+                draw_order=30.0,
+            ),
+        )
+        # the label on its own (near-invisible) point: Rerun draws a label in its point's
+        # colour, and light text reads better on the dark map than the agent colours
+        self.rec.log(
+            f"{root}/label",
+            rr.Points2D(
+                [[msg.x + 0.1, msg.y + 0.16]],
+                radii=0.001,
+                colors=[LABEL_COLOUR],
+                labels=[label],
+                show_labels=True,
+                draw_order=40.0,
+            ),
+        )
+        self.rec.log(
+            f"{root}/heading",
+            rr.Arrows2D(
+                origins=[[msg.x, msg.y]],
+                vectors=[[0.25 * math.cos(msg.theta), 0.25 * math.sin(msg.theta)]],
+                colors=[colour],
+                radii=0.012,
+                draw_order=31.0,
+            ),
+        )
+        if len(hist) >= 2:
+            r, g, b, _ = colour
+            self.rec.log(
+                f"{root}/trail",
+                rr.LineStrips2D(
+                    [self._trail(hist, msg.x, msg.y)],
+                    colors=[(r, g, b, 150)],
+                    radii=0.008,
+                    draw_order=20.0,
+                ),
+            )
+        if root == "world/human" and self.scenario.human is not None:
+            r, g, b, _ = colour
+            self.rec.log(
+                "world/human/safe",
+                rr.LineStrips2D(
+                    [_circle(msg.x, msg.y, self.scenario.human.safe_distance)],
+                    colors=[(r, g, b, 160)],
+                    radii=0.005,
+                    draw_order=21.0,
+                ),
+            )
+
+    # -- plans --------------------------------------------------------------------------------
+    def _on_plan(self, msg: Plan, wall: float | None) -> None:
+        n = min(len(msg.xs), len(msg.ys))
+        if n == 0:
+            raise ValueError("plan without points")
+        if len(msg.xs) != len(msg.ys):
+            self.drops.drop("invalid", "Plan", f"xs/ys lengths {len(msg.xs)} != {len(msg.ys)}")
+        self._at(msg.t0, msg.step, wall)
+        pts = np.c_[msg.xs[:n], msg.ys[:n]]
+        root = f"world/agents/{msg.agent}"
+        colour = agent_colour(msg.agent)
+        d = self.priority.get(msg.agent)
+        self.rec.log(
+            f"{root}/plan",
+            rr.LineStrips2D(
+                [pts],
+                colors=[colour],
+                radii=0.014,
+                labels=[f"plan {msg.agent}"],
+                show_labels=False,
+                draw_order=25.0,
+            ),
+        )
+        idx = list(range(0, n, self.tunnel_stride))
+        if idx[-1] != n - 1:
+            idx.append(n - 1)
+        r = self.scenario.agent_safe
+        self.rec.log(
+            f"{root}/tunnel",
+            rr.LineStrips2D(
+                [_circle(float(pts[k, 0]), float(pts[k, 1]), r, 24) for k in idx],
+                colors=[agent_colour(msg.agent, 70)],
+                radii=0.004,
+                labels=[f"δ={d}" if d is not None else f"agent {msg.agent}"],
+                show_labels=False,
+                draw_order=10.0,
+            ),
+        )
+
+    # -- telemetry ----------------------------------------------------------------------------
+    def group_of(self, agent_id: int, uid: str) -> str:
+        """The Fig. 4 group of task ``uid`` of agent ``agent_id`` (see :func:`classify_task`)."""
+        rec = self.tasks.get(agent_id, {}).get(uid)
+        if rec is not None:
+            return classify_task(rec, self.human_body)
+        return classify_uid(uid)
+
+    def _label_of(self, agent_id: int, uid: str) -> str:
+        rec = self.tasks.get(agent_id, {}).get(uid)
+        if rec is None:
+            return uid
+        label = str(rec.get("label") or uid)
+        win = rec.get("window")
+        if isinstance(win, list | tuple) and len(win) == 2 and not rec.get("hard", False):
+            return f"{rec.get('kind', '')}[{_fmt(win[0])},{_fmt(win[1])}] {label}"
+        return label
+
+    def higher_than(self, agent_id: int) -> list[int]:
+        """The agents ``agent_id`` must avoid as it last reported: from its latest ``priority``
+        event's order, else every agent whose telemetry δ is smaller."""
+        order = self.order.get(agent_id)
+        if order and agent_id in order:
+            return order[: order.index(agent_id)]
+        mine = self.priority.get(agent_id)
+        if mine is None:
+            return []
+        return sorted(j for j, d in self.priority.items() if j != agent_id and d < mine)
+
+    def _on_telemetry(self, msg: Telemetry, wall: float | None) -> None:
+        self._at(msg.t, msg.step, wall)
+        aid = msg.agent
+        colour = agent_colour(aid)
+        self.priority[aid] = msg.priority
+        widths = {
+            "soft_original": 1.5,
+            "soft_human": 2.5,
+            "hard_obstacle": 1.2,
+            "hard_human": 2.0,
+            "hard_agent": 2.0,
+        }
+        for uid, value in msg.cbf.items():
+            if not math.isfinite(value):
+                continue
+            group = self.group_of(aid, uid)
+            self._scalar(
+                ["cbf", str(aid), group, uid],
+                value,
+                colour,
+                f"{aid}: {self._label_of(aid, uid)}",
+                widths.get(group, 1.5),
+            )
+        body = f"agent{aid}"
+        for a in self.scenario.agents:
+            if a.id == aid:
+                body = a.body
+        for j in self.higher_than(aid):
+            other = f"agent{j}"
+            for a in self.scenario.agents:
+                if a.id == j:
+                    other = a.body
+            try:
+                pi = self._position_at(body, msg.t)
+                pj = self._position_at(other, msg.t)
+            except LookupError:
+                continue
+            h = math.dist(pi, pj) - self.scenario.agent_safe
+            self._scalar(
+                ["cbf", str(aid), "hard_agent", f"agent{j}"],
+                h,
+                colour,
+                f"{aid}: avoid agent {j}",
+                2.0,
+            )
+        stats: list[tuple[str, float, bool]] = [
+            ("solve_ms", msg.solve_ms, True),
+            ("step_ms", msg.step_ms, msg.step_ms > 0.0),
+            ("exchange_ms", msg.exchange_ms, msg.exchange_ms > 0.0),
+            ("iterations", float(msg.iterations), True),
+            ("eps_h", msg.eps_h, msg.eps_h >= 0.0),
+            ("eps_s", msg.eps_s, msg.eps_s >= 0.0),
+            ("m", msg.m, abs(msg.m) < _M_SENTINEL),
+            ("priority", float(msg.priority), True),
+            ("b_hard", msg.b_hard, msg.b_hard < _B_HARD_SENTINEL),
+        ]
+        for name, value, ok in stats:
+            if ok and math.isfinite(value):
+                shade = colour if name != "eps_s" else agent_colour(aid, 150)
+                self._scalar(["stats", str(aid), name], value, shade, f"agent {aid} {name}", 1.5)
+
+    # -- tasks --------------------------------------------------------------------------------
+    def _on_tasks(self, msg: TaskList, wall: float | None) -> None:
+        records = json.loads(msg.tasks)
+        if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
+            raise ValueError("TaskList.tasks is not a JSON list of task records")
+        table: dict[str, dict[str, Any]] = {}
+        for r in records:
+            uid = r.get("uid") or r.get("label")
+            if isinstance(uid, str):
+                table[uid] = r
+        before = self.tasks.get(msg.agent)
+        self.tasks[msg.agent] = table
+        if before is not None and before.keys() == table.keys():
+            return  # windows shifted, same tasks: nothing worth a log line
+        self._at(msg.t, None, wall)
+        n_hard = sum(1 for r in records if r.get("hard"))
+        text = f"agent {msg.agent} task list: {n_hard} hard, {len(records) - n_hard} soft"
+        if before is not None:
+            added = [self._label_of(msg.agent, u) for u in table if u not in before]
+            gone = [u for u in before if u not in table]
+            text += "".join(
+                [
+                    f"; added {', '.join(added)}" if added else "",
+                    f"; removed {', '.join(gone)}" if gone else "",
+                ]
+            )
+        self._text("log/events", text, "DEBUG")
+
+    # -- commands -------------------------------------------------------------------------------
+    def _on_command(self, msg: HumanCommand, wall: float | None) -> None:
+        self._at(msg.t, None, wall)
+        where = f" at ({msg.human[0]:.2f}, {msg.human[1]:.2f})" if msg.human else ""
+        self._text(
+            "log/commands",
+            f"[{msg.command_id}] human{where} via {msg.issuer}: “{msg.text}”",
+            "INFO",
+        )
+
+    def _on_ack(self, msg: Ack, wall: float | None) -> None:
+        self._at(self.t, self.step, wall)
+        self._text(
+            "log/commands",
+            self._ack_text(
+                msg.agent, msg.command_id, msg.accepted, msg.reason, msg.took, msg.tasks, msg.bids
+            ),
+            "INFO" if msg.accepted else "WARN",
+        )
+
+    @staticmethod
+    def _ack_text(
+        agent: int,
+        command_id: str,
+        accepted: bool,
+        reason: str,
+        took: bool,
+        tasks: Sequence[str],
+        bids: Mapping[str, Any],
+    ) -> str:
+        if not accepted:
+            return f"[{command_id}] agent {agent} rejected: {reason}"
+        text = f"[{command_id}] agent {agent} accepted, " + (
+            "took " + "; ".join(tasks) if took and tasks else "took it" if took else "not taken"
+        )
+        if bids:
+            text += f" — bids M (eq. 35): {_fmt_bids(bids)}"
+        return text
+
+    def _on_bid(self, msg: Bid, wall: float | None) -> None:
+        self._at(msg.t, None, wall)
+        terms = ", ".join(f"{k}={_fmt(v)}" for k, v in sorted(msg.terms.items()))
+        self._text(
+            "log/commands",
+            f"[{msg.command_id}] agent {msg.agent} bids M={msg.m:.1f} (eq. 35: {terms})",
+            "DEBUG",
+        )
+
+    def _on_clock(self, msg: Clock, wall: float | None) -> None:
+        if msg.step < 0:
+            self._at(max(self.t, msg.t), self.step, wall)
+            if not self.mission_over:
+                self._text("log/events", f"mission over at t={msg.t:.1f} s", "INFO")
+            self.mission_over = True
+            return
+        self._at(msg.t, msg.step, wall)
+
+    # -- events ---------------------------------------------------------------------------------
+    def _on_event(self, msg: Event, wall: float | None) -> None:
+        try:
+            detail = json.loads(msg.detail) if msg.detail else {}
+        except ValueError:
+            detail = {"text": msg.detail}
+        if not isinstance(detail, dict):
+            detail = {"value": detail}
+        self.log_event(msg.kind, msg.agent, msg.t, detail, wall_time=wall)
+
+    def log_event(
+        self,
+        kind: str,
+        agent: int | None,
+        t: float,
+        detail: Mapping[str, Any],
+        *,
+        wall_time: float | None = None,
+    ) -> None:
+        """Log one structured event (an ``Event`` message's kind and JSON detail, or an
+        ``events.jsonl`` line) as a text log entry; ``priority`` events also update the order
+        used for the agent-avoidance CBFs."""
+        self._at(t, None, wall_time)
+        who = f"agent {agent}" if agent is not None else "console"
+        cid = detail.get("command_id", "")
+        text_of = detail.get("text", "")
+        if kind == "allocation":
+            winners = detail.get("winners", [])
+            bids = detail.get("bids", {}) if isinstance(detail.get("bids"), dict) else {}
+            text = (
+                f"[{cid}] allocation of “{text_of}” by {who}: winners "
+                f"{', '.join(f'agent {w}' for w in winners) or 'none'}; "
+                f"M (eq. 35, lowest wins): {_fmt_bids(bids, winners)}"
+            )
+            terms = detail.get("terms")
+            if isinstance(terms, dict) and terms:
+                text += " | terms: " + "; ".join(
+                    f"{k}: " + ", ".join(f"{n}={_fmt(v)}" for n, v in sorted(dict(tv).items()))
+                    for k, tv in sorted(terms.items())
+                    if isinstance(tv, dict)
+                )
+            if detail.get("missing"):
+                text += f" | missing bids from {detail['missing']}"
+            self._text("log/commands", text, "INFO")
+        elif kind == "command":
+            self._text(
+                "log/commands",
+                f"[{cid}] {who} understood “{text_of}” as: {detail.get('understood', '?')}",
+                "INFO",
+            )
+        elif kind == "command_rejected":
+            self._text(
+                "log/commands",
+                f"[{cid}] {who} rejected “{text_of}”: {detail.get('reason', '')}",
+                "WARN",
+            )
+        elif kind == "command_sent":
+            human = detail.get("human")
+            where = f" at ({human[0]:.2f}, {human[1]:.2f})" if isinstance(human, list) else ""
+            self._text("log/commands", f"[{cid}] human{where}: “{text_of}”", "INFO")
+        elif kind == "tasks_updated":
+            added = detail.get("added") or []
+            self._text(
+                "log/commands",
+                f"[{cid}] {who} tasks updated ({'took' if detail.get('took_soft') else 'kept'} "
+                f"the soft part): {'; '.join(map(str, added)) or 'nothing added'}",
+                "DEBUG",
+            )
+        elif kind == "ack":
+            self._text(
+                "log/commands",
+                self._ack_text(
+                    int(agent or 0),
+                    str(cid),
+                    bool(detail.get("accepted", True)),
+                    str(detail.get("reason", "")),
+                    bool(detail.get("took", False)),
+                    list(detail.get("tasks") or []),
+                    dict(detail.get("bids") or {}),
+                ),
+                "INFO" if detail.get("accepted", True) else "WARN",
+            )
+        elif kind == "priority":
+            order = [int(j) for j in detail.get("order", [])]
+            if agent is not None and order:
+                self.order[agent] = order
+            m = detail.get("m", {}) if isinstance(detail.get("m"), dict) else {}
+            ms = ", ".join(f"{j}: {_fmt(m.get(str(j)))}" for j in order)
+            self._text(
+                "log/events",
+                f"{who} priority order {' > '.join(map(str, order))} (M eq. 22: {ms})",
+                "INFO",
+            )
+        elif kind == "fallback":
+            self._text(
+                "log/events",
+                f"{who} NMPC fallback: {str(detail.get('status', '?')).removeprefix('fallback:')} "
+                f"(solver: {detail.get('solver_status', '?')})",
+                "WARN",
+            )
+        elif kind in ("neighbour_lost", "neighbour_joined"):
+            verb = "lost" if kind == "neighbour_lost" else "joined by"
+            self._text(
+                "log/events",
+                f"{who} {verb} neighbour {detail.get('neighbour', '?')}",
+                "WARN" if kind == "neighbour_lost" else "INFO",
+            )
+        elif kind == "stop":
+            self._text("log/events", f"{who} stopped: {detail.get('reason', '')}", "WARN")
+        else:
+            body = json.dumps(dict(detail), default=str, ensure_ascii=False)
+            self._text("log/events", f"{who} {kind}: {body[:400]}", "DEBUG")
+
+    _HANDLERS: ClassVar[dict[type, Any]] = {
+        Pose: _on_pose,
+        Plan: _on_plan,
+        Telemetry: _on_telemetry,
+        TaskList: _on_tasks,
+        HumanCommand: _on_command,
+        Ack: _on_ack,
+        Bid: _on_bid,
+        Clock: _on_clock,
+        Event: _on_event,
+    }
+
+
+# -- recordings and sinks -----------------------------------------------------------------------
+
+
+def recording_id_for(fleet: str) -> str:
+    """The default Rerun recording id of fleet ``fleet``: every viewer of one fleet (and a
+    replay saved with the same id) merges into one recording."""
+    return f"stlfleet:{fleet}"
+
+
+def make_recording(
+    fleet: str = "stlfleet",
+    recording_id: str | None = None,
+    *,
+    batcher_config: rr.ChunkBatcherConfig | None = None,
+) -> rr.RecordingStream:
+    """A fresh (non-global) recording stream, application id ``stlfleet``, recording id
+    ``recording_id`` or :func:`recording_id_for` ``(fleet)``. Replays pass a ``batcher_config``
+    with large batches: an ``.rrd`` of few big chunks loads much faster in a viewer."""
+    return rr.RecordingStream(
+        APPLICATION_ID,
+        recording_id=recording_id or recording_id_for(fleet),
+        batcher_config=batcher_config,
+    )
+
+
+def save_batcher_config() -> rr.ChunkBatcherConfig:
+    """Batching for a recording that is only saved (nobody watches live): big chunks make a
+    smaller ``.rrd`` that a viewer loads much faster (pass to :func:`make_recording`)."""
+    return rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=2), flush_num_bytes=16 << 20)
+
+
+def attach_sinks(
+    rec: rr.RecordingStream,
+    scenario: Scenario,
+    *,
+    spawn: bool,
+    serve: bool,
+    save: str | None,
+    grpc_port: int,
+) -> str | None:
+    """Attach the requested sinks to ``rec`` (any combination) and send the default blueprint
+    of ``scenario``: ``save`` an ``.rrd`` file, ``serve`` a gRPC server on ``grpc_port``,
+    ``spawn`` a native viewer (on ``grpc_port``, ``grpc_port + 1`` when also serving). Returns
+    the URL of the gRPC server when serving. Raises what Rerun raises (port in use, no viewer).
+    Flush and disconnect ``rec`` at the end so a saved file gets its footer."""
+    blueprint = fleet_blueprint(scenario)
+    sinks: list[Any] = []
+    url = None
+    if save:
+        Path(save).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(save)))
+    if serve:
+        server = rr.GrpcServerSink(port=grpc_port)
+        url = server.uri
+        sinks.append(server)
+    if spawn:
+        port = grpc_port + 1 if serve else grpc_port
+        # the venv's `rerun` even when the venv is not on PATH (`.venv/bin/stlfleet view`)
+        beside = Path(sys.executable).with_name("rerun")
+        rr.spawn(
+            port=port,
+            connect=False,
+            recording=rec,
+            executable_path=str(beside) if beside.exists() else None,
+        )
+        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
+    rec.set_sinks(*sinks, default_blueprint=blueprint)
+    rec.send_blueprint(blueprint, make_active=True, make_default=True)
+    return url
+
+
+
+
+# -- the process --------------------------------------------------------------------------------
+
+_TOPIC_TYPES: dict[str, type] = {
+    "plan": Plan,
+    "telemetry": Telemetry,
+    "event": Event,
+    "tasks": TaskList,
+    "ack": Ack,
+    "bid": Bid,
+}
+
+
+class FleetViewer:
+    """The Zenoh-facing side of ``stlfleet view``: what to subscribe to, the key and sender
+    checks, and the pump from the inbox to a :class:`FleetLogger`.
+
+    :meth:`accept` takes one raw (key, payload) and is usable without a network (tests feed it
+    garbage); :meth:`start` subscribes it to a :class:`ZenohBus`.
+    """
+
+    def __init__(self, logger: FleetLogger, keys: Keys) -> None:
+        self.logger, self.keys = logger, keys
+        self.drops = logger.drops
+        self.inbox = Inbox(maxsize=100_000)
+        self.presence: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
+        self.received = 0
+
+    def subscriptions(self) -> tuple[str, ...]:
+        """The key expressions the viewer listens to (read-only: it never publishes)."""
+        k = self.keys
+        return (
+            k.poses(),
+            k.plans(),
+            k.telemetries(),
+            k.events(),
+            k.all_tasks(),
+            k.acks(),
+            k.bids(),
+            k.human_command(),
+            k.clock(),
+        )
+
+    def start(self, bus: ZenohBus) -> None:
+        """Subscribe to the fleet's keys and watch the agents' liveliness tokens."""
+        for expr in self.subscriptions():
+            bus.subscribe(expr, self.inbox.handler)
+        bus.watch_liveliness(
+            self.keys.alive_agents(), lambda key, alive: self.presence.put((key, alive))
+        )
+
+    def _drop(self, kind: str, key: str, detail: str) -> None:
+        if self.drops.drop(kind, key, detail):
+            log.warning(
+                "dropped message on %s: %s (%s); further drops are counted", key, kind, detail
+            )
+
+    def accept(self, key: str, payload: bytes) -> None:
+        """Decode one payload, check it belongs on ``key``, log it."""
+        self.received += 1
+        try:
+            msg = decode(payload)
+        except DecodeError as exc:
+            self._drop(getattr(exc, "kind", "malformed"), key, str(exc))
+            return
+        k = self.keys
+        if isinstance(msg, Pose):
+            if k.body(key) != msg.body or not key.startswith(f"{k.fleet}/pose/"):
+                self._drop("wrong_key", key, f"pose of {msg.body!r} on this key")
+                return
+        elif isinstance(msg, Clock):
+            if key != k.clock():
+                self._drop("wrong_key", key, "clock message on another key")
+                return
+        elif isinstance(msg, HumanCommand):
+            if key != k.human_command():
+                self._drop("wrong_key", key, "human command on another key")
+                return
+        else:
+            topic = k.topic(key)
+            expected = _TOPIC_TYPES.get(topic or "")
+            if expected is None or not isinstance(msg, expected):
+                self._drop("wrong_type", key, f"{type(msg).__name__} on a {topic} key")
+                return
+            if getattr(msg, "agent", None) != k.agent_id(key):
+                self._drop("wrong_sender", key, f"message of agent {msg.agent} on this key")
+                return
+        self.logger.log(msg)
+
+    def pump(self) -> None:
+        """Log everything that arrived (presence changes first)."""
+        while True:
+            try:
+                key, alive = self.presence.get_nowait()
+            except queue.Empty:
+                break
+            j = self.keys.agent_id(key)
+            if j is not None:
+                self.logger.presence(j, alive)
+        for key, payload in self.inbox.drain():
+            self.accept(key, payload)
+
+
+def view_main(
+    scenario_path: str | Path,
+    *,
+    fleet: str = "stlfleet",
+    transport: TransportOptions | None = None,
+    spawn: bool = False,
+    serve: bool = False,
+    save: str | None = None,
+    stop: threading.Event | None = None,
+    duration: float | None = None,
+    grpc_port: int = 9876,
+    recording_id: str | None = None,
+) -> int:
+    """Run the viewer: stream fleet ``fleet`` of the scenario at ``scenario_path`` to Rerun.
+
+    Sinks (any combination, at least one): ``spawn`` a native viewer (on ``grpc_port``, or
+    ``grpc_port + 1`` when also serving), ``serve`` a gRPC server on ``grpc_port`` (its URL is
+    printed: open it with ``rerun <url>`` or ``rerun --web-viewer <url>``), ``save`` to an
+    ``.rrd`` file. The recording id is ``recording_id`` or derived from the fleet name.
+
+    Stops on SIGINT/SIGTERM (when run on the main thread), when ``stop`` is set, after
+    ``duration`` wall seconds, or when the fleet clock announces the end of the mission
+    (step −1). Returns 0, or 2 for a bad scenario, fleet name or sink choice.
+    """
+    try:
+        scenario = load_scenario(scenario_path)
+    except ScenarioError as exc:
+        log.error("scenario error: %s", exc)
+        return 2
+    try:
+        keys = Keys(fleet)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    if not (spawn or serve or save):
+        log.error("nothing to do: give at least one of --spawn, --serve, --save FILE.rrd")
+        return 2
+    stop = stop or threading.Event()
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    # saving only: nobody watches live, so batch into big chunks (a smaller, faster .rrd)
+    batcher = save_batcher_config() if save and not (spawn or serve) else None
+    rec = make_recording(fleet, recording_id, batcher_config=batcher)
+    try:
+        try:
+            url = attach_sinks(
+                rec, scenario, spawn=spawn, serve=serve, save=save, grpc_port=grpc_port
+            )
+        except Exception as exc:  # a port in use, no viewer to spawn, an unwritable file
+            log.error("cannot open the Rerun sinks: %s: %s", type(exc).__name__, exc)
+            return 2
+        if url:
+            local = url.replace("0.0.0.0", "127.0.0.1")
+            print(
+                f"stlfleet view: serving the recording at {url} (every interface)\n"
+                f"  native viewer: rerun {local}\n"
+                f"  web viewer:    rerun --web-viewer {local}\n"
+                "  from another machine: the same with this machine's address for 127.0.0.1",
+                flush=True,
+            )
+        if save:
+            log.info("saving the recording to %s", save)
+        logger = FleetLogger(scenario, rec)
+        deadline = None if duration is None else time.monotonic() + duration
+        with ZenohBus(transport or TransportOptions()) as bus:
+            viewer = FleetViewer(logger, keys)
+            viewer.start(bus)
+            log.info("viewer up on fleet %r (read-only)", keys.fleet)
+            last_log = time.monotonic()
+            while not stop.is_set():
+                viewer.pump()
+                if logger.mission_over:
+                    log.info("mission over: the viewer stops")
+                    break
+                if deadline is not None and time.monotonic() >= deadline:
+                    log.info("viewer duration (%.1f s) reached", duration)
+                    break
+                if time.monotonic() - last_log > 10.0:
+                    log.info(
+                        "viewer: t=%.1f s, %d messages, %d dropped",
+                        logger.t,
+                        viewer.received,
+                        logger.drops.total,
+                    )
+                    last_log = time.monotonic()
+                viewer.inbox.wait(0.05)
+            viewer.pump()
+        if logger.drops.total:
+            log.info("dropped messages: %s", logger.drops.counts())
+        log.info("viewer logged %s", dict(logger.counts))
+    finally:
+        # bounded: a spawned viewer that was closed (or never came up) must not hang the exit
+        try:
+            rec.flush(timeout_sec=FLUSH_TIMEOUT)
+        except RuntimeError as exc:  # "Flush timed out": a sink that nobody reads
+            log.warning("the Rerun sinks did not take everything: %s", exc)
+        rec.disconnect()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
