@@ -42,20 +42,17 @@ from protocol.messages import (
     Clock,
     CmdVel,
     Event,
-    HumanCommand,
     MValue,
     Plan,
-    Pose,
     TaskList,
     Telemetry,
 )
+from protocol.routing import misrouted
 from protocol.transport import Inbox, TransportOptions, ZenohBus
 
 log = logging.getLogger("stlfleet.agent")
 
 TASKS_EVERY = 50  # steps between unconditional task-list publications
-
-_TOPIC_TYPES: dict[str, type] = {"mvalue": MValue, "plan": Plan, "bid": Bid}
 
 
 @dataclass(frozen=True)
@@ -139,36 +136,17 @@ class AgentProcess:
             )
 
     def _accept(self, key: str, payload: bytes) -> None:
-        topic = self.keys.topic(key)
         msg = self.drops.decode(payload, key, log=log)
         if msg is None:
             return
+        why = misrouted(self.keys, key, msg)
+        if why is not None:
+            self._drop(why[0], key, why[1])
+            return
         if isinstance(msg, Clock):
-            if key != self.keys.clock():
-                self._drop("wrong_key", key, "clock message on another key")
-                return
             if self.clock is None or msg.step > self.clock.step or msg.step < 0:
                 self.clock = msg
             return
-        if isinstance(msg, Pose):
-            if self.keys.body(key) != msg.body:
-                self._drop("wrong_key", key, f"pose of {msg.body!r} on this key")
-                return
-        elif isinstance(msg, HumanCommand):
-            if key != self.keys.human_command():
-                self._drop("wrong_key", key, "human command on another key")
-                return
-        else:
-            expected = _TOPIC_TYPES.get(topic or "")
-            sender = self.keys.agent_id(key)
-            if expected is None or not isinstance(msg, expected):
-                self._drop("wrong_type", key, f"{type(msg).__name__} on a {topic} key")
-                return
-            if getattr(msg, "agent", None) != sender:
-                self._drop(
-                    "wrong_sender", key, f"message of agent {msg.agent} on agent {sender}'s key"
-                )
-                return
         self.node.receive(msg)
 
     def pump(self) -> None:

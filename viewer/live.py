@@ -87,6 +87,7 @@ from protocol.messages import (
     TaskList,
     Telemetry,
 )
+from protocol.routing import misrouted
 from protocol.transport import Inbox, TransportOptions, ZenohBus
 from viewer.blueprint import (
     ARENA_COLOUR,
@@ -915,18 +916,7 @@ def attach_sinks(
     return url
 
 
-
-
 # -- the process --------------------------------------------------------------------------------
-
-_TOPIC_TYPES: dict[str, type] = {
-    "plan": Plan,
-    "telemetry": Telemetry,
-    "event": Event,
-    "tasks": TaskList,
-    "ack": Ack,
-    "bid": Bid,
-}
 
 
 class FleetViewer:
@@ -981,28 +971,10 @@ class FleetViewer:
         except DecodeError as exc:
             self._drop(getattr(exc, "kind", "malformed"), key, str(exc))
             return
-        k = self.keys
-        if isinstance(msg, Pose):
-            if k.body(key) != msg.body or not key.startswith(f"{k.fleet}/pose/"):
-                self._drop("wrong_key", key, f"pose of {msg.body!r} on this key")
-                return
-        elif isinstance(msg, Clock):
-            if key != k.clock():
-                self._drop("wrong_key", key, "clock message on another key")
-                return
-        elif isinstance(msg, HumanCommand):
-            if key != k.human_command():
-                self._drop("wrong_key", key, "human command on another key")
-                return
-        else:
-            topic = k.topic(key)
-            expected = _TOPIC_TYPES.get(topic or "")
-            if expected is None or not isinstance(msg, expected):
-                self._drop("wrong_type", key, f"{type(msg).__name__} on a {topic} key")
-                return
-            if getattr(msg, "agent", None) != k.agent_id(key):
-                self._drop("wrong_sender", key, f"message of agent {msg.agent} on this key")
-                return
+        why = misrouted(self.keys, key, msg)
+        if why is not None:
+            self._drop(why[0], key, why[1])
+            return
         self.logger.log(msg)
 
     def pump(self) -> None:

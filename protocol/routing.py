@@ -1,0 +1,61 @@
+"""Which message may arrive on which key: the check every subscriber applies after decoding, so
+a message published on the wrong key, or claiming another sender than its key, is dropped."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from protocol.keys import Keys
+from protocol.messages import (
+    Ack,
+    Bid,
+    Clock,
+    CmdVel,
+    Event,
+    HumanCommand,
+    MValue,
+    Plan,
+    Pose,
+    RawPose,
+    TaskList,
+    Telemetry,
+)
+
+AGENT_TOPIC_TYPES: dict[str, type] = {
+    "mvalue": MValue,
+    "plan": Plan,
+    "bid": Bid,
+    "cmd_vel": CmdVel,
+    "telemetry": Telemetry,
+    "ack": Ack,
+    "event": Event,
+    "tasks": TaskList,
+}
+"""The message type of each per-agent topic ``<fleet>/agent/<id>/<topic>``."""
+
+
+def misrouted(keys: Keys, key: str, msg: Any) -> tuple[str, str] | None:
+    """Why ``msg`` must not be accepted from ``key`` — a (reason kind, detail) pair for a
+    :class:`~protocol.codec.DropCounter` — or None when it belongs there."""
+    if isinstance(msg, Clock):
+        return None if key == keys.clock() else ("wrong_key", "clock message on another key")
+    if isinstance(msg, Pose):
+        if keys.body(key) == msg.body and key == keys.pose(msg.body):
+            return None
+        return ("wrong_key", f"pose of {msg.body!r} on this key")
+    if isinstance(msg, RawPose):
+        if keys.body(key) == msg.body and key == keys.mocap_raw(msg.body):
+            return None
+        return ("wrong_key", f"raw pose of {msg.body!r} on this key")
+    if isinstance(msg, HumanCommand):
+        return (
+            None if key == keys.human_command() else ("wrong_key", "human command on another key")
+        )
+    topic = keys.topic(key)
+    expected = AGENT_TOPIC_TYPES.get(topic or "")
+    if expected is None or not isinstance(msg, expected):
+        return ("wrong_type", f"{type(msg).__name__} on a {topic} key")
+    sender = keys.agent_id(key)
+    if getattr(msg, "agent", None) != sender:
+        return ("wrong_sender", f"message of agent {msg.agent} on agent {sender}'s key")
+    return None
