@@ -30,9 +30,10 @@ from planner.commands import CommandError, HumanTasks, ParsedCommand, command_ta
 from planner.evaluation import task_from_record
 from planner.scenario import Scenario
 from planner.stl import Task
-from protocol.codec import DecodeError, DropCounter, decode
+from protocol.codec import DropCounter
 from protocol.keys import Keys
 from protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
+from protocol.routing import misrouted
 
 __all__ = [
     "AckNotice",
@@ -251,38 +252,25 @@ class FleetState:
 
     def on_sample(self, key: str, payload: bytes) -> list[Notice]:
         """Decode one Zenoh sample and apply it; undecodable payloads are counted, not raised."""
-        try:
-            msg = decode(payload, _SUBSCRIBED)
-        except DecodeError as exc:
-            self.drops.drop(exc.kind, key, str(exc))
-            return []
-        return self.on_message(key, msg)
+        msg = self.drops.decode(payload, key, _SUBSCRIBED)
+        return [] if msg is None else self.on_message(key, msg)
 
     def on_message(self, key: str, msg: object) -> list[Notice]:
         """Apply one decoded message received on ``key`` (a sender that does not match its key,
         or a message on the wrong key, is dropped)."""
-        k = self.keys
+        why = misrouted(self.keys, key, msg)
+        if why is not None:
+            self.drops.drop(why[0], key, why[1])
+            return []
         if isinstance(msg, Clock):
-            if key != k.clock():
-                self.drops.drop("wrong_key", key)
-                return []
             return self._on_clock(msg)
         if isinstance(msg, Pose):
-            if k.body(key) != msg.body or not key.startswith(f"{k.fleet}/pose/"):
-                self.drops.drop("wrong_key", key)
-                return []
             if msg.body == self.human_body:
                 with self._lock:
                     self._human, self._human_at = msg, self._now()
             return []
-        sender, topic = k.agent_id(key), k.topic(key)
-        agent = getattr(msg, "agent", None)
-        if sender is None or agent != sender or sender not in self.scenario.agent_ids:
-            self.drops.drop("wrong_sender", key)
-            return []
-        expected = {"telemetry": Telemetry, "tasks": TaskList, "ack": Ack, "event": Event}
-        if not isinstance(msg, expected.get(topic or "", ())):
-            self.drops.drop("wrong_type", key)
+        if getattr(msg, "agent", None) not in self.scenario.agent_ids:
+            self.drops.drop("wrong_sender", key, "not an agent of this scenario")
             return []
         if isinstance(msg, Telemetry):
             self._on_telemetry(msg)
