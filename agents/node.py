@@ -18,6 +18,8 @@ Late and lost messages:
 
 * a neighbour whose M-value for this step did not arrive is ranked with its last known value if it
   is at most ``mvalue_max_age`` old, else ranked *above* this agent (so this agent avoids it);
+* a bid for an "n agents" command is awaited up to ``bid_max_wait`` of mission time; a
+  neighbour whose bid is still missing then is left out of that allocation (and logged);
 * a neighbour's plan is used in absolute time; a plan older than ``plan_max_age`` is replaced by
   the neighbour standing at its last reported position (still avoided, never ignored);
 * a pose older than ``pose_max_age`` (or missing) stops the robot: zero command, logged reason;
@@ -316,13 +318,13 @@ class AgentNode:
             for cid, p in self.pending.items()
         )
 
-    def _decide_allocations(self, t: float, force: bool) -> list[Message]:
+    def _decide_allocations(self, t: float) -> list[Message]:
         out: list[Message] = []
         nb = self.neighbours()
         for cid in list(self.pending):
             p = self.pending[cid]
             got = self.bids.get(cid, {})
-            if not force and not all(j in got for j in nb) and t < p.deadline:
+            if not all(j in got for j in nb) and t < p.deadline:
                 continue
             bids = dict(p.bids)
             bids.update({j: b.m for j, b in got.items() if j in nb})
@@ -395,9 +397,14 @@ class AgentNode:
         ranking = rank({k: (v if math.isfinite(v) else -1e12) for k, v in values.items()})
         return ranking
 
-    def finish_step(self, step: int, t: float, *, force: bool = True) -> list[Message]:
-        """Step 2 of Fig. 2 and the NMPC: order, allocate, tunnels, P3, command."""
-        out: list[Message] = list(self._decide_allocations(t, force))
+    def finish_step(self, step: int, t: float) -> list[Message]:
+        """Step 2 of Fig. 2 and the NMPC: order, allocate, tunnels, P3, command.
+
+        An "n agents" allocation is decided once every live neighbour's bid is in, or when the
+        bid deadline (``bid_max_wait`` of mission time) has passed — never merely because this
+        step's exchange deadline did, so slow agents do not make their peers decide differently.
+        """
+        out: list[Message] = list(self._decide_allocations(t))
         ranking = self._order(t)
         order = [r.agent for r in ranking]
         if order != [r.agent for r in self.ranking]:
