@@ -104,6 +104,7 @@ class AgentNode:
         self.pending: dict[str, _PendingAllocation] = {}
         self.bids: dict[str, dict[int, Bid]] = {}
         self.seen_commands: set[str] = set()
+        self.batch_m22: dict[float, float] = {}  # t_h → eq. 22 value before that batch
         self.ranking: tuple[Rank, ...] = ()
         self.step_index = -1
         self.my_m = math.nan
@@ -263,6 +264,9 @@ class AgentNode:
         sc = self.scenario
         for cmd in self.commands:
             t_h = command_time(cmd.t, t)
+            # commands issued at the same time form one batch: every bid in it uses the eq. 22
+            # value from before the batch, whichever steps its commands arrive in
+            batch_m22 = self.batch_m22.setdefault(t_h, m22)
             try:
                 parsed = parse_command(cmd.text, places=list(sc.places), agent_ids=sc.agent_ids)
                 ht = command_tasks(
@@ -293,7 +297,7 @@ class AgentNode:
             )
             subj = parsed.subject
             if subj.kind == "count":
-                value, terms = bid(self.planner.tasks, m22, t_h, ht.duration, sc.priority)
+                value, terms = bid(self.planner.tasks, batch_m22, t_h, ht.duration, sc.priority)
                 self.pending[cmd.command_id] = _PendingAllocation(
                     cmd,
                     parsed,
@@ -309,6 +313,8 @@ class AgentNode:
                 added = self._apply(cmd, parsed, ht, t_h, takes)
                 out.append(self._ack(cmd, True, "", takes, added))
         self.commands.clear()
+        for old in [th for th in self.batch_m22 if th < t - 2 * COMMAND_CLOCK_TOLERANCE]:
+            del self.batch_m22[old]
         return out
 
     def allocation_ready(self, t: float) -> bool:

@@ -178,8 +178,10 @@ class AgentPlanner:
     def _bounds(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x0, y0, x1, y1 = self.arena_inner
         N = self.nmpc.horizon
-        lo = np.minimum(np.array([x0, y0]), p - 0.01)
-        hi = np.maximum(np.array([x1, y1]), p + 0.01)
+        # a robot already past a wall margin (mocap noise, a push) may stay where it is but not
+        # drift further out: the bound relaxes to its position, not beyond
+        lo = np.minimum(np.array([x0, y0]), p - 1e-4)
+        hi = np.maximum(np.array([x1, y1]), p + 1e-4)
         return np.tile(lo, (N, 1)), np.tile(hi, (N, 1))
 
     # -- the control step --------------------------------------------------------------------

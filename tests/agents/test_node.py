@@ -113,3 +113,22 @@ def test_command_time_uses_the_console_stamp_within_tolerance() -> None:
     assert command_time(50.0, 45.1) == 45.1  # stamped in the future: the agent's own time
     assert command_time(10.0, 45.1) == 45.1  # far too old
     assert np.isfinite(command_time(0.0, 0.0))
+
+
+def test_bids_of_one_batch_use_the_m_value_from_before_the_batch(scenario) -> None:
+    """HC1 and HC2 of the vineyard stamped 45.0 but reaching agent 2 in two steps: the bid for
+    HC2 still uses the eq. 22 value from before HC1 gave agent 2 a new current task."""
+    node = node_at(scenario)
+    where = dict(START, agent2=(0.6, 3.7, math.pi / 2))  # near shelf 9, its current goal
+    feed_poses(node, 45.0, where)
+    node.receive(HumanCommand("hc1", 45.0, "agent 1 and 2 go to my position now", (3.2, 4.0)))
+    node.begin_step(450, 45.0)
+    m_before = node.batch_m22[45.0]
+    feed_poses(node, 45.1, where)
+    node.receive(HumanCommand("hc2", 45.0, "one agent follow me later", (3.2, 4.0)))
+    out = node.begin_step(451, 45.1)
+    bid = next(m for m in out if type(m).__name__ == "Bid")
+    assert bid.terms["m22"] == pytest.approx(m_before)
+    # 100 · ‖(0.6, 3.7) − shelf 9 (0.6, 4.1)‖² = 16, not the 6.85 m² to the human
+    assert m_before == pytest.approx(16.0, abs=1e-6)
+    assert node.my_m > 600.0  # this step's own value already aims at the human
