@@ -74,7 +74,7 @@ import numpy as np
 import rerun as rr
 
 from planner.scenario import Scenario, ScenarioError, load_scenario
-from protocol.codec import DecodeError, DropCounter, decode
+from protocol.codec import DropCounter
 from protocol.keys import Keys
 from protocol.messages import (
     Ack,
@@ -966,10 +966,8 @@ class FleetViewer:
     def accept(self, key: str, payload: bytes) -> None:
         """Decode one payload, check it belongs on ``key``, log it."""
         self.received += 1
-        try:
-            msg = decode(payload)
-        except DecodeError as exc:
-            self._drop(getattr(exc, "kind", "malformed"), key, str(exc))
+        msg = self.drops.decode(payload, key, log=log)
+        if msg is None:
             return
         why = misrouted(self.keys, key, msg)
         if why is not None:
