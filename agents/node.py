@@ -110,8 +110,6 @@ class AgentNode:
         self.my_m = math.nan
         self.my_terms: dict[str, float] = {}
         self.last_result: StepResult | None = None
-        self.fallbacks = 0
-        self.solver_failures = 0
 
     # -- inputs ------------------------------------------------------------------------------
     def set_live(self, agent_id: int, alive: bool, t: float) -> None:
@@ -444,8 +442,6 @@ class AgentNode:
         res = self.planner.step(t, x, higher, bodies)
         self.last_result = res
         if res.status != "ok":
-            self.fallbacks += 1
-            self.solver_failures += 1
             self.emit(
                 {
                     "t": t,

@@ -65,7 +65,6 @@ class RunRecorder:
         self.step_ms: dict[int, list[float]] = defaultdict(list)
         self.iterations: dict[int, list[int]] = defaultdict(list)
         self.failures: dict[int, int] = defaultdict(int)
-        self.fallbacks: dict[int, int] = defaultdict(int)
         self.min_b_hard: dict[int, float] = defaultdict(lambda: math.inf)
 
     def sample(self, t: float, body: str, x: float, y: float, theta: float) -> None:
@@ -98,7 +97,6 @@ class RunRecorder:
         self.iterations[agent].append(iterations)
         if status != "ok":
             self.failures[agent] += 1
-            self.fallbacks[agent] += 1
         self.min_b_hard[agent] = min(self.min_b_hard[agent], b_hard)
 
     def _path(self, body: str, times: np.ndarray) -> np.ndarray:
@@ -146,7 +144,8 @@ class RunRecorder:
                 "step_ms": percentiles(self.step_ms.get(a.id, [])),
                 "iterations": percentiles([float(i) for i in self.iterations.get(a.id, [])]),
                 "solver_failures": self.failures.get(a.id, 0),
-                "fallbacks": self.fallbacks.get(a.id, 0),
+                # every failed solve is answered by a fallback command (agent.py's chain)
+                "fallbacks": self.failures.get(a.id, 0),
             }
             ok &= met == len(scores)
             ok &= d_obs >= clearance and d_agent >= scenario.agent_safe
