@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.agent import AgentPlanner, StepResult
+from planner.agent import AgentPlanner
 from planner.allocation import TaskSets, allocate, apply_command, bid
 from planner.commands import CommandError, command_tasks, parse_command
 from planner.dynamics import make_dynamics
@@ -109,7 +109,6 @@ class AgentNode:
         self.step_index = -1
         self.my_m = math.nan
         self.my_terms: dict[str, float] = {}
-        self.last_result: StepResult | None = None
 
     # -- inputs ------------------------------------------------------------------------------
     def set_live(self, agent_id: int, alive: bool, t: float) -> None:
@@ -440,7 +439,6 @@ class AgentNode:
             if (pj := self.neighbour_path(j, t)) is not None:
                 bodies[pj.body] = pj
         res = self.planner.step(t, x, higher, bodies)
-        self.last_result = res
         if res.status != "ok":
             self.emit(
                 {
