@@ -47,7 +47,7 @@ from protocol.messages import (
     TaskList,
     Telemetry,
 )
-from protocol.routing import misrouted
+from protocol.routing import accept
 from protocol.transport import Inbox, TransportOptions, ZenohBus
 
 log = logging.getLogger("stlfleet.agent")
@@ -126,22 +126,10 @@ class AgentProcess:
             self._tasks_sent = text
 
     # -- inputs ------------------------------------------------------------------------------
-    def _drop(self, kind: str, key: str, detail: str) -> None:
-        if self.drops.drop(kind, key, detail):
-            log.warning(
-                "dropped message on %s: %s (%s); further drops of this kind are counted",
-                key,
-                kind,
-                detail,
-            )
 
     def _accept(self, key: str, payload: bytes) -> None:
-        msg = self.drops.decode(payload, key, log=log)
+        msg = accept(self.keys, key, payload, self.drops, log=log)
         if msg is None:
-            return
-        why = misrouted(self.keys, key, msg)
-        if why is not None:
-            self._drop(why[0], key, why[1])
             return
         if isinstance(msg, Clock):
             if self.clock is None or msg.step > self.clock.step or msg.step < 0:

@@ -3,8 +3,10 @@ a message published on the wrong key, or claiming another sender than its key, i
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
+from protocol.codec import DropCounter
 from protocol.keys import Keys
 from protocol.messages import (
     Ack,
@@ -59,3 +61,31 @@ def misrouted(keys: Keys, key: str, msg: Any) -> tuple[str, str] | None:
     if getattr(msg, "agent", None) != sender:
         return ("wrong_sender", f"message of agent {msg.agent} on agent {sender}'s key")
     return None
+
+
+def accept(
+    keys: Keys,
+    key: str,
+    payload: bytes,
+    drops: DropCounter,
+    *,
+    expected: type | tuple[type, ...] | None = None,
+    log: logging.Logger | None = None,
+) -> Any | None:
+    """Decode ``payload`` that arrived on ``key`` and check it belongs there; a payload that does
+    not decode or is :func:`misrouted` is counted in ``drops`` (logged the first time) and None
+    comes back. Every subscriber of the fleet goes through this."""
+    msg = drops.decode(payload, key, expected, log=log)
+    if msg is None:
+        return None
+    why = misrouted(keys, key, msg)
+    if why is not None:
+        if drops.drop(why[0], key, why[1]) and log is not None:
+            log.warning(
+                "dropped message on %s: %s (%s); further drops like it are counted",
+                key,
+                why[0],
+                why[1],
+            )
+        return None
+    return msg

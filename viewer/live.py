@@ -87,7 +87,7 @@ from protocol.messages import (
     TaskList,
     Telemetry,
 )
-from protocol.routing import misrouted
+from protocol.routing import accept
 from protocol.transport import Inbox, TransportOptions, ZenohBus
 from viewer.blueprint import (
     ARENA_COLOUR,
@@ -957,23 +957,12 @@ class FleetViewer:
             self.keys.alive_agents(), lambda key, alive: self.presence.put((key, alive))
         )
 
-    def _drop(self, kind: str, key: str, detail: str) -> None:
-        if self.drops.drop(kind, key, detail):
-            log.warning(
-                "dropped message on %s: %s (%s); further drops are counted", key, kind, detail
-            )
-
     def accept(self, key: str, payload: bytes) -> None:
         """Decode one payload, check it belongs on ``key``, log it."""
         self.received += 1
-        msg = self.drops.decode(payload, key, log=log)
-        if msg is None:
-            return
-        why = misrouted(self.keys, key, msg)
-        if why is not None:
-            self._drop(why[0], key, why[1])
-            return
-        self.logger.log(msg)
+        msg = accept(self.keys, key, payload, self.drops, log=log)
+        if msg is not None:
+            self.logger.log(msg)
 
     def pump(self) -> None:
         """Log everything that arrived (presence changes first)."""

@@ -25,3 +25,16 @@ def test_wrong_key_type_or_sender_is_named() -> None:
     assert kind == "wrong_sender" and "agent 1" in detail and "agent 3" in detail
     plan = Plan(1, 0, 0.0, 0.1, (0.0,), (0.0,))
     assert misrouted(Keys("other"), K.plan(1), plan)[0] == "wrong_type"  # another fleet's key
+
+
+def test_accept_counts_undecodable_and_misrouted_payloads() -> None:
+    from protocol.codec import DropCounter, encode
+    from protocol.routing import accept
+
+    drops = DropCounter()
+    good = MValue(2, 0, 0.0, 1.0, 0.0, 0.0)
+    assert accept(K, K.mvalue(2), encode(good), drops) == good
+    assert accept(K, K.mvalue(3), encode(good), drops) is None  # another agent's key
+    assert accept(K, K.mvalue(2), b"\x00junk", drops) is None
+    kinds = {kind for kind, _key in drops.counts()}
+    assert drops.total == 2 and "wrong_sender" in kinds and len(kinds) == 2
