@@ -379,22 +379,7 @@ with ZenohBus(opts) as bus:
 """
 
 
-class Child(PythonChild):
-    """A python -c child process (see tests.support)."""
-
-
-@pytest.fixture
-def spawn() -> Iterator[Callable[..., Child]]:
-    children: list[Child] = []
-
-    def start(code: str, *args: str) -> Child:
-        child = Child(code, *args)
-        children.append(child)
-        return child
-
-    yield start
-    for child in children:
-        child.close()
+Child = PythonChild
 
 
 @pytest.mark.network

@@ -75,22 +75,7 @@ def fresh_keys() -> Keys:
     return Keys(f"test-{uuid.uuid4().hex[:12]}")
 
 
-class Child(PythonChild):
-    """A Python child process (see tests.support)."""
-
-
-@pytest.fixture
-def spawn() -> Iterator[Callable[..., Child]]:
-    children: list[Child] = []
-
-    def start(code: str, *args: str) -> Child:
-        child = Child(code, *args)
-        children.append(child)
-        return child
-
-    yield start
-    for child in children:
-        child.close()
+Child = PythonChild
 
 
 def start_sim(spawn: Callable[..., Child], keys: Keys, endpoint: str, **extra: Any) -> Child:
