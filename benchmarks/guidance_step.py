@@ -1,0 +1,148 @@
+"""Build and query time of the guidance road map (planner/guidance.py) on the tight vineyard.
+
+Times the RoadMap build, the first query per shelf (which builds that goal's distance field) and
+``waypoint()`` per control step: p50/p90/p99/max over random free start points × the 12 shelves,
+without and with a standing person closing the right lane at (3.45, 2.3). Also counts direct
+answers and start points from which a shelf is unreachable.
+
+    python benchmarks/guidance_step.py [--points 5000] [--seed 0] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from planner.evaluation import percentiles
+from planner.guidance import Disc, RoadMap
+
+ROOT = Path(__file__).resolve().parents[1]
+
+BOUNDS = (0.1, 0.1, 3.7, 4.5)  # m: 3.8 × 4.6 m arena less a 0.1 m wall margin
+POLES = tuple(
+    Disc((x, y), 0.4, f"pole {x:.1f},{y:.1f}") for y in (1.2, 2.3, 3.4) for x in (0.9, 1.9, 2.9)
+)
+SHELVES = tuple((x, y) for y in (0.65, 1.75, 2.85, 3.95) for x in (0.9, 1.9, 2.9))
+SHELF_RADIUS = 0.2  # m
+PERSON = Disc((3.45, 2.3), 0.35, "person")
+
+
+def free_points(rm: RoadMap, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n uniform points of the arena outside every disc."""
+    x0, y0, x1, y1 = rm.bounds
+    out: list[np.ndarray] = []
+    while sum(len(o) for o in out) < n:
+        cand = rng.uniform((x0, y0), (x1, y1), size=(2 * n, 2))
+        out.append(np.array([c for c in cand if not rm.blocked(c)]))
+    return np.concatenate(out)[:n]
+
+
+def run_layout(name: str, discs: tuple[Disc, ...], points: int, seed: int, builds: int) -> dict:
+    build_ms = []
+    for _ in range(builds):
+        t0 = time.perf_counter()
+        rm = RoadMap(BOUNDS, discs)
+        build_ms.append((time.perf_counter() - t0) * 1e3)
+    field_ms = []
+    for c in SHELVES:
+        t0 = time.perf_counter()
+        rm.waypoint((BOUNDS[0], BOUNDS[1]), c, SHELF_RADIUS)
+        field_ms.append((time.perf_counter() - t0) * 1e3)
+    starts = free_points(rm, points, np.random.default_rng(seed))
+    query_us: list[float] = []
+    direct = unreachable = 0
+    for p in starts:
+        pt = (float(p[0]), float(p[1]))
+        for c in SHELVES:
+            t0 = time.perf_counter()
+            wp = rm.waypoint(pt, c, SHELF_RADIUS)
+            query_us.append((time.perf_counter() - t0) * 1e6)
+            if wp is None:
+                unreachable += 1
+            elif wp.direct:
+                direct += 1
+    return {
+        "layout": name,
+        "discs": len(discs),
+        "nodes": len(rm.nodes),
+        "edges": rm.edge_count,
+        "build_ms": percentiles(build_ms),
+        "first_query_ms": percentiles(field_ms),
+        "query_us": percentiles(query_us),
+        "queries": len(query_us),
+        "direct": direct,
+        "unreachable": unreachable,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--points", type=int, default=5000, help="random free start points")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--builds", type=int, default=20, help="RoadMap builds timed per layout")
+    ap.add_argument(
+        "--out",
+        "--json",
+        type=Path,
+        default=ROOT / "benchmarks" / "results" / "guidance_step.json",
+    )
+    args = ap.parse_args()
+    results = [
+        run_layout("tight", POLES, args.points, args.seed, args.builds),
+        run_layout("+ person", (*POLES, PERSON), args.points, args.seed, args.builds),
+    ]
+    table = Table(title="Guidance road map, tight vineyard, 12 shelves (build and field: p50)")
+    for col in (
+        "layout",
+        "nodes",
+        "edges",
+        "build ms",
+        "field ms",
+        "query p50",
+        "p90",
+        "p99",
+        "max µs",
+        "direct",
+        "none",
+    ):
+        table.add_column(col, justify="right")
+    for r in results:
+        q = r["query_us"]
+        table.add_row(
+            r["layout"],
+            str(r["nodes"]),
+            str(r["edges"]),
+            f"{r['build_ms']['p50']:.1f}",
+            f"{r['first_query_ms']['p50']:.2f}",
+            f"{q['p50']:.0f}",
+            f"{q['p90']:.0f}",
+            f"{q['p99']:.0f}",
+            f"{q['max']:.0f}",
+            f"{r['direct'] / r['queries']:.0%}",
+            str(r["unreachable"]),
+        )
+    Console().print(table)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "machine": platform.platform(),
+        "processor": platform.processor(),
+        "numpy": np.__version__,
+        "points": args.points,
+        "seed": args.seed,
+        "results": results,
+    }
+    args.out.write_text(json.dumps(doc, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
