@@ -4,6 +4,7 @@ of what was understood with windows in mission time (section IV rules i–iii)."
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -11,6 +12,7 @@ from human_console.render import render_error, render_understood
 from human_console.state import understand
 from planner.commands import CommandError
 from planner.evaluation import task_record
+from planner.scenario import Obstacle, Place, Scenario
 from planner.stl import Predicate, Task
 from protocol.messages import Pose, TaskList
 from tests.human_console.test_state import KEYS, SC, make_state
@@ -98,6 +100,106 @@ def test_a_stale_human_pose_says_how_old_it_is() -> None:
 def test_a_parse_error_comes_before_the_fleet_checks() -> None:
     err = reject("agent 1 goto shelf 4", live=())
     assert err.message == "unknown task 'goto'" and "did you mean 'go'?" in err.hint
+
+
+# --- goals that are no place for a robot: nothing is sent ---------------------------------
+
+
+def with_shelf_in_a_row() -> Scenario:
+    """The vineyard with a "shelf 13" on the first vine row (inside poles 1–3's clearances)."""
+    return replace(SC, places={**SC.places, "shelf 13": Place("shelf 13", (1.9, 0.95), 0.2)})
+
+
+def with_shelf_9_fenced_off() -> Scenario:
+    """The vineyard with five more poles closing off the top-left corner around shelf 9."""
+    fence = [(0.3, 3.5), (0.7, 3.5), (1.1, 3.5), (1.1, 3.9), (1.1, 4.3)]
+    poles = tuple(Obstacle(f"fence {k + 1}", c, 0.4) for k, c in enumerate(fence))
+    return replace(SC, obstacles=SC.obstacles + poles)
+
+
+def test_a_place_inside_a_poles_clearance_is_rejected_with_the_reason() -> None:
+    text = "agents 1 and 2 go to shelf 13 now"
+    state, _ = make_state()
+    with pytest.raises(CommandError) as info:
+        understand(text, with_shelf_in_a_row(), state)
+    err = info.value
+    assert err.message.startswith(
+        "cannot go to shelf 13: the disc (1.9, 0.95) r = 0.2 m lies inside the clearances of "
+        "pole 1 (0.4 m), pole 2 (0.4 m), pole 3 (0.4 m)"
+    )
+    assert err.position == len("agents 1 and 2 go to ") == caret_column(err)
+    assert "clear of the obstacles" in err.hint
+    assert render_error(err).plain.startswith("not sent: cannot go to shelf 13")
+
+
+@pytest.mark.parametrize(
+    "text, verb",
+    [
+        ("agent 1 stay in shelf 13 for 10 s", "stay in"),
+        ("agent 1 pick up shelf 13", "pick"),
+        ("agent 2 bring shelf 13 to me", "bring"),
+        ("agent 3 go to shelf 4 and go to shelf 13", "go to"),
+        ("agent 3 go to shelf 13 until avoid shelf 4", "go to"),
+    ],
+)
+def test_every_goal_verb_is_checked(text: str, verb: str) -> None:
+    state, _ = make_state()
+    with pytest.raises(CommandError) as info:
+        understand(text, with_shelf_in_a_row(), state)
+    assert info.value.message.startswith(f"cannot {verb} shelf 13: the disc")
+    assert info.value.position == text.index("shelf 13")
+
+
+def test_avoiding_or_not_going_to_such_a_place_is_fine() -> None:
+    state, _ = make_state()
+    sc = with_shelf_in_a_row()
+    understand("agent 1 do not go to shelf 13", sc, state)
+    understand("all agents avoid shelf 13 for 20 s", sc, state)
+
+
+def test_a_point_on_a_pole_is_rejected() -> None:
+    text = "agent 3 go to (1.5, 2.3) now"
+    err = reject(text)
+    assert err.message.startswith("cannot go to (1.5, 2.3): the disc (1.5, 2.3) r = 0.2 m lies")
+    assert "pole 4" in err.message
+    assert err.position == text.index("(") == caret_column(err)
+
+
+def test_a_place_no_live_agent_can_reach_is_rejected() -> None:
+    sc = with_shelf_9_fenced_off()
+    state, _ = make_state()
+    text = "all agents go to shelf 9 now"
+    with pytest.raises(CommandError) as info:
+        understand(text, sc, state)
+    err = info.value
+    # no pose of the robots came: their scenario starts stand in
+    assert err.message == (
+        "cannot go to shelf 9: unreachable from agent 1 at (0.50, 2.30), agent 2 at (0.50, 0.90), "
+        "agent 3 at (0.90, 1.25): no collision-free path around the obstacles' clearances "
+        "reaches the disc (0.6, 4.1) r = 0.2 m"
+    )
+    assert err.position == text.index("shelf 9") == caret_column(err)
+    assert "address an agent on its side" in err.hint
+
+
+def test_an_agent_inside_the_fence_can_be_sent_there() -> None:
+    sc = with_shelf_9_fenced_off()
+    state, _ = make_state(live=(1, 2))
+    state.on_message(KEYS.pose("agent2"), Pose("agent2", 45.0, 0.4, 4.2, 0.0))
+    assert state.agent_position(2) == (0.4, 4.2)
+    u = understand("one agent go to shelf 9 now", sc, state)  # agent 2 can take it
+    assert [p.describe() for p in u.placed] == ["F[45,60] reach shelf 9 r=0.2 (soft)"]
+    with pytest.raises(CommandError) as info:
+        understand("agent 1 go to shelf 9 now", sc, state)  # agent 1 cannot
+    assert "unreachable from agent 1 at (0.50, 2.30):" in info.value.message
+
+
+def test_my_position_next_to_a_pole_is_fine() -> None:
+    # the person stands 0.45 m from pole 1: inside its clearance + d_r, but most of the 0.6 m goal
+    # disc around them is clear; the person is no obstacle of the scenario
+    state, _ = make_state(human=(1.05, 0.9))
+    u = understand("agent 1 and 2 go to my position now", SC, state)
+    assert [p.describe() for p in u.placed] == ["F[45,60] reach human r=0.6 (soft)"]
 
 
 # --- the echo, windows in mission time -----------------------------------------------------

@@ -48,3 +48,28 @@ def test_bad_scenario_names_the_field(tmp_path: Path) -> None:
     r = stlfleet("check", str(path))
     assert r.returncode == 2
     assert "agents[2].tasks[0].place" in r.stderr and "shelf 13" in r.stderr
+
+
+def _vineyard_with(tmp_path: Path, old: str, new: str) -> Path:
+    text = (ROOT / "scenarios" / "vineyard.toml").read_text()
+    assert text.count(old) == 1
+    path = tmp_path / "unsafe.toml"
+    path.write_text(text.replace(old, new))
+    return path
+
+
+def test_check_refuses_a_robot_on_a_pole(tmp_path: Path) -> None:
+    path = _vineyard_with(tmp_path, "start = [0.5, 2.3, 0.0]", "start = [1.5, 0.9, 0.0]")
+    r = stlfleet("check", str(path))
+    assert r.returncode == 2
+    assert "agents[0].start" in r.stderr and "pole" in r.stderr
+    assert "0.000 m" in r.stderr and r.stdout == ""
+
+
+def test_simulate_refuses_a_shelf_inside_a_poles_clearance(tmp_path: Path) -> None:
+    # shelf 5 moved onto the first vine row, between poles 1-3
+    path = _vineyard_with(tmp_path, "center = [1.9, 1.6]", "center = [1.9, 0.95]")
+    r = stlfleet("simulate", str(path), "--out", str(tmp_path / "run"), "--steps", "5", "-q")
+    assert r.returncode == 2
+    assert "places[4].center" in r.stderr
+    assert not (tmp_path / "run").exists()
