@@ -30,16 +30,19 @@ Late and lost messages:
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from planner.agent import AgentPlanner
+from planner.agent import AgentPlanner, MeasuredBody
 from planner.allocation import TaskSets, allocate, apply_command, bid
 from planner.commands import CommandError, command_tasks, parse_command
 from planner.dynamics import make_dynamics
+from planner.guidance import Disc
+from planner.prediction import PersonPrediction, predict_person
 from planner.priority import Rank, higher_priority, rank
 from planner.scenario import Scenario
 from planner.tunnel import PredictedPath
@@ -93,8 +96,13 @@ class AgentNode:
             cbf=sc.cbf,
             weights=sc.priority,
             agent_safe=sc.agent_safe,
+            method=sc.method,
+            obstacles=tuple(Disc(o.center, o.clearance, o.name) for o in sc.obstacles),
         )
         self.body = spec.body
+        self.tracks: dict[str, deque[tuple[float, float, float]]] = {}
+        self._violating = False
+        self._braking = False
         self.live: set[int] = set()
         self.poses: dict[str, Pose] = {}
         self.prev_poses: dict[str, Pose] = {}
@@ -131,9 +139,16 @@ class AgentNode:
     def receive(self, msg: Message) -> None:
         """Take in one decoded message from the bus (anything not for this agent is ignored)."""
         if isinstance(msg, Pose):
-            if msg.body in self.poses:
-                self.prev_poses[msg.body] = self.poses[msg.body]
+            old = self.poses.get(msg.body)
+            if old is not None and msg.t <= old.t:
+                return  # a repeat or an older pose: the track only moves forward
+            if old is not None:
+                self.prev_poses[msg.body] = old
             self.poses[msg.body] = msg
+            human = self.scenario.human
+            if human is not None and msg.body == human.body:
+                track = self.tracks.setdefault(msg.body, deque(maxlen=64))
+                track.append((msg.t, msg.x, msg.y))
         elif isinstance(msg, MValue) and msg.agent != self.agent_id:
             self.mvalues[msg.agent] = msg
         elif isinstance(msg, Plan) and msg.agent != self.agent_id:
@@ -168,22 +183,44 @@ class AgentNode:
             return None, "pose is not finite"
         return self.planner.dynamics.state_from_pose(*vals), ""
 
-    def human_path(self, t: float) -> PredictedPath | None:
+    def person_prediction(self, t: float) -> PersonPrediction | None:
+        """The tracked person over the horizon (``planner.prediction``): the scenario's
+        predictor, or where they stand now when the method runs as the paper wrote it."""
         human = self.scenario.human
-        if human is None or human.body not in self.poses:
+        track = self.tracks.get(human.body) if human is not None else None
+        if human is None or not track or t - track[-1][0] > 2.0:
             return None
-        pose = self.poses[human.body]
-        if t - pose.t > 2.0:
-            return None
-        pos = np.array([pose.x, pose.y])
-        prev = self.prev_poses.get(human.body)
-        if human.predictor == "constant_velocity" and prev is not None and pose.t > prev.t:
-            vel = (pos - np.array([prev.x, prev.y])) / (pose.t - prev.t)
-            n = self.scenario.nmpc.horizon + 1
-            dt = self.scenario.nmpc.dt
-            pts = pos + vel * (dt * np.arange(n))[:, None]
-            return PredictedPath(human.body, pose.t, dt, pts)
-        return PredictedPath.stationary(human.body, pose.t, pos)
+        arr = np.asarray(track, float)
+        model = human.predictor if self.scenario.method.predict_person else "constant_position"
+        return predict_person(
+            human.body,
+            arr[:, 0],
+            arr[:, 1:],
+            model,
+            self.scenario.nmpc.horizon,
+            self.scenario.nmpc.dt,
+            human.prediction,
+        )
+
+    def human_path(self, t: float) -> PredictedPath | None:
+        pp = self.person_prediction(t)
+        return None if pp is None else pp.path
+
+    def measured_robots(self, t: float) -> list[MeasuredBody]:
+        """Every other robot motion capture sees now, for the last safety layer: a live
+        neighbour runs the same filter (cooperative), any other robot is extrapolated."""
+        nb = set(self.neighbours())
+        out = []
+        for a in self.scenario.agents:
+            pose = self.poses.get(a.body)
+            if a.id == self.agent_id or pose is None or t - pose.t > self.timing.pose_max_age:
+                continue
+            vel = (0.0, 0.0)
+            prev = self.prev_poses.get(a.body)
+            if prev is not None and pose.t > prev.t:
+                vel = ((pose.x - prev.x) / (pose.t - prev.t), (pose.y - prev.y) / (pose.t - prev.t))
+            out.append(MeasuredBody(a.body, (pose.x, pose.y), vel, a.id in nb))
+        return out
 
     def neighbour_path(self, j: int, t: float) -> PredictedPath | None:
         plan = self.plans.get(j)
@@ -428,27 +465,23 @@ class AgentNode:
                 CmdVel(self.agent_id, t, step, tuple(0.0 for _ in range(self.planner.dynamics.nu)))
             )
             return out
-        higher = [
-            p for j in higher_priority(self.agent_id, ranking) if (p := self.neighbour_path(j, t))
-        ]
+        above = higher_priority(self.agent_id, ranking)
+        higher = [p for j in above if (p := self.neighbour_path(j, t))]
         higher += self.silent_robots(t)
+        lower = [
+            p for j in self.neighbours() if j not in above and (p := self.neighbour_path(j, t))
+        ]
         bodies: dict[str, PredictedPath] = {}
-        if (hp := self.human_path(t)) is not None:
-            bodies[hp.body] = hp
+        persons: dict[str, PersonPrediction] = {}
+        if (pp := self.person_prediction(t)) is not None:
+            persons[pp.path.body] = pp
         for j in self.live:
             if (pj := self.neighbour_path(j, t)) is not None:
                 bodies[pj.body] = pj
-        res = self.planner.step(t, x, higher, bodies)
-        if res.status != "ok":
-            self.emit(
-                {
-                    "t": t,
-                    "kind": "fallback",
-                    "agent": self.agent_id,
-                    "status": res.status,
-                    "solver_status": res.solver_status,
-                }
-            )
+        res = self.planner.step(
+            t, x, higher, bodies, lower=lower, robots=self.measured_robots(t), persons=persons
+        )
+        self._report(t, res)
         delta = next((r.delta for r in ranking if r.agent == self.agent_id), 0)
         out.append(CmdVel(self.agent_id, t, step, tuple(float(v) for v in res.u)))
         pos = res.plan.positions
@@ -475,11 +508,41 @@ class AgentNode:
                 delta,
                 float(self.my_m) if math.isfinite(self.my_m) else 1e12,
                 {k: _finite(v) for k, v in res.cbf.items()},
-                res.status if res.status != "ok" else "",
+                res.fallback,
                 _finite(res.b_hard, 1e3),
+                violation=res.violation,
+                safety=res.safety,
             )
         )
         return out
+
+    def _report(self, t: float, res: Any) -> None:
+        """Events for what a step did that is not ``ok``: fallbacks, hard slack, a broken hard
+        CBF (once per episode), a brake (once per episode), slots the solver had no room for."""
+        base = {"t": t, "agent": self.agent_id}
+        if res.fallback or res.status == "hard_slack":
+            self.emit(
+                base
+                | {
+                    "kind": "fallback",
+                    "status": res.fallback or res.status,
+                    "solver_status": res.solver_status,
+                    "eps_h": _finite(res.eps_h),
+                }
+            )
+        if res.violation and not self._violating:
+            self.emit(
+                base | {"kind": "hard_violation", "reason": res.violation, "b_hard": res.b_hard}
+            )
+        self._violating = bool(res.violation)
+        if res.safety == "brake" and not self._braking:
+            reason = ", ".join(res.safety_binding) or "no safe input"
+            self.emit(base | {"kind": "safety_brake", "reason": f"nothing safe: {reason}"})
+        self._braking = res.safety == "brake"
+        if res.dropped_slots:
+            self.emit(
+                base | {"kind": "dropped_slots", "hard": res.dropped_hard, "soft": res.dropped_soft}
+            )
 
 
 COMMAND_CLOCK_TOLERANCE = 2.0

@@ -51,6 +51,7 @@ from human_console.state import (
     LiveNotice,
     MissionOverNotice,
     Notice,
+    SafetyNotice,
     SentCommand,
     understand,
 )
@@ -214,6 +215,8 @@ class ConsoleApp:
                     self.tracker.on_lost(notice.agent)
                 if not self.quiet_live:
                     self.print(render.render_live(notice.agent, notice.alive, self.state))
+            elif isinstance(notice, SafetyNotice):
+                self.print(render.render_safety(notice), soft_wrap=True)
             elif isinstance(notice, MissionOverNotice):
                 self.print(f"mission over at t={notice.t:.1f} s (the fleet clock stopped)")
 
@@ -323,6 +326,7 @@ class FleetLink:
             k.acks(),
             k.events(),
             k.pose(self.state.human_body),
+            *(k.pose(a.body) for a in self.state.scenario.agents),
             k.clock(),
         ):
             self.bus.subscribe(expr, self.inbox.handler)

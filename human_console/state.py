@@ -3,13 +3,17 @@
 :class:`FleetState` is fed from Zenoh (a pump thread drains an :class:`~protocol.transport.Inbox`
 and calls :meth:`FleetState.on_sample` / :meth:`FleetState.on_liveliness`) but is pure itself:
 no zenoh import, no thread of its own, wall time injected. It keeps the live agents (liveliness
-tokens), the latest Telemetry, TaskList, human Pose and Clock, and the acknowledgements and
-allocation events of every command id.
+tokens), the latest Telemetry, TaskList, human Pose and Clock, per agent the health of its
+steps (NMPC fallbacks, steps that broke a hard constraint with the last reason, hard slacks,
+filtered and braked commands), and the acknowledgements and allocation events of every command id.
+Safety events of the agents (``hard_violation``, ``safety_brake``, ``deadlock``,
+``deadlock_resolved``) become :class:`SafetyNotice` items for the person.
 
 :func:`understand` is the console's check of a typed command before anything is sent: the
 planner's parser and Table II mapping (:mod:`planner.commands`), then the live fleet (the
-addressed agents must be live, "my position" needs a fresh human pose), then the windows in
-*mission* time by the priority rules of section IV (:func:`planner.allocation.shift_for`).
+addressed agents must be live, "my position" needs a fresh human pose, a goal must be clear
+of the obstacles and reachable), then the windows in *mission* time by the priority rules of
+section IV (:func:`planner.allocation.shift_for`).
 :class:`CommandTracker` follows a sent command until every live agent answered or the
 acknowledgement timeout passed.
 """
@@ -26,10 +30,22 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from planner.allocation import shift_for, work_end
-from planner.commands import CommandError, HumanTasks, ParsedCommand, command_tasks, parse_command
+from planner.commands import (
+    AndTask,
+    Atom,
+    CommandError,
+    HumanTasks,
+    NotTask,
+    ParsedCommand,
+    TaskExpr,
+    UntilTask,
+    command_tasks,
+    parse_command,
+)
 from planner.evaluation import task_from_record
 from planner.scenario import Scenario
 from planner.stl import Task
+from planner.validation import place_problem, unreachable_reason
 from protocol.codec import DropCounter
 from protocol.keys import Keys
 from protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
@@ -47,6 +63,7 @@ __all__ = [
     "MissionOverNotice",
     "Notice",
     "PlacedTask",
+    "SafetyNotice",
     "SentCommand",
     "Understood",
     "human_words",
@@ -58,6 +75,13 @@ HUMAN_MAX_AGE = 2.0
 is not a tracked human (the agents' own limit for the human's prediction)."""
 
 _SUBSCRIBED = (Telemetry, TaskList, Ack, Event, Pose, Clock)
+
+SAFETY_EVENTS = ("hard_violation", "safety_brake", "deadlock", "deadlock_resolved")
+"""Agent event kinds the console tells the person about as they come."""
+
+SAFETY_NOTICE_GAP = 1.0
+"""s of mission time: a safety event of the same agent and kind within this long of the last
+one told is counted, not told (a violation lasting many steps is one notice per second)."""
 
 
 # --- records -------------------------------------------------------------------------------
@@ -85,12 +109,20 @@ class AgentTasks:
 
 @dataclass(frozen=True)
 class AgentHealth:
-    """Solver health of one agent as seen by this console (counts since the console started)."""
+    """Step health of one agent as seen by this console (counts since the console started):
+    steps not ``"ok"``, NMPC fallbacks, steps that broke a hard constraint (with the last
+    reason and its mission time), hard slacks, safety-filtered and braked commands."""
 
     steps: int = 0
     not_ok: int = 0
     fallbacks: int = 0
     last_fallback: str = ""
+    hard_violations: int = 0
+    last_violation: str = ""
+    last_violation_t: float | None = None
+    hard_slack: int = 0
+    filtered: int = 0
+    brakes: int = 0
 
 
 @dataclass(frozen=True)
@@ -128,7 +160,19 @@ class MissionOverNotice:
     t: float
 
 
-Notice = AckNotice | AllocationNotice | LiveNotice | MissionOverNotice
+@dataclass(frozen=True)
+class SafetyNotice:
+    """A safety event of one agent (kind in :data:`SAFETY_EVENTS`) with its JSON detail;
+    ``suppressed`` counts the events of the same agent and kind not told since the last one."""
+
+    agent: int
+    t: float
+    kind: str
+    detail: Mapping[str, Any]
+    suppressed: int = 0
+
+
+Notice = AckNotice | AllocationNotice | LiveNotice | MissionOverNotice | SafetyNotice
 
 
 def _scenario_tasks(scenario: Scenario, agent_id: int) -> tuple[Task, ...]:
@@ -222,12 +266,16 @@ class FleetState:
             for a in scenario.agent_ids
         }
         self._human: Pose | None = None
+        self._agent_bodies = {a.body: a.id for a in scenario.agents}
+        self._agent_poses: dict[int, Pose] = {}
         self._human_at = 0.0
         self._clock: Clock | None = None
         self._clock_at = 0.0
         self._mission_over = False
         self._acks: dict[str, dict[int, Ack]] = {}
         self._allocations: dict[str, dict[int, Allocation]] = {}
+        self._safety_told: dict[tuple[int, str], float] = {}
+        self._safety_suppressed: dict[tuple[int, str], int] = {}
         self.drops = DropCounter()
 
     # -- feeding -----------------------------------------------------------------------------
@@ -268,6 +316,9 @@ class FleetState:
             if msg.body == self.human_body:
                 with self._lock:
                     self._human, self._human_at = msg, self._now()
+            elif msg.body in self._agent_bodies:
+                with self._lock:
+                    self._agent_poses[self._agent_bodies[msg.body]] = msg
             return []
         if getattr(msg, "agent", None) not in self.scenario.agent_ids:
             self.drops.drop("wrong_sender", key, "not an agent of this scenario")
@@ -300,11 +351,24 @@ class FleetState:
             self._telemetry[msg.agent] = msg
             self._telemetry_at[msg.agent] = self._now()
             h = self._health.get(msg.agent, AgentHealth())
+            # an NMPC failure: the status says so, or the fallback chain named its command
+            fell_back = msg.status.startswith("fallback") or (
+                bool(msg.fallback) and msg.fallback not in ("hard_violation", "hard_slack")
+            )
+            violated = msg.status == "hard_violation"
             self._health[msg.agent] = AgentHealth(
                 steps=h.steps + 1,
                 not_ok=h.not_ok + (msg.status != "ok"),
-                fallbacks=h.fallbacks + bool(msg.fallback),
-                last_fallback=msg.fallback or h.last_fallback,
+                fallbacks=h.fallbacks + fell_back,
+                last_fallback=(msg.fallback or msg.status) if fell_back else h.last_fallback,
+                hard_violations=h.hard_violations + violated,
+                last_violation=(msg.violation or "hard CBF broken")
+                if violated
+                else h.last_violation,
+                last_violation_t=msg.t if violated else h.last_violation_t,
+                hard_slack=h.hard_slack + (msg.status == "hard_slack"),
+                filtered=h.filtered + (msg.safety == "filtered"),
+                brakes=h.brakes + (msg.safety == "brake"),
             )
 
     def _on_tasks(self, msg: TaskList, key: str) -> None:
@@ -320,12 +384,31 @@ class FleetState:
             self._tasks[msg.agent] = AgentTasks(msg.agent, msg.t, tasks, "agent", self._now())
 
     def _on_event(self, msg: Event) -> list[Notice]:
+        if msg.kind in SAFETY_EVENTS:
+            return self._on_safety_event(msg)
         alloc = parse_allocation(msg)
         if alloc is None:
             return []
         with self._lock:
             self._allocations.setdefault(alloc.command_id, {})[alloc.agent] = alloc
         return [AllocationNotice(alloc)]
+
+    def _on_safety_event(self, msg: Event) -> list[Notice]:
+        try:
+            detail = json.loads(msg.detail) if msg.detail else {}
+        except ValueError:
+            detail = {"reason": msg.detail}
+        if not isinstance(detail, dict):
+            detail = {"reason": str(detail)}
+        key = (msg.agent, msg.kind)
+        with self._lock:
+            last = self._safety_told.get(key)
+            if last is not None and 0.0 <= msg.t - last < SAFETY_NOTICE_GAP:
+                self._safety_suppressed[key] = self._safety_suppressed.get(key, 0) + 1
+                return []
+            self._safety_told[key] = msg.t
+            suppressed = self._safety_suppressed.pop(key, 0)
+        return [SafetyNotice(msg.agent, msg.t, msg.kind, detail, suppressed)]
 
     # -- queries -----------------------------------------------------------------------------
 
@@ -375,6 +458,12 @@ class FleetState:
             if self._clock is not None and self._clock.step >= 0:
                 age = max(age, self._clock.t - self._human.t)
             return age
+
+    def agent_position(self, agent: int) -> tuple[float, float] | None:
+        """The agent's (x, y) m from its latest pose, None if no pose of it came."""
+        with self._lock:
+            pose = self._agent_poses.get(agent)
+            return None if pose is None else (pose.x, pose.y)
 
     def human_position(self) -> tuple[float, float] | None:
         """The tracked human (x, y) m if its pose is fresh, else None."""
@@ -508,11 +597,81 @@ def _live_list(live: Sequence[int]) -> str:
     return ", ".join(map(str, live)) if live else "none"
 
 
+_GOAL_VERBS = frozenset({"go", "stay", "pick", "bring"})
+
+
+def _goal_atoms(expr: TaskExpr) -> list[Atom]:
+    """The atoms whose target a robot must get into: go, stay, pick, bring (not negated)."""
+    if isinstance(expr, Atom):
+        return [expr] if expr.verb in _GOAL_VERBS else []
+    if isinstance(expr, NotTask):
+        return []
+    if isinstance(expr, UntilTask):
+        return _goal_atoms(expr.left) + _goal_atoms(expr.right)
+    assert isinstance(expr, AndTask)
+    return [a for item in expr.items for a in _goal_atoms(item)]
+
+
+def _goal_disc(
+    atom: Atom, scenario: Scenario, human: tuple[float, float] | None
+) -> tuple[tuple[float, float], float] | None:
+    """Centre and radius (m) of the disc the atom sends a robot into (as Table II maps it)."""
+    t = atom.target
+    if t is None:
+        return None
+    if t.kind == "place" and t.name in scenario.places:
+        place = scenario.places[t.name]
+        return place.center, place.radius
+    if t.kind == "point" and t.point is not None:
+        return t.point, scenario.defaults.point_radius
+    if t.kind == "human" and human is not None:
+        return human, scenario.defaults.human_radius
+    return None
+
+
+def _position(scenario: Scenario, state: FleetState, agent: int) -> tuple[float, float]:
+    """The agent's latest pose, or its start while none came (no robot leaves the free region
+    it starts in, so what it can reach is the same)."""
+    pos = state.agent_position(agent)
+    if pos is None:
+        x, y, _ = scenario.agent(agent).start
+        pos = (x, y)
+    return pos
+
+
+def _check_goals(
+    text: str,
+    parsed: ParsedCommand,
+    scenario: Scenario,
+    state: FleetState,
+    takers: Sequence[int],
+    human: tuple[float, float] | None,
+) -> None:
+    """Reject a goal that lies inside an obstacle's clearance, or that no taker can reach."""
+    for atom in _goal_atoms(parsed.task):
+        disc = _goal_disc(atom, scenario, human)
+        if disc is None or atom.target is None:
+            continue
+        centre, radius = disc
+        why = place_problem(scenario, centre, radius)
+        hint = "choose a place or point clear of the obstacles, e.g. a shelf from the scenario"
+        if why is None and takers:
+            at = {a: _position(scenario, state, a) for a in takers}
+            if all(place_problem(scenario, centre, radius, start=p) for p in at.values()):
+                where = ", ".join(f"agent {a} at ({p[0]:.2f}, {p[1]:.2f})" for a, p in at.items())
+                why = unreachable_reason(where, centre, radius)
+                hint = "the obstacles close it off: address an agent on its side, or pick another"
+        if why is not None:
+            raise CommandError(f"cannot {atom.describe()}: {why}", text, atom.target.start, hint)
+
+
 def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
     """Check ``text`` as the agents will read it and against the live fleet; place its windows
     in mission time. Raises :class:`CommandError` (message, position, hint) when the command
     must not be sent: it does not parse, names an unknown agent or place, addresses an agent
-    that is not live, needs the human without a fresh human pose, or no agent is live."""
+    that is not live, needs the human without a fresh human pose, no agent is live, or sends a
+    robot to a goal inside an obstacle's clearance or out of reach of every agent that would
+    take it (:func:`planner.validation.place_problem`)."""
     parsed = parse_command(text, places=list(scenario.places), agent_ids=scenario.agent_ids)
     live = state.live
     first_task = parsed.atoms()[0].start if parsed.atoms() else len(text)
@@ -570,6 +729,7 @@ def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
     t_now = state.mission_time()
     t_h = 0.0 if t_now is None else t_now
     takers = tuple(a for a in subj.agents if a in live) if subj.kind == "agents" else live
+    _check_goals(text, parsed, scenario, state, takers, human)
     prio = parsed.priority
     starts: dict[int, float] = {}
     for a in live:

@@ -23,13 +23,31 @@ from planner.allocation import TaskSets
 from planner.cbf import INACTIVE, CbfParams, CbfSchedule, design_gamma
 from planner.cbf_qp import CbfTerm, solve_cbf_qp
 from planner.dynamics import Dynamics
+from planner.guidance import Disc, RoadMap, Waypoint, roadmap_for
 from planner.nmpc import NmpcConfig, NmpcInput, NmpcSolution, NmpcSolver, Slots
+from planner.prediction import PersonPrediction
 from planner.priority import PriorityWeights, SmoothnessIntegral, m_value, planar_velocity
+from planner.safety import Hazard, MethodConfig, SafetyParams, Wall, safety_filter
 from planner.stl import Predicate, Task
 from planner.tunnel import PredictedPath, tunnel_stage_centres
 
 _SHIFT_TOLERANCE = 5e-3  # m: a shifted plan may violate a hard CBF by at most this much
 _PLAN_DRIFT = 0.05  # m: a shifted plan is only used if the robot is where it predicted
+HARD_TOLERANCE = 1e-3
+"""m: a measured state whose hard CBF b = h − γ is below −HARD_TOLERANCE breaks it."""
+_PERSON_MOVED = 0.05  # m: a standing person's disc in the road map follows them past this
+
+
+@dataclass(frozen=True)
+class MeasuredBody:
+    """Another robot as motion capture sees it at the current time: position (m), velocity
+    (m/s), and whether it runs the same safety filter (a live agent, which takes half of every
+    shared decrease) or not (a silent robot, whose motion is extrapolated)."""
+
+    body: str
+    position: tuple[float, float]
+    velocity: tuple[float, float] = (0.0, 0.0)
+    cooperative: bool = True
 
 
 @dataclass(frozen=True)
@@ -38,16 +56,25 @@ class StepResult:
 
     u: np.ndarray
     plan: PredictedPath
-    status: str  # "ok" or "fallback:shifted" / "fallback:cbf_qp" / "fallback:stop"
+    # "ok", "hard_violation" (the measured state breaks a hard CBF), "hard_slack" (P3 needed
+    # ε_H above the solver tolerance), "fallback:shifted" / "fallback:cbf_qp" / "fallback:stop"
+    status: str
     solver_status: str
     iterations: int
     solver_ms: float
     eps_h: float
     eps_s: float
     cbf: dict[str, float]  # b_k(x, t) of every engaged non-tunnel task, by uid
-    b_hard: float  # min of the hard CBFs (incl. tunnels, eq. 24) at the current state and time
+    b_hard: float  # min hard CBF at the measured state: tasks, other robots, walls
     dropped_slots: int
     unknown_bodies: tuple[str, ...]
+    fallback: str = ""  # the fallback that made the command when P3 failed ("fallback:…")
+    violation: str = ""  # which hard CBF the measured state breaks, and by how much
+    safety: str = ""  # "" (command as planned), "filtered" or "brake" (last safety layer)
+    safety_binding: tuple[str, ...] = ()
+    dropped_hard: int = 0
+    dropped_soft: int = 0
+    guided: Mapping[str, Waypoint] = field(default_factory=dict)  # by task uid
 
 
 @dataclass
@@ -62,6 +89,9 @@ class AgentPlanner:
     cbf: CbfParams = field(default_factory=CbfParams)
     weights: PriorityWeights = field(default_factory=PriorityWeights)
     agent_safe: float = 0.4
+    method: MethodConfig = field(default_factory=MethodConfig)
+    safety: SafetyParams = field(default_factory=SafetyParams)
+    obstacles: tuple[Disc, ...] = ()  # static clearance discs for the guidance road map
 
     def __post_init__(self) -> None:
         self.solver = NmpcSolver(self.dynamics, self.nmpc)
@@ -70,6 +100,7 @@ class AgentPlanner:
         self.smoothness = SmoothnessIntegral()
         self.u_prev = np.zeros(self.dynamics.nu)
         self._last: tuple[float, NmpcSolution] | None = None  # (t of solve, solution)
+        self._person_discs: dict[str, Disc] = {}
 
     # -- priority --------------------------------------------------------------------------
     def m_value(self, t: float, x: np.ndarray) -> tuple[float, dict[str, float]]:
@@ -104,21 +135,50 @@ class AgentPlanner:
         times: np.ndarray,
         bodies: Mapping[str, PredictedPath],
         unknown: set[str],
+        *,
+        t: float = 0.0,
+        persons: Mapping[str, PersonPrediction] | None = None,
+        guided: Mapping[int, Waypoint] | None = None,
     ) -> list[tuple[np.ndarray, np.ndarray, float, float]]:
+        """One slot per engaged task: (centres (N, 2), γ (N,), radius, sign). A guided reach task
+        is centred on its waypoint with the effective radius r − D(w) (``planner.guidance``); an
+        avoid task tracking a walking person has its γ raised by the predictor's radius growth
+        (b = ‖p − c‖ − r − γ, so a larger γ is a larger safe radius)."""
         slots = []
-        for task, g in zip(tasks, gammas, strict=True):
+        for k, (task, g) in enumerate(zip(tasks, gammas, strict=True)):
             if np.all(g <= INACTIVE):
                 continue
             pred = task.predicate
-            if pred.body is None:
+            radius = pred.radius
+            if guided and k in guided:
+                centres, g, radius = self._carrot(guided[k], pred.radius, g)
+            elif pred.body is None:
                 centres = np.tile(np.asarray(pred.center, float), (times.size, 1))
             elif pred.body in bodies:
                 centres = bodies[pred.body].at(times)
+                person = (persons or {}).get(pred.body)
+                if person is not None and pred.kind == "avoid" and person.growth > 0:
+                    g = np.where(g > INACTIVE, g + person.extra_radius(times - t), g)
             else:
                 unknown.add(pred.body)
                 continue
-            slots.append((centres, g, pred.radius, pred.sign))
+            slots.append((centres, g, radius, pred.sign))
         return slots
+
+    def _carrot(
+        self, wp: Waypoint, r: float, g: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """The slot of a guided reach task: at stage k the centre is the point P(s_k) of the
+        shortest path at arc length s_k = D(p) − r + γ_k + ρ (clipped to the path), a carrot
+        that leads the γ ramp by ρ = ``guidance_lead``. With radius r − D(p) and γ′_k = γ_k − s_k
+        the stage constraint is b = r − D(P(s_k)) − ‖p_k − P(s_k)‖ − γ_k ≥ 0 — within ρ of the
+        carrot when on schedule — and since D(P(s)) ≥ ‖P(s) − c‖ it implies the task's own
+        b = r − ‖p_k − c‖ − γ_k ≥ 0 (eq. 6). One fixed waypoint instead would demand the robot
+        sit on it (a radius below zero) as soon as the ramp outruns ‖p − w‖."""
+        L = wp.distance
+        on = g > INACTIVE
+        s_k = np.where(on, np.clip(L - r + g + self.cbf.guidance_lead, 0.0, L), 0.0)
+        return wp.along(s_k), np.where(on, g - s_k, g), r - L
 
     @staticmethod
     def _pack(
@@ -133,14 +193,23 @@ class AgentPlanner:
         return s
 
     def _tunnel_slots(
-        self, p: np.ndarray, t: float, times: np.ndarray, higher: Sequence[PredictedPath]
+        self,
+        p: np.ndarray,
+        t: float,
+        times: np.ndarray,
+        paths: Sequence[PredictedPath],
+        *,
+        stages: int | None = None,
+        pad: bool = True,
     ) -> tuple[list, list[float]]:
-        """Two slots per higher-priority neighbour (eq. 24 sampled at both ends of each step),
-        padded by ``tunnel_margin``; also returns each tunnel's CBF value now (unpadded)."""
+        """Two slots per neighbour path (eq. 24 sampled at both ends of each step): the
+        higher-priority neighbours' over the whole horizon, padded by ``tunnel_margin``; the
+        lower-priority neighbours' (two-way avoidance) over the first ``stages`` stages, unpadded.
+        Also returns each tunnel's CBF value now (unpadded)."""
         N, dt = self.nmpc.horizon, self.nmpc.dt
-        radius = self.agent_safe + self.cbf.tunnel_margin
+        radius = self.agent_safe + (self.cbf.tunnel_margin if pad else 0.0)
         slots, now = [], []
-        for path in higher:
+        for path in paths:
             stage = tunnel_stage_centres(path, t, dt, N)  # (N, 2, 2)
             h0 = float(np.linalg.norm(p - path.at(t)[0]) - self.agent_safe)
             probe = Task(
@@ -153,6 +222,8 @@ class AgentPlanner:
             )
             gamma = design_gamma(probe, h0, t, self.cbf)
             g = gamma(times)
+            if stages is not None:
+                g = np.where(np.arange(N) < stages, g, INACTIVE)
             slots.append((stage[:, 0, :], g, radius, -1.0))
             slots.append((stage[:, 1, :], g, radius, -1.0))
             now.append(h0 - float(gamma(t)))
@@ -184,6 +255,168 @@ class AgentPlanner:
         hi = np.maximum(np.array([x1, y1]), p + 1e-4)
         return np.tile(lo, (N, 1)), np.tile(hi, (N, 1))
 
+    # -- guidance beyond the horizon ------------------------------------------------------------
+    def roadmap(self, persons: Mapping[str, PersonPrediction]) -> RoadMap:
+        """The road map of the static obstacles and every standing person (a walking person is
+        a moving obstacle, avoided through the prediction instead). A standing person's disc only
+        moves when they do by more than 5 cm, so motion-capture noise does not rebuild it."""
+        for body, pp in persons.items():
+            if not pp.standing:
+                self._person_discs.pop(body, None)
+                continue
+            c = pp.path.positions[-1]
+            old = self._person_discs.get(body)
+            if old is None or float(np.hypot(*(np.asarray(old.centre) - c))) > _PERSON_MOVED:
+                radius = next(
+                    (
+                        k.predicate.radius
+                        for k in self.tasks.hard
+                        if k.predicate.body == body and k.predicate.kind == "avoid"
+                    ),
+                    None,
+                )
+                if radius is not None:
+                    self._person_discs[body] = Disc((float(c[0]), float(c[1])), radius, body)
+        for body in [b for b in self._person_discs if b not in persons]:
+            del self._person_discs[body]
+        discs = self.obstacles + tuple(self._person_discs[b] for b in sorted(self._person_discs))
+        return roadmap_for(self.arena_inner, discs)
+
+    def _guide(
+        self,
+        tasks: Sequence[Task],
+        p: np.ndarray,
+        t: float,
+        persons: Mapping[str, PersonPrediction],
+    ) -> dict[int, Waypoint]:
+        """Waypoints for the static reach tasks that are not finished (their goal not in sight:
+        a task whose goal is in sight keeps its own centre and radius)."""
+        if not self.method.guidance:
+            return {}
+        last = max((k.b for k in tasks), default=0.0)
+        wanted = [
+            k
+            for k, task in enumerate(tasks)
+            if task.predicate.kind == "reach"
+            and task.predicate.body is None
+            and (task.b >= t or task.b >= last)
+        ]
+        if not wanted:
+            return {}
+        rm = self.roadmap(persons)
+        out: dict[int, Waypoint] = {}
+        seen: dict[tuple[tuple[float, float], float], Waypoint | None] = {}
+        for k in wanted:
+            pred = tasks[k].predicate
+            key = (pred.center, pred.radius)
+            if key not in seen:
+                seen[key] = rm.waypoint(p, pred.center, pred.radius)
+            wp = seen[key]
+            if wp is not None and not wp.direct:
+                out[k] = wp
+        return out
+
+    # -- the last safety layer ------------------------------------------------------------------
+    def _hazards(
+        self,
+        hard_tasks: Sequence[Task],
+        active_now: np.ndarray,
+        t: float,
+        bodies: Mapping[str, PredictedPath],
+        persons: Mapping[str, PersonPrediction],
+        robots: Sequence[MeasuredBody],
+    ) -> list[Hazard]:
+        """Every hard avoid constraint against measured positions (planner.safety): engaged hard
+        avoid tasks (obstacles, the person, avoid commands), and every other robot at d_safe."""
+        margin = self.cbf.gamma_inf_avoid
+        dt = self.nmpc.dt
+        out: list[Hazard] = []
+        for task, on in zip(hard_tasks, active_now, strict=True):
+            pred = task.predicate
+            if not on or pred.kind != "avoid":
+                continue
+            name = task.label or task.uid
+            if pred.body is None:
+                out.append(Hazard(name, pred.center, pred.radius + margin))
+            elif pred.body in persons:
+                pp = persons[pred.body]
+                c = pp.path.at(t)[0]
+                moving = not pp.standing
+                out.append(
+                    Hazard(
+                        name,
+                        (float(c[0]), float(c[1])),
+                        pred.radius + margin + (self.safety.person_margin if moving else 0.0),
+                        (pp.velocity[0] * dt, pp.velocity[1] * dt),
+                    )
+                )
+            elif pred.body in bodies:
+                c = bodies[pred.body].at(t)[0]
+                out.append(Hazard(name, (float(c[0]), float(c[1])), pred.radius + margin))
+        for r in robots:
+            out.append(
+                Hazard(
+                    r.body,
+                    r.position,
+                    self.agent_safe + margin,
+                    (0.0, 0.0) if r.cooperative else (r.velocity[0] * dt, r.velocity[1] * dt),
+                    0.5 if r.cooperative else 1.0,
+                )
+            )
+        return out
+
+    def _walls(self, p: np.ndarray) -> list[Wall]:
+        """The arena sides (eq. 16), relaxed to the robot's position when it is already past one
+        (mocap noise, a push) so the filter never demands a jump back."""
+        x0, y0, x1, y1 = self.arena_inner
+        return [
+            Wall("wall x0", 0, min(x0, float(p[0])), 1.0),
+            Wall("wall y0", 1, min(y0, float(p[1])), 1.0),
+            Wall("wall x1", 0, max(x1, float(p[0])), -1.0),
+            Wall("wall y1", 1, max(y1, float(p[1])), -1.0),
+        ]
+
+    def _measured_hard(
+        self,
+        p: np.ndarray,
+        hard_tasks: Sequence[Task],
+        h_hard: np.ndarray,
+        g_now: np.ndarray,
+        robots: Sequence[MeasuredBody],
+    ) -> tuple[float, str]:
+        """The smallest hard CBF at the measured state — min(b, h) with b = h − γ of every engaged
+        hard task, and ‖p − p_j‖ − d_safe − γ∞ against every other robot as mocap sees it — and
+        what it is."""
+        worst, what = float("inf"), ""
+        for task, h, g in zip(hard_tasks, h_hard, g_now, strict=True):
+            # a recovery ramp (γ < 0) keeps b ≥ 0 inside the set: the predicate itself counts too
+            b = min(h - g, h)
+            if g > INACTIVE and h < 1e3 and b < worst:
+                worst, what = (
+                    float(b),
+                    f"{task.label or task.uid}: h = {h:+.4f} m, b = {h - g:+.4f}",
+                )
+        g_inf = self.cbf.gamma_inf_avoid
+        for r in robots:
+            d = float(np.hypot(p[0] - r.position[0], p[1] - r.position[1]))
+            b = d - self.agent_safe - g_inf
+            if b < worst:
+                worst, what = b, f"{r.body} at {d:.3f} m (d_safe {self.agent_safe:g}): b = {b:+.4f}"
+        return worst, what
+
+    def _outside_walls(self, p: np.ndarray) -> str:
+        """Which arena side (eq. 16) the measured position is past by more than the tolerance."""
+        x0, y0, x1, y1 = self.arena_inner
+        for name, b in (
+            ("wall x0", p[0] - x0),
+            ("wall y0", p[1] - y0),
+            ("wall x1", x1 - p[0]),
+            ("wall y1", y1 - p[1]),
+        ):
+            if b < -HARD_TOLERANCE:
+                return f"{name}: {b:+.4f} m outside"
+        return ""
+
     # -- the control step --------------------------------------------------------------------
     def step(
         self,
@@ -191,11 +424,22 @@ class AgentPlanner:
         x: np.ndarray,
         higher: Sequence[PredictedPath] = (),
         bodies: Mapping[str, PredictedPath] | None = None,
+        *,
+        lower: Sequence[PredictedPath] = (),
+        robots: Sequence[MeasuredBody] = (),
+        persons: Mapping[str, PersonPrediction] | None = None,
     ) -> StepResult:
         """Algorithm 1 lines 10–13 at mission time t: tunnels against the ``higher``-priority
-        neighbours' predicted paths, CBF slots, P3, fallbacks. ``bodies`` are predictions of
-        tracked bodies (the human, other agents) named by body-tracking predicates."""
+        neighbours' predicted paths (and, two-way, the first stages of the ``lower``-priority
+        ones'), CBF slots (guided reach tasks, predicted persons), P3, fallbacks, then the last
+        safety layer against the measured ``robots``, persons, obstacles and walls.
+
+        ``bodies`` are predictions of tracked bodies named by body-tracking predicates;
+        ``persons`` the predictions of tracked people (their paths join ``bodies``)."""
         bodies = dict(bodies or {})
+        persons = dict(persons or {})
+        for body, pp in persons.items():
+            bodies[body] = pp.path
         x = np.asarray(x, dtype=float)
         p = self.dynamics.position(x)
         N, dt = self.nmpc.horizon, self.nmpc.dt
@@ -204,21 +448,28 @@ class AgentPlanner:
         unknown: set[str] = set()
 
         hard_tasks, soft_tasks = list(self.tasks.hard), list(self.tasks.soft)
+        guided = self._guide(soft_tasks, p, t, persons)
         h_hard = self._h_now(hard_tasks, p, bodies, t)
         h_soft = self._h_now(soft_tasks, p, bodies, t)
+        for k, wp in guided.items():  # the path length, not the straight line (h_w ≤ h)
+            h_soft[k] = soft_tasks[k].predicate.radius - wp.distance
         g_hard_all = self.hard_schedule.gammas(hard_tasks, h_hard, t, times_all)
         g_soft_all = self.soft_schedule.gammas(soft_tasks, h_soft, t, times_all)
         g_hard, g_soft = g_hard_all[:, 1:], g_soft_all[:, 1:]
 
-        tunnel, tunnel_now = self._tunnel_slots(p, t, times, higher)
-        static = self._fill(hard_tasks, g_hard, times, bodies, unknown)
+        tunnel, _ = self._tunnel_slots(p, t, times, higher)
+        if self.method.two_way_stages > 0 and lower:
+            tunnel += self._tunnel_slots(
+                p, t, times, lower, stages=self.method.two_way_stages, pad=False
+            )[0]
+        static = self._fill(hard_tasks, g_hard, times, bodies, unknown, t=t, persons=persons)
         hard_slots = [s for s in tunnel + static if self._may_bind(s, p, times - t)]
         # most critical first when there are more than the solver has room for
         hard_slots.sort(key=lambda s: float(np.min(self._margin(s, p))))
-        dropped = max(0, len(hard_slots) - self.nmpc.n_hard)
-        soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown)
+        dropped_hard = max(0, len(hard_slots) - self.nmpc.n_hard)
+        soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown, guided=guided)
         soft_slots.sort(key=lambda s: int(np.argmax(s[1] > INACTIVE)))
-        dropped += max(0, len(soft_slots) - self.nmpc.n_soft)
+        dropped_soft = max(0, len(soft_slots) - self.nmpc.n_soft)
 
         hard = self._pack(hard_slots, min(len(hard_slots), self.nmpc.n_hard), N)
         soft = self._pack(soft_slots, min(len(soft_slots), self.nmpc.n_soft), N)
@@ -226,23 +477,38 @@ class AgentPlanner:
         inp = NmpcInput(x, self.u_prev, hard, soft, lo, hi)
         sol = self.solver.solve(inp)
 
-        cbf_now, hard_now = {}, list(tunnel_now)
+        cbf_now = {}
         for tasks, h, g in ((hard_tasks, h_hard, g_hard_all), (soft_tasks, h_soft, g_soft_all)):
             for task, hk, gk in zip(tasks, h, g, strict=True):
                 if gk[0] > INACTIVE and hk < 1e3:
                     cbf_now[task.uid or task.label] = float(hk - gk[0])
-                    if task.hard:
-                        hard_now.append(float(hk - gk[0]))
-        b_hard = min(hard_now, default=float("inf"))
+        b_hard, worst = self._measured_hard(p, hard_tasks, h_hard, g_hard_all[:, 0], robots)
 
         status = "ok"
+        eps_h = float(np.max(sol.eps_h)) if sol.ok else float("nan")
         if sol.ok:
             u = self.dynamics.clip_u(sol.U[0])
             X = sol.X
             self._last = (t, sol)
+            if eps_h > self.nmpc.tol:
+                status = "hard_slack"
         else:
             u, X, status = self._fallback(t, x, hard, lo, hi)
+        fallback = status if status.startswith("fallback") else ""
         u = self.dynamics.clip_u(u)
+        safety, binding = "", ()
+        if self.method.safety_filter:
+            hazards = self._hazards(
+                hard_tasks, g_hard_all[:, 0] > INACTIVE, t, bodies, persons, robots
+            )
+            fr = safety_filter(self.dynamics, x, u, dt, hazards, self._walls(p), self.safety)
+            if fr.action != "nominal":
+                safety, binding, u = fr.action, fr.binding, fr.u
+                if fr.action == "brake":  # the plan no longer says where the robot goes
+                    X = np.repeat(x[None, :], N + 1, axis=0)
+        violation = worst if b_hard < -HARD_TOLERANCE else self._outside_walls(p)
+        if violation:
+            status = "hard_violation"
         f, gm = self.dynamics.f_g(x)
         self.smoothness.add(planar_velocity(f, gm, u), dt)
         self.u_prev = u
@@ -254,12 +520,19 @@ class AgentPlanner:
             solver_status=sol.status,
             iterations=sol.iterations,
             solver_ms=sol.solver_ms,
-            eps_h=float(np.max(sol.eps_h)) if sol.ok else float("nan"),
+            eps_h=eps_h,
             eps_s=float(np.max(sol.eps_s)) if sol.ok else float("nan"),
             cbf=cbf_now,
             b_hard=b_hard,
-            dropped_slots=dropped,
+            dropped_slots=dropped_hard + dropped_soft,
             unknown_bodies=tuple(sorted(unknown)),
+            fallback=fallback,
+            violation=violation,
+            safety=safety,
+            safety_binding=binding,
+            dropped_hard=dropped_hard,
+            dropped_soft=dropped_soft,
+            guided={soft_tasks[k].uid or soft_tasks[k].label: wp for k, wp in guided.items()},
         )
 
     @staticmethod

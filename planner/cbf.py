@@ -21,6 +21,8 @@ Choices the paper leaves open (see docs/method.md):
 * Tunnels (eq. 24) are imposed in P3 with their radius padded by ``tunnel_margin`` (0.02 m):
   with the parallel exchange a neighbour's plan is one step old, and its new plan may deviate
   from it by a few millimetres; the pad keeps the tunnel CBF with the stated d_safe ≥ 0.
+* Guided reach tasks (``planner.guidance``) follow a carrot on the shortest path that leads the
+  γ ramp by ``guidance_lead`` metres (see ``planner.agent``).
 * Smooth min sharpness η (eq. 7 with −(1/η) ln Σ o_k exp(−η b_k)): η = 1 under-approximates the min
   of a dozen tasks by ln(12) ≈ 2.5 m, which makes any hard set infeasible. Default η = 10 for the
   soft set (error ≤ ln(n)/10); hard tasks are imposed one constraint each (the exact min).
@@ -52,6 +54,7 @@ class CbfParams:
     recovery_time: float = 2.0
     eta: float = 10.0
     tunnel_margin: float = 0.02
+    guidance_lead: float = 0.4
 
 
 @dataclass(frozen=True)

@@ -84,6 +84,11 @@ class Dynamics:
     def heading(self, x: np.ndarray) -> float:
         return 0.0
 
+    def displacement_map(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """D (2, nu) with p(t + dt) − p(t) = D u′ for constant inputs u′ over dt that keep the
+        parts of ``u`` D has zero columns for (the safety filter's linear model of one step)."""
+        raise NotImplementedError
+
 
 @dataclass(frozen=True)
 class Unicycle(Dynamics):
@@ -114,6 +119,14 @@ class Unicycle(Dynamics):
     def heading(self, x: np.ndarray) -> float:
         return float(np.asarray(x)[2])
 
+    def displacement_map(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """With ω held, eq. 37 moves the robot along an arc whose chord is exactly linear in v:
+        Δp = v · dt · sinc(ω dt / 2) · (cos(θ + ω dt / 2), sin(θ + ω dt / 2)); the ω column is 0."""
+        theta, w = float(np.asarray(x)[2]), float(np.asarray(u)[1])
+        half = 0.5 * w * dt
+        chord = dt * (np.sin(half) / half if abs(half) > 1e-9 else 1.0)
+        return np.array([[chord * np.cos(theta + half), 0.0], [chord * np.sin(theta + half), 0.0]])
+
 
 @dataclass(frozen=True)
 class SingleIntegrator(Dynamics):
@@ -136,6 +149,10 @@ class SingleIntegrator(Dynamics):
     @property
     def max_speed(self) -> float:
         return float(np.hypot(*self.u_max))
+
+    def displacement_map(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """Δp = dt · u exactly."""
+        return dt * np.eye(2)
 
 
 def make_dynamics(name: str, u_max: tuple[float, ...] | None = None) -> Dynamics:

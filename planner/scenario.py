@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,9 @@ import numpy as np
 from planner.cbf import CbfParams
 from planner.commands import CommandDefaults
 from planner.nmpc import NmpcConfig
+from planner.prediction import PREDICTORS, PredictorParams
 from planner.priority import PriorityWeights
+from planner.safety import METHOD_MODES, MethodConfig
 from planner.stl import Predicate, Task
 
 
@@ -88,13 +90,15 @@ class HumanSpec:
 
     ``safe_distance`` is the standing hard rule "all agents avoid collision with the human"
     (the paper's hidden command HC3); ``predictor`` is how agents extrapolate the person over the
-    horizon ("constant_position" as in the paper, or "constant_velocity").
+    horizon ("constant_position" as in the paper, or "constant_velocity", ``planner.prediction``)
+    and ``prediction`` its settings (velocity window, standing speed, radius growth).
     """
 
     path: tuple[tuple[float, float, float], ...]
     safe_distance: float = 0.35
     predictor: str = "constant_position"
     body: str = "human"
+    prediction: PredictorParams = field(default_factory=PredictorParams)
 
     def position(self, t: float) -> np.ndarray:
         p = np.asarray(self.path, dtype=float)
@@ -146,6 +150,11 @@ class Scenario:
     defaults: CommandDefaults
     agent_safe: float = 0.4
     source: str = ""
+    method: MethodConfig = field(default_factory=MethodConfig)
+
+    def with_method(self, mode: str) -> Scenario:
+        """The same scenario run with ``mode`` (``"safe"`` or ``"paper"``, see MethodConfig)."""
+        return replace(self, method=MethodConfig.for_mode(mode))
 
     @property
     def dt(self) -> float:
@@ -446,8 +455,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
         human = HumanSpec(
             tuple(path),
             ht.number("safe_distance", 0.35, positive=True),
-            ht.string(
-                "predictor", "constant_position", choices=("constant_position", "constant_velocity")
+            ht.string("predictor", "constant_position", choices=PREDICTORS),
+            prediction=PredictorParams(
+                window=ht.number("track_window", 0.5, positive=True),
+                standing_speed=ht.number("standing_speed", 0.05, lo=0.0),
+                growth=ht.number("radius_growth", 0.05, lo=0.0),
+                growth_max=ht.number("radius_growth_max", 0.15, lo=0.0),
             ),
         )
         ht.finish()
@@ -485,6 +498,16 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
         raise ScenarioError(
             "nmpc.solver", f"must be 'fatrop' or 'ipopt', got {nmpc.solver!r}", source
         )
+    mt = root.table("method")
+    mode = mt.string("mode", "safe", choices=METHOD_MODES)
+    overrides: dict[str, Any] = {}
+    for f in fields(MethodConfig):
+        if f.name != "mode" and mt.has(f.name):
+            overrides[f.name] = (
+                mt.integer(f.name, lo=0) if f.name == "two_way_stages" else mt.boolean(f.name)
+            )
+    mt.finish()
+    method = MethodConfig.for_mode(mode, **overrides)
     cbf = _dataclass_from(CbfParams, root.table("cbf"))
     prio = _dataclass_from(PriorityWeights, root.table("priority"))
     defaults = _dataclass_from(CommandDefaults, root.table("commands_defaults"))
@@ -494,7 +517,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
     # agent, and room for hard tasks from human commands
     n_hard = len(obstacles) + (1 if human else 0) + 2 * (len(agents) - 1) + 4
     nmpc = replace(nmpc, n_hard=max(nmpc.n_hard, n_hard))
-    return Scenario(
+    sc = Scenario(
         name=name,
         duration=duration,
         arena=arena,
@@ -510,7 +533,15 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
         defaults=defaults,
         agent_safe=agent_safe,
         source=source,
+        method=method,
     )
+    from planner.validation import scenario_problems  # validation imports this module
+
+    problems = scenario_problems(sc)
+    if problems:
+        also = "".join(f"\n  also {p.field}: {p.message}" for p in problems[1:])
+        raise ScenarioError(problems[0].field, problems[0].message + also, source)
+    return sc
 
 
 def load_scenario(path: str | Path) -> Scenario:

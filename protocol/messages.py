@@ -117,7 +117,15 @@ class Ack:
 
 @dataclass(frozen=True)
 class Telemetry:
-    """Per-step health and CBF values of one agent (agent → viewer / console)."""
+    """Per-step health and CBF values of one agent (agent → viewer / console).
+
+    ``status`` is ``"ok"`` only for an honest step: ``"hard_violation"`` when the measured state
+    breaks a hard CBF (``violation`` says which and by how much), ``"hard_slack"`` when P3 needed
+    a hard slack ε_H above the solver tolerance (the command then goes out through the safety
+    filter), ``"fallback:…"`` when P3 failed. ``safety`` is ``"filtered"`` when the last safety
+    layer changed the NMPC's command, ``"brake"`` when nothing safe existed and the robot braked,
+    empty otherwise. ``yielding`` names the agent this one makes way for in a deadlock (0: none).
+    """
 
     agent: int
     step: int
@@ -134,6 +142,9 @@ class Telemetry:
     b_hard: float = 0.0
     step_ms: float = 0.0
     exchange_ms: float = 0.0
+    violation: str = ""
+    safety: str = ""
+    yielding: int = 0
 
 
 @dataclass(frozen=True)

@@ -190,7 +190,12 @@ def test_cbf_qp_pushes_out_of_a_pole_clearance(monkeypatch):
     monkeypatch.setattr(ap.solver, "solve", failed(2))
     x = np.array([1.0, 1.0])  # 0.2 m from the pole centre, inside its 0.4 m clearance
     r = ap.step(0.0, x)
-    assert r.status == "fallback:cbf_qp"
+    # the state itself breaks the pole's hard CBF: reported as such, whatever made the command
+    assert r.status == "hard_violation" and r.violation.startswith("pole")
+    assert r.fallback == "fallback:cbf_qp"
+    # the safety filter cannot recover 0.21 m in one step; it only forbids going deeper, which
+    # the CBF-QP's command already respects, so the command goes out unchanged
+    assert r.safety == ""
     # By hand: h = 0.2 − 0.4 = −0.2; recovery ramp γ(t) = −0.3 + (0.01 + 0.3) t / 2 (from h − 0.1
     # to γ∞ = 0.01 in 2 s). At the first stage γ(0.1) = −0.2845 → b = −0.2 + 0.2845 = 0.0845;
     # ∂b/∂t = −0.31/2 = −0.155; ∇b = (−1, 0) (away from the pole, which is at +x).
@@ -209,7 +214,8 @@ def test_cbf_qp_infeasible_for_unicycle_sideways_stops(monkeypatch):
     ap = planner(Unicycle(), soft=())
     monkeypatch.setattr(ap.solver, "solve", failed(3))
     r = ap.step(0.0, np.array([1.0, 1.0, math.pi / 2]))
-    assert r.status == "fallback:stop"
+    assert r.status == "hard_violation"  # it starts inside the clearance: never reported "ok"
+    assert r.fallback == "fallback:stop"
     assert r.u == pytest.approx([0.0, 0.0])
     assert np.all(np.isfinite(r.plan.positions))
 

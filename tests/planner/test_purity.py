@@ -14,7 +14,7 @@ PLANNER = Path(__file__).resolve().parents[2] / "planner"
 _CHECK = """
 import sys
 import planner, planner.agent, planner.commands, planner.scenario, planner.allocation
-import planner.evaluation
+import planner.evaluation, planner.guidance, planner.prediction, planner.safety, planner.validation
 bad = sorted(m for m in sys.modules if m.split(".")[0] in ("zenoh", "msgpack", "rerun"))
 print(",".join(bad))
 """

@@ -103,7 +103,7 @@ def test_vineyard_human_path(vineyard):
     h = vineyard.human
     assert h is not None
     assert h.safe_distance == 0.35
-    assert h.predictor == "constant_position"
+    assert h.predictor == "constant_velocity"
     assert h.position(0.0) == pytest.approx([3.5, 4.4])
     assert h.position(20.0) == pytest.approx([3.5, 4.4])
     # halfway through the walk (t = 30): (3.5 + 3.2)/2, (4.4 + 4.0)/2 = (3.35, 4.2)

@@ -1,0 +1,277 @@
+"""The last safety layer: a CBF-QP on the command that goes out (Lemma 2, eq. 18, in discrete
+time), over every hard constraint against the *measured* positions of the obstacles, the walls,
+the person and every other robot — whatever the priorities, whatever the NMPC planned.
+
+For a disc constraint h(p) = ‖p − c‖ − R and one control step of length Δt the filter imposes the
+discrete-time CBF condition h(p′) ≥ (1 − λ) h(p) through its linear lower bound: the norm is convex,
+so h(p + Δp − Δc) ≥ h(p) + n·(Δp − Δc) with n = (p − c)/‖p − c‖, and
+
+    n · D u ≥ −s λ h(p) + n · Δc                                                          (F)
+
+keeps h(p′) ≥ (1 − λ) h(p) ≥ 0 whenever h(p) ≥ 0. Here Δp = D u is the robot's exact displacement
+over the step (``Dynamics.displacement_map``: for the unicycle of eq. 37 with ω held, the chord of
+the arc is linear in v), Δc the hazard's own displacement, and s its share:
+
+* static obstacles and walls: Δc = 0, s = 1;
+* a person (who does not cooperate): Δc = their predicted displacement, s = 1;
+* another robot running the same filter: Δc = 0, s = ½ — each robot takes half of the allowed
+  decrease, so the pair keeps h(p_i′ − p_j′) ≥ (1 − λ) h (reciprocal, two-way avoidance).
+
+The QP ū = argmin ‖u − u_nom‖² s.t. (F) for every hazard and u ∈ U is solved exactly (the optimum
+lies on a face of at most nu active rows: every such candidate is enumerated). A robot already
+inside a constraint (h < 0) may be unable to recover in one step; the rows it breaks then only
+forbid going deeper (h′ ≥ h, the hazard's own motion followed). When no input
+satisfies every row, the robot brakes (u = 0): a unicycle or integrator that stops keeps every
+static constraint, and it never drives into anyone.
+
+R is the stated clearance plus the CBF margin γ∞ of avoid tasks (``CbfParams.gamma_inf_avoid``), so
+the filter holds the same b = h − γ∞ ≥ 0 that P3 plans for; against a person the predicted
+displacement carries an extra ``person_margin``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from planner.dynamics import Dynamics
+
+
+@dataclass(frozen=True)
+class Hazard:
+    """Keep the robot centre at least ``radius`` (m) from ``centre``, which moves by
+    ``displacement`` (m) during the step; ``share`` of the decrease is this robot's (module doc)."""
+
+    name: str
+    centre: tuple[float, float]
+    radius: float
+    displacement: tuple[float, float] = (0.0, 0.0)
+    share: float = 1.0
+
+
+@dataclass(frozen=True)
+class Wall:
+    """Keep ``sign · (p[axis] − bound) ≥ 0`` (an arena side, eq. 16)."""
+
+    name: str
+    axis: int
+    bound: float
+    sign: float
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """λ of the discrete CBF condition (1 allows reaching the boundary in one step) and the
+    tolerance below which the filter leaves the nominal command alone."""
+
+    decay: float = 1.0
+    person_margin: float = 0.01
+    tolerance: float = 1e-9
+
+
+METHOD_MODES = ("safe", "paper")
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """Which of stlfleet's additions to the paper's method run (``[method]`` in a scenario).
+
+    ``mode = "safe"`` (the default) turns every layer on; ``mode = "paper"`` is the method as
+    written — one-way priority tunnels, no guidance beyond the horizon, no safety filter, no
+    deadlock handling, the person known only where they stand — so the two can be compared.
+    Individual fields override the mode's defaults.
+
+    * ``safety_filter``: the last safety layer (this module) on every outgoing command;
+    * ``two_way_stages``: a higher-priority robot also keeps d_safe from the last plans of
+      lower-priority neighbours over this many stages (0: one-way, as eq. 25);
+    * ``guidance``: reach tasks aim at the first vertex of the shortest collision-free path
+      (``planner.guidance``) until their goal is in sight;
+    * ``deadlock``: blocked robots are detected and one of them yields (``planner.deadlock``);
+    * ``predict_person``: use the scenario's ``human.predictor`` (else constant position).
+    """
+
+    mode: str = "safe"
+    safety_filter: bool = True
+    two_way_stages: int = 10
+    guidance: bool = True
+    deadlock: bool = True
+    predict_person: bool = True
+
+    @staticmethod
+    def for_mode(mode: str, **overrides: object) -> MethodConfig:
+        if mode not in METHOD_MODES:
+            raise ValueError(f"unknown method mode {mode!r}; known: {', '.join(METHOD_MODES)}")
+        if mode == "paper":
+            base = MethodConfig(
+                "paper",
+                safety_filter=False,
+                two_way_stages=0,
+                guidance=False,
+                deadlock=False,
+                predict_person=False,
+            )
+        else:
+            base = MethodConfig()
+        return replace(base, **overrides)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """The command that goes out, and what the filter did: ``"nominal"``, ``"filtered"`` (the
+    NMPC's command changed) or ``"brake"`` (nothing safe existed); ``binding`` names the
+    constraints that bound the result (or were violated, for a brake); ``h_min`` is the smallest
+    margin h(p) − 0 over every hazard and wall at the current state (m)."""
+
+    u: np.ndarray
+    action: str
+    binding: tuple[str, ...]
+    h_min: float
+    h_name: str
+
+
+def _rows(
+    p: np.ndarray,
+    D: np.ndarray,
+    hazards: Sequence[Hazard],
+    walls: Sequence[Wall],
+    decay: float,
+) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
+    """Rows A u ≥ b of (F), their names and the margins h at the current state."""
+    A, b, names, hs = [], [], [], []
+    for hz in hazards:
+        diff = p - np.asarray(hz.centre, float)
+        dist = float(np.hypot(*diff))
+        n = diff / dist if dist > 1e-9 else np.array([1.0, 0.0])
+        h = dist - hz.radius
+        A.append(n @ D)
+        b.append(-hz.share * decay * h + float(n @ np.asarray(hz.displacement, float)))
+        names.append(hz.name)
+        hs.append(h)
+    for w in walls:
+        e = np.zeros(2)
+        e[w.axis] = w.sign
+        h = w.sign * (p[w.axis] - w.bound)
+        A.append(e @ D)
+        b.append(-decay * h)
+        names.append(w.name)
+        hs.append(h)
+    nu = D.shape[1]
+    return (
+        np.asarray(A, float).reshape(-1, nu),
+        np.asarray(b, float),
+        names,
+        np.asarray(hs, float),
+    )
+
+
+def _shares(hazards: Sequence[Hazard], walls: Sequence[Wall]) -> np.ndarray:
+    return np.array([hz.share for hz in hazards] + [1.0] * len(walls), float)
+
+
+def _project_qp(
+    u_nom: np.ndarray, A: np.ndarray, b: np.ndarray, lim: np.ndarray, tol: float
+) -> np.ndarray | None:
+    """argmin ‖u − u_nom‖² s.t. A u ≥ b, |u| ≤ lim over the inputs A acts on (the others keep
+    their nominal value); None when infeasible. Exact: every point where ≤ d rows are active."""
+    free = np.flatnonzero(np.any(np.abs(A) > 1e-12, axis=0))
+    u = np.clip(u_nom, -lim, lim)
+    if free.size == 0:
+        return u if np.all(b <= tol) else None
+    if free.size > 2:
+        raise ValueError("the safety filter handles at most two filtered inputs")
+    fixed = np.setdiff1d(np.arange(A.shape[1]), free)
+    d = free.size
+    # every constraint as a row G z ≥ q on the free inputs z, the box included
+    eye = np.eye(d)
+    G = np.vstack([A[:, free], eye, -eye])
+    q = np.concatenate([b - A[:, fixed] @ u[fixed], -lim[free], -lim[free]])
+    z0 = u[free]
+    cands = [z0]
+    for i in range(G.shape[0]):
+        gi = G[i]
+        nn = float(gi @ gi)
+        if nn > 1e-18:
+            cands.append(z0 + (q[i] - gi @ z0) / nn * gi)
+    if d == 2:
+        for i, j in itertools.combinations(range(G.shape[0]), 2):
+            M = G[[i, j]]
+            det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+            if abs(det) > 1e-12:
+                cands.append(np.linalg.solve(M, q[[i, j]]))
+    Z = np.asarray(cands)
+    ok = np.all(Z @ G.T - q >= -1e-9, axis=1)
+    if not np.any(ok):
+        return None
+    Zok = Z[ok]
+    best = Zok[np.argmin(np.sum((Zok - z0) ** 2, axis=1))]
+    out = u.copy()
+    out[free] = best
+    return out
+
+
+def safety_filter(
+    dynamics: Dynamics,
+    x: np.ndarray,
+    u_nom: np.ndarray,
+    dt: float,
+    hazards: Sequence[Hazard],
+    walls: Sequence[Wall],
+    params: SafetyParams | None = None,
+) -> FilterResult:
+    """The input closest to ``u_nom`` that keeps every hazard and wall over the next Δt (F), or a
+    brake when none exists."""
+    params = params or SafetyParams()
+    u_nom = dynamics.clip_u(np.asarray(u_nom, float))
+    p = dynamics.position(np.asarray(x, float))
+    D = dynamics.displacement_map(x, u_nom, dt)
+    A, b, names, hs = _rows(p, D, hazards, walls, params.decay)
+    if hs.size == 0:
+        return FilterResult(u_nom, "nominal", (), float("inf"), "")
+    k = int(np.argmin(hs))
+    h_min, h_name = float(hs[k]), names[k]
+    slack = A @ u_nom - b
+    if np.all(slack >= -params.tolerance):
+        return FilterResult(u_nom, "nominal", (), h_min, h_name)
+    lim = np.asarray(dynamics.u_max, float)
+    u = _project_qp(u_nom, A, b, lim, params.tolerance)
+    if u is None and np.any(hs < 0.0):
+        # already inside a constraint (a push, mocap noise, a person who walked in): a full
+        # recovery in one step may not exist, so ask those rows only not to go deeper
+        relaxed = np.where(
+            hs < 0.0, np.minimum(b, b + params.decay * hs * _shares(hazards, walls)), b
+        )
+        u = _project_qp(u_nom, A, relaxed, lim, params.tolerance)
+    if u is None:
+        violated = tuple(names[i] for i in np.flatnonzero(slack < -params.tolerance))
+        return FilterResult(np.zeros(dynamics.nu), "brake", violated, h_min, h_name)
+    u = dynamics.clip_u(u)
+    if np.allclose(u, u_nom, atol=1e-12):
+        return FilterResult(u_nom, "nominal", (), h_min, h_name)
+    active = tuple(names[i] for i in np.flatnonzero(np.abs(A @ u - b) <= 1e-6))
+    return FilterResult(u, "filtered", active, h_min, h_name)
+
+
+def arena_walls(bounds: tuple[float, float, float, float]) -> tuple[Wall, ...]:
+    """The four sides of the inner arena rectangle (x0, y0, x1, y1) as filter rows."""
+    x0, y0, x1, y1 = bounds
+    return (
+        Wall("wall x0", 0, x0, 1.0),
+        Wall("wall y0", 1, y0, 1.0),
+        Wall("wall x1", 0, x1, -1.0),
+        Wall("wall y1", 1, y1, -1.0),
+    )
+
+
+__all__ = [
+    "METHOD_MODES",
+    "FilterResult",
+    "Hazard",
+    "MethodConfig",
+    "SafetyParams",
+    "Wall",
+    "arena_walls",
+    "safety_filter",
+]
