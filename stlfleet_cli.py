@@ -12,6 +12,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 app = typer.Typer(
     help="stlfleet: coordinate a robot fleet under Signal Temporal Logic tasks, "
@@ -33,6 +34,7 @@ def _load(path: Path):
 
 
 def _summary_table(summary: dict) -> Table:
+    """The run's summary as a table: one row per agent, hard violations in red."""
     table = Table(title=f"{summary['scenario']} — {'PASS' if summary['pass'] else 'FAIL'}")
     for col in (
         "agent",
@@ -42,10 +44,13 @@ def _summary_table(summary: dict) -> Table:
         "min human (m)",
         "solve p50/p99/max (ms)",
         "fallbacks",
+        "hard viol.",
+        "filtered/brake",
     ):
         table.add_column(col, justify="right")
     for aid, a in summary["agents"].items():
         s = a["solve_ms"]
+        n_viol = int(a.get("hard_violations", 0))
         table.add_row(
             aid,
             f"{a['tasks_met']}/{a['tasks_total']}",
@@ -54,8 +59,21 @@ def _summary_table(summary: dict) -> Table:
             f"{a['min_human_distance']:.3f}" if isinstance(a["min_human_distance"], float) else "-",
             f"{s['p50']:.1f}/{s['p99']:.1f}/{s['max']:.1f}",
             str(a["fallbacks"]),
+            Text(str(n_viol), style="bold red" if n_viol else ""),
+            f"{a.get('filtered_steps', 0)}/{a.get('brake_steps', 0)}",
         )
     return table
+
+
+def _print_summary(summary: dict) -> None:
+    """The summary table and, when a hard constraint was broken, how often (in red)."""
+    console.print(_summary_table(summary))
+    n_viol = int(summary.get("hard_violations", 0))
+    if n_viol:
+        console.print(
+            f"[bold red]{n_viol} step{'s' if n_viol != 1 else ''} broke a hard constraint"
+            "[/bold red] (events.jsonl, kind hard_violation): the run does not pass"
+        )
 
 
 @app.command()
@@ -76,7 +94,8 @@ def simulate(
 
     The agents are the same objects the distributed fleet runs, with the real M-value exchange
     and trajectory sharing. Writes trajectories.csv, tasks.json, events.jsonl and summary.json to
-    --out, prints a summary table, and exits 1 if the run did not pass.
+    --out, prints a summary table, and exits 1 if the run did not pass (a task missed, a
+    distance limit crossed, or a step that broke a hard constraint).
     """
     from sim.inprocess import simulate as run_sim
 
@@ -95,7 +114,7 @@ def simulate(
         summary = run_sim(
             sc, out, steps=steps, progress=lambda k, _n: bar.update(task, completed=k)
         )
-    console.print(_summary_table(summary))
+    _print_summary(summary)
     console.print(f"artefacts in {out}/ (trajectories.csv, tasks.json, events.jsonl, summary.json)")
     if not summary["pass"]:
         raise typer.Exit(1)
@@ -474,7 +493,7 @@ def run(
     Starts sim, gateway, one process per agent and the scripted commands, and records the same
     artefacts as `simulate` plus every process's log.
 
-    Exits 1 if the run did not pass.
+    Exits 1 if the run did not pass (as for `simulate`, or a process that failed).
     """
     import threading
 
@@ -518,7 +537,7 @@ def run(
         except KeyboardInterrupt:
             stop.set()
             raise
-    console.print(_summary_table(summary))
+    _print_summary(summary)
     if summary.get("failure"):
         console.print(f"[red]{summary['failure']}[/red]")
     console.print(f"artefacts and logs in {out}/")

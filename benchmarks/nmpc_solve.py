@@ -58,7 +58,7 @@ def run_variant(scenario_path: Path, solver: str, steps: int | None) -> dict:
         "iterations": percentiles(iters),
         "mean_iterations": float(np.mean(iters)),
         "per_agent_solve_ms": {str(a): percentiles(v) for a, v in rec.solve_ms.items()},
-        "fallbacks": {str(a): n for a, n in rec.fallbacks.items()},
+        "fallbacks": {str(a): n for a, n in rec.failures.items()},
         "pass": summary["pass"],
     }
 

@@ -18,6 +18,7 @@ from human_console.state import (
     Allocation,
     CommandTracker,
     FleetState,
+    SafetyNotice,
     SentCommand,
     Timeout,
     Understood,
@@ -25,7 +26,7 @@ from human_console.state import (
 from planner.commands import CommandError
 from planner.scenario import Scenario
 from planner.stl import Task
-from protocol.messages import Ack
+from protocol.messages import Ack, Telemetry
 
 __all__ = [
     "HELP_TOPICS",
@@ -38,6 +39,7 @@ __all__ = [
     "render_error",
     "render_help",
     "render_live",
+    "render_safety",
     "render_settled",
     "render_status",
     "render_tasks",
@@ -243,6 +245,47 @@ def render_live(agent: int, alive: bool, state: FleetState) -> Text:
     )
 
 
+def _agent_list(raw: object) -> str:
+    if isinstance(raw, list | tuple):
+        return ", ".join(map(str, raw)) or "?"
+    return "?" if raw is None else str(raw)
+
+
+def render_safety(notice: SafetyNotice) -> Text:
+    """One safety event of an agent: a broken hard constraint and its reason, a brake, a
+    deadlock and who yields, a deadlock resolved."""
+    d = notice.detail
+    who = f"agent {notice.agent}"
+    at = f" at t={notice.t:.1f} s"
+    reason = str(d.get("reason") or "")
+    out = Text()
+    if notice.kind == "hard_violation":
+        out.append(f"HARD VIOLATION: {who}{at}: ", style="bold red")
+        out.append(reason or "a hard constraint is broken", style="red")
+        b = d.get("b_hard")
+        if isinstance(b, int | float) and not isinstance(b, bool) and math.isfinite(b):
+            out.append(f" (b_hard {b:+.3f})", style="red")
+    elif notice.kind == "safety_brake":
+        out.append(f"BRAKE: {who}{at}: nothing safe to do, it braked", style="bold red")
+        if reason:
+            out.append(f" ({reason})", style="red")
+    elif notice.kind == "deadlock":
+        out.append(f"deadlock: {who}{at} with agents {_agent_list(d.get('with'))}", style="yellow")
+        out.append(f"; agent {d.get('yielding', '?')} yields", style="bold yellow")
+        if reason:
+            out.append(f" ({reason})", style="yellow")
+    elif notice.kind == "deadlock_resolved":
+        out.append(
+            f"deadlock resolved: {who}{at} (agent {d.get('yielding', '?')} yielded)",
+            style="green",
+        )
+    else:
+        out.append(f"{who}{at}: {notice.kind} {reason}".rstrip())
+    if notice.suppressed:
+        out.append(f" [+{notice.suppressed} more since the last one]", style="dim")
+    return out
+
+
 # --- inspection ------------------------------------------------------------------------------
 
 
@@ -267,25 +310,66 @@ def _is_standing(task: Task) -> bool:
     return task.hard and task.origin == "scenario"
 
 
-def _health_row(state: FleetState, agent: int) -> list[str]:
+def step_status(tel: Telemetry) -> str:
+    """What the agent's latest step was, in words: its status, what the safety layer did and
+    whom it yields to (``"hard_violation, brake, yielding to 3"``)."""
+    parts = [tel.status]
+    if tel.safety:
+        parts.append(tel.safety)
+    if tel.yielding:
+        parts.append(f"yielding to {tel.yielding}")
+    return ", ".join(parts)
+
+
+def _status_style(tel: Telemetry) -> str | None:
+    if tel.status == "hard_violation" or tel.safety == "brake":
+        return "bold red"
+    if tel.status != "ok" or tel.safety:
+        return "yellow"
+    return None
+
+
+def _health_row(state: FleetState, agent: int) -> list[Text]:
     live = "yes" if state.is_live(agent) else "no"
     tel = state.telemetry(agent)
     h = state.health(agent)
     if tel is None:
-        return [str(agent), live, "-", "-", "no telemetry", "-", "-", "-", "-"]
+        cells = [str(agent), live, "-", "-", "no telemetry", "-", "-", "-", "-", "-", "-"]
+        return [Text(c) for c in cells]
     age = state.telemetry_age(agent)
-    status = tel.status + (f" ({age:.0f} s ago)" if age is not None and age > 2.0 else "")
+    status = step_status(tel) + (f" ({age:.0f} s ago)" if age is not None and age > 2.0 else "")
     return [
-        str(agent),
-        live,
-        str(tel.priority),
-        _num(tel.m, ".1f"),
-        status,
-        _num(tel.solve_ms, ".1f"),
-        str(tel.iterations),
-        f"{h.fallbacks}/{h.steps}" + (f" last {h.last_fallback}" if h.last_fallback else ""),
-        _num(tel.b_hard, ".3f"),
+        Text(str(agent)),
+        Text(live),
+        Text(str(tel.priority)),
+        Text(_num(tel.m, ".1f")),
+        Text(status, style=_status_style(tel) or ""),
+        Text(_num(tel.solve_ms, ".1f")),
+        Text(str(tel.iterations)),
+        Text(f"{h.fallbacks}/{h.steps}" + (f" last {h.last_fallback}" if h.last_fallback else "")),
+        Text(str(h.hard_violations), style="bold red" if h.hard_violations else ""),
+        Text(f"{h.filtered}/{h.brakes}", style="red" if h.brakes else ""),
+        Text(_num(tel.b_hard, ".3f")),
     ]
+
+
+def _violation_lines(state: FleetState, scenario: Scenario) -> list[Text]:
+    """Per agent that broke a hard constraint: how often and the last reason (red)."""
+    out = []
+    for agent in scenario.agent_ids:
+        h = state.health(agent)
+        if not h.hard_violations:
+            continue
+        n = h.hard_violations
+        when = f" at t={h.last_violation_t:.1f} s" if h.last_violation_t is not None else ""
+        out.append(
+            Text(
+                f"agent {agent}: {n} step{'s' if n != 1 else ''} broke a hard constraint; "
+                f"last{when}: {h.last_violation}",
+                style="bold red",
+            )
+        )
+    return out
 
 
 def _task_rows(
@@ -351,7 +435,9 @@ def _header(state: FleetState) -> Text:
 
 
 def render_status(state: FleetState, scenario: Scenario) -> RenderableType:
-    """Live agents, priority δ and M, solver health, each agent's tasks with CBF and met."""
+    """Live agents, priority δ and M, step health (status, safety layer, yielding, fallbacks,
+    hard violations with the last reason, filtered and braked commands), each agent's tasks
+    with CBF and met."""
     parts: list[RenderableType] = [_header(state)]
     table = Table(box=box.SIMPLE, show_edge=False, pad_edge=False)
     for col, just in (
@@ -363,12 +449,15 @@ def render_status(state: FleetState, scenario: Scenario) -> RenderableType:
         ("solve ms", "right"),
         ("iters", "right"),
         ("fallbacks/steps", "left"),
+        ("hard viol.", "right"),
+        ("filtered/brake", "right"),
         ("min hard CBF", "right"),
     ):
         table.add_column(col, justify=just)  # type: ignore[arg-type]
     for agent in scenario.agent_ids:
-        table.add_row(*(Text(cell) for cell in _health_row(state, agent)))
+        table.add_row(*_health_row(state, agent))
     parts.append(table)
+    parts += _violation_lines(state, scenario)
     for agent in scenario.agent_ids:
         rows, standing = _task_rows(state, agent, standing=False)
         at = state.tasks(agent)
@@ -408,7 +497,10 @@ def render_tasks(state: FleetState, agent: int) -> RenderableType:
         head.append(f"; its work ends at t={max(t.b for t in soft):g} s")
     tel = state.telemetry(agent)
     if tel is not None:
-        head.append(f"; δ={tel.priority}, M={_num(tel.m, '.1f')}, solver {tel.status}")
+        head.append(f"; δ={tel.priority}, M={_num(tel.m, '.1f')}, ")
+        head.append(f"step {step_status(tel)}", style=_status_style(tel) or "")
+        if tel.status == "hard_violation" and tel.violation:
+            head.append(f" ({tel.violation})", style="bold red")
     return Group(head, _tasks_table(rows))
 
 
@@ -487,8 +579,9 @@ HELP_TOPICS: dict[str, str] = {
     "after T move later (rule iii). The echo shows every window in mission time.",
     "subject": "all agents · agent 1 · agents 1 and 2 (each must be live) · one agent / two agents:"
     " every live agent bids eq. 35 and the lowest take it (eq. 36); the console shows the bids.",
-    "status": "status: live agents, priority δ and M, solver health (status, solve time, "
-    "fallbacks), each agent's tasks with CBF values; met = CBF ≥ 0 for an engaged task.",
+    "status": "status: live agents, priority δ and M, step health (status, safety filter or "
+    "brake, yielding in a deadlock, solve time, fallbacks, hard-constraint violations with the "
+    "last reason), each agent's tasks with CBF values; met = CBF ≥ 0 for an engaged task.",
     "tasks": "tasks AGENT: every task of the agent (standing hard ones too), windows, CBF, met.",
     "help": "help [topic]: this text, or one topic.",
     "quit": "quit / exit / Ctrl-D: leave the console (the fleet goes on).",
@@ -513,7 +606,8 @@ def render_help(topic: str | None = None) -> Text:
 
 
 def toolbar_text(state: FleetState, tracker: CommandTracker | None = None) -> str:
-    """The bottom toolbar: mission time, live agents, the tracked human, pending answers."""
+    """The bottom toolbar: mission time, live agents, the tracked human, the agents whose latest
+    step broke a hard constraint or braked, pending answers."""
     clock = state.clock
     if clock is None:
         t = "t=? (no fleet clock)"
@@ -525,6 +619,13 @@ def toolbar_text(state: FleetState, tracker: CommandTracker | None = None) -> st
     pos = state.human_position()
     human = f"human ({pos[0]:.2f}, {pos[1]:.2f})" if pos is not None else "human not tracked"
     parts = [t, f"live: {live}", human]
+    latest = [(a, tel) for a in state.live if (tel := state.telemetry(a)) is not None]
+    broken = [a for a, tel in latest if tel.status == "hard_violation"]
+    if broken:
+        parts.append(f"HARD VIOLATION: agent{'s' if len(broken) > 1 else ''} {_ids(broken)}")
+    braking = [a for a, tel in latest if tel.safety == "brake"]
+    if braking:
+        parts.append(f"braking: {_ids(braking)}")
     if tracker is not None:
         n = len(tracker.pending())
         if n:

@@ -17,6 +17,12 @@ matched to the CBF values of ``telemetry.jsonl`` by task uid. The safe-tunnel ta
 not in the telemetry (only in the per-step ``b_hard``, the minimum over all hard tasks), so the
 agent-avoidance curves are ‖p_i − p_j‖ − d_safe against every higher-priority agent j at each
 time, computed from the recorded trajectories and the priorities δ of the telemetry.
+
+The hard constraints are reported per agent from the telemetry's step status (``hard_violation``:
+the measured state broke a hard CBF, with the reason; ``hard_slack``: P3 needed a hard slack),
+its safety layer (``filtered``, ``brake``) and ``yielding``, and from the ``safety_brake``,
+``deadlock`` and ``dropped_slots`` events. Runs recorded before these fields existed load with
+no violations, slacks, filtered or braked steps.
 """
 
 from __future__ import annotations
@@ -46,6 +52,18 @@ AVOID_HARD = "agent/human hard"
 GROUPS = (ORIGINAL_SOFT, HUMAN_SOFT, OBSTACLE_HARD, AVOID_HARD)
 
 PLOT_FILES = ("trajectories.png", "cbf.png", "solve_times.png")
+
+HARD_COUNTS = (
+    "hard_violations",
+    "hard_slack_steps",
+    "filtered_steps",
+    "brake_steps",
+    "yield_steps",
+)
+"""Per-agent step counts of ``summary.json`` about the hard constraints (0 in older runs)."""
+
+FIRST_VIOLATIONS = 10
+"""How many hard-violation episodes (and brakes, deadlocks) the report lists, earliest first."""
 
 
 class ReportError(Exception):
@@ -82,7 +100,8 @@ class TaskRow:
 
 @dataclass
 class AgentTelemetry:
-    """One agent's telemetry as arrays over its steps; ``cbf`` values are NaN where absent."""
+    """One agent's telemetry as arrays over its steps; ``cbf`` values are NaN where absent.
+    ``violation`` and ``safety`` are "" and ``yielding`` 0 on steps (or in runs) without them."""
 
     t: np.ndarray
     solve_ms: np.ndarray
@@ -91,6 +110,9 @@ class AgentTelemetry:
     b_hard: np.ndarray
     status: list[str]
     cbf: dict[str, np.ndarray]
+    violation: list[str] = field(default_factory=list)
+    safety: list[str] = field(default_factory=list)
+    yielding: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
 
 @dataclass
@@ -199,10 +221,12 @@ def _read_summary(path: Path) -> dict[str, Any]:
     s = _read_json(path)
     if not isinstance(s, dict):
         raise ReportError(f, "expected a JSON object")
+    total = s.get("hard_violations")
     out: dict[str, Any] = {
         "scenario": str(_get(s, "scenario", "<root>", f)),
         "duration": _num(_get(s, "duration", "<root>", f), "duration", f),
         "pass": _get(s, "pass", "<root>", f),
+        "hard_violations": None if total is None else int(_num(total, "hard_violations", f)),
     }
     if not isinstance(out["pass"], bool):
         raise ReportError(f, f"pass: expected true or false, got {out['pass']!r}")
@@ -224,6 +248,9 @@ def _read_summary(path: Path) -> dict[str, Any]:
             rec[key] = _num(_get(a, key, w, f), f"{w}.{key}", f)
         for key in ("min_hard_cbf", "solver_failures"):
             rec[key] = _num(a.get(key), f"{w}.{key}", f) if isinstance(a, dict) else math.nan
+        for key in HARD_COUNTS:  # None: an older summary, counted from the telemetry instead
+            v = a.get(key) if isinstance(a, dict) else None
+            rec[key] = None if v is None else int(_num(v, f"{w}.{key}", f))
         for key in ("solve_ms", "step_ms", "iterations"):
             pct = _get(a, key, w, f) if key == "solve_ms" else a.get(key, {})
             if not isinstance(pct, dict):
@@ -388,6 +415,15 @@ def _read_telemetry(path: Path) -> dict[int, AgentTelemetry]:
         if not isinstance(cbf, dict):
             raise ReportError(f, f"{w}: cbf: expected an object of task uid → value")
         cbf_rows[aid].append({str(k): _num(v, f"{w}: cbf.{k}", f) for k, v in cbf.items()})
+        for key in ("violation", "safety"):
+            text = m.get(key) or ""
+            if not isinstance(text, str):
+                raise ReportError(f, f"{w}: {key}: expected a string, got {text!r}")
+            c[key].append(text)
+        yielding = m.get("yielding") or 0
+        if isinstance(yielding, bool) or not isinstance(yielding, int):
+            raise ReportError(f, f"{w}: yielding: expected an agent id, got {yielding!r}")
+        c["yielding"].append(yielding)
     out = {}
     for aid, c in cols.items():
         order = np.argsort(np.asarray(c["t"]), kind="stable")
@@ -402,8 +438,24 @@ def _read_telemetry(path: Path) -> dict[int, AgentTelemetry]:
             b_hard=np.asarray(c["b_hard"], dtype=float)[order],
             status=[c["status"][i] for i in order],
             cbf=cbf,
+            violation=[c["violation"][i] for i in order],
+            safety=[c["safety"][i] for i in order],
+            yielding=np.asarray(c["yielding"], dtype=int)[order],
         )
     return out
+
+
+def telemetry_counts(tel: AgentTelemetry | None) -> dict[str, int]:
+    """The :data:`HARD_COUNTS` of one agent counted from its telemetry steps."""
+    if tel is None:
+        return dict.fromkeys(HARD_COUNTS, 0)
+    return {
+        "hard_violations": sum(s == "hard_violation" for s in tel.status),
+        "hard_slack_steps": sum(s == "hard_slack" for s in tel.status),
+        "filtered_steps": sum(s == "filtered" for s in tel.safety),
+        "brake_steps": sum(s == "brake" for s in tel.safety),
+        "yield_steps": int(np.count_nonzero(tel.yielding)),
+    }
 
 
 def resolve_scenario(run_dir: Path, scenario_path: str | Path | None) -> tuple[Scenario, Path]:
@@ -479,6 +531,13 @@ def load_run(run_dir: str | Path, scenario_path: str | Path | None = None) -> Ru
             warnings.append(f"trajectories.csv has no samples of {a.body}")
         if a.id not in telemetry:
             warnings.append(f"telemetry.jsonl has no steps of agent {a.id}")
+    for aid, a in summary["agents"].items():
+        counted = telemetry_counts(telemetry.get(aid))
+        for key in HARD_COUNTS:
+            if a[key] is None:
+                a[key] = counted[key]
+    if summary["hard_violations"] is None:
+        summary["hard_violations"] = sum(a["hard_violations"] for a in summary["agents"].values())
     tasks = {
         aid: [TaskRow(agent=aid, group=_classify(r, scenario), **r) for r in recs]
         for aid, recs in raw_tasks.items()
@@ -760,6 +819,67 @@ def priority_changes(run: RunData) -> PriorityChanges:
     return PriorityChanges(timeline, {a: max(0, n - 1) for a, n in sorted(per_agent.items())})
 
 
+@dataclass(frozen=True)
+class Violation:
+    """Consecutive steps of one agent whose measured state broke a hard CBF: the first step's
+    time and reason, the last step's time, how many steps, the lowest b_hard among them."""
+
+    agent: int
+    t0: float
+    t1: float
+    steps: int
+    reason: str
+    min_b_hard: float
+
+
+def violations(run: RunData) -> list[Violation]:
+    """Every hard-violation episode of the run (from ``telemetry.jsonl``), earliest first."""
+    out = []
+    for aid in run.agent_ids:
+        tel = run.telemetry.get(aid)
+        if tel is None:
+            continue
+        start = None
+        for k in range(len(tel.status) + 1):
+            bad = k < len(tel.status) and tel.status[k] == "hard_violation"
+            if bad and start is None:
+                start = k
+            elif not bad and start is not None:
+                b = tel.b_hard[start:k]
+                b = b[np.isfinite(b)]
+                out.append(
+                    Violation(
+                        agent=aid,
+                        t0=float(tel.t[start]),
+                        t1=float(tel.t[k - 1]),
+                        steps=k - start,
+                        reason=tel.violation[start] or "hard CBF broken",
+                        min_b_hard=float(b.min()) if b.size else math.nan,
+                    )
+                )
+                start = None
+    return sorted(out, key=lambda v: (v.t0, v.agent))
+
+
+def safety_events(run: RunData, kind: str) -> list[dict[str, Any]]:
+    """The events of ``kind`` (``safety_brake``, ``deadlock``, ``dropped_slots`` …) by time."""
+    return sorted((e for e in run.events if e["kind"] == kind), key=lambda e: e["t"])
+
+
+def _count(v: Any) -> int:
+    return int(v) if isinstance(v, int | float) and not isinstance(v, bool) else 0
+
+
+def dropped_slots(run: RunData) -> dict[int, tuple[int, int]]:
+    """Per agent, the hard and soft CBF slots its ``dropped_slots`` events report in total."""
+    out: dict[int, tuple[int, int]] = {}
+    for e in safety_events(run, "dropped_slots"):
+        aid = e.get("agent", -1)
+        hard, soft = out.get(aid, (0, 0))
+        out[aid] = (hard + _count(e.get("hard")), soft + _count(e.get("soft")))
+    return out
+
+
 def fallback_events(run: RunData) -> dict[int, list[dict[str, Any]]]:
     out: dict[int, list[dict[str, Any]]] = defaultdict(list)
     for e in run.events:
@@ -920,6 +1040,8 @@ def render_markdown(run: RunData, plots: Mapping[str, str]) -> str:
         ),
         "",
     ]
+
+    out += _hard_constraints_md(run)
 
     out += ["## Human commands and allocation", ""]
     cmds = commands(run)
@@ -1098,6 +1220,111 @@ def render_markdown(run: RunData, plots: Mapping[str, str]) -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
+def _when(v: Violation) -> str:
+    return f"{v.t0:.1f}" if v.steps == 1 else f"{v.t0:.1f}–{v.t1:.1f}"
+
+
+def _hard_constraints_md(run: RunData) -> list[str]:
+    """The "Hard constraints" section: per-agent counts, the first violations with their
+    reasons, the brakes and the deadlocks."""
+    summary = run.summary
+    total = int(summary["hard_violations"])
+    out = ["## Hard constraints", ""]
+    out += [
+        "Steps whose measured state broke a hard CBF (a pole clearance, the human's safe "
+        "distance, another robot's d_safe), whose NMPC needed a hard slack ε_H above the solver "
+        "tolerance, whose command the safety filter changed or replaced by a brake, and that "
+        "made way for another agent in a deadlock.",
+        "",
+        f"**{total} step(s) broke a hard constraint: the run does not pass.**"
+        if total
+        else "No step broke a hard constraint.",
+        "",
+    ]
+    drops = dropped_slots(run)
+    rows = []
+    for aid in run.agent_ids:
+        a = summary["agents"].get(aid)
+        if a is None:
+            continue
+        n = a["hard_violations"]
+        hard, soft = drops.get(aid, (0, 0))
+        rows.append(
+            (
+                aid,
+                f"{n} {'✘' if n else '✔'}",
+                a["hard_slack_steps"],
+                a["filtered_steps"],
+                a["brake_steps"],
+                a["yield_steps"],
+                f"{hard} / {soft}",
+            )
+        )
+    out += [
+        md_table(
+            (
+                "agent",
+                "hard violations",
+                "hard slack",
+                "filtered",
+                "brake",
+                "yielding",
+                "dropped slots hard / soft",
+            ),
+            rows,
+            "rrrrrrr",
+        ),
+        "",
+    ]
+    eps = violations(run)
+    if eps:
+        shown = eps[:FIRST_VIOLATIONS]
+        out += [
+            f"First {len(shown)} of {len(eps)} violation(s) (consecutive steps of one agent "
+            "are one):",
+            "",
+            md_table(
+                ("t (s)", "agent", "steps", "reason", "min b_hard"),
+                [(_when(v), v.agent, v.steps, v.reason, fmt_small(v.min_b_hard)) for v in shown],
+                "rrrlr",
+            ),
+            "",
+        ]
+    brakes = safety_events(run, "safety_brake")
+    if brakes:
+        out += [
+            f"Safety brakes ({len(brakes)}): "
+            + "; ".join(
+                f"agent {e.get('agent', '?')} at {e['t']:.1f} s"
+                + (f" ({e['reason']})" if e.get("reason") else "")
+                for e in brakes[:FIRST_VIOLATIONS]
+            )
+            + ("; …" if len(brakes) > FIRST_VIOLATIONS else "")
+            + ".",
+            "",
+        ]
+    deadlocks = safety_events(run, "deadlock")
+    if deadlocks:
+        out += [
+            md_table(
+                ("deadlock t (s)", "seen by", "with", "yields", "reason"),
+                [
+                    (
+                        f"{e['t']:.1f}",
+                        e.get("agent", "?"),
+                        ", ".join(map(str, e.get("with") or [])) or "–",
+                        e.get("yielding", "?"),
+                        e.get("reason") or "–",
+                    )
+                    for e in deadlocks[:FIRST_VIOLATIONS]
+                ],
+                "rrrrl",
+            ),
+            "",
+        ]
+    return out
+
+
 # --- writing ---------------------------------------------------------------------------------
 
 
@@ -1164,6 +1391,7 @@ def _build(run: RunData, out: str | Path | None) -> ReportResult:
 
 
 def _print_short(run: RunData, result: ReportResult, console: Any) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
     summary = run.summary
@@ -1185,6 +1413,7 @@ def _print_short(run: RunData, result: ReportResult, console: Any) -> None:
         f"human ≥{h_safe:g}" if h_safe is not None else "human",
         "solve p50/p99 ms",
         "fallbacks",
+        "hard viol.",
     ):
         table.add_column(col, justify="right")
     for aid in run.agent_ids:
@@ -1199,8 +1428,21 @@ def _print_short(run: RunData, result: ReportResult, console: Any) -> None:
             _check(a["min_human_distance"], h_safe) if h_safe is not None else "–",
             f"{fmt(a['solve_ms']['p50'], 1)}/{fmt(a['solve_ms']['p99'], 1)}",
             str(len(fb.get(aid, [])) or fmt(a["fallbacks"], 0)),
+            f"[bold red]{a['hard_violations']}[/bold red]"
+            if a["hard_violations"]
+            else str(a["hard_violations"]),
         )
     console.print(table)
+    n_viol = int(summary["hard_violations"])
+    if n_viol:
+        console.print(f"  [bold red]hard violations: {n_viol} step(s)[/bold red]")
+        for v in violations(run)[:3]:
+            console.print(
+                f"  [red]✘[/red] t={_when(v)} s agent {v.agent}: {escape(v.reason)}",
+                highlight=False,
+            )
+    else:
+        console.print("  hard violations: 0")
     missed = [r for aid in run.agent_ids for r in run.tasks.get(aid, []) if not r.satisfied]
     for r in missed[:8]:
         console.print(
@@ -1252,6 +1494,7 @@ __all__ = [
     "ReportResult",
     "RunData",
     "TaskRow",
+    "Violation",
     "agent_avoidance_lines",
     "allocations",
     "build_report",
@@ -1261,4 +1504,6 @@ __all__ = [
     "priority_changes",
     "render_markdown",
     "report_main",
+    "telemetry_counts",
+    "violations",
 ]

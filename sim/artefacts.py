@@ -7,7 +7,9 @@
 * ``telemetry.jsonl`` — every agent step: status, slacks, solve time, δ, M and CBF values;
 * ``scenario.toml`` — a copy of the scenario the run used;
 * ``summary.json`` — per agent: tasks met, closest approaches, NMPC solve-time percentiles,
-  failures and fallbacks; and the overall ``pass``.
+  NMPC failures and fallbacks, and how many steps broke a hard CBF, needed a hard slack, had
+  their command filtered or replaced by a brake, or yielded in a deadlock; the total of hard
+  violations and the overall ``pass`` (False when any step broke a hard CBF).
 """
 
 from __future__ import annotations
@@ -65,6 +67,11 @@ class RunRecorder:
         self.step_ms: dict[int, list[float]] = defaultdict(list)
         self.iterations: dict[int, list[int]] = defaultdict(list)
         self.failures: dict[int, int] = defaultdict(int)
+        self.hard_violations: dict[int, int] = defaultdict(int)
+        self.hard_slack: dict[int, int] = defaultdict(int)
+        self.filtered: dict[int, int] = defaultdict(int)
+        self.brakes: dict[int, int] = defaultdict(int)
+        self.yields: dict[int, int] = defaultdict(int)
         self.min_b_hard: dict[int, float] = defaultdict(lambda: math.inf)
 
     def sample(self, t: float, body: str, x: float, y: float, theta: float) -> None:
@@ -79,7 +86,15 @@ class RunRecorder:
     def telemetry(self, msg: Telemetry) -> None:
         """One agent step's telemetry: kept for the summary and written as one JSON line."""
         self.step_stats(
-            msg.agent, msg.solve_ms, msg.step_ms, msg.iterations, msg.status, msg.b_hard
+            msg.agent,
+            msg.solve_ms,
+            msg.step_ms,
+            msg.iterations,
+            msg.status,
+            msg.b_hard,
+            safety=msg.safety,
+            yielding=msg.yielding,
+            fallback=msg.fallback,
         )
         self._telemetry.write(json.dumps(_jsonable(asdict(msg)), sort_keys=True) + "\n")
 
@@ -91,12 +106,29 @@ class RunRecorder:
         iterations: int,
         status: str,
         b_hard: float,
+        *,
+        safety: str = "",
+        yielding: int = 0,
+        fallback: str = "",
     ) -> None:
+        """Count one agent step (the fields of its :class:`Telemetry`): an NMPC failure when
+        ``status`` (or ``fallback``) starts with ``"fallback:"``, a hard violation, a hard slack,
+        a filtered or braked command (``safety``), a step yielding to another agent."""
         self.solve_ms[agent].append(solve_ms)
         self.step_ms[agent].append(step_ms)
         self.iterations[agent].append(iterations)
-        if status != "ok":
+        if status.startswith("fallback:") or fallback.startswith("fallback:"):
             self.failures[agent] += 1
+        if status == "hard_violation":
+            self.hard_violations[agent] += 1
+        elif status == "hard_slack":
+            self.hard_slack[agent] += 1
+        if safety == "filtered":
+            self.filtered[agent] += 1
+        elif safety == "brake":
+            self.brakes[agent] += 1
+        if yielding:
+            self.yields[agent] += 1
         self.min_b_hard[agent] = min(self.min_b_hard[agent], b_hard)
 
     def _path(self, body: str, times: np.ndarray) -> np.ndarray:
@@ -146,8 +178,14 @@ class RunRecorder:
                 "solver_failures": self.failures.get(a.id, 0),
                 # every failed solve is answered by a fallback command (agent.py's chain)
                 "fallbacks": self.failures.get(a.id, 0),
+                "hard_violations": self.hard_violations.get(a.id, 0),
+                "hard_slack_steps": self.hard_slack.get(a.id, 0),
+                "filtered_steps": self.filtered.get(a.id, 0),
+                "brake_steps": self.brakes.get(a.id, 0),
+                "yield_steps": self.yields.get(a.id, 0),
             }
             ok &= met == len(scores)
+            ok &= self.hard_violations.get(a.id, 0) == 0
             ok &= d_obs >= clearance and d_agent >= scenario.agent_safe
             if scenario.human is not None:
                 ok &= d_human >= scenario.human.safe_distance
@@ -155,6 +193,7 @@ class RunRecorder:
             "scenario": scenario.name,
             "duration": float(times[-1]) if times.size else 0.0,
             "agents": agents_out,
+            "hard_violations": sum(a["hard_violations"] for a in agents_out.values()),
             "pass": bool(ok),
         }
         (self.out / "tasks.json").write_text(json.dumps(_jsonable({"agents": tasks_out}), indent=1))

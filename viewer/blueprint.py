@@ -127,9 +127,9 @@ def fleet_blueprint(scenario: Scenario, *, margin: float = 0.25) -> rrb.Blueprin
         axis_x=_whole_mission(),
     )
     slacks = rrb.TimeSeriesView(
-        name="slacks ε_H · ε_S",
+        name="slacks ε_H · ε_S · hard violations",
         origin="/",
-        contents=_stats_contents(scenario, ("eps_h", "eps_s")),
+        contents=_stats_contents(scenario, ("eps_h", "eps_s", "hard_violation")),
         plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop),
         axis_x=_whole_mission(),
     )

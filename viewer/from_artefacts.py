@@ -1,9 +1,10 @@
 """Replay a finished stlfleet run's artefacts into a Rerun recording (post-mortems, reports).
 
 A run directory (``stlfleet simulate`` / ``stlfleet run``, see ``sim.artefacts``) holds
-``trajectories.csv`` (poses every Δt), ``telemetry.jsonl`` (every agent step), ``events.jsonl``
-(commands, allocations, acks, priority changes, fallbacks) and ``tasks.json`` (every agent's
-final task list). They are turned back into the messages the fleet published and fed, in
+``trajectories.csv`` (poses every Δt), ``telemetry.jsonl`` (every agent step, with its hard
+violations, safety layer and yielding), ``events.jsonl`` (commands, allocations, acks, priority
+changes, fallbacks, hard violations, brakes, deadlocks) and ``tasks.json`` (every agent's final
+task list). They are turned back into the messages the fleet published and fed, in
 mission-time order, through the same :class:`viewer.live.FleetLogger` as a live viewer, so the
 ``.rrd`` has the live layout and the default blueprint.
 
@@ -50,11 +51,18 @@ def _number(v: Any) -> float:
 
 
 def _telemetry(row: Mapping[str, Any]) -> Telemetry:
+    """A ``telemetry.jsonl`` row as the Telemetry it was; fields a row lacks (files written
+    before ``violation``, ``safety`` and ``yielding`` were recorded) take their defaults."""
     kw = {k: v for k, v in row.items() if k in _TELEMETRY_FIELDS}
     for name in ("t", "solve_ms", "eps_h", "eps_s", "m", "b_hard", "step_ms", "exchange_ms"):
         if name in kw:
             kw[name] = _number(kw[name])
     kw["cbf"] = {str(k): _number(v) for k, v in dict(kw.get("cbf") or {}).items()}
+    for name in ("status", "fallback", "violation", "safety"):
+        if name in kw:
+            kw[name] = "" if kw[name] is None else str(kw[name])
+    if "yielding" in kw:
+        kw["yielding"] = int(kw["yielding"] or 0)
     return Telemetry(**kw)
 
 

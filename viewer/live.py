@@ -23,13 +23,18 @@ Entity layout (every path under one recording, application id ``stlfleet``)::
     world/agents/<id>/trail           recent path (last ``trail_seconds`` of mission time)
     world/agents/<id>/plan            predicted positions p_i(t0 + kΔt) (eq. 24)
     world/agents/<id>/tunnel          d_safe circles around the plan points (see below)
+    world/agents/<id>/violation       red ring labelled with the reason, on the steps whose
+                                      telemetry status is "hard_violation" (cleared after)
     world/human                       tracked human, world/human/{label,heading,trail,safe}
     world/bodies/<body>               any other tracked body
     cbf/<id>/<group>/<task uid>       b_k(x, t) of every engaged task (Fig. 4)
     stats/<id>/<name>                 eps_h, eps_s, solve_ms, step_ms, exchange_ms,
-                                      iterations, m, priority, b_hard
+                                      iterations, m, priority, b_hard, hard_violation (1 on a
+                                      step that broke a hard CBF, else 0)
     log/commands                      human commands, bids, allocations (with M-values), acks
-    log/events                        priority orders, fallbacks, neighbours, presence, mission
+    log/events                        priority orders, fallbacks, hard violations (ERROR),
+                                      brakes, deadlocks, dropped CBF slots (WARN), neighbours,
+                                      presence, mission
 
 CBF groups (``cbf/<id>/<group>/…``), from the agent's latest TaskList record of the uid:
 soft & origin "scenario" → ``soft_original``; soft & other origin (a human command) →
@@ -128,6 +133,8 @@ _CIRCLE_SEGMENTS = 48
 _AGENT_BODY_RE = re.compile(r"agent([0-9]{1,9})")
 _SCENARIO_SOFT_RE = re.compile(r"a[0-9]+:s[0-9]+")
 _M_SENTINEL = 1e11  # agents send M = 1e12 when they have no pose
+VIOLATION_COLOUR = (235, 45, 45, 255)
+"""Ring and label of a robot on a step that broke a hard constraint."""
 _B_HARD_SENTINEL = 1e3  # telemetry b_hard when no hard CBF is engaged
 
 
@@ -239,6 +246,7 @@ class FleetLogger:
         self.priority: dict[int, int] = {}
         self.order: dict[int, list[int]] = {}
         self.history: dict[str, collections.deque[tuple[float, float, float]]] = {}
+        self.violating: set[int] = set()
         self._styled: set[tuple[str, ...]] = set()
         if log_scene:
             self.log_scene()
@@ -600,6 +608,7 @@ class FleetLogger:
         for a in self.scenario.agents:
             if a.id == aid:
                 body = a.body
+        self._mark_violation(msg, body)
         for j in self.higher_than(aid):
             other = f"agent{j}"
             for a in self.scenario.agents:
@@ -628,11 +637,39 @@ class FleetLogger:
             ("m", msg.m, abs(msg.m) < _M_SENTINEL),
             ("priority", float(msg.priority), True),
             ("b_hard", msg.b_hard, msg.b_hard < _B_HARD_SENTINEL),
+            ("hard_violation", float(msg.status == "hard_violation"), True),
         ]
         for name, value, ok in stats:
             if ok and math.isfinite(value):
                 shade = colour if name != "eps_s" else agent_colour(aid, 150)
                 self._scalar(["stats", str(aid), name], value, shade, f"agent {aid} {name}", 1.5)
+
+    def _mark_violation(self, msg: Telemetry, body: str) -> None:
+        """A red ring with the reason around the robot on a step that broke a hard constraint;
+        cleared on its next step that did not."""
+        path = f"world/agents/{msg.agent}/violation"
+        if msg.status != "hard_violation":
+            if msg.agent in self.violating:
+                self.violating.discard(msg.agent)
+                self.rec.log(path, rr.Clear(recursive=False))
+            return
+        hist = self.history.get(body)
+        if not hist:
+            return  # no pose of the robot yet: nothing to mark on the map
+        _, x, y = hist[-1]
+        self.violating.add(msg.agent)
+        reason = msg.violation or "hard constraint broken"
+        self.rec.log(
+            path,
+            rr.LineStrips2D(
+                [_circle(x, y, 0.2, 32)],
+                colors=[VIOLATION_COLOUR],
+                radii=0.02,
+                labels=[f"agent {msg.agent}: {reason}"],
+                show_labels=True,
+                draw_order=45.0,
+            ),
+        )
 
     # -- tasks --------------------------------------------------------------------------------
     def _on_tasks(self, msg: TaskList, wall: float | None) -> None:
@@ -818,6 +855,45 @@ class FleetLogger:
                 f"{who} NMPC fallback: {str(detail.get('status', '?')).removeprefix('fallback:')} "
                 f"(solver: {detail.get('solver_status', '?')})",
                 "WARN",
+            )
+        elif kind == "hard_violation":
+            b = detail.get("b_hard")
+            numeric = isinstance(b, int | float) and not isinstance(b, bool)
+            b_text = f" (b_hard {b:+.3f})" if numeric else ""
+            self._text(
+                "log/events",
+                f"{who} HARD VIOLATION: {detail.get('reason') or 'hard constraint broken'}{b_text}",
+                "ERROR",
+            )
+        elif kind == "safety_brake":
+            reason = detail.get("reason")
+            self._text(
+                "log/events",
+                f"{who} braked, nothing safe to do" + (f": {reason}" if reason else ""),
+                "WARN",
+            )
+        elif kind == "deadlock":
+            others = detail.get("with")
+            with_text = ", ".join(map(str, others)) if isinstance(others, list) else "?"
+            reason = detail.get("reason")
+            self._text(
+                "log/events",
+                f"{who} deadlock with agents {with_text}: agent {detail.get('yielding', '?')} "
+                "yields" + (f" ({reason})" if reason else ""),
+                "WARN",
+            )
+        elif kind == "deadlock_resolved":
+            self._text(
+                "log/events",
+                f"{who} deadlock resolved (agent {detail.get('yielding', '?')} yielded)",
+                "INFO",
+            )
+        elif kind == "dropped_slots":
+            self._text(
+                "log/events",
+                f"{who} dropped CBF slots: {detail.get('hard', 0)} hard, "
+                f"{detail.get('soft', 0)} soft",
+                "WARN" if detail.get("hard") else "INFO",
             )
         elif kind in ("neighbour_lost", "neighbour_joined"):
             verb = "lost" if kind == "neighbour_lost" else "joined by"

@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from rich.console import Console
 
+from human_console.render import render_safety, render_status, render_tasks, toolbar_text
 from human_console.state import (
     AckNotice,
     AllocationNotice,
@@ -16,6 +18,7 @@ from human_console.state import (
     FleetState,
     LiveNotice,
     MissionOverNotice,
+    SafetyNotice,
     parse_allocation,
     understand,
 )
@@ -158,6 +161,120 @@ def test_telemetry_is_kept_per_agent_with_fallback_counts() -> None:
     assert state.telemetry(2) is None and state.health(2).steps == 0
     clock.t += 4.0
     assert state.telemetry_age(1) == pytest.approx(4.0)
+
+
+VIOLATION = "agent2 at 0.386 m (d_safe 0.4)"
+
+
+def shown(renderable: object, colour: bool = False) -> str:
+    """What the person sees: the renderable printed 200 columns wide (ANSI colours if asked)."""
+    console = Console(width=200, color_system="standard" if colour else None, force_terminal=colour)
+    with console.capture() as cap:
+        console.print(renderable)
+    return cap.get()
+
+
+def test_hard_violations_brakes_and_yielding_are_counted_per_agent() -> None:
+    state, _ = make_state()
+    state.on_message(KEYS.telemetry(2), telemetry(2))
+    bad = telemetry(2, step=451, t=45.1, status="hard_violation", violation=VIOLATION, b_hard=-0.01)
+    state.on_message(KEYS.telemetry(2), bad)
+    state.on_message(KEYS.telemetry(2), telemetry(2, step=452, t=45.2, safety="filtered"))
+    state.on_message(
+        KEYS.telemetry(2),
+        telemetry(2, step=453, t=45.3, status="hard_slack", fallback="hard_slack", safety="brake"),
+    )
+    state.on_message(
+        KEYS.telemetry(2),
+        telemetry(2, step=454, t=45.4, status="hard_violation", violation="pole 3: b = -0.012"),
+    )
+    h = state.health(2)
+    assert (h.steps, h.not_ok, h.hard_violations, h.hard_slack) == (5, 3, 2, 1)
+    assert (h.filtered, h.brakes) == (1, 1)
+    assert h.last_violation == "pole 3: b = -0.012" and h.last_violation_t == pytest.approx(45.4)
+    # a hard slack is not an NMPC fallback, even when the chain names it
+    assert (h.fallbacks, h.last_fallback) == (0, "")
+    state.on_message(KEYS.telemetry(2), telemetry(2, step=455, t=45.5, yielding=3))
+    tel = state.telemetry(2)
+    assert tel is not None and tel.yielding == 3 and state.health(2).hard_violations == 2
+
+
+def test_status_shows_violations_in_red_and_the_step_honestly() -> None:
+    state, _ = make_state()
+    state.on_message(KEYS.telemetry(1), telemetry(1))
+    state.on_message(
+        KEYS.telemetry(2), telemetry(2, status="hard_violation", violation=VIOLATION, b_hard=-0.01)
+    )
+    state.on_message(
+        KEYS.telemetry(3), telemetry(3, status="hard_slack", safety="brake", yielding=1)
+    )
+    out = shown(render_status(state, SC))
+    header = next(line for line in out.splitlines() if "solve ms" in line)
+    assert "hard viol." in header and "filtered/brake" in header
+    row1 = next(line for line in out.splitlines() if line.split()[:2] == ["1", "yes"])
+    assert row1.split()[2:6] == ["1", "100.0", "ok", "12.5"]
+    row2 = next(line for line in out.splitlines() if line.split()[:2] == ["2", "yes"])
+    assert "hard_violation" in row2 and " ok " not in row2
+    assert row2.split()[8:10] == ["1", "0/0"]  # 1 hard-violation step, no filter, no brake
+    row3 = next(line for line in out.splitlines() if line.split()[:2] == ["3", "yes"])
+    assert "hard_slack, brake, yielding to 1" in row3 and "0/1" in row3
+    assert f"agent 2: 1 step broke a hard constraint; last at t=45.0 s: {VIOLATION}" in out
+    coloured = shown(render_status(state, SC), colour=True)
+    assert f"\x1b[1;31magent 2: 1 step broke a hard constraint; last at t=45.0 s: {VIOLATION}" in (
+        coloured
+    )
+    # the tasks view says what the step was, with the reason
+    tasks = shown(render_tasks(state, 2))
+    assert f"step hard_violation ({VIOLATION})" in tasks.replace("\n", " ")
+    assert "step hard_slack, brake, yielding to 1" in shown(render_tasks(state, 3))
+    # and the toolbar names the agent whose latest step broke a hard constraint
+    bar = toolbar_text(state)
+    assert "HARD VIOLATION: agent 2" in bar and "braking: 3" in bar
+    state.on_message(KEYS.telemetry(2), telemetry(2, step=451))
+    assert "HARD VIOLATION" not in toolbar_text(state)
+
+
+def test_safety_events_become_notices_without_flooding() -> None:
+    state, _ = make_state()
+    detail = {"reason": VIOLATION, "b_hard": -0.014}
+    first = state.on_message(KEYS.event(2), Event(2, 45.0, "hard_violation", json.dumps(detail)))
+    assert first == [SafetyNotice(2, 45.0, "hard_violation", detail, 0)]
+    # the same violation step after step: counted, told again a second later
+    for k in range(1, 10):
+        assert (
+            state.on_message(
+                KEYS.event(2), Event(2, 45.0 + 0.1 * k, "hard_violation", json.dumps(detail))
+            )
+            == []
+        )
+    (again,) = state.on_message(KEYS.event(2), Event(2, 46.0, "hard_violation", json.dumps(detail)))
+    assert isinstance(again, SafetyNotice) and again.suppressed == 9
+    text = render_safety(again)
+    assert str(text).startswith(f"HARD VIOLATION: agent 2 at t=46.0 s: {VIOLATION} (b_hard -0.014)")
+    assert "+9 more" in str(text)
+    assert any("red" in str(span.style) for span in text.spans)
+    # another agent's violation is told at once
+    assert len(state.on_message(KEYS.event(1), Event(1, 45.5, "hard_violation", "{}"))) == 1
+    (brake,) = state.on_message(
+        KEYS.event(3), Event(3, 45.2, "safety_brake", json.dumps({"reason": "no safe command"}))
+    )
+    assert str(render_safety(brake)) == (
+        "BRAKE: agent 3 at t=45.2 s: nothing safe to do, it braked (no safe command)"
+    )
+    deadlock = {"with": [1, 3], "yielding": 3, "reason": "no progress for 5 s"}
+    (dl,) = state.on_message(KEYS.event(1), Event(1, 50.0, "deadlock", json.dumps(deadlock)))
+    assert str(render_safety(dl)) == (
+        "deadlock: agent 1 at t=50.0 s with agents 1, 3; agent 3 yields (no progress for 5 s)"
+    )
+    (done,) = state.on_message(
+        KEYS.event(1), Event(1, 53.0, "deadlock_resolved", json.dumps({"yielding": 3}))
+    )
+    assert "deadlock resolved" in str(render_safety(done)) and "agent 3 yielded" in str(
+        render_safety(done)
+    )
+    # a garbled detail still makes a notice
+    (odd,) = state.on_message(KEYS.event(3), Event(3, 47.0, "hard_violation", "pole 3 broken"))
+    assert isinstance(odd, SafetyNotice) and odd.detail == {"reason": "pole 3 broken"}
 
 
 def test_a_message_whose_sender_does_not_match_its_key_is_dropped() -> None:

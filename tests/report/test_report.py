@@ -60,8 +60,25 @@ def test_report_md_has_the_tables(built: ReportResult, run_dir: Path) -> None:
     summary = json.loads((run_dir / "summary.json").read_text())
     d = summary["agents"]["2"]["min_obstacle_distance"]
     assert f"| 2 | {d:.3f} ✔ |" in md
-    for section in ("## Human commands and allocation", "## Priority order", "## Solver"):
+    for section in (
+        "## Hard constraints",
+        "## Human commands and allocation",
+        "## Priority order",
+        "## Solver",
+    ):
         assert section in md
+    assert md.index("## Minimum distances") < md.index("## Hard constraints")
+    for aid in ("1", "2", "3"):
+        a = summary["agents"][aid]
+        n = a["hard_violations"]
+        cells = (
+            f"{n} {'✘' if n else '✔'}",
+            a["hard_slack_steps"],
+            a["filtered_steps"],
+            a["brake_steps"],
+            a["yield_steps"],
+        )
+        assert f"| {aid} | " + " | ".join(map(str, cells)) + " | " in md
     assert "No human commands." in md  # the commands come at 45 s
     assert "priority order change(s)" in md
     s1 = summary["agents"]["1"]["solve_ms"]
@@ -126,6 +143,8 @@ def test_report_main_prints_a_short_version(
     text = capsys.readouterr().out
     assert "vineyard" in text and "FAIL" in text
     assert "shelf 11" in text  # a missed task is listed
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert f"hard violations: {summary['hard_violations']}" in text
     assert "report:" in text
     assert sorted(p.name for p in out.iterdir()) == [
         "cbf.png",
@@ -134,6 +153,99 @@ def test_report_main_prints_a_short_version(
         "trajectories.png",
     ]
     assert not list(tmp_path.glob(".*partial*"))
+
+
+def _add_hard_violations(run: Path, reasons: dict[int, str]) -> None:
+    """Agent 1's telemetry steps ``reasons`` broke a hard constraint, step 41 also braked, and
+    summary.json counts them as the recorder does; a brake and a deadlock event."""
+    rows = [json.loads(x) for x in (run / "telemetry.jsonl").read_text().splitlines()]
+    for r in rows:
+        if r["agent"] == 1 and r["step"] in reasons:
+            r.update(status="hard_violation", violation=reasons[r["step"]], b_hard=-0.012)
+            r["safety"] = "brake" if r["step"] == 41 else ""
+    (run / "telemetry.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    s = json.loads((run / "summary.json").read_text())
+    a1 = s["agents"]["1"]
+    a1["hard_violations"] = len(reasons)
+    a1["brake_steps"] = 1
+    s["hard_violations"] = len(reasons)
+    s["pass"] = False
+    (run / "summary.json").write_text(json.dumps(s))
+    with open(run / "events.jsonl", "a") as f:
+        for e in (
+            {"kind": "safety_brake", "t": 4.1, "agent": 1, "reason": "no safe command"},
+            {
+                "kind": "deadlock",
+                "t": 6.0,
+                "agent": 2,
+                "with": [1, 2],
+                "yielding": 1,
+                "reason": "no progress for 3 s",
+            },
+            {"kind": "dropped_slots", "t": 6.0, "agent": 3, "hard": 2, "soft": 5},
+        ):
+            f.write(json.dumps(e) + "\n")
+
+
+def test_hard_violations_are_reported(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = copy_run(run_dir, tmp_path)
+    pole = "pole 4: b = -0.012"
+    near = "agent3 at 0.386 m (d_safe 0.4)"
+    # two episodes: steps 40-42 (a pole) and step 60 (another robot)
+    _add_hard_violations(run, {40: pole, 41: pole, 42: pole, 60: near})
+    md = build_report(run, scenario_path=SCENARIO).markdown
+    section = md[md.index("## Hard constraints") : md.index("## Human commands")]
+    assert "**4 step(s) broke a hard constraint: the run does not pass.**" in section
+    agents = json.loads((run / "summary.json").read_text())["agents"]
+    a1, a3 = agents["1"], agents["3"]
+    assert f"| 1 | 4 ✘ | {a1['hard_slack_steps']} | {a1['filtered_steps']} | 1 | " in section
+    a3_counts = (
+        a3[k] for k in ("hard_slack_steps", "filtered_steps", "brake_steps", "yield_steps")
+    )
+    assert f"| 3 | 0 ✔ | {' | '.join(map(str, a3_counts))} | 2 / 5 |" in section
+    assert "First 2 of 2 violation(s)" in section
+    assert f"| 4.0–4.2 | 1 | 3 | {pole} | -0.0120 |" in section
+    assert f"| 6.0 | 1 | 1 | {near} | -0.0120 |" in section
+    assert "Safety brakes (1): agent 1 at 4.1 s (no safe command)." in section
+    assert "| 6.0 | 2 | 1, 2 | 1 | no progress for 3 s |" in section
+    assert report_main(run, scenario_path=SCENARIO) == 0
+    text = capsys.readouterr().out
+    assert "hard violations: 4 step(s)" in text
+    assert f"t=4.0–4.2 s agent 1: {pole}" in text
+
+
+def test_runs_without_the_hard_constraint_fields_still_load(run_dir: Path, tmp_path: Path) -> None:
+    run = copy_run(run_dir, tmp_path)
+    new = ("violation", "safety", "yielding")
+    rows = [json.loads(x) for x in (run / "telemetry.jsonl").read_text().splitlines()]
+    for r in rows:
+        for key in new:
+            r.pop(key, None)
+    rows[0]["status"] = "hard_violation"  # an older run's telemetry: no reason recorded
+    (run / "telemetry.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    s = json.loads((run / "summary.json").read_text())
+    s.pop("hard_violations")
+    for a in s["agents"].values():
+        for key in (
+            "hard_violations",
+            "hard_slack_steps",
+            "filtered_steps",
+            "brake_steps",
+            "yield_steps",
+        ):
+            a.pop(key)
+    (run / "summary.json").write_text(json.dumps(s))
+    loaded = load_run(run, SCENARIO)
+    aid = rows[0]["agent"]
+    assert loaded.summary["hard_violations"] == 1
+    assert loaded.summary["agents"][aid]["hard_violations"] == 1
+    assert all(a["filtered_steps"] == 0 for a in loaded.summary["agents"].values())
+    assert loaded.telemetry[aid].violation[0] == "" and loaded.telemetry[aid].yielding[0] == 0
+    md = build_report(run, scenario_path=SCENARIO).markdown
+    assert "**1 step(s) broke a hard constraint" in md
+    assert f"| {rows[0]['t']:.1f} | {aid} | 1 | hard CBF broken |" in md
 
 
 def test_allocation_decisions_are_tabled(run_dir: Path, tmp_path: Path) -> None:

@@ -178,6 +178,66 @@ def test_replay_has_the_live_layout(tmp_path: Path) -> None:
     assert any("human at (3.20, 4.00)" in t and FOLLOW in t for t in texts)
     assert any("agent 3 NMPC fallback: shifted" in t for t in texts)
     assert any("mission over" in t for t in texts)
+    # telemetry written before the hard-violation fields: every step honest, nothing marked
+    assert rows["/stats/2/hard_violation"] == STEPS
+    assert not [e for e in rows if e.endswith("/violation")]
+
+
+def test_replay_shows_hard_violations(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    write_run(run)
+    reason = "pole 1: b = -0.012"
+    bad_steps = {10, 11, 12}
+    lines = (run / "telemetry.jsonl").read_text().splitlines()
+    out = []
+    for line in lines:
+        try:
+            row = json.loads(line)
+        except ValueError:
+            out.append(line)
+            continue
+        if row["agent"] == 2:
+            bad = row["step"] in bad_steps
+            row.update(
+                status="hard_violation" if bad else "ok",
+                violation=reason if bad else "",
+                safety="brake" if row["step"] == 11 else "",
+                yielding=3 if bad else 0,
+            )
+        out.append(json.dumps(row))
+    (run / "telemetry.jsonl").write_text("\n".join(out) + "\n")
+    with (run / "events.jsonl").open("a") as f:
+        for e in (
+            {"agent": 2, "kind": "hard_violation", "t": 1.0, "reason": reason, "b_hard": -0.012},
+            {"agent": 2, "kind": "safety_brake", "t": 1.1, "reason": "no safe command"},
+            {"agent": 3, "kind": "deadlock", "t": 1.0, "with": [2, 3], "yielding": 2},
+        ):
+            f.write(json.dumps(e) + "\n")
+    rrd = tmp_path / "replay.rrd"
+    info = rrd_from_artefacts(run, VINEYARD, rrd)
+    assert info["drops"] == {} and info["counts"]["Telemetry"] == 3 * STEPS
+    flags: list[float] = []
+    ring_labels: list[list[str]] = []
+    texts: dict[str, str] = {}
+    for ch in RrdReader(str(rrd)).stream():
+        if ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        if ch.entity_path == "/stats/2/hard_violation":
+            flags += [v[0] for v in rb.column("Scalars:scalars").to_pylist()]
+        elif ch.entity_path == "/world/agents/2/violation" and "LineStrips2D:labels" in (
+            rb.schema.names
+        ):
+            ring_labels += rb.column("LineStrips2D:labels").to_pylist()
+        elif ch.entity_path == "/log/events":
+            levels = [v[0] for v in rb.column("TextLog:level").to_pylist()]
+            for text, level in zip(rb.column("TextLog:text").to_pylist(), levels, strict=True):
+                texts[text[0]] = level
+    assert flags == [1.0 if k in bad_steps else 0.0 for k in range(STEPS)]
+    assert ring_labels == [[f"agent 2: {reason}"]] * len(bad_steps)
+    assert texts[f"agent 2 HARD VIOLATION: {reason} (b_hard -0.012)"] == "ERROR"
+    assert texts["agent 2 braked, nothing safe to do: no safe command"] == "WARN"
+    assert texts["agent 3 deadlock with agents 2, 3: agent 2 yields"] == "WARN"
 
 
 def test_replay_of_an_empty_directory(tmp_path: Path) -> None:

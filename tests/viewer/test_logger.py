@@ -533,3 +533,75 @@ def test_task_lists_are_logged_when_the_tasks_change(scenario: Scenario, tmp_pat
     texts = [t[0] for t in column(chunks["/log/events"], "TextLog:text")]
     assert len(texts) == 2
     assert texts[1].endswith("added F[75,90] human")
+
+
+def test_hard_violations_brakes_and_deadlocks_are_shown(scenario: Scenario, tmp_path: Path) -> None:
+    rrd = tmp_path / "hard.rrd"
+    rec = make_recording("test-hard", "test-hard-recording")
+    rec.save(rrd)
+    logger = FleetLogger(scenario, rec)
+    reason = "agent1 at 0.386 m (d_safe 0.4)"
+    bad_steps = (3, 4)
+    for k in range(8):
+        t = round(0.1 * k, 6)
+        for body, (x, y, th) in positions(scenario, k).items():
+            assert logger.log(Pose(body, t, x, y, th))
+        for a in scenario.agents:
+            bad = a.id == 2 and k in bad_steps
+            tel = Telemetry(
+                agent=a.id,
+                step=k,
+                t=t,
+                status="hard_violation" if bad else "ok",
+                solve_ms=5.0,
+                iterations=9,
+                eps_h=0.0,
+                eps_s=0.0,
+                priority=a.id,
+                m=10.0,
+                b_hard=-0.014 if bad else 0.3,
+                violation=reason if bad else "",
+                safety="brake" if bad else "",
+                yielding=1 if a.id == 3 else 0,
+            )
+            assert logger.log(tel)
+        if k == 3:
+            events = [
+                ("hard_violation", {"reason": reason, "b_hard": -0.014}),
+                ("safety_brake", {"reason": "no safe command in the filter"}),
+                ("deadlock", {"with": [1, 3], "yielding": 3, "reason": "no progress for 5 s"}),
+                ("dropped_slots", {"hard": 2, "soft": 1}),
+            ]
+            for kind, detail in events:
+                assert logger.log(Event(2, t, kind, json.dumps(detail)))
+        if k == 6:
+            assert logger.log(Event(2, t, "deadlock_resolved", json.dumps({"yielding": 3})))
+    rec.flush()
+    rec.disconnect()
+    rows, chunks, _static = read_rrd(rrd)
+    # a 0/1 series per agent, one value per step
+    flags = [v[0] for v in column(chunks["/stats/2/hard_violation"], "Scalars:scalars")]
+    assert flags == [1.0 if k in bad_steps else 0.0 for k in range(8)]
+    assert {v[0] for v in column(chunks["/stats/1/hard_violation"], "Scalars:scalars")} == {0.0}
+    # on the map: a red ring labelled with the reason around agent 2 on its bad steps, cleared
+    # on the step after
+    ring = chunks["/world/agents/2/violation"]
+    assert column(ring, "LineStrips2D:labels") == [[f"agent 2: {reason}"]] * len(bad_steps)
+    assert sorted(column(ring, "step")) == [*bad_steps, bad_steps[-1] + 1]
+    assert column(ring, "Clear:is_recursive") == [[False]]
+    x, y, _ = positions(scenario, 3)["agent2"]
+    strip = column(ring, "LineStrips2D:strips")[0][0]
+    centre = [sum(p[i] for p in strip[:-1]) / (len(strip) - 1) for i in (0, 1)]
+    assert centre == pytest.approx([x, y], abs=1e-3)
+    assert "/world/agents/1/violation" not in rows and "/world/agents/3/violation" not in rows
+    # the events in the log, at warning or error level
+    texts = column(chunks["/log/events"], "TextLog:text")
+    levels = column(chunks["/log/events"], "TextLog:level")
+    logged = {t[0]: lv[0] for t, lv in zip(texts, levels, strict=True)}
+    assert logged[f"agent 2 HARD VIOLATION: {reason} (b_hard -0.014)"] == "ERROR"
+    assert logged["agent 2 braked, nothing safe to do: no safe command in the filter"] == "WARN"
+    assert (
+        logged["agent 2 deadlock with agents 1, 3: agent 3 yields (no progress for 5 s)"] == "WARN"
+    )
+    assert logged["agent 2 dropped CBF slots: 2 hard, 1 soft"] == "WARN"
+    assert logged["agent 2 deadlock resolved (agent 3 yielded)"] == "INFO"

@@ -1,0 +1,114 @@
+"""RunRecorder: the per-agent step counts of summary.json and the run's verdict, read back from
+the files it writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from planner.scenario import Scenario, load_scenario
+from protocol.messages import Telemetry
+from sim.artefacts import RunRecorder
+
+ROOT = Path(__file__).resolve().parents[2]
+STEPS = 10
+VIOLATION = "agent2 at 0.386 m (d_safe 0.4)"
+
+
+@pytest.fixture(scope="module")
+def scenario() -> Scenario:
+    return load_scenario(ROOT / "scenarios" / "vineyard.toml")
+
+
+def step(agent: int, k: int, **kw: object) -> Telemetry:
+    base: dict[str, object] = dict(
+        agent=agent,
+        step=k,
+        t=0.1 * k,
+        status="ok",
+        solve_ms=5.0,
+        iterations=8,
+        eps_h=0.0,
+        eps_s=0.0,
+        priority=agent,
+        m=10.0 * agent,
+        cbf={"obstacle:pole 1": 0.3},
+        b_hard=0.3,
+    )
+    base.update(kw)
+    return Telemetry(**base)  # type: ignore[arg-type]
+
+
+def record(
+    scenario: Scenario, out: Path, special: dict[tuple[int, int], dict[str, object]]
+) -> dict:
+    """STEPS steps of every agent standing at its start (clear of the poles, each other and the
+    human); ``special[(agent, k)]`` overrides fields of that step's telemetry. Returns the
+    summary as written to ``summary.json``."""
+    rec = RunRecorder(out)
+    hx, hy = scenario.human.position(0.0)
+    for k in range(STEPS):
+        t = 0.1 * k
+        for a in scenario.agents:
+            rec.sample(t, a.body, *a.start)
+        rec.sample(t, scenario.human.body, float(hx), float(hy), 0.0)
+        for a in scenario.agents:
+            rec.telemetry(step(a.id, k, **special.get((a.id, k), {})))
+    returned = rec.finish(scenario, {})
+    written = json.loads((out / "summary.json").read_text())
+    assert written["pass"] == returned["pass"]
+    return written
+
+
+def test_an_honest_run_passes_with_zero_counts(scenario: Scenario, tmp_path: Path) -> None:
+    summary = record(scenario, tmp_path, {})
+    assert summary["pass"] is True
+    assert summary["hard_violations"] == 0
+    for a in summary["agents"].values():
+        for key in (
+            "hard_violations",
+            "hard_slack_steps",
+            "filtered_steps",
+            "brake_steps",
+            "yield_steps",
+            "solver_failures",
+            "fallbacks",
+        ):
+            assert a[key] == 0, key
+
+
+def test_a_hard_violation_is_counted_and_fails_the_run(scenario: Scenario, tmp_path: Path) -> None:
+    special: dict[tuple[int, int], dict[str, object]] = {
+        (1, 3): {"status": "hard_violation", "violation": VIOLATION, "b_hard": -0.014},
+        (1, 4): {"status": "hard_violation", "violation": VIOLATION, "safety": "brake"},
+        (1, 5): {"status": "hard_slack", "eps_h": 0.02, "safety": "filtered"},
+        (1, 6): {"safety": "filtered", "yielding": 2},
+        (1, 7): {"yielding": 2},
+        (2, 2): {"status": "fallback:shifted", "fallback": "fallback:shifted"},
+        (3, 8): {"safety": "brake"},
+    }
+    summary = record(scenario, tmp_path, special)
+    assert summary["pass"] is False  # nothing else failed: every distance is kept, no tasks
+    assert summary["hard_violations"] == 2
+    a1, a2, a3 = (summary["agents"][str(i)] for i in (1, 2, 3))
+    assert (a1["hard_violations"], a1["hard_slack_steps"]) == (2, 1)
+    assert (a1["filtered_steps"], a1["brake_steps"], a1["yield_steps"]) == (2, 1, 2)
+    assert a1["min_hard_cbf"] == pytest.approx(-0.014)
+    # the NMPC failures are the fallback steps only, not the violations or slacks
+    assert (a1["solver_failures"], a1["fallbacks"]) == (0, 0)
+    assert (a2["solver_failures"], a2["fallbacks"], a2["hard_violations"]) == (1, 1, 0)
+    assert (a3["brake_steps"], a3["hard_violations"]) == (1, 0)
+    # the distances did not fail the run
+    assert a1["min_agent_distance"] >= scenario.agent_safe
+    # and telemetry.jsonl keeps the reason, the safety layer and the yielding of every step
+    rows = [json.loads(x) for x in (tmp_path / "telemetry.jsonl").read_text().splitlines()]
+    assert len(rows) == 3 * STEPS
+    bad = [r for r in rows if r["status"] == "hard_violation"]
+    assert [(r["agent"], r["step"], r["violation"]) for r in bad] == [
+        (1, 3, VIOLATION),
+        (1, 4, VIOLATION),
+    ]
+    assert [r["safety"] for r in bad] == ["", "brake"]
+    assert sum(r["yielding"] == 2 for r in rows) == 2
