@@ -40,7 +40,7 @@ class NmpcConfig:
     w_u2: float = 10.0
     w_eps_h: float = 1e6
     w_eps_s: float = 1e3
-    w_eps_h_l1: float = 1e4
+    w_eps_h_l1: float = 1e6
     eta: float = 10.0
     n_hard: int = 16
     n_soft: int = 6

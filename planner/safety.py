@@ -17,7 +17,10 @@ the arc is linear in v), Δc the hazard's own displacement, and s its share:
 * another robot running the same filter: Δc = 0, s = ½ — each robot takes half of the allowed
   decrease, so the pair keeps h(p_i′ − p_j′) ≥ (1 − λ) h (reciprocal, two-way avoidance).
 
-The QP ū = argmin ‖u − u_nom‖² s.t. (F) for every hazard and u ∈ U is solved exactly (the optimum
+For a robot with one translational input (the unicycle's v) every unshared disc is held exactly
+instead — ‖p + v d − (c + Δc)‖ ≥ R + (1 − λ) h excludes one open interval of v — so a robot may
+slide along a pole's boundary, which the linear bound forbids. For more inputs the QP
+ū = argmin ‖u − u_nom‖² s.t. (F) for every hazard and u ∈ U is solved exactly (the optimum
 lies on a face of at most nu active rows: every such candidate is enumerated). A robot already
 inside a constraint (h < 0) may be unable to recover in one step; the rows it breaks then only
 forbid going deeper (h′ ≥ h, the hazard's own motion followed). When no input
@@ -212,6 +215,68 @@ def _project_qp(
     return out
 
 
+def _exact_speed(
+    p: np.ndarray,
+    d: np.ndarray,
+    v_nom: float,
+    lim: float,
+    hazards: Sequence[Hazard],
+    walls: Sequence[Wall],
+    decay: float,
+    relax: bool,
+) -> tuple[float | None, tuple[str, ...]]:
+    """The one-input case (a unicycle's v, Δp = v d): every disc a robot does not share is held
+    exactly, ‖p + v d − (c + Δc)‖ ≥ R + (1 − λ) h — the complement of an open interval of v,
+    found from a quadratic — instead of through its linear lower bound, which would stop a robot
+    sliding along a pole's boundary. Shared discs and walls stay linear rows (F). ``relax`` lets
+    a broken constraint ask only for "not deeper". Returns the admissible v closest to v_nom."""
+    lo, hi = -lim, lim
+    holes: list[tuple[float, float, str]] = []
+    rows: list[tuple[float, float, str]] = []  # a v ≥ b
+    for hz in hazards:
+        rel = p - np.asarray(hz.centre, float)
+        dist = float(np.hypot(*rel))
+        h = dist - hz.radius
+        if hz.share < 1.0:
+            n = rel / dist if dist > 1e-9 else np.array([1.0, 0.0])
+            b = -hz.share * decay * h
+            if relax and h < 0:
+                b = 0.0
+            rows.append((float(n @ d), b, hz.name))
+            continue
+        a = rel - np.asarray(hz.displacement, float)
+        need = hz.radius + (1.0 - decay) * h if h >= 0 or not relax else dist
+        dd, ad = float(d @ d), float(a @ d)
+        disc = ad * ad - dd * (float(a @ a) - need * need)
+        if dd > 1e-18 and disc > 0.0:
+            r = np.sqrt(disc)
+            holes.append(((-ad - r) / dd, (-ad + r) / dd, hz.name))
+        elif dd <= 1e-18 and float(a @ a) < need * need:
+            return None, (hz.name,)  # the hazard itself moves into the robot: nothing helps
+    for w in walls:
+        h = w.sign * (p[w.axis] - w.bound)
+        rows.append((w.sign * float(d[w.axis]), -decay * h, w.name))
+    for coef, b, _ in rows:
+        if abs(coef) <= 1e-12:
+            if b > 1e-12:
+                return None, tuple(n for c, bb, n in rows if abs(c) <= 1e-12 and bb > 1e-12)
+        elif coef > 0:
+            lo = max(lo, b / coef)
+        else:
+            hi = min(hi, b / coef)
+    if lo > hi + 1e-12:
+        return None, ()
+    cands = [min(max(v_nom, lo), hi), lo, hi]
+    cands += [e for v1, v2, _ in holes for e in (v1, v2) if lo - 1e-12 <= e <= hi + 1e-12]
+    ok = [v for v in cands if not any(v1 + 1e-12 < v < v2 - 1e-12 for v1, v2, _ in holes)]
+    if not ok:
+        return None, tuple(n for *_, n in holes)
+    v = min(ok, key=lambda c: abs(c - v_nom))
+    binding = tuple(n for v1, v2, n in holes if min(abs(v - v1), abs(v - v2)) <= 1e-9)
+    binding += tuple(n for c, b, n in rows if abs(c) > 1e-12 and abs(c * v - b) <= 1e-9)
+    return float(v), binding
+
+
 def safety_filter(
     dynamics: Dynamics,
     x: np.ndarray,
@@ -232,10 +297,27 @@ def safety_filter(
         return FilterResult(u_nom, "nominal", (), float("inf"), "")
     k = int(np.argmin(hs))
     h_min, h_name = float(hs[k]), names[k]
+    lim = np.asarray(dynamics.u_max, float)
+    moving = np.flatnonzero(np.any(np.abs(D) > 1e-12, axis=0))
+    if moving.size == 1:
+        j = int(moving[0])
+        v, binding = _exact_speed(
+            p, D[:, j], float(u_nom[j]), float(lim[j]), hazards, walls, params.decay, False
+        )
+        if v is None and np.any(hs < 0.0):
+            v, binding = _exact_speed(
+                p, D[:, j], float(u_nom[j]), float(lim[j]), hazards, walls, params.decay, True
+            )
+        if v is None:
+            return FilterResult(np.zeros(dynamics.nu), "brake", binding, h_min, h_name)
+        if abs(v - u_nom[j]) <= 1e-12:
+            return FilterResult(u_nom, "nominal", (), h_min, h_name)
+        u = u_nom.copy()
+        u[j] = v
+        return FilterResult(dynamics.clip_u(u), "filtered", binding, h_min, h_name)
     slack = A @ u_nom - b
     if np.all(slack >= -params.tolerance):
         return FilterResult(u_nom, "nominal", (), h_min, h_name)
-    lim = np.asarray(dynamics.u_max, float)
     u = _project_qp(u_nom, A, b, lim, params.tolerance)
     if u is None and np.any(hs < 0.0):
         # already inside a constraint (a push, mocap noise, a person who walked in): a full

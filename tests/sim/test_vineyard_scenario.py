@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from planner.evaluation import task_from_record
 from planner.scenario import load_scenario
+from planner.stl import Trace
 from sim.inprocess import simulate
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -67,17 +69,24 @@ def test_artefacts_are_complete(run: Path) -> None:
 def test_every_task_is_met(run: Path) -> None:
     tasks = json.loads((run / "tasks.json").read_text())["agents"]
     assert set(tasks) == {"1", "2", "3"}
+    paths = read_paths(run)
+    times = paths["agent1"][:, 0]
+    bodies = {b: p[:, 1:] for b, p in paths.items()}
     origins = set()
     for agent, lst in tasks.items():
+        trace = Trace(times, bodies[f"agent{agent}"], bodies)
         for t in lst:
-            assert t["satisfied"] and t["robustness"] >= 0.0, (agent, t)
+            # judged from the trajectories, never from the agents' own flags
+            rho = task_from_record(t).robustness(trace)
+            assert rho >= 0.0, (agent, t["label"], t["window"], rho)
             origins.add(t["origin"])
     assert "agent 1 and 2 go to my position now" in origins
     assert "one agent follow me later" in origins
     # every scenario soft task of section V is there, in mission time
     soft = {a: [t for t in lst if not t["hard"]] for a, lst in tasks.items()}
-    assert sum(t["origin"] == "scenario" for t in soft["1"]) == 4
-    assert sum(t["origin"] == "scenario" for t in soft["3"]) == 4
+    sc = load_scenario(VINEYARD)
+    for a in sc.agents:  # agent 2's two windows too
+        assert sum(t["origin"] == "scenario" for t in soft[str(a.id)]) == len(a.tasks)
 
 
 @pytest.mark.scenario
