@@ -40,10 +40,11 @@ import numpy as np
 from planner.agent import AgentPlanner, MeasuredBody
 from planner.allocation import TaskSets, allocate, apply_command, bid
 from planner.commands import CommandError, command_tasks, parse_command
+from planner.deadlock import DeadlockParams, ProgressMonitor, should_yield
 from planner.dynamics import make_dynamics
 from planner.guidance import Disc
 from planner.prediction import PersonPrediction, predict_person
-from planner.priority import Rank, higher_priority, rank
+from planner.priority import Rank, higher_priority, rank_with_hysteresis
 from planner.scenario import Scenario
 from planner.tunnel import PredictedPath
 from protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose, Telemetry
@@ -103,6 +104,13 @@ class AgentNode:
         self.tracks: dict[str, deque[tuple[float, float, float]]] = {}
         self._violating = False
         self._braking = False
+        self.deadlock = DeadlockParams()
+        self.progress = ProgressMonitor(self.deadlock)
+        self.blocked = False
+        self.yield_to = 0  # the agent this one makes way for (0: none)
+        self.yield_until = -math.inf
+        self.no_yield_until = -math.inf
+        self.backoff_until = -math.inf
         self.live: set[int] = set()
         self.poses: dict[str, Pose] = {}
         self.prev_poses: dict[str, Pose] = {}
@@ -145,10 +153,8 @@ class AgentNode:
             if old is not None:
                 self.prev_poses[msg.body] = old
             self.poses[msg.body] = msg
-            human = self.scenario.human
-            if human is not None and msg.body == human.body:
-                track = self.tracks.setdefault(msg.body, deque(maxlen=64))
-                track.append((msg.t, msg.x, msg.y))
+            track = self.tracks.setdefault(msg.body, deque(maxlen=128))
+            track.append((msg.t, msg.x, msg.y))
         elif isinstance(msg, MValue) and msg.agent != self.agent_id:
             self.mvalues[msg.agent] = msg
         elif isinstance(msg, Plan) and msg.agent != self.agent_id:
@@ -416,6 +422,8 @@ class AgentNode:
                     float(pos[0]),
                     float(pos[1]),
                     dict(self.my_terms),
+                    self.blocked,
+                    self.yield_to,
                 ),
             )
         return out
@@ -434,8 +442,97 @@ class AgentNode:
                 values[j] = m.m
             else:
                 values[j] = -math.inf  # unknown: rank it above us, so we avoid it
-        ranking = rank({k: (v if math.isfinite(v) else -1e12) for k, v in values.items()})
-        return ranking
+        finite = {k: (v if math.isfinite(v) else -1e12) for k, v in values.items()}
+        previous = [r.agent for r in self.ranking]
+        return rank_with_hysteresis(finite, previous, self.scenario.method.rank_hysteresis)
+
+    def moved(self, body: str, t: float) -> float:
+        """How far ``body`` moved over the deadlock window (m; ∞ while the track is shorter)."""
+        track = self.tracks.get(body)
+        if not track or track[-1][0] - track[0][0] < self.deadlock.window - 1e-6:
+            return math.inf
+        old = next(s for s in track if s[0] >= track[-1][0] - self.deadlock.window - 1e-9)
+        return math.dist(old[1:], track[-1][1:])
+
+    def _reports_blocked(self, j: int) -> bool:
+        m = self.mvalues.get(j)
+        return m is not None and m.blocked
+
+    def _deadlock(self, t: float, ranking: tuple[Rank, ...]) -> None:
+        """End a yield whose time is up; otherwise start one if planner.deadlock's rule says this
+        agent makes way for a neighbour. Each start and end is an event."""
+        if self.yield_to and t >= self.yield_until:
+            self.emit(
+                {
+                    "t": t,
+                    "kind": "deadlock_resolved",
+                    "agent": self.agent_id,
+                    "yielding": self.agent_id,
+                }
+            )
+            self.yield_to, self.no_yield_until = 0, t + self.deadlock.cooldown
+            self.progress.reset()
+        if self.yield_to or t < self.no_yield_until:
+            return
+        me = self.poses.get(self.body)
+        if me is None:
+            return
+        delta = {r.agent: r.delta for r in ranking}
+        standing = self.moved(self.body, t) < self.deadlock.still
+        for j in self.neighbours():
+            mj, pj = self.mvalues.get(j), self.poses.get(f"agent{j}")
+            if mj is None or pj is None or t - mj.t > self.timing.mvalue_max_age:
+                continue
+            why = should_yield(
+                blocked=self.blocked,
+                standing=standing,
+                delta=delta.get(self.agent_id, 0),
+                other_blocked=mj.blocked,
+                other_delta=delta.get(j, 0),
+                other_yields_to_me=mj.yielding == self.agent_id,
+                distance=math.dist((me.x, me.y), (pj.x, pj.y)),
+                params=self.deadlock,
+            )
+            if why:
+                self.yield_to, self.yield_until = j, t + self.deadlock.hold
+                self.backoff_until = -math.inf
+                self.emit(
+                    {
+                        "t": t,
+                        "kind": "deadlock",
+                        "agent": self.agent_id,
+                        "with": sorted((self.agent_id, j)),
+                        "yielding": self.agent_id,
+                        "to": j,
+                        "reason": why,
+                    }
+                )
+                return
+        if (
+            self.blocked
+            and t >= self.backoff_until
+            and not any(
+                math.dist((me.x, me.y), (p.x, p.y)) <= self.deadlock.near
+                and (self.moved(a.body, t) < self.deadlock.still or self._reports_blocked(a.id))
+                for a in self.scenario.agents
+                if a.id != self.agent_id and (p := self.poses.get(a.body)) is not None
+            )
+        ):
+            # rule 4: stuck on the site itself — no robot near that stands or is blocked (one
+            # driving past is not what holds it): back off the nearest obstacle
+            self.backoff_until = t + self.deadlock.recovery
+            self.no_yield_until = self.backoff_until + self.deadlock.cooldown
+            self.emit(
+                {
+                    "t": t,
+                    "kind": "deadlock",
+                    "agent": self.agent_id,
+                    "with": [self.agent_id],
+                    "yielding": self.agent_id,
+                    "to": 0,
+                    "reason": f"no progress for {self.deadlock.window:g} s: backing off",
+                }
+            )
 
     def finish_step(self, step: int, t: float) -> list[Message]:
         """Step 2 of Fig. 2 and the NMPC: order, allocate, tunnels, P3, command.
@@ -478,9 +575,30 @@ class AgentNode:
         for j in self.live:
             if (pj := self.neighbour_path(j, t)) is not None:
                 bodies[pj.body] = pj
+        if self.scenario.method.deadlock:
+            self._deadlock(t, ranking)
+        yield_body = f"agent{self.yield_to}" if self.yield_to else None
+        if yield_body is not None and yield_body not in bodies and yield_body in self.poses:
+            pose = self.poses[yield_body]
+            bodies[yield_body] = PredictedPath.stationary(yield_body, t, (pose.x, pose.y))
         res = self.planner.step(
-            t, x, higher, bodies, lower=lower, robots=self.measured_robots(t), persons=persons
+            t,
+            x,
+            higher,
+            bodies,
+            lower=lower,
+            robots=self.measured_robots(t),
+            persons=persons,
+            yield_to=yield_body,
+            yield_clearance=self.deadlock.clearance,
+            backoff=self.deadlock.backoff if t < self.backoff_until else 0.0,
         )
+        if self.yield_to or t < self.backoff_until:
+            self.progress.reset()
+            self.blocked = False
+        else:
+            uid, gap = res.goal if res.goal else (None, None)
+            self.blocked = self.progress.update(t, gap, uid)
         self._report(t, res)
         delta = next((r.delta for r in ranking if r.agent == self.agent_id), 0)
         out.append(CmdVel(self.agent_id, t, step, tuple(float(v) for v in res.u)))
@@ -512,6 +630,7 @@ class AgentNode:
                 _finite(res.b_hard, 1e3),
                 violation=res.violation,
                 safety=res.safety,
+                yielding=self.yield_to,
             )
         )
         return out

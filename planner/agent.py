@@ -26,7 +26,13 @@ from planner.dynamics import Dynamics
 from planner.guidance import Disc, RoadMap, Waypoint, roadmap_for
 from planner.nmpc import NmpcConfig, NmpcInput, NmpcSolution, NmpcSolver, Slots
 from planner.prediction import PersonPrediction
-from planner.priority import PriorityWeights, SmoothnessIntegral, m_value, planar_velocity
+from planner.priority import (
+    PriorityWeights,
+    SmoothnessIntegral,
+    current_task,
+    m_value,
+    planar_velocity,
+)
 from planner.safety import Hazard, MethodConfig, SafetyParams, Wall, safety_filter
 from planner.stl import Predicate, Task
 from planner.tunnel import PredictedPath, tunnel_stage_centres
@@ -75,6 +81,9 @@ class StepResult:
     dropped_hard: int = 0
     dropped_soft: int = 0
     guided: Mapping[str, Waypoint] = field(default_factory=dict)  # by task uid
+    # the current reach task (eq. 9 / 22) when engaged and unmet: (its uid, path length to its
+    # goal disc in m) — what planner.deadlock watches for progress
+    goal: tuple[str, float] | None = None
 
 
 @dataclass
@@ -169,15 +178,20 @@ class AgentPlanner:
         self, wp: Waypoint, r: float, g: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, float]:
         """The slot of a guided reach task: at stage k the centre is the point P(s_k) of the
-        shortest path at arc length s_k = D(p) − r + γ_k + ρ (clipped to the path), a carrot
-        that leads the γ ramp by ρ = ``guidance_lead``. With radius r − D(p) and γ′_k = γ_k − s_k
+        shortest path at arc length s_k = D(p) − r + γ_k + ρ, a carrot that leads the γ ramp by
+        ρ = ``guidance_lead``, clipped to the path and to ρ + v_max kΔt (where the robot could
+        be). With radius r − D(p) and γ′_k = γ_k − s_k
         the stage constraint is b = r − D(P(s_k)) − ‖p_k − P(s_k)‖ − γ_k ≥ 0 — within ρ of the
         carrot when on schedule — and since D(P(s)) ≥ ‖P(s) − c‖ it implies the task's own
         b = r − ‖p_k − c‖ − γ_k ≥ 0 (eq. 6). One fixed waypoint instead would demand the robot
         sit on it (a radius below zero) as soon as the ramp outruns ‖p − w‖."""
         L = wp.distance
         on = g > INACTIVE
-        s_k = np.where(on, np.clip(L - r + g + self.cbf.guidance_lead, 0.0, L), 0.0)
+        rho = self.cbf.guidance_lead
+        # never further along than the robot could be by then: a robot behind schedule is led
+        # along the path, not handed the goal itself behind the obstacles
+        reach = self.dynamics.max_speed * self.nmpc.dt * np.arange(1, g.size + 1) + rho
+        s_k = np.where(on, np.clip(L - r + g + rho, 0.0, np.minimum(L, reach)), 0.0)
         return wp.along(s_k), np.where(on, g - s_k, g), r - L
 
     @staticmethod
@@ -316,6 +330,19 @@ class AgentPlanner:
                 out[k] = wp
         return out
 
+    @staticmethod
+    def _nearest_disc(
+        hard_tasks: Sequence[Task], h_hard: np.ndarray, g_now: np.ndarray
+    ) -> tuple[np.ndarray, float] | None:
+        """Centre and radius of the engaged static avoid task closest to violation now."""
+        best = None
+        for task, h, g in zip(hard_tasks, h_hard, g_now, strict=True):
+            pred = task.predicate
+            usable = g > INACTIVE and pred.kind == "avoid" and pred.body is None
+            if usable and (best is None or h < best[0]):
+                best = (h, np.asarray(pred.center, float), pred.radius)
+        return None if best is None else (best[1], best[2])
+
     # -- the last safety layer ------------------------------------------------------------------
     def _hazards(
         self,
@@ -428,6 +455,9 @@ class AgentPlanner:
         lower: Sequence[PredictedPath] = (),
         robots: Sequence[MeasuredBody] = (),
         persons: Mapping[str, PersonPrediction] | None = None,
+        yield_to: str | None = None,
+        yield_clearance: float = 0.9,
+        backoff: float = 0.0,
     ) -> StepResult:
         """Algorithm 1 lines 10–13 at mission time t: tunnels against the ``higher``-priority
         neighbours' predicted paths (and, two-way, the first stages of the ``lower``-priority
@@ -435,7 +465,10 @@ class AgentPlanner:
         safety layer against the measured ``robots``, persons, obstacles and walls.
 
         ``bodies`` are predictions of tracked bodies named by body-tracking predicates;
-        ``persons`` the predictions of tracked people (their paths join ``bodies``)."""
+        ``persons`` the predictions of tracked people (their paths join ``bodies``). While
+        yielding in a deadlock (``planner.deadlock``) the reach tasks pause and a soft task keeps
+        ``yield_clearance`` metres from the robot ``yield_to``; backing off (``backoff`` > 0) they
+        pause too and a soft task keeps ``backoff`` metres beyond the nearest obstacle disc."""
         bodies = dict(bodies or {})
         persons = dict(persons or {})
         for body, pp in persons.items():
@@ -468,6 +501,19 @@ class AgentPlanner:
         hard_slots.sort(key=lambda s: float(np.min(self._margin(s, p))))
         dropped_hard = max(0, len(hard_slots) - self.nmpc.n_hard)
         soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown, guided=guided)
+        pause = yield_to is not None and yield_to in bodies
+        near = self._nearest_disc(hard_tasks, h_hard, g_hard_all[:, 0]) if backoff > 0 else None
+        if pause or near is not None:
+            keep = [k for k, task in enumerate(soft_tasks) if task.predicate.kind != "reach"]
+            soft_slots = self._fill(
+                [soft_tasks[k] for k in keep], g_soft[keep], times, bodies, unknown
+            )
+            g_away = np.full(N, self.cbf.gamma_inf_avoid)
+            if pause:
+                soft_slots.append((bodies[yield_to].at(times), g_away, yield_clearance, -1.0))
+            if near is not None:
+                centre, radius = near
+                soft_slots.append((np.tile(centre, (N, 1)), g_away, radius + backoff, -1.0))
         soft_slots.sort(key=lambda s: int(np.argmax(s[1] > INACTIVE)))
         dropped_soft = max(0, len(soft_slots) - self.nmpc.n_soft)
 
@@ -483,6 +529,15 @@ class AgentPlanner:
                 if gk[0] > INACTIVE and hk < 1e3:
                     cbf_now[task.uid or task.label] = float(hk - gk[0])
         b_hard, worst = self._measured_hard(p, hard_tasks, h_hard, g_hard_all[:, 0], robots)
+        goal = None
+        cur = current_task(soft_tasks, t)
+        if cur is not None and cur.predicate.body is None:
+            k = next(i for i, task in enumerate(soft_tasks) if task is cur)
+            gap = float(np.hypot(*(p - np.asarray(cur.predicate.center)))) - cur.predicate.radius
+            if g_soft_all[k, 0] > INACTIVE and gap > 0:
+                if k in guided:
+                    gap = guided[k].distance - cur.predicate.radius
+                goal = (cur.uid or cur.label, gap)
 
         status = "ok"
         eps_h = float(np.max(sol.eps_h)) if sol.ok else float("nan")
@@ -533,6 +588,7 @@ class AgentPlanner:
             dropped_hard=dropped_hard,
             dropped_soft=dropped_soft,
             guided={soft_tasks[k].uid or soft_tasks[k].label: wp for k, wp in guided.items()},
+            goal=goal,
         )
 
     @staticmethod

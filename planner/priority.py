@@ -111,6 +111,46 @@ def rank(mvalues: Mapping[int, float]) -> tuple[Rank, ...]:
     return tuple(Rank(agent, m, delta) for delta, (agent, m) in enumerate(ordered, start=1))
 
 
+def rank_with_hysteresis(
+    mvalues: Mapping[int, float], previous: Sequence[int], margin: float
+) -> tuple[Rank, ...]:
+    """Definition 1 with hysteresis, so priorities do not oscillate when two M-values cross back
+    and forth: start from the ``previous`` order (agents new to it placed by :func:`rank`) and
+    swap neighbours only when the one behind has an M smaller by more than ``margin``. With
+    ``margin`` 0 this is :func:`rank`. Every agent holding the same previous order and values
+    computes the same list."""
+    fresh = [r.agent for r in rank(mvalues)]
+    if margin <= 0 or not previous:
+        order = fresh
+    else:
+        order = [a for a in previous if a in mvalues]
+        for a in fresh:  # newcomers at their Definition 1 place among the kept order
+            if a not in order:
+                pos = next(
+                    (i for i, b in enumerate(order) if _key(mvalues[b], b) > _key(mvalues[a], a)),
+                    len(order),
+                )
+                order.insert(pos, a)
+        swapped = True
+        while swapped:
+            swapped = False
+            for i in range(len(order) - 1):
+                a, b = order[i], order[i + 1]
+                if _value(mvalues[b]) < _value(mvalues[a]) - margin:
+                    order[i], order[i + 1] = b, a
+                    swapped = True
+    return tuple(Rank(a, mvalues[a], d) for d, a in enumerate(order, start=1))
+
+
+def _value(m: float) -> float:
+    return m if math.isfinite(m) else math.inf
+
+
+def _key(m: float, agent: int) -> tuple[bool, float, int]:
+    bad = not math.isfinite(m)
+    return (bad, 0.0 if bad else m, agent)
+
+
 def higher_priority(agent: int, ranking: Sequence[Rank]) -> tuple[int, ...]:
     """{j | δ_j < δ_i}: the agents that ``agent`` must avoid (eq. 25), best first."""
     ids = [r.agent for r in ranking]

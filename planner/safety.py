@@ -93,6 +93,8 @@ class MethodConfig:
     * ``guidance``: reach tasks aim at the first vertex of the shortest collision-free path
       (``planner.guidance``) until their goal is in sight;
     * ``deadlock``: blocked robots are detected and one of them yields (``planner.deadlock``);
+    * ``rank_hysteresis``: Definition 1's order changes only when M-values differ by more than
+      this (``planner.priority.rank_with_hysteresis``), so priorities do not oscillate;
     * ``predict_person``: use the scenario's ``human.predictor`` (else constant position).
     """
 
@@ -102,6 +104,7 @@ class MethodConfig:
     guidance: bool = True
     deadlock: bool = True
     predict_person: bool = True
+    rank_hysteresis: float = 20.0
 
     @staticmethod
     def for_mode(mode: str, **overrides: object) -> MethodConfig:
@@ -115,6 +118,7 @@ class MethodConfig:
                 guidance=False,
                 deadlock=False,
                 predict_person=False,
+                rank_hysteresis=0.0,
             )
         else:
             base = MethodConfig()

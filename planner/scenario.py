@@ -503,9 +503,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
     overrides: dict[str, Any] = {}
     for f in fields(MethodConfig):
         if f.name != "mode" and mt.has(f.name):
-            overrides[f.name] = (
-                mt.integer(f.name, lo=0) if f.name == "two_way_stages" else mt.boolean(f.name)
-            )
+            if f.name == "two_way_stages":
+                overrides[f.name] = mt.integer(f.name, lo=0)
+            elif f.name == "rank_hysteresis":
+                overrides[f.name] = mt.number(f.name, lo=0.0)
+            else:
+                overrides[f.name] = mt.boolean(f.name)
     mt.finish()
     method = MethodConfig.for_mode(mode, **overrides)
     cbf = _dataclass_from(CbfParams, root.table("cbf"))

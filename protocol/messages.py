@@ -65,6 +65,8 @@ class MValue:
     x: float
     y: float
     terms: dict[str, float] = field(default_factory=dict)
+    blocked: bool = False  # no progress towards an unmet task (planner.deadlock)
+    yielding: int = 0  # the agent this one makes way for (0: none)
 
 
 @dataclass(frozen=True)

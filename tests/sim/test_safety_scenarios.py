@@ -107,10 +107,8 @@ def test_no_step_reports_a_hard_violation(run) -> None:
 
 
 @pytest.mark.scenario
-def test_walking_person_run_meets_every_task(run) -> None:
-    name, path, out = run
-    if name != "walk":
-        pytest.skip("the tight grid's task completion is reported, not yet required")
+def test_every_task_is_met_judged_from_trajectories(run) -> None:
+    _, path, out = run
     sc = load_scenario(path)
     paths = read_paths(out)
     times = paths["agent1"][:, 0]
