@@ -46,6 +46,7 @@ from planner.guidance import Disc
 from planner.prediction import PersonPrediction, predict_person
 from planner.priority import Rank, higher_priority, rank_with_hysteresis
 from planner.scenario import Scenario
+from planner.stl import Predicate, Task
 from planner.tunnel import PredictedPath
 from protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose, Telemetry
 
@@ -111,6 +112,7 @@ class AgentNode:
         self.yield_until = -math.inf
         self.no_yield_until = -math.inf
         self.backoff_until = -math.inf
+        self.detour: Task | None = None
         self.live: set[int] = set()
         self.poses: dict[str, Pose] = {}
         self.prev_poses: dict[str, Pose] = {}
@@ -458,7 +460,9 @@ class AgentNode:
         m = self.mvalues.get(j)
         return m is not None and m.blocked
 
-    def _deadlock(self, t: float, ranking: tuple[Rank, ...]) -> None:
+    def _deadlock(
+        self, t: float, ranking: tuple[Rank, ...], persons: dict[str, PersonPrediction]
+    ) -> None:
         """End a yield whose time is up; otherwise start one if planner.deadlock's rule says this
         agent makes way for a neighbour. Each start and end is an event."""
         if self.yield_to and t >= self.yield_until:
@@ -471,6 +475,7 @@ class AgentNode:
                 }
             )
             self.yield_to, self.no_yield_until = 0, t + self.deadlock.cooldown
+            self.detour = None
             self.progress.reset()
         if self.yield_to or t < self.no_yield_until:
             return
@@ -496,6 +501,23 @@ class AgentNode:
             if why:
                 self.yield_to, self.yield_until = j, t + self.deadlock.hold
                 self.backoff_until = -math.inf
+                spot = self.planner.make_way_point(
+                    np.array([me.x, me.y]), np.array([pj.x, pj.y]), self.deadlock.clearance, persons
+                )
+                self.detour = (
+                    None
+                    if spot is None
+                    else Task(
+                        "F",
+                        Predicate("reach", spot, 0.15),
+                        t,
+                        t + self.deadlock.hold,
+                        origin="deadlock",
+                        label=f"make way for agent {j}",
+                        added=t,
+                        uid=f"a{self.agent_id}:yield@{t:.1f}",
+                    )
+                )
                 self.emit(
                     {
                         "t": t,
@@ -505,11 +527,13 @@ class AgentNode:
                         "yielding": self.agent_id,
                         "to": j,
                         "reason": why,
+                        "spot": list(spot) if spot is not None else None,
                     }
                 )
                 return
         if (
             self.blocked
+            and standing
             and t >= self.backoff_until
             and not any(
                 math.dist((me.x, me.y), (p.x, p.y)) <= self.deadlock.near
@@ -518,8 +542,8 @@ class AgentNode:
                 if a.id != self.agent_id and (p := self.poses.get(a.body)) is not None
             )
         ):
-            # rule 4: stuck on the site itself — no robot near that stands or is blocked (one
-            # driving past is not what holds it): back off the nearest obstacle
+            # rule 4: stuck on the site itself — standing, and no robot near that stands or is
+            # blocked (one driving past is not what holds it): back off the nearest obstacle
             self.backoff_until = t + self.deadlock.recovery
             self.no_yield_until = self.backoff_until + self.deadlock.cooldown
             self.emit(
@@ -576,7 +600,7 @@ class AgentNode:
             if (pj := self.neighbour_path(j, t)) is not None:
                 bodies[pj.body] = pj
         if self.scenario.method.deadlock:
-            self._deadlock(t, ranking)
+            self._deadlock(t, ranking, persons)
         yield_body = f"agent{self.yield_to}" if self.yield_to else None
         if yield_body is not None and yield_body not in bodies and yield_body in self.poses:
             pose = self.poses[yield_body]
@@ -592,6 +616,7 @@ class AgentNode:
             yield_to=yield_body,
             yield_clearance=self.deadlock.clearance,
             backoff=self.deadlock.backoff if t < self.backoff_until else 0.0,
+            detour=self.detour if self.yield_to else None,
         )
         if self.yield_to or t < self.backoff_until:
             self.progress.reset()

@@ -343,6 +343,24 @@ class AgentPlanner:
                 best = (h, np.asarray(pred.center, float), pred.radius)
         return None if best is None else (best[1], best[2])
 
+    def make_way_point(
+        self,
+        p: np.ndarray,
+        other: np.ndarray,
+        clearance: float,
+        persons: Mapping[str, PersonPrediction],
+    ) -> tuple[float, float] | None:
+        """Where a yielding robot at p gets out of the way of the robot at ``other``: the road-map
+        node at least ``clearance`` from it with the shortest path from p (None if none)."""
+        nodes, dist = self.roadmap(persons).nodes_from(p)
+        if nodes.size == 0:
+            return None
+        away = np.hypot(*(nodes - np.asarray(other, float)).T) >= clearance
+        if not np.any(away):
+            return None
+        k = int(np.argmin(np.where(away, dist, np.inf)))
+        return (float(nodes[k, 0]), float(nodes[k, 1]))
+
     # -- the last safety layer ------------------------------------------------------------------
     def _hazards(
         self,
@@ -458,6 +476,7 @@ class AgentPlanner:
         yield_to: str | None = None,
         yield_clearance: float = 0.9,
         backoff: float = 0.0,
+        detour: Task | None = None,
     ) -> StepResult:
         """Algorithm 1 lines 10–13 at mission time t: tunnels against the ``higher``-priority
         neighbours' predicted paths (and, two-way, the first stages of the ``lower``-priority
@@ -467,8 +486,10 @@ class AgentPlanner:
         ``bodies`` are predictions of tracked bodies named by body-tracking predicates;
         ``persons`` the predictions of tracked people (their paths join ``bodies``). While
         yielding in a deadlock (``planner.deadlock``) the reach tasks pause and a soft task keeps
-        ``yield_clearance`` metres from the robot ``yield_to``; backing off (``backoff`` > 0) they
-        pause too and a soft task keeps ``backoff`` metres beyond the nearest obstacle disc."""
+        ``yield_clearance`` metres from the robot ``yield_to`` and the soft reach task ``detour``
+        leads to a place out of its way (:meth:`make_way_point`); backing off (``backoff`` > 0)
+        they pause too and a soft task keeps ``backoff`` metres beyond the nearest obstacle
+        disc."""
         bodies = dict(bodies or {})
         persons = dict(persons or {})
         for body, pp in persons.items():
@@ -481,6 +502,10 @@ class AgentPlanner:
         unknown: set[str] = set()
 
         hard_tasks, soft_tasks = list(self.tasks.hard), list(self.tasks.soft)
+        pause = yield_to is not None or backoff > 0 or detour is not None
+        if pause:  # yielding or backing off (planner.deadlock): the reach tasks wait
+            soft_tasks = [k for k in soft_tasks if k.predicate.kind != "reach"]
+            soft_tasks += [detour] if detour is not None else []
         guided = self._guide(soft_tasks, p, t, persons)
         h_hard = self._h_now(hard_tasks, p, bodies, t)
         h_soft = self._h_now(soft_tasks, p, bodies, t)
@@ -501,19 +526,12 @@ class AgentPlanner:
         hard_slots.sort(key=lambda s: float(np.min(self._margin(s, p))))
         dropped_hard = max(0, len(hard_slots) - self.nmpc.n_hard)
         soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown, guided=guided)
-        pause = yield_to is not None and yield_to in bodies
+        g_away = np.full(N, self.cbf.gamma_inf_avoid)
+        if yield_to is not None and yield_to in bodies:
+            soft_slots.append((bodies[yield_to].at(times), g_away, yield_clearance, -1.0))
         near = self._nearest_disc(hard_tasks, h_hard, g_hard_all[:, 0]) if backoff > 0 else None
-        if pause or near is not None:
-            keep = [k for k, task in enumerate(soft_tasks) if task.predicate.kind != "reach"]
-            soft_slots = self._fill(
-                [soft_tasks[k] for k in keep], g_soft[keep], times, bodies, unknown
-            )
-            g_away = np.full(N, self.cbf.gamma_inf_avoid)
-            if pause:
-                soft_slots.append((bodies[yield_to].at(times), g_away, yield_clearance, -1.0))
-            if near is not None:
-                centre, radius = near
-                soft_slots.append((np.tile(centre, (N, 1)), g_away, radius + backoff, -1.0))
+        if near is not None:
+            soft_slots.append((np.tile(near[0], (N, 1)), g_away, near[1] + backoff, -1.0))
         soft_slots.sort(key=lambda s: int(np.argmax(s[1] > INACTIVE)))
         dropped_soft = max(0, len(soft_slots) - self.nmpc.n_soft)
 

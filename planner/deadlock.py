@@ -17,8 +17,9 @@ exactly one robot of a pair yields:
    standing robot yields (it is in the way and loses nothing by moving);
 3. a robot never yields to one that is yielding to it, and after a yield it does not yield again
    for ``cooldown`` seconds;
-4. a blocked robot with no robot within ``near`` is stuck on the site itself (nose-on at a pole,
-   tucked into a corner): it backs off for ``recovery`` seconds.
+4. a blocked robot that stands still with no standing or blocked robot within ``near`` is stuck
+   on the site itself (nose-on at a pole, tucked into a corner): it backs off for ``recovery``
+   seconds. (A blocked robot that still moves is making way for someone driving past.)
 
 Yielding (``planner.agent``): for ``hold`` seconds the robot's reach tasks pause and a soft task
 G(‖p − p_k‖ ≥ ``clearance``) keeps it away from the robot k it yields to, so it backs out of the

@@ -329,6 +329,18 @@ class RoadMap:
         wp = self.waypoint(p, goal_centre, goal_radius)
         return math.inf if wp is None else wp.distance
 
+    def nodes_from(self, p: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """The road map's nodes that connect to p, and the path length (m) from p to each: where
+        a robot at p can go, and how far it is (segments from p tested as in :meth:`waypoint`)."""
+        if len(self.nodes) == 0:
+            return self.nodes, np.zeros(0)
+        px, py = float(p[0]), float(p[1])
+        seen = self._visible(px, py, self.nodes[:, 0], self.nodes[:, 1])
+        d0 = np.where(seen, np.hypot(self.nodes[:, 0] - px, self.nodes[:, 1] - py), np.inf)
+        dist, _ = _dijkstra(self._weights, d0)
+        keep = np.isfinite(dist)
+        return self.nodes[keep], dist[keep]
+
     def reachable(
         self, p: Sequence[float], goal_centre: Sequence[float], goal_radius: float
     ) -> bool:

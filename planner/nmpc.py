@@ -21,7 +21,7 @@ from the shifted previous solution.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -47,6 +47,7 @@ class NmpcConfig:
     solver: str = "fatrop"
     max_iter: int = 100
     tol: float = 1e-4
+    retry_solver: str = "ipopt"  # a second try on the same problem when the first fails ("": none)
 
 
 @dataclass(frozen=True)
@@ -145,7 +146,7 @@ class NmpcSolver:
         self._nv = d.nu + 2
         self._stride = self._nz + self._nv
         self._nw = c.horizon * self._stride + self._nz
-        self._variants: dict[tuple[int, int], _Variant] = {}
+        self._variants: dict[tuple[str, int, int], _Variant] = {}
         self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm_key: tuple[int, int] | None = None
 
@@ -159,17 +160,18 @@ class NmpcSolver:
                 return min(b, cap)
         return min(cap, 4 * -(-n // 4))
 
-    def variant(self, n_hard: int, n_soft: int) -> _Variant:
+    def variant(self, n_hard: int, n_soft: int, solver: str | None = None) -> _Variant:
         """The P3 instance with room for ``n_hard`` hard and ``n_soft`` soft slots, built on first
         use (inequalities of slots that are never active still cost IPOPT time, so problems are
         built in a few sizes and the smallest that fits is used)."""
-        key = (n_hard, n_soft)
+        name = solver or self.config.solver
+        key = (name, n_hard, n_soft)
         if key not in self._variants:
-            self._variants[key] = self._build(n_hard, n_soft)
+            self._variants[key] = self._build(n_hard, n_soft, name)
         return self._variants[key]
 
     # -- construction ----------------------------------------------------------------------
-    def _build(self, nH: int, nS: int) -> _Variant:
+    def _build(self, nH: int, nS: int, solver: str) -> _Variant:
         d, c = self.dynamics, self.config
         N, nx, nu = c.horizon, d.nx, d.nu
         p_x0 = ca.SX.sym("x0", nx)
@@ -235,7 +237,7 @@ class NmpcSolver:
         cost += path(N)  # terminal stage: the set C_F of eq. 30
 
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
-        if c.solver == "ipopt":
+        if solver == "ipopt":
             opts = {
                 "ipopt.print_level": 0,
                 "print_time": False,
@@ -254,7 +256,7 @@ class NmpcSolver:
                 "ipopt.linear_solver": "mumps",
                 "error_on_fail": False,
             }
-        elif c.solver == "fatrop":
+        elif solver == "fatrop":
             opts = {
                 "fatrop.print_level": 0,
                 "print_time": False,
@@ -268,11 +270,11 @@ class NmpcSolver:
                 "equality": [k == "eq" for k in g_kind],
             }
         else:
-            raise ValueError(f"unknown NMPC solver {c.solver!r}; use 'ipopt' or 'fatrop'")
+            raise ValueError(f"unknown NMPC solver {solver!r}; use 'ipopt' or 'fatrop'")
         return _Variant(
             n_hard=nH,
             n_soft=nS,
-            solver=ca.nlpsol(f"p3_{nH}_{nS}", c.solver, nlp, opts),
+            solver=ca.nlpsol(f"p3_{solver}_{nH}_{nS}", solver, nlp, opts),
             lbg=np.zeros(len(g_kind)),
             ubg=np.array([0.0 if k == "eq" else np.inf for k in g_kind]),
         )
@@ -403,27 +405,29 @@ class NmpcSolver:
             # a NaN state or parameter would send the solver on a long, pointless search
             self.reset()
             return self._failed("non-finite input")
+        first = self._run(var, args)
+        if first[0] or not c.retry_solver or c.retry_solver == c.solver:
+            return self._finish(first, key, 0.0)
+        # the fallback chain starts with a second solver on the same problem and initial guess:
+        # interior-point solvers fail in different places (fatrop's iteration cap in tight turns)
+        retry = self.variant(*key, solver=c.retry_solver)
+        args = {k: v for k, v in args.items() if k != "lam_g0"}
+        second = self._run(retry, args)
+        return self._finish(second, key, first[-1].solver_ms, first[-1].status)
+
+    def _run(self, var: _Variant, args: dict) -> tuple[bool, np.ndarray, dict, NmpcSolution]:
         try:
             sol = var.solver(**args)
             stats = var.solver.stats()
         except RuntimeError as exc:  # CasADi raises for evaluation errors (NaN in functions)
-            self.reset()
-            return self._failed(f"exception: {exc}")
+            failed = self._failed(f"exception: {exc}")
+            return False, np.zeros(0), {}, failed
         w = np.asarray(sol["x"]).reshape(-1)
         status = _status_name(stats.get("return_status", "unknown"))
         finite = bool(np.all(np.isfinite(w)))
         ok = finite and (bool(stats.get("success", False)) or status in _OK_STATUS)
-        if ok:
-            self._warm = (
-                w,
-                np.asarray(sol["lam_x"]).reshape(-1),
-                np.asarray(sol["lam_g"]).reshape(-1),
-            )
-            self._warm_key = key
-        else:
-            self.reset()
         X, U, eh, es = self._split(w if finite else np.zeros_like(w))
-        return NmpcSolution(
+        out = NmpcSolution(
             ok=ok,
             status=status,
             X=X,
@@ -434,3 +438,25 @@ class NmpcSolver:
             cost=float(np.asarray(sol["f"]).reshape(-1)[0]) if finite else float("nan"),
             solver_ms=1e3 * float(stats.get("t_wall_total", 0.0)),
         )
+        duals = {"lam_x": sol["lam_x"], "lam_g": sol["lam_g"]} if ok else {}
+        return ok, w, duals, out
+
+    def _finish(
+        self,
+        run: tuple[bool, np.ndarray, dict, NmpcSolution],
+        key: tuple[int, int],
+        extra_ms: float,
+        first_status: str = "",
+    ) -> NmpcSolution:
+        ok, w, duals, sol = run
+        if ok:
+            self._warm = (
+                w,
+                np.asarray(duals["lam_x"]).reshape(-1),
+                np.asarray(duals["lam_g"]).reshape(-1),
+            )
+            self._warm_key = key
+        else:
+            self.reset()
+        status = f"{sol.status} (after {first_status})" if first_status else sol.status
+        return replace(sol, status=status, solver_ms=sol.solver_ms + extra_ms)

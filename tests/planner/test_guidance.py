@@ -324,3 +324,12 @@ def test_importing_guidance_loads_no_transport_or_viewer():
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ""
+
+
+def test_nodes_from_reach_every_node_from_a_robot_inside_the_graph_margin():
+    # a robot 0.408 m from a pole (inside the graph's 0.42 m inflation, outside the 0.4 m disc)
+    rm = RoadMap((0.1, 0.1, 3.7, 4.5), [Disc((0.9, 2.3), 0.4, "pole")])
+    nodes, dist = rm.nodes_from((0.55, 2.51))
+    assert len(nodes) == len(rm.nodes)
+    straight = np.hypot(*(nodes - np.array([0.55, 2.51])).T)
+    assert np.all(dist >= straight - 1e-9)
