@@ -247,6 +247,10 @@ def sim(
     wait_agents: Annotated[
         float, typer.Option(help="Wait this long (s) for every scenario agent before starting.")
     ] = 30.0,
+    wait_gateway: Annotated[
+        float,
+        typer.Option(help="Wait this long (s) for a gateway to listen to the raw poses (0: no)."),
+    ] = 0.0,
     step_timeout: Annotated[
         float, typer.Option(help="Lockstep: give up on a late agent's command after this long (s).")
     ] = 10.0,
@@ -280,6 +284,7 @@ def sim(
             latency=latency,
             seed=seed,
             wait_agents=wait_agents,
+            wait_gateway=wait_gateway,
             step_timeout=step_timeout,
             command_timeout=command_timeout,
         )

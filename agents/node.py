@@ -124,6 +124,7 @@ class AgentNode:
         self.seen_commands: set[str] = set()
         self.batch_m22: dict[float, float] = {}  # t_h → eq. 22 value before that batch
         self.ranking: tuple[Rank, ...] = ()
+        self._known_order: list[int] = []
         self.step_index = -1
         self.my_m = math.nan
         self.my_terms: dict[str, float] = {}
@@ -444,9 +445,19 @@ class AgentNode:
                 values[j] = m.m
             else:
                 values[j] = -math.inf  # unknown: rank it above us, so we avoid it
-        finite = {k: (v if math.isfinite(v) else -1e12) for k, v in values.items()}
-        previous = [r.agent for r in self.ranking]
-        return rank_with_hysteresis(finite, previous, self.scenario.method.rank_hysteresis)
+        # the hysteresis remembers only the order of agents whose M-values were known: an agent
+        # ranked on top for want of its value must not carry that place into later steps (two
+        # agents would each keep the other above itself for good)
+        known = {k: v for k, v in values.items() if math.isfinite(v)}
+        ordered = rank_with_hysteresis(
+            known, self._known_order, self.scenario.method.rank_hysteresis
+        )
+        self._known_order = [r.agent for r in ordered]
+        unknown = sorted(k for k in values if k not in known)
+        return tuple(
+            Rank(a, values[a] if a in known else -1e12, d)
+            for d, a in enumerate([*unknown, *self._known_order], start=1)
+        )
 
     def moved(self, body: str, t: float) -> float:
         """How far ``body`` moved over the deadlock window (m; ∞ while the track is shorter)."""

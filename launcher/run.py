@@ -123,7 +123,7 @@ def plan_children(
     kids.append(child("console", ["console", *sc, "--from-scenario"]))
     if live_view:  # the recording itself is written by the launcher, from the first step
         kids.append(child("viewer", ["view", *sc, "--spawn"]))
-    sim = ["sim", *sc, "--mode", "realtime" if realtime else "lockstep"]
+    sim = ["sim", *sc, "--mode", "realtime" if realtime else "lockstep", "--wait-gateway", "30"]
     if steps is not None:
         sim += ["--steps", str(steps)]
     kids.append(child("sim", sim))

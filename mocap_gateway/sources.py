@@ -245,6 +245,8 @@ class SimSource(Source):
     def samples(self, stop: threading.Event) -> Iterator[SourceItem | None]:
         box: Mailbox[tuple[str, bytes]] = Mailbox(self._maxsize)
         decl = self._bus.subscribe(self._keys.mocap_raws(), lambda k, p: box.put((k, p)))
+        # tells the simulator this gateway listens now: it holds step 0 until then
+        token = self._bus.declare_token(self._keys.alive_gateway())
         reported_overflow = 0
         try:
             while not stop.is_set():
@@ -257,4 +259,5 @@ class SimSource(Source):
                 for key, payload in items:
                     yield self._convert(key, payload)
         finally:
+            token.undeclare()
             decl.undeclare()

@@ -3,6 +3,7 @@
 Layout (``<fleet>`` defaults to ``stlfleet``, so several fleets can share one network)::
 
     <fleet>/alive/agent/<id>          liveliness token of agent <id>
+    <fleet>/alive/gateway             liveliness token of a gateway fed by the simulator
     <fleet>/agent/<id>/mvalue         step 1 ranking value M_i (eq. 22)
     <fleet>/agent/<id>/plan           step 2 predicted positions (eq. 24)
     <fleet>/agent/<id>/cmd_vel        control input to sim / robot driver
@@ -72,6 +73,11 @@ class Keys:
     def alive_agents(self) -> str:
         """Wildcard over every agent's liveliness token."""
         return f"{self.fleet}/alive/agent/*"
+
+    def alive_gateway(self) -> str:
+        """Liveliness token of a mocap gateway listening to the simulator's raw poses (the sim
+        waits for it before step 0, so the first poses are not lost)."""
+        return f"{self.fleet}/alive/gateway"
 
     # -- per-agent topics ---------------------------------------------------------------------
 

@@ -146,6 +146,7 @@ class SimProcess:
         dropout: float = 0.0,
         latency: float = 0.0,
         wait_agents: float = 30.0,
+        wait_gateway: float = 0.0,
         step_timeout: float = 10.0,
         command_timeout: float = 0.5,
         clock: Callable[[], float] = time.monotonic,
@@ -175,6 +176,8 @@ class SimProcess:
             raise ValueError(f"dropout must be a probability in [0, 1], got {dropout!r}")
         self.latency = _nonneg("latency", latency)
         self.wait_agents = _nonneg("wait_agents", wait_agents)
+        self.wait_gateway = _nonneg("wait_gateway", wait_gateway)
+        self.gateway_live = threading.Event()
         self.step_timeout = _positive("step_timeout", step_timeout)
         self.command_timeout = _nonneg("command_timeout", command_timeout)
         self.rng = rng
@@ -212,6 +215,11 @@ class SimProcess:
     def on_cmd_vel(self, key: str, payload: bytes) -> None:
         """Subscriber handler for ``<fleet>/agent/*/cmd_vel``."""
         self._cmd_inbox.handler(key, payload)
+
+    def on_gateway(self, key: str, alive: bool) -> None:
+        """Liveliness handler for ``<fleet>/alive/gateway`` (a gateway listens to raw poses)."""
+        if alive:
+            self.gateway_live.set()
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         """Liveliness handler for ``<fleet>/alive/agent/*``."""
@@ -346,6 +354,7 @@ class SimProcess:
             self.latency,
         )
         self._wait_for_agents(stop)
+        self._wait_for_gateway(stop)
         self._log_wall = self._clock()
         if self.mode == "lockstep":
             self._run_lockstep(stop)
@@ -353,6 +362,20 @@ class SimProcess:
             self._run_realtime(stop)
         self._finish("stopped" if stop.is_set() else "completed")
         return 0
+
+    def _wait_for_gateway(self, stop: threading.Event) -> None:
+        """With ``wait_gateway`` > 0, hold step 0 until a gateway listens to the raw poses (or
+        that long): poses published before would be lost, to the agents and to the record."""
+        if self.wait_gateway <= 0:
+            return
+        deadline = self._clock() + self.wait_gateway
+        while not stop.is_set() and not self.gateway_live.is_set():
+            left = deadline - self._clock()
+            if left <= 0:
+                log.warning("sim: no gateway after %.1f s; starting anyway", self.wait_gateway)
+                return
+            self.gateway_live.wait(min(left, _POLL))
+        log.info("sim: a gateway listens to the raw poses")
 
     def _wait_for_agents(self, stop: threading.Event) -> None:
         deadline = self._clock() + self.wait_agents
@@ -536,6 +559,7 @@ def sim_main(
     latency: float = 0.0,
     seed: int = 0,
     wait_agents: float = 30.0,
+    wait_gateway: float = 0.0,
     step_timeout: float = 10.0,
     command_timeout: float = 0.5,
     stop: threading.Event | None = None,
@@ -571,12 +595,14 @@ def sim_main(
         dropout=dropout,
         latency=latency,
         wait_agents=wait_agents,
+        wait_gateway=wait_gateway,
         step_timeout=step_timeout,
         command_timeout=command_timeout,
     )
     with _stop_on_signals(stop), ZenohBus(transport) as bus:
         sim.publish = bus.publish_bytes
         bus.watch_liveliness(keys.alive_agents(), sim.on_liveliness)
+        bus.watch_liveliness(keys.alive_gateway(), sim.on_gateway)
         bus.subscribe(keys.cmd_vels(), sim.on_cmd_vel)
         log.info("sim: fleet %s on Zenoh %s", keys.fleet, bus.zid())
         return sim.run(stop)

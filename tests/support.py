@@ -9,7 +9,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -96,3 +98,61 @@ class PythonChild:
         self._take()
         assert self.proc.stdout is not None
         self.proc.stdout.close()
+
+
+def run_scenario(path: Path, mode: str, out: Path) -> Path:
+    """Run the scenario at ``path`` into ``out``: in one process (``mode`` "simulate") or as the
+    fleet of processes over Zenoh (``"run"``, which may exit 1 for a missed task — the tests
+    judge that from the artefacts — but never crash)."""
+    if mode == "simulate":
+        from planner.scenario import load_scenario
+        from sim.inprocess import simulate
+
+        simulate(load_scenario(path), out)
+        return out
+    r = subprocess.run(
+        [sys.executable, "-m", "stlfleet_cli", "run", str(path), "--out", str(out), "-q"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
+    assert r.returncode in (0, 1), r.stderr[-3000:]
+    assert (out / "logs" / "agent1.log").exists()
+    return out
+
+
+def read_paths(out: Path) -> dict[str, Any]:
+    """``trajectories.csv`` of a run as body → (n, 3) array of t, x, y."""
+    import csv
+    from collections import defaultdict
+
+    import numpy as np
+
+    rows: dict[str, list[tuple[float, float, float]]] = defaultdict(list)
+    with open(out / "trajectories.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            rows[r["body"]].append((float(r["t"]), float(r["x"]), float(r["y"])))
+    return {body: np.asarray(v) for body, v in rows.items()}
+
+
+def tasks_met_from_trajectories(out: Path, agents: Sequence[Any]) -> list[tuple[int, str, float]]:
+    """Every task of ``tasks.json`` re-scored on ``trajectories.csv`` (never the agents' own
+    flags): the (agent, label, robustness) of those missed."""
+    import json
+
+    from planner.evaluation import task_from_record
+    from planner.stl import Trace
+
+    paths = read_paths(out)
+    times = paths[agents[0].body][:, 0]
+    bodies = {b: p[:, 1:] for b, p in paths.items()}
+    tasks = json.loads((out / "tasks.json").read_text())["agents"]
+    missed = []
+    for a in agents:
+        trace = Trace(times, bodies[a.body], bodies)
+        for rec in tasks[str(a.id)]:
+            rho = task_from_record(rec).robustness(trace)
+            if rho < 0.0:
+                missed.append((a.id, f"{rec['label']} {rec['window']}", rho))
+    return missed

@@ -4,18 +4,13 @@ must make way; the run is judged from the trajectories, and the deadlock must be
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from planner.evaluation import task_from_record
 from planner.scenario import load_scenario
-from planner.stl import Trace
-from sim.inprocess import simulate
-from tests.sim.test_safety_scenarios import read_paths
+from tests.support import read_paths, run_scenario, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]
 LANE = ROOT / "scenarios" / "lane-swap.toml"
@@ -23,19 +18,7 @@ LANE = ROOT / "scenarios" / "lane-swap.toml"
 
 @pytest.fixture(scope="module", params=["simulate", "run"])
 def run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp(f"lane-{request.param}")
-    if request.param == "simulate":
-        simulate(load_scenario(LANE), out)
-    else:
-        r = subprocess.run(
-            [sys.executable, "-m", "stlfleet_cli", "run", str(LANE), "--out", str(out), "-q"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=900,
-        )
-        assert r.returncode in (0, 1), r.stderr[-3000:]
-    return out
+    return run_scenario(LANE, request.param, tmp_path_factory.mktemp(f"lane-{request.param}"))
 
 
 @pytest.mark.scenario
@@ -47,14 +30,7 @@ def test_both_robots_reach_the_far_end_without_meeting(run: Path) -> None:
     poles = np.asarray([o.center for o in sc.obstacles])
     for p in (a, b):
         assert (np.linalg.norm(p[:, None] - poles[None], axis=-1) - 0.4).min() >= -1e-3
-    times = paths["agent1"][:, 0]
-    bodies = {k: v[:, 1:] for k, v in paths.items()}
-    tasks = json.loads((run / "tasks.json").read_text())["agents"]
-    for agent in sc.agents:
-        trace = Trace(times, bodies[agent.body], bodies)
-        for rec in tasks[str(agent.id)]:
-            rho = task_from_record(rec).robustness(trace)
-            assert rho >= 0.0, (agent.id, rec["label"], rho)
+    assert tasks_met_from_trajectories(run, sc.agents) == []
 
 
 @pytest.mark.scenario

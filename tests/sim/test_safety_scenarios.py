@@ -5,20 +5,14 @@ right lane through the work area — in one process and as a fleet of processes 
 
 from __future__ import annotations
 
-import csv
 import json
-import subprocess
-import sys
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from planner.evaluation import task_from_record
 from planner.scenario import load_scenario
-from planner.stl import Trace
-from sim.inprocess import simulate
+from tests.support import read_paths, run_scenario, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = {
@@ -35,29 +29,8 @@ TOL = 1e-3  # m: the plant integrates more finely than the solver; poses pass th
 )
 def run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
     name, mode = request.param
-    path = SCENARIOS[name]
     out = tmp_path_factory.mktemp(f"{name}-{mode}")
-    if mode == "simulate":
-        simulate(load_scenario(path), out)
-    else:
-        r = subprocess.run(
-            [sys.executable, "-m", "stlfleet_cli", "run", str(path), "--out", str(out), "-q"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=1200,
-        )
-        # exit 1 is a run that missed a task (judged below), anything else is a crash
-        assert r.returncode in (0, 1), r.stderr[-3000:]
-    return name, path, out
-
-
-def read_paths(out: Path) -> dict[str, np.ndarray]:
-    rows: dict[str, list[tuple[float, float, float]]] = defaultdict(list)
-    with open(out / "trajectories.csv", newline="") as f:
-        for r in csv.DictReader(f):
-            rows[r["body"]].append((float(r["t"]), float(r["x"]), float(r["y"])))
-    return {body: np.asarray(v) for body, v in rows.items()}
+    return name, SCENARIOS[name], run_scenario(SCENARIOS[name], mode, out)
 
 
 @pytest.mark.scenario
@@ -110,15 +83,37 @@ def test_no_step_reports_a_hard_violation(run) -> None:
 def test_every_task_is_met_judged_from_trajectories(run) -> None:
     _, path, out = run
     sc = load_scenario(path)
-    paths = read_paths(out)
-    times = paths["agent1"][:, 0]
-    bodies = {b: p[:, 1:] for b, p in paths.items()}
     tasks = json.loads((out / "tasks.json").read_text())["agents"]
-    for a in sc.agents:
+    for a in sc.agents:  # every scenario task is there (windows may move by section IV rules)
         recs = tasks[str(a.id)]
-        # every scenario task of the agent is there (windows may have moved by section IV rules)
         assert sum(r["origin"] == "scenario" and not r["hard"] for r in recs) == len(a.tasks)
-        trace = Trace(times, bodies[a.body], bodies)
-        for rec in recs:
-            rho = task_from_record(rec).robustness(trace)  # recomputed, not the agent's flag
-            assert rho >= 0.0, (a.id, rec["label"], rec["window"], rho)
+    assert tasks_met_from_trajectories(out, sc.agents) == []
+
+
+@pytest.mark.scenario
+def test_commands_shift_windows_by_section_iv(run) -> None:
+    _, _, out = run
+    tasks = json.loads((out / "tasks.json").read_text())["agents"]
+    windows = {
+        tuple(t["window"]) for t in tasks["1"] if t["origin"] == "scenario" and not t["hard"]
+    }
+    # "agent 1 and 2 go to my position now" at 45 s: rule (i) delays the unfinished tasks by 15 s
+    assert windows == {(15.0, 30.0), (60.0, 75.0), (90.0, 105.0), (120.0, 135.0)}
+    human = [t for t in tasks["1"] if t["origin"].startswith("agent 1 and 2")]
+    assert [tuple(t["window"]) for t in human] == [(45.0, 60.0)]
+    # agent 3 was not addressed by it: its windows are unchanged
+    w3 = sorted(
+        tuple(t["window"]) for t in tasks["3"] if t["origin"] == "scenario" and not t["hard"]
+    )
+    assert w3 == [(15.0, 30.0), (45.0, 60.0), (90.0, 120.0), (120.0, 150.0)]
+    # "one agent follow me later" goes to exactly one agent, after its last window (rule ii)
+    follow = [
+        (a, t)
+        for a, lst in tasks.items()
+        for t in lst
+        if t["origin"] == "one agent follow me later" and not t["hard"]
+    ]
+    assert len({a for a, _ in follow}) == 1
+    a, t = follow[0]
+    last = max(x["window"][1] for x in tasks[a] if x["origin"] == "scenario" and not x["hard"])
+    assert t["window"][0] >= last - 1e-9

@@ -1,21 +1,16 @@
 """The paper's section V experiment end to end — in one process (``stlfleet simulate``) and as a
 fleet of processes over Zenoh (``stlfleet run``) — judged from the artefacts alone."""
 
-import csv
 import json
 import math
-import subprocess
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from planner.evaluation import task_from_record
 from planner.scenario import load_scenario
-from planner.stl import Trace
-from sim.inprocess import simulate
+from tests.support import read_paths, run_scenario, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
@@ -23,28 +18,10 @@ VINEYARD = ROOT / "scenarios" / "vineyard.toml"
 
 @pytest.fixture(scope="module", params=["simulate", "run"])
 def run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp(f"vineyard-{request.param}")
-    if request.param == "simulate":
-        simulate(load_scenario(VINEYARD), out)
-    else:  # sim, gateway, three agents and the console as separate processes over Zenoh
-        r = subprocess.run(
-            [sys.executable, "-m", "stlfleet_cli", "run", str(VINEYARD), "--out", str(out), "-q"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=900,
-        )
-        assert r.returncode == 0, r.stderr[-3000:]
-        assert (out / "logs" / "agent1.log").exists()
+    # simulate: in one process; run: sim, gateway, three agents and the console over Zenoh
+    out = run_scenario(VINEYARD, request.param, tmp_path_factory.mktemp(f"v-{request.param}"))
+    assert json.loads((out / "summary.json").read_text())["pass"] is True
     return out
-
-
-def read_paths(out: Path) -> dict[str, np.ndarray]:
-    rows: dict[str, list[tuple[float, float, float]]] = defaultdict(list)
-    with open(out / "trajectories.csv", newline="") as f:
-        for r in csv.DictReader(f):
-            rows[r["body"]].append((float(r["t"]), float(r["x"]), float(r["y"])))
-    return {body: np.asarray(v) for body, v in rows.items()}
 
 
 @pytest.mark.scenario
@@ -69,17 +46,9 @@ def test_artefacts_are_complete(run: Path) -> None:
 def test_every_task_is_met(run: Path) -> None:
     tasks = json.loads((run / "tasks.json").read_text())["agents"]
     assert set(tasks) == {"1", "2", "3"}
-    paths = read_paths(run)
-    times = paths["agent1"][:, 0]
-    bodies = {b: p[:, 1:] for b, p in paths.items()}
-    origins = set()
-    for agent, lst in tasks.items():
-        trace = Trace(times, bodies[f"agent{agent}"], bodies)
-        for t in lst:
-            # judged from the trajectories, never from the agents' own flags
-            rho = task_from_record(t).robustness(trace)
-            assert rho >= 0.0, (agent, t["label"], t["window"], rho)
-            origins.add(t["origin"])
+    # judged from the trajectories, never from the agents' own flags
+    assert tasks_met_from_trajectories(run, load_scenario(VINEYARD).agents) == []
+    origins = {t["origin"] for lst in tasks.values() for t in lst}
     assert "agent 1 and 2 go to my position now" in origins
     assert "one agent follow me later" in origins
     # every scenario soft task of section V is there, in mission time
