@@ -21,6 +21,7 @@ class Dynamics:
     nx: int
     nu: int
     u_max: tuple[float, ...]
+    angle_states: tuple[int, ...] = ()  # states that are angles (wrapped to (−π, π] when measured)
 
     def f_sym(self, x: ca.SX) -> ca.SX:  # drift f(x)
         raise NotImplementedError
@@ -98,6 +99,7 @@ class Unicycle(Dynamics):
     nx: int = 3
     nu: int = 2
     u_max: tuple[float, ...] = (0.5, 0.5)
+    angle_states: tuple[int, ...] = (2,)
 
     def f_sym(self, x: ca.SX) -> ca.SX:
         return ca.SX.zeros(3)

@@ -363,7 +363,14 @@ class NmpcSolver:
         z_new[:nx] = self.dynamics.step(zN[:nx], u_last, self.config.dt)
         z_new[nx : nx + nu] = u_last
         w2[N * s :] = z_new
-        w2[:nz] = self._z0(inp)
+        z0 = self._z0(inp)
+        for a in self.dynamics.angle_states:
+            # the measured heading is wrapped to (−π, π]: move the whole guess onto its branch,
+            # or a heading that just wrapped leaves a 2π defect at the first stage
+            turns = round((z0[a] - w2[a]) / (2.0 * np.pi))
+            if turns:
+                w2[a : N * s + a + 1 : s] += 2.0 * np.pi * turns
+        w2[:nz] = z0
         return w2, lam_x, lam_g
 
     def _failed(self, status: str) -> NmpcSolution:

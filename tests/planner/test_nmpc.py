@@ -306,3 +306,24 @@ def test_warm_start_passes_constraint_multipliers(solver, monkeypatch):
     assert solver.solve(inp).ok  # same problem size: multipliers of both kinds fit
     assert "lam_x0" in seen[1]
     assert "lam_g0" in seen[1]
+
+
+def test_warm_start_follows_a_heading_that_wrapped_at_pi(uni_solver):
+    # heading just below +π and turning left: the next measured heading is wrapped to just above
+    # −π. The shifted guess is moved onto that branch, so no 2π defect is left at stage 1.
+    uni_solver.reset()
+    goal = ((-2.0, -0.6), 0.05, 0.2, 1.0)  # ahead and to the left: it turns through ±π
+    x = np.array([0.0, 0.0, math.pi - 0.02])
+    first = uni_solver.solve(make_input(x, soft=[goal]))
+    assert first.ok and first.U[0][1] > 0  # turning left, across +π
+    x1 = first.X[1].copy()
+    x1[2] = math.atan2(math.sin(x1[2]), math.cos(x1[2]))  # as motion capture reports it
+    assert x1[2] < 0
+    warm = uni_solver._shifted_warm(make_input(x1, soft=[goal]))
+    assert warm is not None
+    headings = warm[0][2 :: uni_solver._stride]
+    assert np.all(np.abs(np.diff(headings)) < 0.2)  # one branch from stage 0 on
+    second = uni_solver.solve(make_input(x1, soft=[goal]))
+    assert second.ok
+    assert second.iterations <= first.iterations
+    uni_solver.reset()
