@@ -25,6 +25,12 @@ Late and lost messages:
 * a pose older than ``pose_max_age`` (or missing) stops the robot: zero command, logged reason;
 * a robot that mocap still sees but whose agent is not a live neighbour (it died, is cut off, or
   was never started) is avoided as a robot standing at its tracked position.
+
+Safety and deadlocks (``docs/method.md``): every robot motion capture sees goes to the planner's
+last safety layer (a live neighbour as one that shares the avoidance, any other extrapolated
+from its track); the tracked person is predicted from their pose track; the order L^i keeps
+hysteresis over known M-values; and before the NMPC the rule of ``planner.deadlock`` decides
+whether this agent yields (its M-value message carries its ``blocked`` and ``yielding`` flags).
 """
 
 from __future__ import annotations

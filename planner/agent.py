@@ -2,12 +2,19 @@
 its task sets, M-value (eq. 22/35), the hard/soft CBF slots of P3 including the tunnels of
 eq. 24–25, the NMPC solve (eq. 26–30) and the fallback chain.
 
-Fallbacks when P3 fails (never a NaN or an out-of-bounds input):
+Fallbacks when P3 fails (never a NaN or an out-of-bounds input), after the solver's own retry
+with a second solver (``NmpcConfig.retry_solver``):
 1. the previous plan shifted by the steps since it was made, if the robot is within 5 cm of where
    that plan put it and the plan still keeps every hard constraint of this step (Theorem 1's
    candidate solution);
 2. the CBF-QP of Lemma 2 (eq. 18) on the hard tasks and the arena walls;
 3. stop (zero input).
+
+Beyond the paper (``MethodConfig``, docs/method.md): two-way tunnels against lower-priority
+neighbours, reach tasks guided along the shortest path (``planner.guidance``), predicted people
+(``planner.prediction``), yielding and backing off in deadlocks (``planner.deadlock``), and the
+last safety layer on whatever command comes out (``planner.safety``). Every step says honestly
+whether the measured state keeps its hard CBFs (``StepResult.status`` / ``violation``).
 
 The object is clock-free: mission time, the state and the neighbours' predictions are arguments.
 """
