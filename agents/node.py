@@ -49,7 +49,7 @@ from planner.commands import CommandError, command_tasks, parse_command
 from planner.deadlock import DeadlockParams, ProgressMonitor, should_yield
 from planner.dynamics import make_dynamics
 from planner.guidance import Disc
-from planner.prediction import PersonPrediction, predict_person
+from planner.prediction import PersonPrediction, PredictorParams, predict_person, track_velocity
 from planner.priority import Rank, higher_priority, rank_with_hysteresis
 from planner.scenario import Scenario
 from planner.stl import Predicate, Task
@@ -121,7 +121,6 @@ class AgentNode:
         self.detour: Task | None = None
         self.live: set[int] = set()
         self.poses: dict[str, Pose] = {}
-        self.prev_poses: dict[str, Pose] = {}
         self.mvalues: dict[int, MValue] = {}
         self.plans: dict[int, Plan] = {}
         self.commands: list[HumanCommand] = []
@@ -159,8 +158,6 @@ class AgentNode:
             old = self.poses.get(msg.body)
             if old is not None and msg.t <= old.t:
                 return  # a repeat or an older pose: the track only moves forward
-            if old is not None:
-                self.prev_poses[msg.body] = old
             self.poses[msg.body] = msg
             track = self.tracks.setdefault(msg.body, deque(maxlen=128))
             track.append((msg.t, msg.x, msg.y))
@@ -230,11 +227,9 @@ class AgentNode:
             pose = self.poses.get(a.body)
             if a.id == self.agent_id or pose is None or t - pose.t > self.timing.pose_max_age:
                 continue
-            vel = (0.0, 0.0)
-            prev = self.prev_poses.get(a.body)
-            if prev is not None and pose.t > prev.t:
-                vel = ((pose.x - prev.x) / (pose.t - prev.t), (pose.y - prev.y) / (pose.t - prev.t))
-            out.append(MeasuredBody(a.body, (pose.x, pose.y), vel, a.id in nb))
+            track = np.asarray(self.tracks[a.body], float)
+            v = track_velocity(track[:, 0], track[:, 1:], PredictorParams().window)
+            out.append(MeasuredBody(a.body, (pose.x, pose.y), (v[0], v[1]), a.id in nb))
         return out
 
     def neighbour_path(self, j: int, t: float) -> PredictedPath | None:

@@ -40,7 +40,7 @@ from planner.priority import (
     m_value,
     planar_velocity,
 )
-from planner.safety import Hazard, MethodConfig, SafetyParams, Wall, safety_filter
+from planner.safety import Hazard, MethodConfig, SafetyParams, Wall, arena_walls, safety_filter
 from planner.stl import Predicate, Task
 from planner.tunnel import PredictedPath, tunnel_stage_centres
 
@@ -421,12 +421,8 @@ class AgentPlanner:
         """The arena sides (eq. 16), relaxed to the robot's position when it is already past one
         (mocap noise, a push) so the filter never demands a jump back."""
         x0, y0, x1, y1 = self.arena_inner
-        return [
-            Wall("wall x0", 0, min(x0, float(p[0])), 1.0),
-            Wall("wall y0", 1, min(y0, float(p[1])), 1.0),
-            Wall("wall x1", 0, max(x1, float(p[0])), -1.0),
-            Wall("wall y1", 1, max(y1, float(p[1])), -1.0),
-        ]
+        px, py = float(p[0]), float(p[1])
+        return list(arena_walls((min(x0, px), min(y0, py), max(x1, px), max(y1, py))))
 
     def _measured_hard(
         self,
