@@ -147,6 +147,7 @@ class NmpcSolver:
         self._stride = self._nz + self._nv
         self._nw = c.horizon * self._stride + self._nz
         self._variants: dict[tuple[str, int, int], _Variant] = {}
+        self._fixed_bounds: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm_key: tuple[int, int] | None = None
 
@@ -300,22 +301,29 @@ class NmpcSolver:
         )
 
     def _bounds(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray]:
-        d, N = self.dynamics, self.config.horizon
-        nx, nu, nz = d.nx, d.nu, self._nz
-        umax = np.asarray(d.u_max)
-        lbw, ubw = np.full(self._nw, -np.inf), np.full(self._nw, np.inf)
-        for k in range(N + 1):
-            o = k * self._stride
-            if k >= 1:
-                lbw[o : o + 2] = inp.pos_lo[k - 1]
-                ubw[o : o + 2] = inp.pos_hi[k - 1]
-                lbw[o + nx : o + nx + nu] = -umax
-                ubw[o + nx : o + nx + nu] = umax
-                lbw[o + nx + nu : o + nz] = 0.0
-            if k < N:
-                lbw[o + nz : o + nz + nu] = -umax
-                ubw[o + nz : o + nz + nu] = umax
-                lbw[o + nz + nu : o + self._stride] = 0.0
+        """Variable bounds: the fixed input box (eq. 17) and slack signs, built once, with the
+        per-stage position bounds (eq. 16) of ``inp`` written in — no per-stage Python loop."""
+        if self._fixed_bounds is None:
+            d, N = self.dynamics, self.config.horizon
+            nx, nu, nz = d.nx, d.nu, self._nz
+            umax = np.asarray(d.u_max)
+            lbw, ubw = np.full(self._nw, -np.inf), np.full(self._nw, np.inf)
+            for k in range(N + 1):
+                o = k * self._stride
+                if k >= 1:
+                    lbw[o + nx : o + nx + nu] = -umax
+                    ubw[o + nx : o + nx + nu] = umax
+                    lbw[o + nx + nu : o + nz] = 0.0
+                if k < N:
+                    lbw[o + nz : o + nz + nu] = -umax
+                    ubw[o + nz : o + nz + nu] = umax
+                    lbw[o + nz + nu : o + self._stride] = 0.0
+            pos = self._stride * np.arange(1, N + 1)[:, None] + np.arange(2)[None, :]
+            self._fixed_bounds = (lbw, ubw, pos)
+        lbw0, ubw0, pos = self._fixed_bounds
+        lbw, ubw = lbw0.copy(), ubw0.copy()
+        lbw[pos] = inp.pos_lo
+        ubw[pos] = inp.pos_hi
         return lbw, ubw
 
     def _split(self, w: np.ndarray) -> tuple[np.ndarray, ...]:

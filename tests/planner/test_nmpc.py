@@ -327,3 +327,22 @@ def test_warm_start_follows_a_heading_that_wrapped_at_pi(uni_solver):
     assert second.ok
     assert second.iterations <= first.iterations
     uni_solver.reset()
+
+
+def test_variable_bounds_per_stage(uni_solver):
+    # stage-wise layout z_k = (x, y, θ, v_prev, ω_prev, ε_H, ε_S), v_k = (v, ω, ε_H, ε_S)
+    lo = np.column_stack([np.linspace(0.1, 0.4, N), np.full(N, 0.2)])
+    hi = lo + 3.0
+    inp = NmpcInput(np.zeros(3), np.zeros(2), slots(()), slots(()), lo, hi)
+    lb, ub = uni_solver._bounds(inp)
+    s = uni_solver._stride
+    for k in range(1, N + 1):
+        assert lb[k * s : k * s + 2] == pytest.approx(lo[k - 1])
+        assert ub[k * s : k * s + 2] == pytest.approx(hi[k - 1])
+        assert lb[k * s + 3 : k * s + 5] == pytest.approx([-0.5, -0.5])  # u_{k-1} box
+        assert lb[k * s + 5 : k * s + 7] == pytest.approx([0.0, 0.0])  # slacks ≥ 0
+    assert np.all(np.isinf(lb[:3])) and np.all(np.isinf(ub[:3]))  # x0 is fixed by equality
+    assert ub[7:9] == pytest.approx([0.5, 0.5])  # u_0
+    # a second call with other bounds does not leak into the first result
+    lb2, _ = uni_solver._bounds(make_input([0.0, 0.0, 0.0], lo=(-1, -1), hi=(1, 1)))
+    assert lb[s : s + 2] == pytest.approx(lo[0]) and lb2[s : s + 2] == pytest.approx([-1, -1])
