@@ -214,10 +214,6 @@ class AgentNode:
             human.prediction,
         )
 
-    def human_path(self, t: float) -> PredictedPath | None:
-        pp = self.person_prediction(t)
-        return None if pp is None else pp.path
-
     def measured_robots(self, t: float) -> list[MeasuredBody]:
         """Every other robot motion capture sees now, for the last safety layer: a live
         neighbour runs the same filter (cooperative), any other robot is extrapolated."""

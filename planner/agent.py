@@ -79,7 +79,6 @@ class StepResult:
     eps_s: float
     cbf: dict[str, float]  # b_k(x, t) of every engaged non-tunnel task, by uid
     b_hard: float  # min hard CBF at the measured state: tasks, other robots, walls
-    dropped_slots: int
     unknown_bodies: tuple[str, ...]
     fallback: str = ""  # the fallback that made the command when P3 failed ("fallback:…")
     violation: str = ""  # which hard CBF the measured state breaks, and by how much
@@ -91,6 +90,11 @@ class StepResult:
     # the current reach task (eq. 9 / 22) when engaged and unmet: (its uid, path length to its
     # goal disc in m) — what planner.deadlock watches for progress
     goal: tuple[str, float] | None = None
+
+    @property
+    def dropped_slots(self) -> int:
+        """Hard and soft slots the solver had no room for this step."""
+        return self.dropped_hard + self.dropped_soft
 
 
 @dataclass
@@ -222,14 +226,14 @@ class AgentPlanner:
         *,
         stages: int | None = None,
         pad: bool = True,
-    ) -> tuple[list, list[float]]:
+    ) -> list[tuple[np.ndarray, np.ndarray, float, float]]:
         """Two slots per neighbour path (eq. 24 sampled at both ends of each step): the
         higher-priority neighbours' over the whole horizon, padded by ``tunnel_margin``; the
         lower-priority neighbours' (two-way avoidance) over the first ``stages`` stages, unpadded.
-        Also returns each tunnel's CBF value now (unpadded)."""
+        (The robots' CBFs at the current state come from their measured positions instead.)"""
         N, dt = self.nmpc.horizon, self.nmpc.dt
         radius = self.agent_safe + (self.cbf.tunnel_margin if pad else 0.0)
-        slots, now = [], []
+        slots = []
         for path in paths:
             stage = tunnel_stage_centres(path, t, dt, N)  # (N, 2, 2)
             h0 = float(np.linalg.norm(p - path.at(t)[0]) - self.agent_safe)
@@ -247,8 +251,7 @@ class AgentPlanner:
                 g = np.where(np.arange(N) < stages, g, INACTIVE)
             slots.append((stage[:, 0, :], g, radius, -1.0))
             slots.append((stage[:, 1, :], g, radius, -1.0))
-            now.append(h0 - float(gamma(t)))
-        return slots, now
+        return slots
 
     @staticmethod
     def _margin(slot: tuple[np.ndarray, np.ndarray, float, float], p: np.ndarray) -> np.ndarray:
@@ -518,11 +521,11 @@ class AgentPlanner:
         g_soft_all = self.soft_schedule.gammas(soft_tasks, h_soft, t, times_all)
         g_hard, g_soft = g_hard_all[:, 1:], g_soft_all[:, 1:]
 
-        tunnel, _ = self._tunnel_slots(p, t, times, higher)
+        tunnel = self._tunnel_slots(p, t, times, higher)
         if self.method.two_way_stages > 0 and lower:
             tunnel += self._tunnel_slots(
                 p, t, times, lower, stages=self.method.two_way_stages, pad=False
-            )[0]
+            )
         static = self._fill(hard_tasks, g_hard, times, bodies, unknown, t=t, persons=persons)
         hard_slots = [s for s in tunnel + static if self._may_bind(s, p, times - t)]
         # most critical first when there are more than the solver has room for
@@ -600,7 +603,6 @@ class AgentPlanner:
             eps_s=float(np.max(sol.eps_s)) if sol.ok else float("nan"),
             cbf=cbf_now,
             b_hard=b_hard,
-            dropped_slots=dropped_hard + dropped_soft,
             unknown_bodies=tuple(sorted(unknown)),
             fallback=fallback,
             violation=violation,
