@@ -42,19 +42,23 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-from planner.agent import AgentPlanner, MeasuredBody
-from planner.allocation import TaskSets, allocate, apply_command, bid
-from planner.commands import CommandError, command_tasks, parse_command
-from planner.deadlock import DeadlockParams, ProgressMonitor, should_yield
-from planner.dynamics import make_dynamics
-from planner.guidance import Disc
-from planner.prediction import PersonPrediction, PredictorParams, predict_person, track_velocity
-from planner.priority import Rank, higher_priority, rank_with_hysteresis
-from planner.scenario import Scenario
-from planner.stl import Predicate, Task
-from planner.tunnel import PredictedPath
-from protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose, Telemetry
+from stlfleet.planner.agent import AgentPlanner, MeasuredBody
+from stlfleet.planner.allocation import TaskSets, allocate, apply_command, bid
+from stlfleet.planner.commands import CommandError, command_tasks, parse_command
+from stlfleet.planner.deadlock import DeadlockParams, ProgressMonitor, should_yield
+from stlfleet.planner.dynamics import make_dynamics
+from stlfleet.planner.guidance import Disc
+from stlfleet.planner.prediction import (
+    PersonPrediction,
+    PredictorParams,
+    predict_person,
+    track_velocity,
+)
+from stlfleet.planner.priority import Rank, higher_priority, rank_with_hysteresis
+from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.stl import Predicate, Task
+from stlfleet.planner.tunnel import PredictedPath
+from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose, Telemetry
 
 Message = Any
 EventSink = Callable[[dict[str, Any]], None]

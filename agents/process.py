@@ -31,12 +31,12 @@ import time
 from dataclasses import dataclass, replace
 from typing import Any
 
-from agents.node import AgentNode, NodeTiming
-from planner.evaluation import task_record
-from planner.scenario import Scenario, load_scenario
-from protocol.codec import DropCounter
-from protocol.keys import Keys
-from protocol.messages import (
+from stlfleet.agents.node import AgentNode, NodeTiming
+from stlfleet.planner.evaluation import task_record
+from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import (
     Ack,
     Bid,
     Clock,
@@ -47,8 +47,8 @@ from protocol.messages import (
     TaskList,
     Telemetry,
 )
-from protocol.routing import accept
-from protocol.transport import Inbox, TransportOptions, ZenohBus
+from stlfleet.protocol.routing import accept
+from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 
 log = logging.getLogger("stlfleet.agent")
 

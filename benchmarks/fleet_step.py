@@ -21,11 +21,10 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
-
-from launcher.run import run_fleet
-from planner.evaluation import percentiles
-from planner.scenario import load_scenario
-from sim.inprocess import simulate
+from stlfleet.launcher.run import run_fleet
+from stlfleet.planner.evaluation import percentiles
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.sim.inprocess import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -19,9 +19,8 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 from rich.table import Table
-
-from planner.evaluation import percentiles
-from planner.guidance import Disc, RoadMap
+from stlfleet.planner.evaluation import percentiles
+from stlfleet.planner.guidance import Disc, RoadMap
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -22,12 +22,11 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
-
-from planner.evaluation import percentiles, task_from_record
-from planner.scenario import Scenario, load_scenario
-from planner.stl import Trace
-from sim.artefacts import RunRecorder
-from sim.inprocess import InProcessFleet
+from stlfleet.planner.evaluation import percentiles, task_from_record
+from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.planner.stl import Trace
+from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.sim.inprocess import InProcessFleet
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ["vineyard.toml", "vineyard-tight.toml", "vineyard-walk.toml"]

@@ -21,11 +21,10 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
-
-from planner.evaluation import percentiles
-from planner.scenario import load_scenario
-from sim.artefacts import RunRecorder
-from sim.inprocess import InProcessFleet
+from stlfleet.planner.evaluation import percentiles
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.sim.inprocess import InProcessFleet
 
 ROOT = Path(__file__).resolve().parents[1]
 

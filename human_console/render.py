@@ -13,8 +13,7 @@ from rich import box
 from rich.console import Group, RenderableType
 from rich.table import Table
 from rich.text import Text
-
-from human_console.state import (
+from stlfleet.human_console.state import (
     Allocation,
     CommandTracker,
     FleetState,
@@ -23,10 +22,10 @@ from human_console.state import (
     Timeout,
     Understood,
 )
-from planner.commands import CommandError
-from planner.scenario import Scenario
-from planner.stl import Task
-from protocol.messages import Ack, Telemetry
+from stlfleet.planner.commands import CommandError
+from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.stl import Task
+from stlfleet.protocol.messages import Ack, Telemetry
 
 __all__ = [
     "HELP_TOPICS",

@@ -41,9 +41,8 @@ from typing import Any, TextIO
 
 from rich.console import Console, RenderableType
 from rich.text import Text
-
-from human_console import render
-from human_console.state import (
+from stlfleet.human_console import render
+from stlfleet.human_console.state import (
     AckNotice,
     AllocationNotice,
     CommandTracker,
@@ -55,11 +54,11 @@ from human_console.state import (
     SentCommand,
     understand,
 )
-from planner.commands import CommandError, completions
-from planner.scenario import Scenario, load_scenario
-from protocol.keys import Keys
-from protocol.messages import Ack, HumanCommand
-from protocol.transport import Inbox, TransportOptions, ZenohBus
+from stlfleet.planner.commands import CommandError, completions
+from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Ack, HumanCommand
+from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 
 __all__ = [
     "ConsoleApp",

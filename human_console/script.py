@@ -14,12 +14,12 @@ import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from planner.commands import CommandError, parse_command
-from planner.scenario import Scenario
-from protocol.codec import DropCounter
-from protocol.keys import Keys
-from protocol.messages import Ack, Clock, HumanCommand, Pose
-from protocol.transport import Inbox, ZenohBus
+from stlfleet.planner.commands import CommandError, parse_command
+from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Ack, Clock, HumanCommand, Pose
+from stlfleet.protocol.transport import Inbox, ZenohBus
 
 log = logging.getLogger("stlfleet.console")
 

@@ -29,8 +29,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from planner.allocation import shift_for, work_end
-from planner.commands import (
+from stlfleet.planner.allocation import shift_for, work_end
+from stlfleet.planner.commands import (
     AndTask,
     Atom,
     CommandError,
@@ -42,14 +42,14 @@ from planner.commands import (
     command_tasks,
     parse_command,
 )
-from planner.evaluation import task_from_record
-from planner.scenario import Scenario
-from planner.stl import Task
-from planner.validation import place_problem, unreachable_reason
-from protocol.codec import DropCounter
-from protocol.keys import Keys
-from protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
-from protocol.routing import misrouted
+from stlfleet.planner.evaluation import task_from_record
+from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.stl import Task
+from stlfleet.planner.validation import place_problem, unreachable_reason
+from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
+from stlfleet.protocol.routing import misrouted
 
 __all__ = [
     "AckNotice",

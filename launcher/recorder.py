@@ -9,11 +9,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from planner.evaluation import task_from_record
-from planner.scenario import Scenario
-from protocol.codec import DropCounter
-from protocol.keys import Keys
-from protocol.messages import (
+from stlfleet.planner.evaluation import task_from_record
+from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import (
     Ack,
     Bid,
     Clock,
@@ -24,8 +24,8 @@ from protocol.messages import (
     TaskList,
     Telemetry,
 )
-from protocol.transport import Inbox, ZenohBus
-from sim.artefacts import RunRecorder
+from stlfleet.protocol.transport import Inbox, ZenohBus
+from stlfleet.sim.artefacts import RunRecorder
 
 log = logging.getLogger("stlfleet.recorder")
 
@@ -62,7 +62,12 @@ class FleetRecorder:
             bus.subscribe(expr, self.inbox.handler)
         self.rerun: Any = None
         if rrd is not None:
-            from viewer import FleetLogger, attach_sinks, make_recording, save_batcher_config
+            from stlfleet.viewer import (
+                FleetLogger,
+                attach_sinks,
+                make_recording,
+                save_batcher_config,
+            )
 
             rec = make_recording(keys.fleet, batcher_config=save_batcher_config())
             attach_sinks(rec, scenario, spawn=False, serve=False, save=str(rrd), grpc_port=0)

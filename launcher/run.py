@@ -24,11 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from launcher.recorder import FleetRecorder
-from planner.scenario import Scenario
-from protocol.keys import Keys
-from protocol.transport import TransportOptions, ZenohBus
-from sim.artefacts import RunRecorder
+from stlfleet.launcher.recorder import FleetRecorder
+from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.transport import TransportOptions, ZenohBus
+from stlfleet.sim.artefacts import RunRecorder
 
 log = logging.getLogger("stlfleet.run")
 
@@ -103,7 +103,7 @@ def plan_children(
         argv = [
             sys.executable,
             "-m",
-            "stlfleet_cli",
+            "stlfleet",
             *args,
             "--fleet",
             fleet,

@@ -9,7 +9,7 @@ inside the arena, fresh, in order, no glitch jumps) and converts them to planar 
 Submodules that need zenoh or qtm-rt are imported lazily, so the filter stays importable alone.
 """
 
-from mocap_gateway.gateway import (
+from stlfleet.mocap_gateway.gateway import (
     REASONS,
     Gateway,
     PoseFilter,
@@ -20,7 +20,7 @@ from mocap_gateway.gateway import (
     parse_body_map,
     run_gateway,
 )
-from mocap_gateway.sources import MocapSample, Source, SourceDrop
+from stlfleet.mocap_gateway.sources import MocapSample, Source, SourceDrop
 
 __all__ = [
     "REASONS",

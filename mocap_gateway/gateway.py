@@ -44,10 +44,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from mocap_gateway.sources import MissionClock, MocapSample, Source, SourceDrop, SourceItem
-from protocol.codec import DropCounter
-from protocol.keys import Keys
-from protocol.messages import Pose, RawPose
+from stlfleet.mocap_gateway.sources import MissionClock, MocapSample, Source, SourceDrop, SourceItem
+from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Pose, RawPose
 
 __all__ = [
     "MM_TO_M",
@@ -536,7 +536,7 @@ def gateway_main(
     published on ``<fleet>/pose/<body>``. ``mission_start`` (Unix time, default: now) is t = 0
     for live feeds. Raises ValueError (ScenarioError) for bad arguments before opening anything.
     """
-    from planner.scenario import load_scenario
+    from stlfleet.planner.scenario import load_scenario
 
     if source not in SOURCES:
         raise ValueError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
@@ -563,13 +563,13 @@ def gateway_main(
 
     replay = None
     if source == "replay":
-        from mocap_gateway.replay import ReplaySource
+        from stlfleet.mocap_gateway.replay import ReplaySource
 
         if replay_file is None:
             raise ValueError("the replay source needs replay_file (a trajectories.csv)")
         replay = ReplaySource(replay_file, speed=speed, loop=loop)
 
-    from protocol.transport import TransportOptions, ZenohBus
+    from stlfleet.protocol.transport import TransportOptions, ZenohBus
 
     options = TransportOptions(
         connect=tuple(connect),
@@ -583,11 +583,11 @@ def gateway_main(
         with ZenohBus(options) as bus:
             feed: Source
             if source == "sim":
-                from mocap_gateway.sources import SimSource
+                from stlfleet.mocap_gateway.sources import SimSource
 
                 feed = SimSource(bus, keys)
             elif source == "qualisys":
-                from mocap_gateway.qualisys import QualisysSource
+                from stlfleet.mocap_gateway.qualisys import QualisysSource
 
                 feed = QualisysSource(
                     qtm_host,

@@ -27,8 +27,7 @@ from typing import Any
 
 import qtm_rt
 from qtm_rt import QRTCommandException
-
-from mocap_gateway.sources import (
+from stlfleet.mocap_gateway.sources import (
     IDLE_TICK,
     Mailbox,
     MissionClock,

@@ -19,7 +19,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from mocap_gateway.sources import IDLE_TICK, MocapSample, Source, SourceDrop, SourceItem
+from stlfleet.mocap_gateway.sources import IDLE_TICK, MocapSample, Source, SourceDrop, SourceItem
 
 __all__ = ["ReplayRow", "ReplaySource", "read_trajectories"]
 

@@ -20,12 +20,12 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Generic, Literal, TypeVar
 
-from protocol.codec import DecodeError, decode
-from protocol.keys import Keys
-from protocol.messages import RawPose
+from stlfleet.protocol.codec import DecodeError, decode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import RawPose
 
 if TYPE_CHECKING:
-    from protocol.transport import ZenohBus
+    from stlfleet.protocol.transport import ZenohBus
 
 __all__ = [
     "IDLE_TICK",

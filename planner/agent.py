@@ -25,24 +25,30 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from planner.allocation import TaskSets
-from planner.cbf import INACTIVE, CbfParams, CbfSchedule, design_gamma
-from planner.cbf_qp import CbfTerm, solve_cbf_qp
-from planner.dynamics import Dynamics
-from planner.guidance import Disc, RoadMap, Waypoint, roadmap_for
-from planner.nmpc import NmpcConfig, NmpcInput, NmpcSolution, NmpcSolver, Slots
-from planner.prediction import PersonPrediction
-from planner.priority import (
+from stlfleet.planner.allocation import TaskSets
+from stlfleet.planner.cbf import INACTIVE, CbfParams, CbfSchedule, design_gamma
+from stlfleet.planner.cbf_qp import CbfTerm, solve_cbf_qp
+from stlfleet.planner.dynamics import Dynamics
+from stlfleet.planner.guidance import Disc, RoadMap, Waypoint, roadmap_for
+from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolution, NmpcSolver, Slots
+from stlfleet.planner.prediction import PersonPrediction
+from stlfleet.planner.priority import (
     PriorityWeights,
     SmoothnessIntegral,
     current_task,
     m_value,
     planar_velocity,
 )
-from planner.safety import Hazard, MethodConfig, SafetyParams, Wall, arena_walls, safety_filter
-from planner.stl import Predicate, Task
-from planner.tunnel import PredictedPath, tunnel_stage_centres
+from stlfleet.planner.safety import (
+    Hazard,
+    MethodConfig,
+    SafetyParams,
+    Wall,
+    arena_walls,
+    safety_filter,
+)
+from stlfleet.planner.stl import Predicate, Task
+from stlfleet.planner.tunnel import PredictedPath, tunnel_stage_centres
 
 _SHIFT_TOLERANCE = 5e-3  # m: a shifted plan may violate a hard CBF by at most this much
 _PLAN_DRIFT = 0.05  # m: a shifted plan is only used if the robot is where it predicted

@@ -20,8 +20,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
-from planner.priority import PriorityWeights, m_value_eq35, rank
-from planner.stl import Task
+from stlfleet.planner.priority import PriorityWeights, m_value_eq35, rank
+from stlfleet.planner.stl import Task
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,7 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
-
-from planner.stl import Task
+from stlfleet.planner.stl import Task
 
 INACTIVE = -1e3
 """γ value meaning "this task does not constrain at this time" (o_k = 0 or not yet engaged)."""

@@ -38,7 +38,7 @@ from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
-from planner.stl import Predicate, Task
+from stlfleet.planner.stl import Predicate, Task
 
 SubjectKind = Literal["all", "agents", "count"]
 PriorityKind = Literal["now", "later", "at"]

@@ -13,8 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from planner.stl import Predicate, Task, Trace
+from stlfleet.planner.stl import Predicate, Task, Trace
 
 
 @dataclass(frozen=True)

@@ -25,9 +25,8 @@ from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
-
-from planner.cbf import INACTIVE, smooth_min_sym
-from planner.dynamics import Dynamics
+from stlfleet.planner.cbf import INACTIVE, smooth_min_sym
+from stlfleet.planner.dynamics import Dynamics
 
 
 @dataclass(frozen=True)

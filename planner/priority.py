@@ -12,9 +12,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from planner.cbf import next_switch
-from planner.stl import Task
+from stlfleet.planner.cbf import next_switch
+from stlfleet.planner.stl import Task
 
 
 @dataclass(frozen=True)

@@ -39,8 +39,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
-
-from planner.dynamics import Dynamics
+from stlfleet.planner.dynamics import Dynamics
 
 
 @dataclass(frozen=True)

@@ -15,14 +15,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from planner.cbf import CbfParams
-from planner.commands import CommandDefaults
-from planner.nmpc import NmpcConfig
-from planner.prediction import PREDICTORS, PredictorParams
-from planner.priority import PriorityWeights
-from planner.safety import METHOD_MODES, MethodConfig
-from planner.stl import Predicate, Task
+from stlfleet.planner.cbf import CbfParams
+from stlfleet.planner.commands import CommandDefaults
+from stlfleet.planner.nmpc import NmpcConfig
+from stlfleet.planner.prediction import PREDICTORS, PredictorParams
+from stlfleet.planner.priority import PriorityWeights
+from stlfleet.planner.safety import METHOD_MODES, MethodConfig
+from stlfleet.planner.stl import Predicate, Task
 
 
 class ScenarioError(ValueError):
@@ -538,7 +537,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
         source=source,
         method=method,
     )
-    from planner.validation import scenario_problems  # validation imports this module
+    from stlfleet.planner.validation import scenario_problems  # validation imports this module
 
     problems = scenario_problems(sc)
     if problems:

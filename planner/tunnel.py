@@ -11,8 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from planner.stl import Predicate, Task
+from stlfleet.planner.stl import Predicate, Task
 
 
 @dataclass(frozen=True)

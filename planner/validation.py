@@ -24,10 +24,9 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-
-from planner.guidance import Disc, roadmap_for
-from planner.scenario import Obstacle, Scenario, ScenarioError
-from planner.stl import Task
+from stlfleet.planner.guidance import Disc, roadmap_for
+from stlfleet.planner.scenario import Obstacle, Scenario, ScenarioError
+from stlfleet.planner.stl import Task
 
 __all__ = ["obstacle_discs", "place_problem", "scenario_problems", "unreachable_reason"]
 

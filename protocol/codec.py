@@ -19,8 +19,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, TypeVar, overload
 
 import msgpack
-
-from protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION
+from stlfleet.protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION
 
 __all__ = [
     "MAX_MESSAGE_BYTES",

@@ -6,9 +6,9 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from protocol.codec import DropCounter
-from protocol.keys import Keys
-from protocol.messages import (
+from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import (
     Ack,
     Bid,
     Clock,

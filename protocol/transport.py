@@ -19,8 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
-
-from protocol import codec
+from stlfleet.protocol import codec
 
 __all__ = [
     "DEFAULT_LEASE_MS",

@@ -4,7 +4,7 @@ See :mod:`report.build` for the entry points (:func:`report_main`, :func:`build_
 :func:`load_run`) and :mod:`report.plots` for the figures.
 """
 
-from report.build import (
+from stlfleet.report.build import (
     ReportError,
     ReportResult,
     RunData,

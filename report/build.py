@@ -40,8 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from planner.scenario import Scenario, ScenarioError, load_scenario
+from stlfleet.planner.scenario import Scenario, ScenarioError, load_scenario
 
 ARTEFACTS = ("summary.json", "tasks.json", "trajectories.csv", "events.jsonl", "telemetry.jsonl")
 
@@ -1364,7 +1363,7 @@ def build_report(
 
 
 def _build(run: RunData, out: str | Path | None) -> ReportResult:
-    from report import plots
+    from stlfleet.report import plots
 
     out_dir = Path(out) if out is not None else run.run_dir / "report"
     renderers: dict[str, Callable[[RunData, Path], None]] = {

@@ -19,8 +19,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Rectangle
 from matplotlib.patheffects import withStroke
-
-from report.build import (
+from stlfleet.report.build import (
     AVOID_HARD,
     HUMAN_SOFT,
     OBSTACLE_HARD,

@@ -25,17 +25,16 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
-
-from planner.evaluation import (
+from stlfleet.planner.evaluation import (
     min_distance,
     min_obstacle_distance,
     percentiles,
     score_tasks,
     task_record,
 )
-from planner.scenario import Scenario
-from planner.stl import Task
-from protocol.messages import Telemetry
+from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.stl import Task
+from stlfleet.protocol.messages import Telemetry
 
 
 def _jsonable(v: Any) -> Any:

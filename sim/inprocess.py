@@ -15,11 +15,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from agents.node import AgentNode
-from planner.scenario import Scenario
-from protocol.messages import Ack, CmdVel, HumanCommand, Telemetry
-from sim.artefacts import RunRecorder
-from sim.plant import Plant
+from stlfleet.agents.node import AgentNode
+from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.messages import Ack, CmdVel, HumanCommand, Telemetry
+from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.sim.plant import Plant
 
 
 @dataclass

@@ -7,10 +7,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from planner.dynamics import Dynamics, make_dynamics
-from planner.scenario import Scenario
-from protocol.messages import Pose
+from stlfleet.planner.dynamics import Dynamics, make_dynamics
+from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.messages import Pose
 
 
 @dataclass

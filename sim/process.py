@@ -48,13 +48,12 @@ from types import FrameType
 from typing import Literal
 
 import numpy as np
-
-from planner.scenario import Scenario, load_scenario
-from protocol.codec import DecodeError, DropCounter, decode, encode
-from protocol.keys import Keys
-from protocol.messages import Clock, CmdVel, RawPose
-from protocol.transport import Inbox, TransportOptions, ZenohBus
-from sim.plant import Plant
+from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.protocol.codec import DecodeError, DropCounter, decode, encode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Clock, CmdVel, RawPose
+from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
+from stlfleet.sim.plant import Plant
 
 __all__ = [
     "MARKER_ARM",

@@ -105,13 +105,13 @@ def run_scenario(path: Path, mode: str, out: Path) -> Path:
     fleet of processes over Zenoh (``"run"``, which may exit 1 for a missed task — the tests
     judge that from the artefacts — but never crash)."""
     if mode == "simulate":
-        from planner.scenario import load_scenario
-        from sim.inprocess import simulate
+        from stlfleet.planner.scenario import load_scenario
+        from stlfleet.sim.inprocess import simulate
 
         simulate(load_scenario(path), out)
         return out
     r = subprocess.run(
-        [sys.executable, "-m", "stlfleet_cli", "run", str(path), "--out", str(out), "-q"],
+        [sys.executable, "-m", "stlfleet", "run", str(path), "--out", str(out), "-q"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -141,8 +141,8 @@ def tasks_met_from_trajectories(out: Path, agents: Sequence[Any]) -> list[tuple[
     flags): the (agent, label, robustness) of those missed."""
     import json
 
-    from planner.evaluation import task_from_record
-    from planner.stl import Trace
+    from stlfleet.planner.evaluation import task_from_record
+    from stlfleet.planner.stl import Trace
 
     paths = read_paths(out)
     times = paths[agents[0].body][:, 0]

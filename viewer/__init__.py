@@ -2,9 +2,9 @@
 plans, safe tunnels, the CBFs of Fig. 4, solver statistics, commands and allocations) to Rerun,
 and a replay of a finished run's artefacts into an ``.rrd`` file."""
 
-from viewer.blueprint import fleet_blueprint
-from viewer.from_artefacts import rrd_from_artefacts
-from viewer.live import (
+from stlfleet.viewer.blueprint import fleet_blueprint
+from stlfleet.viewer.from_artefacts import rrd_from_artefacts
+from stlfleet.viewer.live import (
     FleetLogger,
     attach_sinks,
     classify_task,

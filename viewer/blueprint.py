@@ -20,8 +20,7 @@ agent explicitly (``/cbf/<id>/soft_original/**`` …).
 from __future__ import annotations
 
 import rerun.blueprint as rrb
-
-from planner.scenario import Scenario
+from stlfleet.planner.scenario import Scenario
 
 __all__ = [
     "AGENT_COLOURS",

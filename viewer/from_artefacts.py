@@ -28,11 +28,10 @@ from pathlib import Path
 from typing import Any
 
 import rerun as rr
-
-from planner.scenario import Scenario, load_scenario
-from protocol.messages import Clock, Pose, TaskList, Telemetry
-from viewer.blueprint import fleet_blueprint
-from viewer.live import FleetLogger, make_recording
+from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.protocol.messages import Clock, Pose, TaskList, Telemetry
+from stlfleet.viewer.blueprint import fleet_blueprint
+from stlfleet.viewer.live import FleetLogger, make_recording
 
 __all__ = ["read_task_lists", "rrd_from_artefacts"]
 

@@ -77,11 +77,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 import rerun as rr
-
-from planner.scenario import Scenario, ScenarioError, load_scenario
-from protocol.codec import DropCounter
-from protocol.keys import Keys
-from protocol.messages import (
+from stlfleet.planner.scenario import Scenario, ScenarioError, load_scenario
+from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import (
     Ack,
     Bid,
     Clock,
@@ -92,9 +91,9 @@ from protocol.messages import (
     TaskList,
     Telemetry,
 )
-from protocol.routing import accept
-from protocol.transport import Inbox, TransportOptions, ZenohBus
-from viewer.blueprint import (
+from stlfleet.protocol.routing import accept
+from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
+from stlfleet.viewer.blueprint import (
     ARENA_COLOUR,
     CLEARANCE_COLOUR,
     GOAL_COLOUR,

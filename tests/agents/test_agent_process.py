@@ -10,11 +10,11 @@ import time
 from pathlib import Path
 
 import pytest
+from stlfleet.protocol.codec import DecodeError, decode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Clock, CmdVel, MValue, Plan, Pose, Telemetry
+from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 
-from protocol.codec import DecodeError, decode
-from protocol.keys import Keys
-from protocol.messages import Clock, CmdVel, MValue, Plan, Pose, Telemetry
-from protocol.transport import Inbox, TransportOptions, ZenohBus
 from tests.support import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -27,7 +27,7 @@ def start_agent(agent_id: int, fleet: str, hub: int) -> subprocess.Popen[bytes]:
         [
             sys.executable,
             "-m",
-            "stlfleet_cli",
+            "stlfleet",
             "agent",
             "--id",
             str(agent_id),

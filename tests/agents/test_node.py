@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from stlfleet.agents.node import AgentNode, command_time
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.protocol.messages import Ack, CmdVel, HumanCommand, MValue, Plan, Pose
 
-from agents.node import AgentNode, command_time
-from planner.scenario import load_scenario
-from protocol.messages import Ack, CmdVel, HumanCommand, MValue, Plan, Pose
 from tests.agents.paths import VINEYARD
 
 

@@ -8,8 +8,7 @@ import json
 
 import pytest
 from rich.console import Console
-
-from human_console.render import (
+from stlfleet.human_console.render import (
     HELP_TOPICS,
     PAPER_EXAMPLES,
     TABLE_II,
@@ -18,10 +17,11 @@ from human_console.render import (
     render_tasks,
     toolbar_text,
 )
-from human_console.repl import ConsoleApp, ConsoleCompleter, default_history_path
-from human_console.state import CommandTracker, FleetState
-from planner.commands import CommandError, parse_command
-from protocol.messages import Ack, Event, HumanCommand
+from stlfleet.human_console.repl import ConsoleApp, ConsoleCompleter, default_history_path
+from stlfleet.human_console.state import CommandTracker, FleetState
+from stlfleet.planner.commands import CommandError, parse_command
+from stlfleet.protocol.messages import Ack, Event, HumanCommand
+
 from tests.human_console.test_state import KEYS, SC, FakeClock, make_state, telemetry
 
 
@@ -279,7 +279,7 @@ def test_history_path_follows_xdg(monkeypatch: pytest.MonkeyPatch, tmp_path) -> 
 def test_the_entry_point_rejects_bad_options_before_opening_anything(
     tmp_path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from human_console.repl import main
+    from stlfleet.human_console.repl import main
 
     scenario = str(SC.source)
     assert main(["--scenario", scenario, "--connect", "not-an-endpoint", "--stdin"]) == 2

@@ -16,8 +16,8 @@ from typing import IO
 
 import pexpect
 import pytest
+from stlfleet.planner.scenario import load_scenario
 
-from planner.scenario import load_scenario
 from tests.support import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -65,7 +65,7 @@ class Fleet:
         log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 (closed in stop_all)
         self.files.append(log)
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "stlfleet_cli", *args],
+            [sys.executable, "-m", "stlfleet", *args],
             cwd=ROOT,
             stdout=log,
             stderr=subprocess.STDOUT,
@@ -92,7 +92,7 @@ class Fleet:
     def console_argv(self, *extra: str) -> list[str]:
         return [
             "-m",
-            "human_console.repl",
+            "stlfleet.human_console.repl",
             "--scenario",
             str(self.scenario),
             *self.net(),

@@ -9,9 +9,8 @@ from pathlib import Path
 
 import pytest
 from rich.console import Console
-
-from human_console.render import render_safety, render_status, render_tasks, toolbar_text
-from human_console.state import (
+from stlfleet.human_console.render import render_safety, render_status, render_tasks, toolbar_text
+from stlfleet.human_console.state import (
     AckNotice,
     AllocationNotice,
     CommandTracker,
@@ -22,12 +21,12 @@ from human_console.state import (
     parse_allocation,
     understand,
 )
-from planner.evaluation import task_record
-from planner.scenario import load_scenario
-from planner.stl import Predicate, Task
-from protocol.codec import encode
-from protocol.keys import Keys
-from protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
+from stlfleet.planner.evaluation import task_record
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.planner.stl import Predicate, Task
+from stlfleet.protocol.codec import encode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
 
 ROOT = Path(__file__).resolve().parents[2]
 SC = load_scenario(ROOT / "scenarios" / "vineyard.toml")

@@ -7,14 +7,14 @@ import json
 from dataclasses import replace
 
 import pytest
+from stlfleet.human_console.render import render_error, render_understood
+from stlfleet.human_console.state import understand
+from stlfleet.planner.commands import CommandError
+from stlfleet.planner.evaluation import task_record
+from stlfleet.planner.scenario import Obstacle, Place, Scenario
+from stlfleet.planner.stl import Predicate, Task
+from stlfleet.protocol.messages import Pose, TaskList
 
-from human_console.render import render_error, render_understood
-from human_console.state import understand
-from planner.commands import CommandError
-from planner.evaluation import task_record
-from planner.scenario import Obstacle, Place, Scenario
-from planner.stl import Predicate, Task
-from protocol.messages import Pose, TaskList
 from tests.human_console.test_state import KEYS, SC, make_state
 
 

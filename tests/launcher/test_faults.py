@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from launcher.run import Child, run_fleet
-from planner.scenario import load_scenario
+from stlfleet.launcher.run import Child, run_fleet
+from stlfleet.planner.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"

@@ -81,7 +81,7 @@ def test_agents_on_separate_hosts_complete_the_first_tasks(hosts, tmp_path: Path
             hub,
             sys.executable,
             "-m",
-            "stlfleet_cli",
+            "stlfleet",
             "run",
             str(VINEYARD),
             "--out",

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from mocap_gateway.gateway import (
+from stlfleet.mocap_gateway.gateway import (
     REASONS,
     Gateway,
     PoseFilter,
@@ -21,9 +20,9 @@ from mocap_gateway.gateway import (
     heading_from_rotation,
     parse_body_map,
 )
-from mocap_gateway.sources import MocapSample, SourceDrop
-from planner.scenario import Arena
-from protocol.messages import Pose, RawPose
+from stlfleet.mocap_gateway.sources import MocapSample, SourceDrop
+from stlfleet.planner.scenario import Arena
+from stlfleet.protocol.messages import Pose, RawPose
 
 ARENA = Arena(3.8, 4.6)
 BODIES = {"agent1", "agent2", "agent3", "human"}

@@ -20,11 +20,11 @@ from typing import Any
 
 import msgpack
 import pytest
+from stlfleet.protocol.codec import decode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import SCHEMA_VERSION, Pose, RawPose
+from stlfleet.protocol.transport import TransportOptions, ZenohBus
 
-from protocol.codec import decode
-from protocol.keys import Keys
-from protocol.messages import SCHEMA_VERSION, Pose, RawPose
-from protocol.transport import TransportOptions, ZenohBus
 from tests.mocap_gateway.qtm_server import FakeBody, FakeQTMServer
 from tests.support import PythonChild
 
@@ -36,7 +36,7 @@ import json, logging, sys
 logging.basicConfig(
     level=logging.INFO, stream=sys.stdout, format="%(name)s %(levelname)s %(message)s"
 )
-from mocap_gateway import gateway_main
+from stlfleet.mocap_gateway import gateway_main
 sys.exit(gateway_main(**json.loads(sys.argv[1])))
 """
 

@@ -9,12 +9,11 @@ import time
 from pathlib import Path
 
 import pytest
-
-from mocap_gateway.gateway import PoseFilter
-from mocap_gateway.replay import ReplaySource, read_trajectories
-from mocap_gateway.sources import MocapSample, SourceDrop, SourceItem
-from planner.scenario import Arena
-from protocol.messages import Pose
+from stlfleet.mocap_gateway.gateway import PoseFilter
+from stlfleet.mocap_gateway.replay import ReplaySource, read_trajectories
+from stlfleet.mocap_gateway.sources import MocapSample, SourceDrop, SourceItem
+from stlfleet.planner.scenario import Arena
+from stlfleet.protocol.messages import Pose
 
 STEPS = 5  # t = 0.0 .. 0.4, dt = 0.1
 

@@ -8,9 +8,8 @@ import threading
 import time
 
 import pytest
-
-from mocap_gateway.sources import Mailbox, MissionClock, MocapSample, SourceClock
-from protocol.messages import RawPose
+from stlfleet.mocap_gateway.sources import Mailbox, MissionClock, MocapSample, SourceClock
+from stlfleet.protocol.messages import RawPose
 
 
 class FakeClock:

@@ -7,13 +7,12 @@ import math
 
 import numpy as np
 import pytest
-
-from planner.agent import AgentPlanner
-from planner.allocation import TaskSets
-from planner.dynamics import SingleIntegrator, Unicycle
-from planner.nmpc import NmpcConfig, NmpcSolution
-from planner.stl import Predicate, Task
-from planner.tunnel import PredictedPath
+from stlfleet.planner.agent import AgentPlanner
+from stlfleet.planner.allocation import TaskSets
+from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
+from stlfleet.planner.nmpc import NmpcConfig, NmpcSolution
+from stlfleet.planner.stl import Predicate, Task
+from stlfleet.planner.tunnel import PredictedPath
 
 N = 10
 DT = 0.1

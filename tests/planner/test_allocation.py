@@ -8,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from planner.allocation import (
+from stlfleet.planner.allocation import (
     TaskSets,
     allocate,
     apply_command,
@@ -18,10 +17,10 @@ from planner.allocation import (
     shift_for,
     work_end,
 )
-from planner.commands import command_tasks, parse_command
-from planner.priority import PriorityWeights, m_value
-from planner.scenario import load_scenario
-from planner.stl import Predicate, Task
+from stlfleet.planner.commands import command_tasks, parse_command
+from stlfleet.planner.priority import PriorityWeights, m_value
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.planner.stl import Predicate, Task
 
 VINEYARD = Path(__file__).resolve().parents[2] / "scenarios" / "vineyard.toml"
 W = PriorityWeights()

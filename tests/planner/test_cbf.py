@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-
-from planner.cbf import (
+from stlfleet.planner.cbf import (
     INACTIVE,
     CbfParams,
     CbfSchedule,
@@ -16,7 +15,7 @@ from planner.cbf import (
     smooth_min,
     switch_on,
 )
-from planner.stl import Predicate, Task
+from stlfleet.planner.stl import Predicate, Task
 
 
 def reach(a, b, added=0.0, uid=""):

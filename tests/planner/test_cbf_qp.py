@@ -7,8 +7,7 @@ import math
 
 import numpy as np
 import pytest
-
-from planner.cbf_qp import CbfTerm, combine, solve_cbf_qp
+from stlfleet.planner.cbf_qp import CbfTerm, combine, solve_cbf_qp
 
 LIM = (0.5, 0.5)
 F0 = np.zeros(2)

@@ -8,8 +8,7 @@ import math
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from planner.commands import (
+from stlfleet.planner.commands import (
     COMMAND_VERBS,
     AndTask,
     Atom,
@@ -26,7 +25,7 @@ from planner.commands import (
     completions,
     parse_command,
 )
-from planner.stl import Predicate, Task
+from stlfleet.planner.stl import Predicate, Task
 
 # 12 shelves; shelf 4 is at (2.4, 1.2) (0.6·4 = 2.4 < 3.8), shelf 7 at (0.4, 2.1) (4.2 − 3.8).
 PLACES = {f"shelf {i}": ((0.6 * i % 3.8, 0.3 * i), 0.2) for i in range(1, 13)}

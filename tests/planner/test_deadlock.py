@@ -4,9 +4,8 @@ priorities from oscillating (planner.priority.rank_with_hysteresis)."""
 from __future__ import annotations
 
 import pytest
-
-from planner.deadlock import DeadlockParams, ProgressMonitor, should_yield
-from planner.priority import rank, rank_with_hysteresis
+from stlfleet.planner.deadlock import DeadlockParams, ProgressMonitor, should_yield
+from stlfleet.planner.priority import rank, rank_with_hysteresis
 
 P = DeadlockParams()
 

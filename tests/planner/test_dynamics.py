@@ -7,8 +7,7 @@ import math
 
 import numpy as np
 import pytest
-
-from planner.dynamics import SingleIntegrator, Unicycle, make_dynamics
+from stlfleet.planner.dynamics import SingleIntegrator, Unicycle, make_dynamics
 
 
 def integrate(model, x0, u, total, steps):

@@ -6,9 +6,13 @@ import math
 
 import numpy as np
 import pytest
-
-from planner.evaluation import min_distance, min_obstacle_distance, percentiles, score_tasks
-from planner.stl import Predicate, Task
+from stlfleet.planner.evaluation import (
+    min_distance,
+    min_obstacle_distance,
+    percentiles,
+    score_tasks,
+)
+from stlfleet.planner.stl import Predicate, Task
 
 TIMES = np.array([0.0, 1.0, 2.0])
 OWN = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])  # along x at 1 m/s

@@ -17,8 +17,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from planner.guidance import Disc, RoadMap, Waypoint, roadmap_cache_clear, roadmap_for
+from stlfleet.planner.guidance import Disc, RoadMap, Waypoint, roadmap_cache_clear, roadmap_for
 
 BOUNDS = (0.1, 0.1, 3.7, 4.5)
 POLES = tuple(Disc((x, y), 0.4, "pole") for y in (1.2, 2.3, 3.4) for x in (0.9, 1.9, 2.9))

@@ -15,10 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from planner.cbf import INACTIVE
-from planner.dynamics import SingleIntegrator, Unicycle
-from planner.nmpc import NmpcConfig, NmpcInput, NmpcSolution, NmpcSolver, Slots
+from stlfleet.planner.cbf import INACTIVE
+from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
+from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolution, NmpcSolver, Slots
 
 N = 10
 FAR = 10.0  # an arena bound nobody reaches
@@ -225,8 +224,8 @@ def test_conflicting_hard_slots_relax_with_finite_slack(solver):
 
 _NAN_SOLVE = """
 import math, numpy as np
-from planner.dynamics import SingleIntegrator
-from planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver, Slots
+from stlfleet.planner.dynamics import SingleIntegrator
+from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver, Slots
 N = 10
 soft = Slots.empty(1, N)
 soft.centers[0] = (2.0, 0.0)

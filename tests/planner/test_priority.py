@@ -7,8 +7,7 @@ import math
 
 import numpy as np
 import pytest
-
-from planner.priority import (
+from stlfleet.planner.priority import (
     PriorityWeights,
     Rank,
     SmoothnessIntegral,
@@ -20,7 +19,7 @@ from planner.priority import (
     planar_velocity,
     rank,
 )
-from planner.stl import Predicate, Task
+from stlfleet.planner.stl import Predicate, Task
 
 SHELF_11 = (3.2, 3.0)
 SHELF_2 = (0.6, 3.0)

@@ -13,8 +13,10 @@ PLANNER = Path(__file__).resolve().parents[2] / "planner"
 
 _CHECK = """
 import sys
-import planner, planner.agent, planner.commands, planner.scenario, planner.allocation
-import planner.evaluation, planner.guidance, planner.prediction, planner.safety, planner.validation
+import stlfleet.planner, stlfleet.planner.agent, stlfleet.planner.commands
+import stlfleet.planner.scenario, stlfleet.planner.allocation, stlfleet.planner.evaluation
+import stlfleet.planner.guidance, stlfleet.planner.prediction, stlfleet.planner.safety
+import stlfleet.planner.validation
 bad = sorted(m for m in sys.modules if m.split(".")[0] in ("zenoh", "msgpack", "rerun"))
 print(",".join(bad))
 """

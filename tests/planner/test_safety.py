@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from planner.dynamics import SingleIntegrator, Unicycle
-from planner.safety import Hazard, MethodConfig, arena_walls, safety_filter
+from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
+from stlfleet.planner.safety import Hazard, MethodConfig, arena_walls, safety_filter
 
 DT = 0.1
 WALLS = arena_walls((0.0, 0.0, 4.0, 4.0))

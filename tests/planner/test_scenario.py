@@ -8,8 +8,7 @@ import math
 from pathlib import Path
 
 import pytest
-
-from planner.scenario import ScenarioError, load_scenario, parse_scenario
+from stlfleet.planner.scenario import ScenarioError, load_scenario, parse_scenario
 
 VINEYARD = Path(__file__).resolve().parents[2] / "scenarios" / "vineyard.toml"
 

@@ -2,8 +2,7 @@ import math
 
 import numpy as np
 import pytest
-
-from planner.stl import (
+from stlfleet.planner.stl import (
     Always,
     And,
     Atom,

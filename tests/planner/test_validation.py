@@ -10,10 +10,9 @@ from pathlib import Path
 from unittest import mock
 
 import pytest
-
-from planner import validation
-from planner.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
-from planner.validation import place_problem, scenario_problems
+from stlfleet.planner import validation
+from stlfleet.planner.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
+from stlfleet.planner.validation import place_problem, scenario_problems
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 VINEYARD = SCENARIOS / "vineyard.toml"

@@ -14,9 +14,8 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from protocol import codec
-from protocol.codec import (
+from stlfleet.protocol import codec
+from stlfleet.protocol.codec import (
     MAX_MESSAGE_BYTES,
     DecodeError,
     DropCounter,
@@ -32,7 +31,7 @@ from protocol.codec import (
     decode,
     encode,
 )
-from protocol.messages import (
+from stlfleet.protocol.messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,
     Ack,

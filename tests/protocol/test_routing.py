@@ -1,6 +1,6 @@
-from protocol.keys import Keys
-from protocol.messages import Clock, HumanCommand, MValue, Plan, Pose, RawPose
-from protocol.routing import misrouted
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Clock, HumanCommand, MValue, Plan, Pose, RawPose
+from stlfleet.protocol.routing import misrouted
 
 K = Keys("fleetA")
 
@@ -28,8 +28,8 @@ def test_wrong_key_type_or_sender_is_named() -> None:
 
 
 def test_accept_counts_undecodable_and_misrouted_payloads() -> None:
-    from protocol.codec import DropCounter, encode
-    from protocol.routing import accept
+    from stlfleet.protocol.codec import DropCounter, encode
+    from stlfleet.protocol.routing import accept
 
     drops = DropCounter()
     good = MValue(2, 0, 0.0, 1.0, 0.0, 0.0)

@@ -18,11 +18,10 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-
-from protocol.codec import decode
-from protocol.keys import Keys
-from protocol.messages import Clock, Pose
-from protocol.transport import (
+from stlfleet.protocol.codec import decode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Clock, Pose
+from stlfleet.protocol.transport import (
     DEFAULT_LEASE_MS,
     KEEP_ALIVES_PER_LEASE,
     Inbox,
@@ -31,6 +30,7 @@ from protocol.transport import (
     validate_endpoint,
     zenoh_config,
 )
+
 from tests.support import PythonChild
 
 REPO = Path(__file__).resolve().parents[2]
@@ -349,8 +349,8 @@ def test_close_is_idempotent_and_final() -> None:
 
 SUBSCRIBER_CHILD = """
 import sys
-from protocol import codec
-from protocol.transport import Inbox, TransportOptions, ZenohBus
+from stlfleet.protocol import codec
+from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 endpoint, key = sys.argv[1], sys.argv[2]
 opts = TransportOptions(connect=(endpoint,), listen=("tcp/127.0.0.1:0",), multicast_scouting=False)
 with ZenohBus(opts) as bus:
@@ -366,7 +366,7 @@ with ZenohBus(opts) as bus:
 
 TOKEN_CHILD = """
 import sys, time
-from protocol.transport import TransportOptions, ZenohBus
+from stlfleet.protocol.transport import TransportOptions, ZenohBus
 endpoint, key = sys.argv[1], sys.argv[2]
 opts = TransportOptions(connect=(endpoint,), listen=("tcp/127.0.0.1:0",), multicast_scouting=False)
 with ZenohBus(opts) as bus:

@@ -11,11 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib.image import imread
-
-from planner.scenario import load_scenario
-from report import ReportError, ReportResult, build_report, load_run, report_main
-from report.build import AVOID_HARD, HUMAN_SOFT, OBSTACLE_HARD, ORIGINAL_SOFT, cbf_lines
-from sim.inprocess import simulate
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.report import ReportError, ReportResult, build_report, load_run, report_main
+from stlfleet.report.build import AVOID_HARD, HUMAN_SOFT, OBSTACLE_HARD, ORIGINAL_SOFT, cbf_lines
+from stlfleet.sim.inprocess import simulate
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "scenarios" / "vineyard.toml"

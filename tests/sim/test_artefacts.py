@@ -7,10 +7,9 @@ import json
 from pathlib import Path
 
 import pytest
-
-from planner.scenario import Scenario, load_scenario
-from protocol.messages import Telemetry
-from sim.artefacts import RunRecorder
+from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.protocol.messages import Telemetry
+from stlfleet.sim.artefacts import RunRecorder
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 10

@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def stlfleet(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "stlfleet_cli", *args],
+        [sys.executable, "-m", "stlfleet", *args],
         cwd=cwd,
         capture_output=True,
         text=True,

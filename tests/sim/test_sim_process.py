@@ -23,13 +23,13 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.protocol.codec import decode, encode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Clock, CmdVel, RawPose
+from stlfleet.protocol.transport import TransportOptions, ZenohBus
+from stlfleet.sim.process import MISSION_OVER, SimProcess, raw_pose
 
-from planner.scenario import load_scenario
-from protocol.codec import decode, encode
-from protocol.keys import Keys
-from protocol.messages import Clock, CmdVel, RawPose
-from protocol.transport import TransportOptions, ZenohBus
-from sim.process import MISSION_OVER, SimProcess, raw_pose
 from tests.support import PythonChild
 
 REPO = Path(__file__).resolve().parents[2]
@@ -43,8 +43,8 @@ import json, logging, sys
 logging.basicConfig(
     level=logging.INFO, stream=sys.stdout, format="%(name)s %(levelname)s %(message)s"
 )
-from protocol.transport import TransportOptions
-from sim.process import sim_main
+from stlfleet.protocol.transport import TransportOptions
+from stlfleet.sim.process import sim_main
 args = json.loads(sys.argv[1])
 transport = TransportOptions(**args.pop("transport"))
 sys.exit(sim_main(transport=transport, **args))
@@ -52,8 +52,8 @@ sys.exit(sim_main(transport=transport, **args))
 
 TOKEN_CHILD = """
 import sys, time
-from protocol.keys import Keys
-from protocol.transport import TransportOptions, ZenohBus
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.transport import TransportOptions, ZenohBus
 fleet, agent, endpoint = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 opts = TransportOptions(
     connect=(endpoint,), listen=("tcp/127.0.0.1:0",), multicast_scouting=False

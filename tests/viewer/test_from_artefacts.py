@@ -10,12 +10,11 @@ from pathlib import Path
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
-
-from planner.evaluation import task_record
-from planner.scenario import ScenarioError, load_scenario
-from planner.stl import Predicate, Task
-from viewer import rrd_from_artefacts
-from viewer.from_artefacts import read_task_lists
+from stlfleet.planner.evaluation import task_record
+from stlfleet.planner.scenario import ScenarioError, load_scenario
+from stlfleet.planner.stl import Predicate, Task
+from stlfleet.viewer import rrd_from_artefacts
+from stlfleet.viewer.from_artefacts import read_task_lists
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"

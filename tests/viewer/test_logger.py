@@ -14,13 +14,12 @@ import pytest
 import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
-
-from planner.evaluation import task_record
-from planner.scenario import Scenario, load_scenario
-from planner.stl import Predicate, Task
-from protocol.codec import encode
-from protocol.keys import Keys
-from protocol.messages import (
+from stlfleet.planner.evaluation import task_record
+from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.planner.stl import Predicate, Task
+from stlfleet.protocol.codec import encode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import (
     Ack,
     Bid,
     Clock,
@@ -32,8 +31,14 @@ from protocol.messages import (
     TaskList,
     Telemetry,
 )
-from viewer import FleetLogger, classify_task, classify_uid, fleet_blueprint, make_recording
-from viewer.live import FleetViewer
+from stlfleet.viewer import (
+    FleetLogger,
+    classify_task,
+    classify_uid,
+    fleet_blueprint,
+    make_recording,
+)
+from stlfleet.viewer.live import FleetViewer
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"

@@ -17,13 +17,21 @@ from pathlib import Path
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
-
-from planner.evaluation import task_record
-from planner.scenario import load_scenario
-from protocol.keys import Keys
-from protocol.messages import Ack, Clock, Event, HumanCommand, Plan, Pose, TaskList, Telemetry
-from protocol.transport import TransportOptions, ZenohBus
-from viewer import view_main
+from stlfleet.planner.evaluation import task_record
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import (
+    Ack,
+    Clock,
+    Event,
+    HumanCommand,
+    Plan,
+    Pose,
+    TaskList,
+    Telemetry,
+)
+from stlfleet.protocol.transport import TransportOptions, ZenohBus
+from stlfleet.viewer import view_main
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
@@ -32,8 +40,8 @@ pytestmark = [pytest.mark.network, pytest.mark.timeout(60)]
 
 VIEWER = """
 import logging, sys
-from protocol.transport import TransportOptions
-from viewer import view_main
+from stlfleet.protocol.transport import TransportOptions
+from stlfleet.viewer import view_main
 logging.basicConfig(level=logging.INFO, stream=sys.stderr)
 hub, listen, fleet, save = sys.argv[1:5]
 sys.exit(view_main(

@@ -24,7 +24,7 @@ console = Console(stderr=True)
 
 
 def _load(path: Path):
-    from planner.scenario import ScenarioError, load_scenario
+    from stlfleet.planner.scenario import ScenarioError, load_scenario
 
     try:
         return load_scenario(path)
@@ -97,7 +97,7 @@ def simulate(
     --out, prints a summary table, and exits 1 if the run did not pass (a task missed, a
     distance limit crossed, or a step that broke a hard constraint).
     """
-    from sim.inprocess import simulate as run_sim
+    from stlfleet.sim.inprocess import simulate as run_sim
 
     sc = _load(scenario)
     n = sc.steps if steps is None else steps
@@ -177,7 +177,7 @@ def _transport(
     zenoh_config: Path | None,
     lease_ms: int,
 ):
-    from protocol.transport import TransportOptions
+    from stlfleet.protocol.transport import TransportOptions
 
     try:
         return TransportOptions(
@@ -211,7 +211,7 @@ def agent(
     Follows the fleet clock (<fleet>/clock) published by `stlfleet sim`; poses come from
     `stlfleet gateway`. Start one per robot, on its own machine or not.
     """
-    from agents.process import agent_main
+    from stlfleet.agents.process import agent_main
 
     _load(scenario)
     raise typer.Exit(
@@ -265,7 +265,7 @@ def sim(
     lease_ms: LeaseOpt = 2000,
 ) -> None:
     """Emulate the robots (eq. 37) and the human: integrate cmd_vel, publish mocap poses, clock."""
-    from sim.process import sim_main
+    from stlfleet.sim.process import sim_main
 
     _load(scenario)
     if mode not in ("lockstep", "realtime"):
@@ -327,7 +327,7 @@ def gateway(
     jumping samples (counted by reason), converts rotations to headings and publishes
     <fleet>/pose/<body>.
     """
-    from mocap_gateway.gateway import gateway_main
+    from stlfleet.mocap_gateway.gateway import gateway_main
 
     _load(scenario)
     try:
@@ -377,7 +377,7 @@ def view(
 ) -> None:
     """Watch the fleet in Rerun: map, robots, plans, tunnels, CBFs (Fig. 4), M-values, slacks,
     solve times, commands and allocations, on mission and wall-clock timelines."""
-    from viewer.live import view_main
+    from stlfleet.viewer.live import view_main
 
     _load(scenario)
     raise typer.Exit(
@@ -428,8 +428,8 @@ def console_cmd(
     import signal
     import threading
 
-    from protocol.keys import Keys
-    from protocol.transport import ZenohBus
+    from stlfleet.protocol.keys import Keys
+    from stlfleet.protocol.transport import ZenohBus
 
     sc = _load(scenario)
     transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
@@ -437,7 +437,7 @@ def console_cmd(
         console.print("[red]give at most one of --script FILE or --from-scenario[/red]")
         raise typer.Exit(2)
     if script is None and not from_scenario:
-        from human_console.repl import console_main
+        from stlfleet.human_console.repl import console_main
 
         raise typer.Exit(
             console_main(
@@ -449,7 +449,7 @@ def console_cmd(
                 history_path=history,
             )
         )
-    from human_console.script import ScriptError, parse_script, run_script, scenario_script
+    from stlfleet.human_console.script import ScriptError, parse_script, run_script, scenario_script
 
     try:
         cmds = parse_script(script.read_text().splitlines(), sc) if script else scenario_script(sc)
@@ -502,7 +502,7 @@ def run(
     """
     import threading
 
-    from launcher.run import Placement, run_fleet
+    from stlfleet.launcher.run import Placement, run_fleet
 
     sc = _load(scenario)
     placements = {}
@@ -565,7 +565,7 @@ def report(
 ) -> None:
     """Turn run artefacts into a report: tasks met with their robustness, closest approaches,
     allocation decisions, solver health, and PNG plots of the trajectories and CBFs (Fig. 4)."""
-    from report import report_main
+    from stlfleet.report import report_main
 
     raise typer.Exit(report_main(run_dir, scenario_path=scenario, out=out))
 
