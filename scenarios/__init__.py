@@ -22,6 +22,17 @@ def bundled() -> dict[str, str]:
     }
 
 
+def description(text: str) -> str:
+    """The opening comment of a scenario file, as one line (what the scenario is about)."""
+    lines = []
+    for line in text.splitlines():
+        if not line.startswith("#"):
+            break
+        lines.append(line.lstrip("# ").strip())
+    first = " ".join(lines)
+    return first.split(". ")[0].rstrip(".") if first else ""
+
+
 def resolve(name_or_path: str | Path) -> Path:
     """A scenario path: an existing file as given, else the bundled scenario of that name.
 

@@ -23,6 +23,19 @@ app = typer.Typer(
 console = Console(stderr=True)
 
 
+def _scenario_path(value: str) -> Path:
+    """A scenario argument: a TOML file, or the name of a bundled scenario (``vineyard``)."""
+    from stlfleet.scenarios import resolve
+
+    try:
+        return resolve(value)
+    except FileNotFoundError as exc:
+        raise typer.BadParameter(str(exc)) from None
+
+
+SCENARIO_HELP = "Scenario TOML file, or a bundled scenario's name (see `stlfleet scenarios`)."
+
+
 def _load(path: Path):
     from stlfleet.planner.scenario import ScenarioError, load_scenario
 
@@ -79,7 +92,7 @@ def _print_summary(summary: dict) -> None:
 @app.command()
 def simulate(
     scenario: Annotated[
-        Path, typer.Argument(help="Scenario TOML file, e.g. scenarios/vineyard.toml.")
+        Path, typer.Argument(help=SCENARIO_HELP, parser=_scenario_path, metavar="SCENARIO")
     ],
     out: Annotated[
         Path, typer.Option("--out", "-o", help="Directory for the run artefacts.")
@@ -121,7 +134,11 @@ def simulate(
 
 
 @app.command()
-def check(scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")]) -> None:
+def check(
+    scenario: Annotated[
+        Path, typer.Argument(help=SCENARIO_HELP, parser=_scenario_path, metavar="SCENARIO")
+    ],
+) -> None:
     """Validate a scenario file and print what it contains."""
     sc = _load(scenario)
     info = {
@@ -134,6 +151,45 @@ def check(scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")])
         "commands": [f"t={c.t:g}: {c.text}" for c in sc.commands],
     }
     typer.echo(json.dumps(info, indent=1, ensure_ascii=False))
+
+
+@app.command()
+def scenarios(
+    name: Annotated[
+        str | None, typer.Argument(help="A bundled scenario to copy out (default: list them).")
+    ] = None,
+    dest: Annotated[
+        Path | None,
+        typer.Option("--copy", help="Write the bundled scenario NAME to this file for editing."),
+    ] = None,
+) -> None:
+    """List the scenarios that ship with stlfleet, or copy one out to edit it.
+
+    Every command that takes a scenario accepts a bundled name as well as a file:
+    `stlfleet run vineyard`, or `stlfleet scenarios vineyard --copy site.toml` and then
+    `stlfleet run site.toml`."""
+    from stlfleet.scenarios import bundled, description
+
+    texts = bundled()
+    if name is None:
+        table = Table(title="bundled scenarios")
+        table.add_column("name")
+        table.add_column("what")
+        for stem, text in texts.items():
+            table.add_row(stem, description(text))
+        Console().print(table)
+        return
+    if name not in texts:
+        console.print(f"[red]no bundled scenario {name!r}[/red] (bundled: {', '.join(texts)})")
+        raise typer.Exit(2)
+    if dest is None:
+        typer.echo(texts[name], nl=False)
+        return
+    if dest.exists():
+        console.print(f"[red]{dest} exists[/red]; not overwriting it")
+        raise typer.Exit(2)
+    dest.write_text(texts[name], encoding="utf-8")
+    console.print(f"wrote {dest} (bundled scenario {name!r})")
 
 
 # -- shared network options ----------------------------------------------------------------------
@@ -192,7 +248,10 @@ def _transport(
         raise typer.Exit(2) from exc
 
 
-ScenarioOpt = Annotated[Path, typer.Option("--scenario", "-s", help="Scenario TOML file.")]
+ScenarioOpt = Annotated[
+    Path,
+    typer.Option("--scenario", "-s", help=SCENARIO_HELP, parser=_scenario_path, metavar="SCENARIO"),
+]
 
 
 @app.command()
@@ -466,7 +525,7 @@ def console_cmd(
 @app.command()
 def run(
     scenario: Annotated[
-        Path, typer.Argument(help="Scenario TOML file, e.g. scenarios/vineyard.toml.")
+        Path, typer.Argument(help=SCENARIO_HELP, parser=_scenario_path, metavar="SCENARIO")
     ],
     out: Annotated[
         Path, typer.Option("--out", "-o", help="Directory for the run artefacts and logs.")
