@@ -83,6 +83,17 @@ def _whole_mission() -> rrb.TimeAxis:
     return rrb.TimeAxis(view_range=rrb.TimeRange(start=inf, end=inf))
 
 
+def _stats_view(scenario: Scenario, name: str, fields: tuple[str, ...]) -> rrb.TimeSeriesView:
+    """One time-series view of per-agent ``stats/<id>/<field>`` series over the whole mission."""
+    return rrb.TimeSeriesView(
+        name=name,
+        origin="/",
+        contents=_stats_contents(scenario, fields),
+        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop),
+        axis_x=_whole_mission(),
+    )
+
+
 def fleet_blueprint(scenario: Scenario, *, margin: float = 0.25) -> rrb.Blueprint:
     """The default blueprint for a recording of ``scenario``'s fleet.
 
@@ -118,33 +129,14 @@ def fleet_blueprint(scenario: Scenario, *, margin: float = 0.25) -> rrb.Blueprin
         )
         for g in ("soft_original", "soft_human", "hard_human", "hard_obstacle", "hard_agent")
     ]
-    solver = rrb.TimeSeriesView(
-        name="NMPC solve time (ms)",
-        origin="/",
-        contents=_stats_contents(scenario, ("solve_ms",)),
-        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop),
-        axis_x=_whole_mission(),
-    )
-    slacks = rrb.TimeSeriesView(
-        name="slacks ε_H · ε_S · hard violations",
-        origin="/",
-        contents=_stats_contents(scenario, ("eps_h", "eps_s", "hard_violation")),
-        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop),
-        axis_x=_whole_mission(),
-    )
-    priority = rrb.TimeSeriesView(
-        name="priority δ",
-        origin="/",
-        contents=_stats_contents(scenario, ("priority",)),
-        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop),
-        axis_x=_whole_mission(),
-    )
-    mvalue = rrb.TimeSeriesView(
-        name="M-value (eq. 22)",
-        origin="/",
-        contents=_stats_contents(scenario, ("m",)),
-        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop),
-        axis_x=_whole_mission(),
+    solver, slacks, priority, mvalue = (
+        _stats_view(scenario, name, fields)
+        for name, fields in (
+            ("NMPC solve time (ms)", ("solve_ms",)),
+            ("slacks ε_H · ε_S · hard violations", ("eps_h", "eps_s", "hard_violation")),
+            ("priority δ", ("priority",)),
+            ("M-value (eq. 22)", ("m",)),
+        )
     )
     log = rrb.TextLogView(name="commands & events", origin="/log", contents="+ /log/**")
     layout = rrb.Horizontal(
