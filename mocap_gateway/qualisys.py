@@ -8,9 +8,10 @@ rotation as QTM's 9 floats (column-major), QTM's timestamp (µs) mapped onto mis
 ``valid=False``.
 
 qtm-rt is asyncio: it runs on an event loop in a worker thread that hands samples to the
-gateway's loop through a bounded mailbox. A lost connection, a refused one or a stream that
-stays silent for ``stall_timeout`` seconds is logged and retried with exponential backoff
-(``backoff_initial`` doubling up to ``backoff_max``), so a QTM restart is survived.
+gateway's loop through a bounded :class:`~protocol.inbox.Inbox`. A lost connection, a refused
+one or a stream that stays silent for ``stall_timeout`` seconds is logged and retried with
+exponential backoff (``backoff_initial`` doubling up to ``backoff_max``), so a QTM restart is
+survived.
 """
 
 from __future__ import annotations
@@ -28,15 +29,15 @@ from typing import Any
 import qtm_rt
 from qtm_rt import QRTCommandException
 from stlfleet.mocap_gateway.sources import (
-    IDLE_TICK,
-    Mailbox,
     MissionClock,
     MocapSample,
     Source,
     SourceClock,
     SourceDrop,
     SourceItem,
+    relay,
 )
+from stlfleet.protocol.inbox import Inbox
 
 __all__ = ["QualisysSource", "parse_body_names", "samples_from_packet"]
 
@@ -142,20 +143,12 @@ class QualisysSource(Source):
         return f"{self.host}:{self.port}"
 
     def samples(self, stop: threading.Event) -> Iterator[SourceItem | None]:
-        box: Mailbox[SourceItem] = Mailbox(self.maxsize)
+        box: Inbox[SourceItem] = Inbox(self.maxsize)
         runner = _Runner(self, box)
         thread = threading.Thread(target=runner.run, name="qtm-rt", daemon=True)
         thread.start()
-        reported = 0
         try:
-            while not stop.is_set():
-                items = box.take(IDLE_TICK)
-                if box.overflow > reported:
-                    n, reported = box.overflow - reported, box.overflow
-                    yield SourceDrop("overflow", "<qualisys>", "mailbox full: gateway too slow", n)
-                if not items:
-                    yield None
-                yield from items
+            yield from relay(box, stop, "<qualisys>", lambda item: item)
         finally:
             runner.stop()
             thread.join(timeout=5.0)
@@ -166,7 +159,7 @@ class QualisysSource(Source):
 class _Runner:
     """The asyncio side of :class:`QualisysSource`: connect, stream, reconnect."""
 
-    def __init__(self, src: QualisysSource, box: Mailbox[SourceItem]) -> None:
+    def __init__(self, src: QualisysSource, box: Inbox[SourceItem]) -> None:
         self.src = src
         self.box = box
         self._stopping = False

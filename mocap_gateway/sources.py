@@ -12,15 +12,15 @@ in :mod:`mocap_gateway.qualisys`, recorded trajectories in :mod:`mocap_gateway.r
 from __future__ import annotations
 
 import abc
-import collections
 import math
 import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Generic, Literal, TypeVar
+from typing import TYPE_CHECKING, Literal, TypeVar
 
 from stlfleet.protocol.codec import DecodeError, decode
+from stlfleet.protocol.inbox import Inbox
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import RawPose
 
@@ -29,7 +29,6 @@ if TYPE_CHECKING:
 
 __all__ = [
     "IDLE_TICK",
-    "Mailbox",
     "MissionClock",
     "MocapSample",
     "SimSource",
@@ -37,6 +36,7 @@ __all__ = [
     "SourceClock",
     "SourceDrop",
     "SourceItem",
+    "relay",
 ]
 
 IDLE_TICK = 0.2
@@ -185,31 +185,22 @@ class SourceClock:
 _T = TypeVar("_T")
 
 
-class Mailbox(Generic[_T]):
-    """Bounded thread-safe FIFO; when full the oldest item goes (fresh poses matter, not a
-    backlog) and is counted in :attr:`overflow`."""
-
-    def __init__(self, maxsize: int = 10_000) -> None:
-        self._items: collections.deque[_T] = collections.deque(maxlen=maxsize)
-        self._cond = threading.Condition()
-        self.overflow = 0
-
-    def put(self, item: _T) -> None:
-        """Queue one item; never blocks beyond the internal lock."""
-        with self._cond:
-            if len(self._items) == self._items.maxlen:
-                self.overflow += 1
-            self._items.append(item)
-            self._cond.notify_all()
-
-    def take(self, timeout: float) -> list[_T]:
-        """Wait up to ``timeout`` s for items and take all of them (oldest first)."""
-        with self._cond:
-            if not self._items:
-                self._cond.wait(timeout)
-            items = list(self._items)
-            self._items.clear()
-            return items
+def relay(
+    box: Inbox[_T], stop: threading.Event, origin: str, convert: Callable[[_T], SourceItem]
+) -> Iterator[SourceItem | None]:
+    """What a reader thread puts in ``box``, as a source yields it, until ``stop`` is set: each
+    item through ``convert``, ``None`` when nothing came for :data:`IDLE_TICK` s, and an
+    ``overflow`` :class:`SourceDrop` (key ``origin``) for the items the full box discarded."""
+    reported = 0
+    while not stop.is_set():
+        items = box.take(IDLE_TICK)
+        if box.dropped > reported:
+            n, reported = box.dropped - reported, box.dropped
+            yield SourceDrop("overflow", origin, "inbox full: gateway too slow", n)
+        if not items:
+            yield None
+        for item in items:
+            yield convert(item)
 
 
 # --------------------------------------------------------------------------------------------
@@ -230,7 +221,8 @@ class SimSource(Source):
         self._keys = keys
         self._maxsize = maxsize
 
-    def _convert(self, key: str, payload: bytes) -> SourceItem:
+    def _convert(self, sample: tuple[str, bytes]) -> SourceItem:
+        key, payload = sample
         key_body = self._keys.body(key) or key
         try:
             raw = decode(payload, RawPose)
@@ -243,21 +235,12 @@ class SimSource(Source):
         return MocapSample.from_raw_pose(raw, source=self.name)
 
     def samples(self, stop: threading.Event) -> Iterator[SourceItem | None]:
-        box: Mailbox[tuple[str, bytes]] = Mailbox(self._maxsize)
-        decl = self._bus.subscribe(self._keys.mocap_raws(), lambda k, p: box.put((k, p)))
+        box: Inbox[tuple[str, bytes]] = Inbox(self._maxsize)
+        decl = self._bus.subscribe(self._keys.mocap_raws(), box.handler)
         # tells the simulator this gateway listens now: it holds step 0 until then
         token = self._bus.declare_token(self._keys.alive_gateway())
-        reported_overflow = 0
         try:
-            while not stop.is_set():
-                items = box.take(IDLE_TICK)
-                if box.overflow > reported_overflow:
-                    n, reported_overflow = box.overflow - reported_overflow, box.overflow
-                    yield SourceDrop("overflow", "<sim>", "inbox full: gateway too slow", n)
-                if not items:
-                    yield None
-                for key, payload in items:
-                    yield self._convert(key, payload)
+            yield from relay(box, stop, "<sim>", self._convert)
         finally:
             token.undeclare()
             decl.undeclare()

@@ -8,7 +8,6 @@ Subscriber and liveliness callbacks run on Zenoh's threads; handlers given to
 
 from __future__ import annotations
 
-import collections
 import json
 import logging
 import re
@@ -20,6 +19,7 @@ from typing import Any
 
 import zenoh
 from stlfleet.protocol import codec
+from stlfleet.protocol.inbox import Inbox  # re-exported: the queue handlers feed
 
 __all__ = [
     "DEFAULT_LEASE_MS",
@@ -356,55 +356,3 @@ class ZenohBus:
 
         sub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=history)
         return self._register(key_expr, sub)
-
-
-class Inbox:
-    """Bounded thread-safe FIFO from Zenoh callbacks to a process's main loop.
-
-    ``handler`` has the :meth:`ZenohBus.subscribe` signature. When full, the oldest item is
-    dropped and counted in :attr:`dropped` — the main loop wants fresh data, not a backlog.
-    """
-
-    def __init__(self, maxsize: int = 10_000) -> None:
-        if maxsize < 1:
-            raise ValueError(f"maxsize must be >= 1, got {maxsize}")
-        self._items: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=maxsize)
-        self._cond = threading.Condition()
-        self._dropped = 0
-
-    @property
-    def maxsize(self) -> int:
-        """Capacity in items."""
-        maxlen = self._items.maxlen
-        assert maxlen is not None
-        return maxlen
-
-    @property
-    def dropped(self) -> int:
-        """Items discarded because the inbox was full."""
-        with self._cond:
-            return self._dropped
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
-
-    def handler(self, key: str, payload: bytes) -> None:
-        """Enqueue one (key, payload); never blocks beyond the internal lock."""
-        with self._cond:
-            if len(self._items) == self._items.maxlen:
-                self._dropped += 1
-            self._items.append((key, payload))
-            self._cond.notify_all()
-
-    def drain(self) -> list[tuple[str, bytes]]:
-        """Take every queued item, oldest first."""
-        with self._cond:
-            items = list(self._items)
-            self._items.clear()
-            return items
-
-    def wait(self, timeout: float | None = None) -> bool:
-        """Block until an item is queued or ``timeout`` seconds pass; True if items are queued."""
-        with self._cond:
-            return self._cond.wait_for(lambda: len(self._items) > 0, timeout)

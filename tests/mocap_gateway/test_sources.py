@@ -1,5 +1,5 @@
 """Building blocks of the stlfleet mocap gateway's sources: the feed → mission clock mapping,
-the bounded mailbox from reader threads, and RawPose → sample."""
+the relay from a reader thread's inbox, and RawPose → sample."""
 
 from __future__ import annotations
 
@@ -8,7 +8,14 @@ import threading
 import time
 
 import pytest
-from stlfleet.mocap_gateway.sources import Mailbox, MissionClock, MocapSample, SourceClock
+from stlfleet.mocap_gateway.sources import (
+    MissionClock,
+    MocapSample,
+    SourceClock,
+    SourceDrop,
+    relay,
+)
+from stlfleet.protocol.inbox import Inbox
 from stlfleet.protocol.messages import RawPose
 
 
@@ -74,21 +81,20 @@ def test_mission_clock_counts_from_its_start() -> None:
     assert MissionClock()() == pytest.approx(0.0, abs=0.5)
 
 
-def test_mailbox_drops_the_oldest_when_full() -> None:
-    box: Mailbox[int] = Mailbox(maxsize=3)
+def test_relay_converts_items_ticks_when_idle_and_reports_overflow_once() -> None:
+    box: Inbox[int] = Inbox(maxsize=3)
     for k in range(5):
         box.put(k)
-    assert box.take(0.0) == [2, 3, 4]
-    assert box.overflow == 2
-    assert box.take(0.01) == []
-
-
-def test_mailbox_wakes_a_waiting_taker() -> None:
-    box: Mailbox[str] = Mailbox()
-    threading.Timer(0.05, box.put, args=("x",)).start()
+    stop = threading.Event()
+    items = relay(box, stop, "<test>", lambda k: SourceDrop("n", str(k)))
+    overflow = next(items)
+    assert overflow == SourceDrop("overflow", "<test>", "inbox full: gateway too slow", 2)
+    assert [next(items).key for _ in range(3)] == ["2", "3", "4"]  # the oldest two went
     t0 = time.monotonic()
-    assert box.take(2.0) == ["x"]
+    assert next(items) is None  # an idle tick, no second overflow report
     assert time.monotonic() - t0 < 1.0
+    stop.set()
+    assert list(items) == []
 
 
 def test_sample_from_raw_pose() -> None:

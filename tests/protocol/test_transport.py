@@ -222,6 +222,23 @@ def test_inbox_rejects_zero_capacity() -> None:
         Inbox(maxsize=0)
 
 
+def test_inbox_holds_any_item_and_drops_the_oldest_when_full() -> None:
+    box: Inbox[int] = Inbox(maxsize=3)
+    for k in range(5):
+        box.put(k)
+    assert box.take(0.0) == [2, 3, 4]
+    assert box.dropped == 2
+    assert box.take(0.01) == []
+
+
+def test_inbox_take_wakes_a_waiting_taker() -> None:
+    box: Inbox[str] = Inbox()
+    threading.Timer(0.05, box.put, args=("x",)).start()
+    t0 = time.monotonic()
+    assert box.take(2.0) == ["x"]
+    assert time.monotonic() - t0 < 1.0
+
+
 # --------------------------------------------------------------------------------------------
 # real sessions in this process
 
