@@ -1,12 +1,19 @@
 """Which message may arrive on which key: the check every subscriber applies after decoding, so
-a message published on the wrong key, or claiming another sender than its key, is dropped."""
+a message published on the wrong key, or claiming another sender than its key, is dropped.
+
+The reasons, as every process counts them: the codec's kinds (``malformed``, ``oversize``,
+``unknown_version``, ...) for a payload that does not decode; ``wrong_key`` for a clock, pose,
+raw pose or human command on a key not its own; ``wrong_type`` for a message on a per-agent topic
+of another type; ``wrong_sender`` for a message of one agent on another agent's key.
+:func:`check` names the reason, :func:`accept` also counts and logs it.
+"""
 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, NamedTuple
 
-from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.codec import DecodeError, DropCounter, decode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
     Ack,
@@ -36,31 +43,50 @@ AGENT_TOPIC_TYPES: dict[str, type] = {
 """The message type of each per-agent topic ``<fleet>/agent/<id>/<topic>``."""
 
 
-def misrouted(keys: Keys, key: str, msg: Any) -> tuple[str, str] | None:
-    """Why ``msg`` must not be accepted from ``key`` — a (reason kind, detail) pair for a
-    :class:`~protocol.codec.DropCounter` — or None when it belongs there."""
+class Refusal(NamedTuple):
+    """Why a payload is not accepted: a reason ``kind`` to count (see the module doc) and a
+    ``detail`` for the log."""
+
+    kind: str
+    detail: str
+
+
+def misrouted(keys: Keys, key: str, msg: Any) -> Refusal | None:
+    """Why ``msg`` must not be accepted from ``key``, or None when it belongs there."""
     if isinstance(msg, Clock):
-        return None if key == keys.clock() else ("wrong_key", "clock message on another key")
+        return None if key == keys.clock() else Refusal("wrong_key", "clock message on another key")
     if isinstance(msg, Pose):
         if keys.body(key) == msg.body and key == keys.pose(msg.body):
             return None
-        return ("wrong_key", f"pose of {msg.body!r} on this key")
+        return Refusal("wrong_key", f"pose of {msg.body!r} on {key}")
     if isinstance(msg, RawPose):
         if keys.body(key) == msg.body and key == keys.mocap_raw(msg.body):
             return None
-        return ("wrong_key", f"raw pose of {msg.body!r} on this key")
+        return Refusal("wrong_key", f"raw pose of {msg.body!r} on {key}")
     if isinstance(msg, HumanCommand):
-        return (
-            None if key == keys.human_command() else ("wrong_key", "human command on another key")
-        )
+        if key == keys.human_command():
+            return None
+        return Refusal("wrong_key", "human command on another key")
     topic = keys.topic(key)
     expected = AGENT_TOPIC_TYPES.get(topic or "")
     if expected is None or not isinstance(msg, expected):
-        return ("wrong_type", f"{type(msg).__name__} on a {topic} key")
+        return Refusal("wrong_type", f"{type(msg).__name__} on a {topic} key")
     sender = keys.agent_id(key)
     if getattr(msg, "agent", None) != sender:
-        return ("wrong_sender", f"message of agent {msg.agent} on agent {sender}'s key")
+        return Refusal("wrong_sender", f"message of agent {msg.agent} on agent {sender}'s key")
     return None
+
+
+def check(
+    keys: Keys, key: str, payload: bytes, expected: type | tuple[type, ...] | None = None
+) -> Any | Refusal:
+    """Decode ``payload`` that arrived on ``key`` (as ``expected``, if given) and check it
+    belongs there: the message, or the :class:`Refusal` saying why not. Never raises on input."""
+    try:
+        msg = decode(payload, expected)
+    except DecodeError as exc:
+        return Refusal(exc.kind, str(exc))
+    return misrouted(keys, key, msg) or msg
 
 
 def accept(
@@ -72,20 +98,17 @@ def accept(
     expected: type | tuple[type, ...] | None = None,
     log: logging.Logger | None = None,
 ) -> Any | None:
-    """Decode ``payload`` that arrived on ``key`` and check it belongs there; a payload that does
-    not decode or is :func:`misrouted` is counted in ``drops`` (logged the first time) and None
-    comes back. Every subscriber of the fleet goes through this."""
-    msg = drops.decode(payload, key, expected, log=log)
-    if msg is None:
-        return None
-    why = misrouted(keys, key, msg)
-    if why is not None:
-        if drops.drop(why[0], key, why[1]) and log is not None:
-            log.warning(
-                "dropped message on %s: %s (%s); further drops like it are counted",
-                key,
-                why[0],
-                why[1],
-            )
-        return None
-    return msg
+    """:func:`check` ``payload`` from ``key``; a refused one is counted in ``drops`` (logged the
+    first time per reason and key) and None comes back. Every subscriber of the fleet goes
+    through this or :func:`check`."""
+    result = check(keys, key, payload, expected)
+    if not isinstance(result, Refusal):
+        return result
+    if drops.drop(result.kind, key, result.detail) and log is not None:
+        log.warning(
+            "dropped message on %s: %s (%s); further drops like it are counted",
+            key,
+            result.kind,
+            result.detail,
+        )
+    return None

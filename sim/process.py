@@ -35,25 +35,24 @@ All randomness comes from the ``numpy.random.Generator`` handed in.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import signal
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterator
-from pathlib import Path
-from types import FrameType
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
-from stlfleet.planner.scenario import Scenario, load_scenario
-from stlfleet.protocol.codec import DecodeError, DropCounter, decode, encode
+from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.codec import DropCounter, encode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, CmdVel, RawPose
+from stlfleet.protocol.routing import Refusal, check
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 from stlfleet.sim.plant import Plant
+
+from stlfleet.runtime import stop_on_signals
 
 __all__ = [
     "MARKER_ARM",
@@ -198,8 +197,8 @@ class SimProcess:
         self.dropouts = 0
         self.overruns = 0
 
-        self._cmd_inbox = Inbox()
-        self._live_inbox = Inbox()
+        self._cmd_inbox: Inbox[tuple[str, bytes]] = Inbox()
+        self._live_inbox: Inbox[tuple[str, bool]] = Inbox()
         self._current_step: int | None = None
         self._step_cmds: dict[int, tuple[float, ...]] = {}
         self._delayed: deque[tuple[float, str, bytes]] = deque()
@@ -222,7 +221,7 @@ class SimProcess:
 
     def on_liveliness(self, key: str, alive: bool) -> None:
         """Liveliness handler for ``<fleet>/alive/agent/*``."""
-        self._live_inbox.handler(key, b"\x01" if alive else b"")
+        self._live_inbox.put((key, alive))
 
     # -- main loop side -------------------------------------------------------------------------
 
@@ -232,8 +231,8 @@ class SimProcess:
         Lockstep keeps the commands of the current step; realtime applies each at once, stamped
         with the plant's mission time ``t``.
         """
-        for key, flag in self._live_inbox.drain():
-            self._liveliness(key, bool(flag))
+        for key, alive in self._live_inbox.drain():
+            self._liveliness(key, alive)
         for key, payload in self._cmd_inbox.drain():
             cmd = self._accept(key, payload)
             if cmd is None:
@@ -254,17 +253,9 @@ class SimProcess:
             )
 
     def _accept(self, key: str, payload: bytes) -> CmdVel | None:
-        try:
-            cmd = decode(payload, CmdVel)
-        except DecodeError as exc:
-            self._drop(exc.kind, key, str(exc))
-            return None
-        key_agent = self.keys.agent_id(key)
-        if key_agent is None or self.keys.topic(key) != "cmd_vel":
-            self._drop("bad_key", key, "not an agent's cmd_vel key")
-            return None
-        if cmd.agent != key_agent:
-            self._drop("key_mismatch", key, f"CmdVel of agent {cmd.agent} on {key_agent}'s key")
+        cmd = check(self.keys, key, payload, CmdVel)
+        if isinstance(cmd, Refusal):
+            self._drop(cmd.kind, key, cmd.detail)
             return None
         robot = self.plant.robots.get(cmd.agent)
         if robot is None:
@@ -526,27 +517,8 @@ class SimProcess:
         )
 
 
-@contextlib.contextmanager
-def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """Set ``stop`` on SIGINT/SIGTERM while inside (main thread only; elsewhere a no-op)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, _frame: FrameType | None) -> None:
-        log.info("sim: %s received; stopping", signal.Signals(signum).name)
-        stop.set()
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-
-
 def sim_main(
-    scenario_path: str | Path,
+    scenario: Scenario,
     *,
     fleet: str = "stlfleet",
     transport: TransportOptions,
@@ -564,9 +536,9 @@ def sim_main(
     stop: threading.Event | None = None,
     heading_noise_std: float | None = None,
 ) -> int:
-    """Run the stlfleet simulator of ``scenario_path`` on Zenoh until the mission ends (``steps``
-    steps, default the scenario's), SIGINT/SIGTERM, or ``stop`` is set; returns 0 after a clean
-    shutdown. Raises ValueError (ScenarioError) for bad arguments before opening anything.
+    """Run the stlfleet simulator of ``scenario`` on Zenoh (``transport``) until the mission ends
+    (``steps`` steps, default the scenario's), SIGINT/SIGTERM/SIGHUP, or ``stop`` is set; returns
+    0 after a clean shutdown. Raises ValueError for bad arguments before opening anything.
 
     ``mode``: ``lockstep`` or ``realtime`` (see the module docstring). Mocap: ``mocap_rate`` Hz
     (default 1/Δt; realtime only, lockstep samples once per step), ``noise_std`` m,
@@ -574,7 +546,6 @@ def sim_main(
     ``latency`` s of mission time; ``seed`` seeds the noise and dropouts. ``wait_agents``,
     ``step_timeout``: wall seconds; ``command_timeout``: mission seconds a command is held.
     """
-    scenario = load_scenario(scenario_path)
     keys = Keys(fleet)
     stop = threading.Event() if stop is None else stop
 
@@ -598,7 +569,7 @@ def sim_main(
         step_timeout=step_timeout,
         command_timeout=command_timeout,
     )
-    with _stop_on_signals(stop), ZenohBus(transport) as bus:
+    with stop_on_signals(stop, name="sim"), ZenohBus(transport) as bus:
         sim.publish = bus.publish_bytes
         bus.watch_liveliness(keys.alive_agents(), sim.on_liveliness)
         bus.watch_liveliness(keys.alive_gateway(), sim.on_gateway)

@@ -267,13 +267,13 @@ def sim(
     """Emulate the robots (eq. 37) and the human: integrate cmd_vel, publish mocap poses, clock."""
     from stlfleet.sim.process import sim_main
 
-    _load(scenario)
+    sc = _load(scenario)
     if mode not in ("lockstep", "realtime"):
         console.print(f"[red]--mode must be lockstep or realtime, not {mode!r}[/red]")
         raise typer.Exit(2)
     raise typer.Exit(
         sim_main(
-            str(scenario),
+            sc,
             fleet=fleet,
             transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
             mode=mode,

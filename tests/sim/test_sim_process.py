@@ -43,11 +43,13 @@ import json, logging, sys
 logging.basicConfig(
     level=logging.INFO, stream=sys.stdout, format="%(name)s %(levelname)s %(message)s"
 )
+from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.transport import TransportOptions
 from stlfleet.sim.process import sim_main
 args = json.loads(sys.argv[1])
 transport = TransportOptions(**args.pop("transport"))
-sys.exit(sim_main(transport=transport, **args))
+scenario = load_scenario(args.pop("scenario_path"))
+sys.exit(sim_main(scenario, transport=transport, **args))
 """
 
 TOKEN_CHILD = """
@@ -417,7 +419,7 @@ def test_malformed_and_wrong_sized_commands_are_dropped_and_the_sim_keeps_steppi
     assert sim.finish() == 0, sim.output()
 
     final = next(line for line in sim.lines if "(final)" in line)
-    for reason in ("malformed 1", "wrong_size 1", "key_mismatch 1", "unknown_agent 1"):
+    for reason in ("malformed 1", "wrong_size 1", "wrong_sender 1", "unknown_agent 1"):
         assert reason in final, final
     assert "dropped 4:" in final, final
     assert sum("dropping malformed" in line for line in sim.lines) == 1
