@@ -4,8 +4,8 @@ A source (:mod:`mocap_gateway.sources`) yields raw samples; :class:`PoseFilter` 
 network, no clock) maps the mocap body name to a fleet body, validates the sample and turns it
 into a planar ``Pose`` (metres, heading θ in (−π, π]); :class:`Gateway` counts every rejection
 by reason (logged once per reason and body), rate-limits and publishes on ``<fleet>/pose/<body>``;
-:func:`gateway_main` wires a source, a Zenoh session and the scenario's arena together and runs
-until SIGINT/SIGTERM.
+:func:`gateway_main` wires a source (built from the :data:`FEEDS` table), a Zenoh session and the
+scenario's arena together and runs until SIGINT/SIGTERM/SIGHUP.
 
 Checks, in order (the first that fails names the rejection):
 
@@ -36,23 +36,30 @@ from __future__ import annotations
 import collections
 import logging
 import math
-import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from stlfleet.mocap_gateway.sources import MissionClock, MocapSample, Source, SourceDrop, SourceItem
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Pose, RawPose
 
+from stlfleet.runtime import stop_on_signals
+
+if TYPE_CHECKING:
+    from stlfleet.planner.scenario import Scenario
+    from stlfleet.protocol.transport import TransportOptions, ZenohBus
+
 __all__ = [
+    "FEEDS",
     "MM_TO_M",
     "REASONS",
     "SOURCES",
+    "FeedOptions",
     "Gateway",
     "PoseFilter",
     "Rejection",
@@ -61,12 +68,12 @@ __all__ = [
     "heading_from_rotation",
     "parse_body_map",
     "run_gateway",
+    "scenario_bodies",
 ]
 
 log = logging.getLogger("mocap_gateway")
 
 MM_TO_M = 1e-3
-SOURCES = ("sim", "qualisys", "replay")
 REASONS = (
     "bad_body",
     "unknown_body",
@@ -486,68 +493,105 @@ def parse_body_map(spec: Mapping[str, str] | Sequence[str] | None) -> dict[str, 
     return out
 
 
-def _install_signal_handlers(stop: threading.Event) -> dict[int, Any]:
-    if threading.current_thread() is not threading.main_thread():
-        return {}
+@dataclass(frozen=True)
+class FeedOptions:
+    """How to reach a feed: ``qtm_*`` for Qualisys (host, port, RT protocol version, 6D stream
+    rate in Hz), ``replay_file`` / ``speed`` / ``loop`` for a replay, and ``mission_start`` (Unix
+    time, default: now) that is mission time t = 0 for a live feed."""
 
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("mocap_gateway: %s received, shutting down", signal.Signals(signum).name)
-        stop.set()
+    qtm_host: str = "127.0.0.1"
+    qtm_port: int = 22223
+    qtm_version: str = "1.25"
+    qtm_frequency: float = 100.0
+    replay_file: str | Path | None = None
+    speed: float = 1.0
+    loop: bool = False
+    mission_start: float | None = None
 
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, on_signal)
-    return previous
+
+FeedFactory = Callable[["ZenohBus"], Source]
+"""A source ready to run once the gateway's Zenoh session is open."""
+
+
+def _sim_feed(opts: FeedOptions, keys: Keys) -> FeedFactory:
+    from stlfleet.mocap_gateway.sources import SimSource
+
+    return lambda bus: SimSource(bus, keys)
+
+
+def _qualisys_feed(opts: FeedOptions, keys: Keys) -> FeedFactory:
+    from stlfleet.mocap_gateway.qualisys import QualisysSource
+
+    feed = QualisysSource(
+        opts.qtm_host,
+        opts.qtm_port,
+        version=opts.qtm_version,
+        frequency=opts.qtm_frequency,
+        mission_clock=MissionClock(opts.mission_start),
+    )
+    return lambda _bus: feed
+
+
+def _replay_feed(opts: FeedOptions, keys: Keys) -> FeedFactory:
+    from stlfleet.mocap_gateway.replay import ReplaySource
+
+    if opts.replay_file is None:
+        raise ValueError("the replay source needs replay_file (a trajectories.csv)")
+    feed = ReplaySource(opts.replay_file, speed=opts.speed, loop=opts.loop)
+    return lambda _bus: feed
+
+
+FEEDS: dict[str, Callable[[FeedOptions, Keys], FeedFactory]] = {
+    "sim": _sim_feed,
+    "qualisys": _qualisys_feed,
+    "replay": _replay_feed,
+}
+"""How each ``--source`` is built (checked and opened before the Zenoh session is)."""
+SOURCES = tuple(FEEDS)
+
+
+def scenario_bodies(scenario: Scenario) -> set[str]:
+    """The fleet bodies a scenario's motion capture sees: every agent's and the human's."""
+    bodies = {a.body for a in scenario.agents}
+    if scenario.human is not None:
+        bodies.add(scenario.human.body)
+    return bodies
 
 
 def gateway_main(
-    scenario_path: str | Path,
+    scenario: Scenario,
     source: str = "sim",
     *,
     fleet: str = "stlfleet",
-    connect: Sequence[str] = (),
-    listen: Sequence[str] = (),
-    multicast_scouting: bool = True,
-    zenoh_config_file: str | None = None,
-    qtm_host: str = "127.0.0.1",
-    qtm_port: int = 22223,
-    qtm_version: str = "1.25",
-    qtm_frequency: float = 100.0,
-    replay_file: str | Path | None = None,
-    speed: float = 1.0,
-    loop: bool = False,
+    transport: TransportOptions,
+    feed_options: FeedOptions = FeedOptions(),
     body_map: Mapping[str, str] | Sequence[str] | None = None,
     max_age: float = 0.5,
     max_speed: float = 3.0,
     arena_tolerance: float = 0.2,
     rate_limit: float | None = None,
-    mission_start: float | None = None,
     scenario_bodies_only: bool = True,
     log_interval: float = 10.0,
     stop: threading.Event | None = None,
 ) -> int:
-    """Run the mocap gateway of one stlfleet fleet until SIGINT/SIGTERM (or ``stop``, or the end
-    of a replay without ``loop``); returns 0 after a clean shutdown.
+    """Run the mocap gateway of fleet ``fleet`` on Zenoh (``transport``) until SIGINT/SIGTERM/
+    SIGHUP (or ``stop``, or the end of a replay without ``loop``); returns 0 after a clean
+    shutdown.
 
     ``source``: ``sim`` (RawPose on ``<fleet>/mocap/raw/*``), ``qualisys`` (QTM at
     ``qtm_host:qtm_port`` streaming 6D at ``qtm_frequency`` Hz; reconnects with backoff) or
-    ``replay`` (``replay_file``, a ``trajectories.csv``, at ``speed`` × real time).
-    Poses are validated against the scenario's arena and bodies (``scenario_bodies_only``) and
-    published on ``<fleet>/pose/<body>``. ``mission_start`` (Unix time, default: now) is t = 0
-    for live feeds. Raises ValueError (ScenarioError) for bad arguments before opening anything.
+    ``replay`` (``replay_file``, a ``trajectories.csv``, at ``speed`` × real time), set up from
+    ``feed_options``. Poses are validated against ``scenario``'s arena and bodies
+    (``scenario_bodies_only``) and published on ``<fleet>/pose/<body>``. Raises ValueError for
+    bad arguments before opening anything.
     """
-    from stlfleet.planner.scenario import load_scenario
+    from stlfleet.protocol.transport import ZenohBus
 
-    if source not in SOURCES:
+    if source not in FEEDS:
         raise ValueError(f"source must be one of {', '.join(SOURCES)}, got {source!r}")
-    scenario = load_scenario(scenario_path)
     keys = Keys(fleet)
     mapping = parse_body_map(body_map)
-    bodies = None
-    if scenario_bodies_only:
-        bodies = {a.body for a in scenario.agents}
-        if scenario.human is not None:
-            bodies.add(scenario.human.body)
+    bodies = scenario_bodies(scenario) if scenario_bodies_only else None
     pose_filter = PoseFilter(
         arena=scenario.arena,
         arena_tolerance=arena_tolerance,
@@ -559,65 +603,25 @@ def gateway_main(
     if rate_limit is not None:
         _positive("rate_limit", rate_limit)
     _positive("log_interval", log_interval)
-    clock = MissionClock(mission_start)
-
-    replay = None
-    if source == "replay":
-        from stlfleet.mocap_gateway.replay import ReplaySource
-
-        if replay_file is None:
-            raise ValueError("the replay source needs replay_file (a trajectories.csv)")
-        replay = ReplaySource(replay_file, speed=speed, loop=loop)
-
-    from stlfleet.protocol.transport import TransportOptions, ZenohBus
-
-    options = TransportOptions(
-        connect=tuple(connect),
-        listen=tuple(listen),
-        config_file=zenoh_config_file,
-        multicast_scouting=multicast_scouting,
-    )
+    open_feed = FEEDS[source](feed_options, keys)
     stop = stop or threading.Event()
-    previous = _install_signal_handlers(stop)
-    try:
-        with ZenohBus(options) as bus:
-            feed: Source
-            if source == "sim":
-                from stlfleet.mocap_gateway.sources import SimSource
-
-                feed = SimSource(bus, keys)
-            elif source == "qualisys":
-                from stlfleet.mocap_gateway.qualisys import QualisysSource
-
-                feed = QualisysSource(
-                    qtm_host,
-                    qtm_port,
-                    version=qtm_version,
-                    frequency=qtm_frequency,
-                    mission_clock=clock,
-                )
-            else:
-                assert replay is not None
-                feed = replay
-
-            gateway = Gateway(
-                pose_filter,
-                lambda pose: bus.publish(keys.pose(pose.body), pose),
-                rate_limit=rate_limit,
-                name=f"mocap_gateway[{feed.name}]",
-            )
-            log.info(
-                "mocap_gateway: running source=%s fleet=%s scenario=%s bodies=%s map=%s zid=%s",
-                feed.name,
-                keys.fleet,
-                scenario.name,
-                ",".join(sorted(bodies)) if bodies is not None else "any",
-                mapping or "identity",
-                bus.zid(),
-            )
-            run_gateway(feed, gateway, stop, log_interval=log_interval)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with stop_on_signals(stop, name="mocap_gateway"), ZenohBus(transport) as bus:
+        feed = open_feed(bus)
+        gateway = Gateway(
+            pose_filter,
+            lambda pose: bus.publish(keys.pose(pose.body), pose),
+            rate_limit=rate_limit,
+            name=f"mocap_gateway[{feed.name}]",
+        )
+        log.info(
+            "mocap_gateway: running source=%s fleet=%s scenario=%s bodies=%s map=%s zid=%s",
+            feed.name,
+            keys.fleet,
+            scenario.name,
+            ",".join(sorted(bodies)) if bodies is not None else "any",
+            mapping or "identity",
+            bus.zid(),
+        )
+        run_gateway(feed, gateway, stop, log_interval=log_interval)
     log.info("mocap_gateway: stopped")
     return 0

@@ -19,10 +19,10 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal, TypeVar
 
-from stlfleet.protocol.codec import DecodeError, decode
 from stlfleet.protocol.inbox import Inbox
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import RawPose
+from stlfleet.protocol.routing import Refusal, check
 
 if TYPE_CHECKING:
     from stlfleet.protocol.transport import ZenohBus
@@ -210,8 +210,9 @@ def relay(
 class SimSource(Source):
     """``RawPose`` samples from the simulator on ``<fleet>/mocap/raw/*`` (Zenoh).
 
-    Malformed payloads, unknown versions or types, NaN fields (the codec's checks) and a body
-    that differs from the key's become :class:`SourceDrop` values — never exceptions.
+    A payload :func:`protocol.routing.check` refuses (malformed, unknown version or type, NaN
+    fields; ``wrong_key`` for a body that differs from the key's) becomes a :class:`SourceDrop`
+    of that reason — never an exception.
     """
 
     name = "sim"
@@ -223,15 +224,9 @@ class SimSource(Source):
 
     def _convert(self, sample: tuple[str, bytes]) -> SourceItem:
         key, payload = sample
-        key_body = self._keys.body(key) or key
-        try:
-            raw = decode(payload, RawPose)
-        except DecodeError as exc:
-            return SourceDrop(exc.kind, key_body, str(exc))
-        if raw.body != key_body:
-            return SourceDrop(
-                "key_mismatch", key_body, f"RawPose of body {raw.body!r} published on {key}"
-            )
+        raw = check(self._keys, key, payload, RawPose)
+        if isinstance(raw, Refusal):
+            return SourceDrop(raw.kind, self._keys.body(key) or key, raw.detail)
         return MocapSample.from_raw_pose(raw, source=self.name)
 
     def samples(self, stop: threading.Event) -> Iterator[SourceItem | None]:

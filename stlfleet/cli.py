@@ -320,6 +320,7 @@ def gateway(
     listen: ListenOpt = None,
     no_multicast: NoMulticastOpt = False,
     zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
 ) -> None:
     """Feed validated poses to the fleet: the only way poses reach agents.
 
@@ -327,24 +328,24 @@ def gateway(
     jumping samples (counted by reason), converts rotations to headings and publishes
     <fleet>/pose/<body>.
     """
-    from stlfleet.mocap_gateway.gateway import gateway_main
+    from stlfleet.mocap_gateway.gateway import FeedOptions, gateway_main
 
-    _load(scenario)
+    sc = _load(scenario)
+    transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
     try:
         code = gateway_main(
-            str(scenario),
+            sc,
             source,
             fleet=fleet,
-            connect=tuple(connect or ()),
-            listen=tuple(listen or ()),
-            multicast_scouting=not no_multicast,
-            zenoh_config_file=str(zenoh_config) if zenoh_config else None,
-            qtm_host=qtm_host,
-            qtm_port=qtm_port,
-            qtm_frequency=qtm_frequency,
-            replay_file=replay_file,
-            speed=speed,
-            loop=loop,
+            transport=transport,
+            feed_options=FeedOptions(
+                qtm_host=qtm_host,
+                qtm_port=qtm_port,
+                qtm_frequency=qtm_frequency,
+                replay_file=replay_file,
+                speed=speed,
+                loop=loop,
+            ),
             body_map=body_map,
             max_age=max_age,
             max_speed=max_speed,

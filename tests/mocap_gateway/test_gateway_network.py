@@ -36,8 +36,15 @@ import json, logging, sys
 logging.basicConfig(
     level=logging.INFO, stream=sys.stdout, format="%(name)s %(levelname)s %(message)s"
 )
-from stlfleet.mocap_gateway import gateway_main
-sys.exit(gateway_main(**json.loads(sys.argv[1])))
+import dataclasses
+from stlfleet.mocap_gateway.gateway import FeedOptions, gateway_main
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.protocol.transport import TransportOptions
+args = json.loads(sys.argv[1])
+scenario = load_scenario(args.pop("scenario_path"))
+transport = TransportOptions(**args.pop("transport"))
+feed = {f.name: args.pop(f.name) for f in dataclasses.fields(FeedOptions) if f.name in args}
+sys.exit(gateway_main(scenario, transport=transport, feed_options=FeedOptions(**feed), **args))
 """
 
 
@@ -85,9 +92,11 @@ def gateway_args(keys: Keys, endpoint: str, source: str, **extra: Any) -> dict[s
         "scenario_path": str(SCENARIO),
         "source": source,
         "fleet": keys.fleet,
-        "connect": [endpoint],
-        "listen": ["tcp/127.0.0.1:0"],
-        "multicast_scouting": False,
+        "transport": {
+            "connect": [endpoint],
+            "listen": ["tcp/127.0.0.1:0"],
+            "multicast_scouting": False,
+        },
         "log_interval": 1.0,
         **extra,
     }
@@ -193,7 +202,7 @@ def test_sim_gateway_publishes_only_good_poses_and_survives_bad_input(
         assert gw.finish() == 0, gw.lines
 
     final = next(line for line in gw.lines if "(final)" in line)
-    for reason in ("key_mismatch 1", "malformed 1", "non_finite 1", "outside_arena 1"):
+    for reason in ("wrong_key 1", "malformed 1", "non_finite 1", "outside_arena 1"):
         assert reason in final, final
     assert "untracked 1" in final, final
     assert "dropped 5:" in final, final
