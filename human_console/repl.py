@@ -37,7 +37,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, ClassVar, TextIO
 
 from rich.console import Console, RenderableType
 from rich.text import Text
@@ -59,6 +59,8 @@ from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Ack, HumanCommand
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
+
+from stlfleet.runtime import STOP_SIGNALS, stop_on_signals
 
 __all__ = [
     "ConsoleApp",
@@ -137,36 +139,52 @@ class ConsoleApp:
         if not text or text.startswith("#"):
             return True
         word, _, rest = text.partition(" ")
-        word = word.lower()
-        rest = rest.strip()
-        if word in ("quit", "exit") and not rest:
-            return False
-        if word == "help":
-            self.print(render.render_help(rest or None), soft_wrap=True)
+        command = self._COMMANDS.get(word.lower())
+        done = None if command is None else command(self, rest.strip())
+        if done is None:  # not a console command: a human command for the fleet
+            self.send(text)
             return True
-        if word == "status" and not rest:
-            self.print(render.render_status(self.state, self.scenario))
-            return True
-        if word == "tasks":
-            self._tasks(rest)
-            return True
-        self.send(text)
+        return done
+
+    # A console command takes the rest of its line and returns False to leave, True when done,
+    # or None when the line is not this command after all (then it goes out as a human command).
+
+    def _quit(self, rest: str) -> bool | None:
+        return None if rest else False
+
+    def _help(self, rest: str) -> bool | None:
+        self.print(render.render_help(rest or None), soft_wrap=True)
         return True
 
-    def _tasks(self, rest: str) -> None:
+    def _status(self, rest: str) -> bool | None:
+        if rest:
+            return None
+        self.print(render.render_status(self.state, self.scenario))
+        return True
+
+    def _tasks(self, rest: str) -> bool | None:
         ids = self.scenario.agent_ids
         hint = f"say e.g. 'tasks {ids[0]}'; the fleet's agents are {', '.join(map(str, ids))}"
         if not rest:
             err = CommandError("which agent?", "tasks ", len("tasks "), hint)
             self.print(render.render_error(err, "tasks"), soft_wrap=True)
-            return
+            return True
         m = re.fullmatch(r"(?:agent\s+)?(\d{1,9})", rest, re.I)
         if m is None or int(m.group(1)) not in ids:
             pos = len("tasks ")
             err = CommandError(f"unknown agent {rest!r}", f"tasks {rest}", pos, hint)
             self.print(render.render_error(err, "tasks"), soft_wrap=True)
-            return
+            return True
         self.print(render.render_tasks(self.state, int(m.group(1))))
+        return True
+
+    _COMMANDS: ClassVar[dict[str, Callable[[ConsoleApp, str], bool | None]]] = {
+        "quit": _quit,
+        "exit": _quit,
+        "help": _help,
+        "status": _status,
+        "tasks": _tasks,
+    }
 
     def send(self, text: str) -> SentCommand | None:
         """Check, echo and publish one human command; None if it was rejected (not sent)."""
@@ -187,37 +205,52 @@ class ConsoleApp:
     # -- answers -----------------------------------------------------------------------------
 
     def on_notices(self, notices: Iterable[Notice]) -> None:
+        """Show what the fleet said (each notice by the handler of its type)."""
         for notice in notices:
-            if isinstance(notice, AckNotice):
-                sent = self.tracker.on_ack(notice.ack)
-                if sent is None:
-                    continue  # another console's or a script's command
-                if sent.is_allocation and sent.allocation is None and not sent.timed_out:
-                    # shown after the allocation that explains it
-                    self._held.setdefault(sent.command_id, []).append(notice.ack)
-                    continue
-                self.print(render.render_ack(notice.ack, sent), soft_wrap=True)
-                self._maybe_close(sent)
-            elif isinstance(notice, AllocationNotice):
-                sent, first = self.tracker.on_allocation(notice.allocation)
-                if sent is None:
-                    continue
-                if first:
-                    self.print(render.render_allocation(notice.allocation, sent), soft_wrap=True)
-                    self._flush(sent)
-                elif sent.disagreements and sent.disagreements[-1] is notice.allocation:
-                    assert sent.allocation is not None
-                    self.print(render.render_disagreement(notice.allocation, sent.allocation))
-                self._maybe_close(sent)
-            elif isinstance(notice, LiveNotice):
-                if not notice.alive:
-                    self.tracker.on_lost(notice.agent)
-                if not self.quiet_live:
-                    self.print(render.render_live(notice.agent, notice.alive, self.state))
-            elif isinstance(notice, SafetyNotice):
-                self.print(render.render_safety(notice), soft_wrap=True)
-            elif isinstance(notice, MissionOverNotice):
-                self.print(f"mission over at t={notice.t:.1f} s (the fleet clock stopped)")
+            self._ON_NOTICE[type(notice)](self, notice)
+
+    def _on_ack(self, notice: AckNotice) -> None:
+        sent = self.tracker.on_ack(notice.ack)
+        if sent is None:
+            return  # another console's or a script's command
+        if sent.is_allocation and sent.allocation is None and not sent.timed_out:
+            # shown after the allocation that explains it
+            self._held.setdefault(sent.command_id, []).append(notice.ack)
+            return
+        self.print(render.render_ack(notice.ack, sent), soft_wrap=True)
+        self._maybe_close(sent)
+
+    def _on_allocation(self, notice: AllocationNotice) -> None:
+        sent, first = self.tracker.on_allocation(notice.allocation)
+        if sent is None:
+            return
+        if first:
+            self.print(render.render_allocation(notice.allocation, sent), soft_wrap=True)
+            self._flush(sent)
+        elif sent.disagreements and sent.disagreements[-1] is notice.allocation:
+            assert sent.allocation is not None
+            self.print(render.render_disagreement(notice.allocation, sent.allocation))
+        self._maybe_close(sent)
+
+    def _on_live(self, notice: LiveNotice) -> None:
+        if not notice.alive:
+            self.tracker.on_lost(notice.agent)
+        if not self.quiet_live:
+            self.print(render.render_live(notice.agent, notice.alive, self.state))
+
+    def _on_safety(self, notice: SafetyNotice) -> None:
+        self.print(render.render_safety(notice), soft_wrap=True)
+
+    def _on_mission_over(self, notice: MissionOverNotice) -> None:
+        self.print(f"mission over at t={notice.t:.1f} s (the fleet clock stopped)")
+
+    _ON_NOTICE: ClassVar[dict[type, Callable[[ConsoleApp, Any], None]]] = {
+        AckNotice: _on_ack,
+        AllocationNotice: _on_allocation,
+        LiveNotice: _on_live,
+        SafetyNotice: _on_safety,
+        MissionOverNotice: _on_mission_over,
+    }
 
     def _flush(self, sent: SentCommand) -> None:
         for ack in self._held.pop(sent.command_id, []):
@@ -312,8 +345,8 @@ class FleetLink:
         self.keys = keys
         self.state = state
         self.app = app
-        self.inbox = Inbox()
-        self.presence: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
+        self.inbox: Inbox[tuple[str, bytes]] = Inbox()
+        self.presence: Inbox[tuple[str, bool]] = Inbox()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="console-pump", daemon=True)
 
@@ -337,11 +370,7 @@ class FleetLink:
 
     def pump_once(self) -> None:
         notices: list[Notice] = []
-        while True:
-            try:
-                key, alive = self.presence.get_nowait()
-            except queue.Empty:
-                break
+        for key, alive in self.presence.drain():
             notices += self.state.on_liveliness(key, alive)
         for key, payload in self.inbox.drain():
             notices += self.state.on_sample(key, payload)
@@ -482,24 +511,14 @@ def _run_repl(
     return 0
 
 
-@contextlib.contextmanager
-def _signals(stop: threading.Event, stdin_mode: bool) -> Iterator[None]:
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    sigs = [signal.SIGTERM] + ([signal.SIGINT] if stdin_mode else [])
-    old = {s: signal.getsignal(s) for s in sigs}
-    for s in sigs:
-        signal.signal(s, lambda *_: stop.set())
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+def _stop_signals(stdin_mode: bool) -> tuple[signal.Signals, ...]:
+    """The signals that end the console: all of :data:`~stlfleet.runtime.STOP_SIGNALS` with
+    ``--stdin``; in the REPL not SIGINT, which prompt_toolkit turns into "clear the line"."""
+    return tuple(s for s in STOP_SIGNALS if stdin_mode or s != signal.SIGINT)
 
 
 def console_main(
-    scenario_path: str | Path,
+    scenario: Scenario,
     *,
     fleet: str = "stlfleet",
     transport: TransportOptions,
@@ -510,23 +529,24 @@ def console_main(
     input_stream: TextIO | None = None,
     output: TextIO | None = None,
 ) -> int:
-    """Run the interactive console (or, with ``stdin_mode``, read commands from standard input)
-    against fleet ``fleet`` until quit / Ctrl-D / end of input, SIGTERM, or ``stop`` is set.
+    """Run the interactive console of ``scenario`` (or, with ``stdin_mode``, read commands from
+    standard input) against fleet ``fleet`` on Zenoh (``transport``) until quit / Ctrl-D / end of
+    input, SIGTERM/SIGHUP (and SIGINT in ``stdin_mode``), or ``stop`` is set.
 
     ``ack_timeout``: seconds to wait for each live addressed agent's Ack before warning.
     ``history_path``: the REPL's history file (default :func:`default_history_path`).
     ``input_stream`` / ``output``: for ``stdin_mode``, what to read and where to print (default
     sys.stdin / sys.stdout). Returns 0, or in ``stdin_mode`` 1 if a line was rejected or an
-    addressed agent rejected a command or did not answer. Raises ScenarioError (a ValueError)
-    for a bad scenario file and ValueError for a bad ``ack_timeout``.
+    addressed agent rejected a command or did not answer. Raises ValueError for a bad
+    ``ack_timeout``.
     """
-    scenario = load_scenario(scenario_path)
     keys = Keys(fleet)
     stop = stop if stop is not None else threading.Event()
     state = FleetState(scenario, keys=keys)
     tracker = CommandTracker(ack_timeout)
     out = _make_console(output)
-    with _signals(stop, stdin_mode), ZenohBus(transport) as bus:
+    signals = _stop_signals(stdin_mode)
+    with stop_on_signals(stop, name="console", signals=signals), ZenohBus(transport) as bus:
         app = ConsoleApp(
             scenario,
             state,
@@ -581,7 +601,7 @@ def main(argv: list[str] | None = None) -> int:
             lease_ms=args.lease_ms,
         )
         return console_main(
-            args.scenario,
+            load_scenario(args.scenario),
             fleet=args.fleet,
             transport=transport,
             stdin_mode=args.stdin,

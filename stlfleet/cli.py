@@ -426,11 +426,11 @@ def console_cmd(
     and allocations, and `status`, `tasks AGENT`, `help`, `quit`. With --stdin it reads commands
     from standard input; with --script FILE or --from-scenario it sends timed commands.
     """
-    import signal
     import threading
 
     from stlfleet.protocol.keys import Keys
     from stlfleet.protocol.transport import ZenohBus
+    from stlfleet.runtime import stop_on_signals
 
     sc = _load(scenario)
     transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
@@ -442,7 +442,7 @@ def console_cmd(
 
         raise typer.Exit(
             console_main(
-                str(scenario),
+                sc,
                 fleet=fleet,
                 transport=transport,
                 stdin_mode=stdin,
@@ -458,10 +458,9 @@ def console_cmd(
         console.print(f"[red]script error[/red] {exc}")
         raise typer.Exit(2) from exc
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    with ZenohBus(transport) as bus:
-        raise typer.Exit(run_script(cmds, bus, Keys(fleet), stop))
+    with stop_on_signals(stop, name="console"), ZenohBus(transport) as bus:
+        code = run_script(cmds, bus, Keys(fleet), stop)
+    raise typer.Exit(code)
 
 
 @app.command()
