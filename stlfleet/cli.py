@@ -380,10 +380,10 @@ def view(
     solve times, commands and allocations, on mission and wall-clock timelines."""
     from stlfleet.viewer.live import view_main
 
-    _load(scenario)
+    sc = _load(scenario)
     raise typer.Exit(
         view_main(
-            str(scenario),
+            sc,
             fleet=fleet,
             transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
             spawn=spawn,

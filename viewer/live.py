@@ -66,7 +66,6 @@ import logging
 import math
 import queue
 import re
-import signal
 import sys
 import threading
 import time
@@ -77,7 +76,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import rerun as rr
-from stlfleet.planner.scenario import Scenario, ScenarioError, load_scenario
+from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
@@ -106,6 +105,8 @@ from stlfleet.viewer.blueprint import (
     agent_colour,
     fleet_blueprint,
 )
+
+from stlfleet.runtime import stop_on_signals
 
 __all__ = [
     "APPLICATION_ID",
@@ -1053,8 +1054,46 @@ class FleetViewer:
             self.accept(key, payload)
 
 
+def _serve_notice(url: str) -> str:
+    """What ``--serve`` prints: the URL for a native and a web viewer."""
+    local = url.replace("0.0.0.0", "127.0.0.1")
+    return (
+        f"stlfleet view: serving the recording at {url} (every interface)\n"
+        f"  native viewer: rerun {local}\n"
+        f"  web viewer:    rerun --web-viewer {local}\n"
+        "  from another machine: the same with this machine's address for 127.0.0.1"
+    )
+
+
+def _watch(
+    viewer: FleetViewer, stop: threading.Event, duration: float | None, status_every: float = 10.0
+) -> None:
+    """Pump ``viewer`` until ``stop``, the end of the mission or ``duration`` wall seconds."""
+    logger = viewer.logger
+    deadline = None if duration is None else time.monotonic() + duration
+    last_log = time.monotonic()
+    while not stop.is_set():
+        viewer.pump()
+        if logger.mission_over:
+            log.info("mission over: the viewer stops")
+            break
+        if deadline is not None and time.monotonic() >= deadline:
+            log.info("viewer duration (%.1f s) reached", duration)
+            break
+        if time.monotonic() - last_log > status_every:
+            log.info(
+                "viewer: t=%.1f s, %d messages, %d dropped",
+                logger.t,
+                viewer.received,
+                logger.drops.total,
+            )
+            last_log = time.monotonic()
+        viewer.inbox.wait(0.05)
+    viewer.pump()
+
+
 def view_main(
-    scenario_path: str | Path,
+    scenario: Scenario,
     *,
     fleet: str = "stlfleet",
     transport: TransportOptions | None = None,
@@ -1066,22 +1105,17 @@ def view_main(
     grpc_port: int = 9876,
     recording_id: str | None = None,
 ) -> int:
-    """Run the viewer: stream fleet ``fleet`` of the scenario at ``scenario_path`` to Rerun.
+    """Run the viewer: stream fleet ``fleet`` of ``scenario`` to Rerun.
 
     Sinks (any combination, at least one): ``spawn`` a native viewer (on ``grpc_port``, or
     ``grpc_port + 1`` when also serving), ``serve`` a gRPC server on ``grpc_port`` (its URL is
     printed: open it with ``rerun <url>`` or ``rerun --web-viewer <url>``), ``save`` to an
     ``.rrd`` file. The recording id is ``recording_id`` or derived from the fleet name.
 
-    Stops on SIGINT/SIGTERM (when run on the main thread), when ``stop`` is set, after
+    Stops on SIGINT/SIGTERM/SIGHUP (when run on the main thread), when ``stop`` is set, after
     ``duration`` wall seconds, or when the fleet clock announces the end of the mission
-    (step −1). Returns 0, or 2 for a bad scenario, fleet name or sink choice.
+    (step −1). Returns 0, or 2 for a bad fleet name or sink choice.
     """
-    try:
-        scenario = load_scenario(scenario_path)
-    except ScenarioError as exc:
-        log.error("scenario error: %s", exc)
-        return 2
     try:
         keys = Keys(fleet)
     except ValueError as exc:
@@ -1091,67 +1125,36 @@ def view_main(
         log.error("nothing to do: give at least one of --spawn, --serve, --save FILE.rrd")
         return 2
     stop = stop or threading.Event()
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    # saving only: nobody watches live, so batch into big chunks (a smaller, faster .rrd)
-    batcher = save_batcher_config() if save and not (spawn or serve) else None
-    rec = make_recording(fleet, recording_id, batcher_config=batcher)
-    try:
+    with stop_on_signals(stop, name="viewer"):
+        # saving only: nobody watches live, so batch into big chunks (a smaller, faster .rrd)
+        batcher = save_batcher_config() if save and not (spawn or serve) else None
+        rec = make_recording(fleet, recording_id, batcher_config=batcher)
         try:
-            url = attach_sinks(
-                rec, scenario, spawn=spawn, serve=serve, save=save, grpc_port=grpc_port
-            )
-        except Exception as exc:  # a port in use, no viewer to spawn, an unwritable file
-            log.error("cannot open the Rerun sinks: %s: %s", type(exc).__name__, exc)
-            return 2
-        if url:
-            local = url.replace("0.0.0.0", "127.0.0.1")
-            print(
-                f"stlfleet view: serving the recording at {url} (every interface)\n"
-                f"  native viewer: rerun {local}\n"
-                f"  web viewer:    rerun --web-viewer {local}\n"
-                "  from another machine: the same with this machine's address for 127.0.0.1",
-                flush=True,
-            )
-        if save:
-            log.info("saving the recording to %s", save)
-        logger = FleetLogger(scenario, rec)
-        deadline = None if duration is None else time.monotonic() + duration
-        with ZenohBus(transport or TransportOptions()) as bus:
-            viewer = FleetViewer(logger, keys)
-            viewer.start(bus)
-            log.info("viewer up on fleet %r (read-only)", keys.fleet)
-            last_log = time.monotonic()
-            while not stop.is_set():
-                viewer.pump()
-                if logger.mission_over:
-                    log.info("mission over: the viewer stops")
-                    break
-                if deadline is not None and time.monotonic() >= deadline:
-                    log.info("viewer duration (%.1f s) reached", duration)
-                    break
-                if time.monotonic() - last_log > 10.0:
-                    log.info(
-                        "viewer: t=%.1f s, %d messages, %d dropped",
-                        logger.t,
-                        viewer.received,
-                        logger.drops.total,
-                    )
-                    last_log = time.monotonic()
-                viewer.inbox.wait(0.05)
-            viewer.pump()
-        if logger.drops.total:
-            log.info("dropped messages: %s", logger.drops.counts())
-        log.info("viewer logged %s", dict(logger.counts))
-    finally:
-        # bounded: a spawned viewer that was closed (or never came up) must not hang the exit
-        try:
-            rec.flush(timeout_sec=FLUSH_TIMEOUT)
-        except RuntimeError as exc:  # "Flush timed out": a sink that nobody reads
-            log.warning("the Rerun sinks did not take everything: %s", exc)
-        rec.disconnect()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+            try:
+                url = attach_sinks(
+                    rec, scenario, spawn=spawn, serve=serve, save=save, grpc_port=grpc_port
+                )
+            except Exception as exc:  # a port in use, no viewer to spawn, an unwritable file
+                log.error("cannot open the Rerun sinks: %s: %s", type(exc).__name__, exc)
+                return 2
+            if url:
+                print(_serve_notice(url), flush=True)
+            if save:
+                log.info("saving the recording to %s", save)
+            logger = FleetLogger(scenario, rec)
+            with ZenohBus(transport or TransportOptions()) as bus:
+                viewer = FleetViewer(logger, keys)
+                viewer.start(bus)
+                log.info("viewer up on fleet %r (read-only)", keys.fleet)
+                _watch(viewer, stop, duration)
+            if logger.drops.total:
+                log.info("dropped messages: %s", logger.drops.counts())
+            log.info("viewer logged %s", dict(logger.counts))
+        finally:
+            # bounded: a spawned viewer that was closed (or never came up) must not hang the exit
+            try:
+                rec.flush(timeout_sec=FLUSH_TIMEOUT)
+            except RuntimeError as exc:  # "Flush timed out": a sink that nobody reads
+                log.warning("the Rerun sinks did not take everything: %s", exc)
+            rec.disconnect()
     return 0

@@ -40,12 +40,13 @@ pytestmark = [pytest.mark.network, pytest.mark.timeout(60)]
 
 VIEWER = """
 import logging, sys
+from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.transport import TransportOptions
 from stlfleet.viewer import view_main
 logging.basicConfig(level=logging.INFO, stream=sys.stderr)
 hub, listen, fleet, save = sys.argv[1:5]
 sys.exit(view_main(
-    {scenario!r}, fleet=fleet,
+    load_scenario({scenario!r}), fleet=fleet,
     transport=TransportOptions(connect=(hub,), listen=(listen,), multicast_scouting=False),
     spawn=False, serve=False, save=save, duration=40.0,
 ))
@@ -213,26 +214,16 @@ def test_viewer_process_records_the_fleet_and_stops_at_mission_end(tmp_path: Pat
 
 def test_view_main_needs_a_sink_and_stops_on_request(tmp_path: Path) -> None:
     opts = TransportOptions(listen=(f"tcp/127.0.0.1:{free_port()}",), multicast_scouting=False)
+    vineyard = load_scenario(VINEYARD)
     assert (
         view_main(
-            VINEYARD, fleet="tview-nosink", transport=opts, spawn=False, serve=False, save=None
+            vineyard, fleet="tview-nosink", transport=opts, spawn=False, serve=False, save=None
         )
         == 2
     )
     assert (
         view_main(
-            tmp_path / "missing.toml",
-            fleet="x",
-            transport=opts,
-            spawn=False,
-            serve=False,
-            save=str(tmp_path / "x.rrd"),
-        )
-        == 2
-    )
-    assert (
-        view_main(
-            VINEYARD,
+            vineyard,
             fleet="bad/*/fleet",
             transport=opts,
             spawn=False,
@@ -247,7 +238,7 @@ def test_view_main_needs_a_sink_and_stops_on_request(tmp_path: Path) -> None:
     timer.start()
     started = time.monotonic()
     code = view_main(
-        VINEYARD,
+        vineyard,
         fleet=f"tview-stop{os.getpid()}",
         transport=opts,
         spawn=False,
@@ -262,7 +253,7 @@ def test_view_main_needs_a_sink_and_stops_on_request(tmp_path: Path) -> None:
     started = time.monotonic()
     assert (
         view_main(
-            VINEYARD,
+            vineyard,
             fleet=f"tview-dur{os.getpid()}",
             transport=opts,
             spawn=False,
