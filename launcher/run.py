@@ -130,6 +130,83 @@ def plan_children(
     return kids
 
 
+class _Supervisor:
+    """Starts a run's processes when their delay has come and watches them die."""
+
+    def __init__(
+        self,
+        kids: list[Child],
+        env: dict[str, str],
+        delays: dict[str, float],
+        on_start: Callable[[list[Child]], None] | None,
+        logs: Path,
+    ) -> None:
+        self.kids, self.env, self.on_start, self.logs = kids, env, on_start, logs
+        self.waiting = sorted((delays.get(k.name, 0.0), i) for i, k in enumerate(kids))
+        self.reported: set[str] = set()
+        """Processes that ended with an error during the mission (each logged once)."""
+
+    def start_due(self, now: float) -> None:
+        """Start every process whose delay has come by mission time ``now`` (s)."""
+        while self.waiting and (self.waiting[0][0] <= 0.0 or now >= self.waiting[0][0]):
+            kid = self.kids[self.waiting.pop(0)[1]]
+            kid.start(self.env)
+            log.info("started %s (pid %d)", kid.name, kid.proc.pid if kid.proc else -1)
+            if not self.waiting and self.on_start:
+                self.on_start(self.kids)
+
+    def failure(self) -> str | None:
+        """Log the processes that ended with an error since the last call; the run's failure if
+        one of them is not an agent or the viewer (the fleet carries on without those)."""
+        dead = [
+            k
+            for k in self.kids
+            if k.proc is not None
+            and not k.alive()
+            and k.proc.returncode != 0  # 0: it saw the mission end first
+            and k.name not in self.reported
+        ]
+        for k in dead:
+            self.reported.add(k.name)
+            code = k.proc.returncode if k.proc else "?"
+            log.warning("%s ended during the mission (exit %s); see %s", k.name, code, k.log_path)
+        fatal = [k for k in dead if not k.name.startswith(("agent", "viewer"))]
+        if not fatal:
+            return None
+        failed = ", ".join(f"{k.name} (exit {k.proc.returncode if k.proc else '?'})" for k in fatal)
+        log.error("process ended before the mission: %s; see %s", failed, self.logs)
+        return failed
+
+    def run(
+        self,
+        rec: FleetRecorder,
+        stop: threading.Event,
+        n_steps: int,
+        progress: Callable[[int, int], None] | None,
+        startup_timeout: float,
+    ) -> str | None:
+        """Record and watch until the mission ends or ``stop`` is set (None), or the run fails
+        (why): a vital process died, or no fleet clock within ``startup_timeout`` s."""
+        started = time.monotonic()
+        while not stop.is_set():
+            self.start_due(rec.clock.t if rec.clock is not None else 0.0)
+            rec.pump()
+            c = rec.clock
+            if c is not None and c.step < 0:
+                return None
+            if progress and c is not None:
+                progress(c.step, n_steps)
+            failed = self.failure()
+            if failed:
+                return failed
+            if c is None and time.monotonic() - started > startup_timeout:
+                failed = "no fleet clock within the start-up timeout"
+                log.error(failed)
+                return failed
+            rec.inbox.wait(0.05)
+        return None
+
+
 def run_fleet(
     scenario_path: Path,
     scenario: Scenario,
@@ -164,7 +241,6 @@ def run_fleet(
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
     hub = free_port()
     stop = stop or threading.Event()
-    delays = delays or {}
     n_steps = scenario.steps if steps is None else steps
     opts = TransportOptions(listen=(f"tcp/{hub_ip}:{hub}",), multicast_scouting=False)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -186,58 +262,16 @@ def run_fleet(
         rec = FleetRecorder(
             scenario, bus, Keys(fleet), RunRecorder(out), rrd=out / "run.rrd" if record else None
         )
-        started = time.monotonic()
-        waiting = sorted((delays.get(k.name, 0.0), i) for i, k in enumerate(kids))
-        failed: str | None = None
-        reported: set[str] = set()
+        watch = _Supervisor(kids, env, delays or {}, on_start, out / "logs")
         try:
-            while not stop.is_set():
-                now = rec.clock.t if rec.clock is not None else 0.0
-                while waiting and (waiting[0][0] <= 0.0 or now >= waiting[0][0]):
-                    kid = kids[waiting.pop(0)[1]]
-                    kid.start(env)
-                    log.info("started %s (pid %d)", kid.name, kid.proc.pid if kid.proc else -1)
-                    if not waiting and on_start:
-                        on_start(kids)
-                rec.pump()
-                c = rec.clock
-                if c is not None and c.step < 0:
-                    break
-                if progress and c is not None:
-                    progress(c.step, n_steps)
-                dead = [
-                    k
-                    for k in kids
-                    if k.proc is not None
-                    and not k.alive()
-                    and k.proc.returncode != 0  # 0: it saw the mission end first
-                    and k.name not in reported
-                ]
-                for k in dead:
-                    reported.add(k.name)
-                    code = k.proc.returncode if k.proc else "?"
-                    log.warning(
-                        "%s ended during the mission (exit %s); see %s", k.name, code, k.log_path
-                    )
-                fatal = [k for k in dead if not k.name.startswith(("agent", "viewer"))]
-                if fatal:
-                    failed = ", ".join(
-                        f"{k.name} (exit {k.proc.returncode if k.proc else '?'})" for k in fatal
-                    )
-                    log.error("process ended before the mission: %s; see %s", failed, out / "logs")
-                    break
-                if c is None and time.monotonic() - started > startup_timeout:
-                    failed = "no fleet clock within the start-up timeout"
-                    log.error(failed)
-                    break
-                rec.inbox.wait(0.05)
+            failed = watch.run(rec, stop, n_steps, progress, startup_timeout)
             time.sleep(0.3)  # let the last telemetry and task lists arrive
             rec.pump()
         finally:
             for kid in reversed(kids):
                 kid.stop(grace)
         summary = rec.finish()
-    lost = sorted(reported)
+    lost = sorted(watch.reported)
     if lost:
         summary["ended_early"] = lost
     if failed:

@@ -6,13 +6,18 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 from rich.text import Text
+
+if TYPE_CHECKING:
+    from stlfleet.launcher.run import Placement
+    from stlfleet.planner.scenario import Scenario
+    from stlfleet.protocol.transport import TransportOptions
 
 app = typer.Typer(
     help="stlfleet: coordinate a robot fleet under Signal Temporal Logic tasks, "
@@ -23,7 +28,8 @@ app = typer.Typer(
 console = Console(stderr=True)
 
 
-def _load(path: Path):
+def _load(path: Path) -> Scenario:
+    """The scenario at ``path``, loaded once per command; exit 2 naming the bad field."""
     from stlfleet.planner.scenario import ScenarioError, load_scenario
 
     try:
@@ -65,6 +71,19 @@ def _summary_table(summary: dict) -> Table:
     return table
 
 
+def _progress(label: str, quiet: bool) -> Progress:
+    """The progress bar of a run: ``label``, the scenario, steps done of all, time elapsed."""
+    return Progress(
+        TextColumn(f"[bold]{label}[/bold] {{task.description}}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("steps"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=quiet,
+    )
+
+
 def _print_summary(summary: dict) -> None:
     """The summary table and, when a hard constraint was broken, how often (in red)."""
     console.print(_summary_table(summary))
@@ -101,15 +120,7 @@ def simulate(
 
     sc = _load(scenario)
     n = sc.steps if steps is None else steps
-    with Progress(
-        TextColumn("[bold]simulate[/bold] {task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("steps"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=quiet,
-    ) as bar:
+    with _progress("simulate", quiet) as bar:
         task = bar.add_task(sc.name, total=n)
         summary = run_sim(
             sc, out, steps=steps, progress=lambda k, _n: bar.update(task, completed=k)
@@ -176,7 +187,8 @@ def _transport(
     no_multicast: bool,
     zenoh_config: Path | None,
     lease_ms: int,
-):
+) -> TransportOptions:
+    """The shared transport flags as the options every process takes; exit 2 on a bad one."""
     from stlfleet.protocol.transport import TransportOptions
 
     try:
@@ -502,52 +514,49 @@ def run(
     """
     import threading
 
-    from stlfleet.launcher.run import Placement, run_fleet
+    from stlfleet.launcher.run import run_fleet
+    from stlfleet.runtime import stop_on_signals
 
     sc = _load(scenario)
-    placements = {}
-    for spec in place or []:
-        name, _, where = spec.partition("=")
-        netns, _, ip = where.partition(":")
-        if not (name and netns and ip):
-            console.print(f"[red]--place needs NAME=NETNS:IP, got {spec!r}[/red]")
-            raise typer.Exit(2)
-        placements[name] = Placement(netns, ip)
+    placements = _placements(place or [])
     n = sc.steps if steps is None else steps
     stop = threading.Event()
-    with Progress(
-        TextColumn("[bold]run[/bold] {task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("steps"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=quiet,
-    ) as bar:
+    with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
         task = bar.add_task(sc.name, total=n)
-        try:
-            summary = run_fleet(
-                scenario,
-                sc,
-                out,
-                hub_ip=hub_ip,
-                placements=placements,
-                realtime=realtime,
-                record=record,
-                live_view=live_view,
-                steps=steps,
-                stop=stop,
-                progress=lambda k, _n: bar.update(task, completed=k),
-            )
-        except KeyboardInterrupt:
-            stop.set()
-            raise
+        summary = run_fleet(
+            scenario,
+            sc,
+            out,
+            hub_ip=hub_ip,
+            placements=placements,
+            realtime=realtime,
+            record=record,
+            live_view=live_view,
+            steps=steps,
+            stop=stop,
+            progress=lambda k, _n: bar.update(task, completed=k),
+        )
     _print_summary(summary)
     if summary.get("failure"):
         console.print(f"[red]{summary['failure']}[/red]")
     console.print(f"artefacts and logs in {out}/")
     if not summary["pass"]:
         raise typer.Exit(1)
+
+
+def _placements(specs: list[str]) -> dict[str, Placement]:
+    """``--place NAME=NETNS:IP`` options as the launcher's placements; exit 2 on a bad one."""
+    from stlfleet.launcher.run import Placement
+
+    placements: dict[str, Placement] = {}
+    for spec in specs:
+        name, _, where = spec.partition("=")
+        netns, _, ip = where.partition(":")
+        if not (name and netns and ip):
+            console.print(f"[red]--place needs NAME=NETNS:IP, got {spec!r}[/red]")
+            raise typer.Exit(2)
+        placements[name] = Placement(netns, ip)
+    return placements
 
 
 @app.command()
