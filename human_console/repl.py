@@ -19,12 +19,12 @@ each command's answers are awaited (at most ``ack_timeout``) before the next lin
 console exits at end of input: 0 if every command was sent and accepted by every addressed
 agent, 1 otherwise.
 
-Run it directly as ``python -m human_console.repl --scenario S [--stdin] ...``.
+Run it directly as ``python -m stlfleet.human_console.repl --scenario S [--stdin] ...``, the
+same as ``stlfleet console``.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import functools
 import os
@@ -55,7 +55,7 @@ from stlfleet.human_console.state import (
     understand,
 )
 from stlfleet.planner.commands import CommandError, completions
-from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Ack, HumanCommand
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
@@ -575,42 +575,21 @@ def console_main(
             link.close()
 
 
-# --- python -m human_console.repl ----------------------------------------------------------------
+# --- python -m stlfleet.human_console.repl -------------------------------------------------------
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m human_console.repl --scenario S [--stdin] [network options]``."""
-    p = argparse.ArgumentParser(prog="python -m human_console.repl", description=__doc__)
-    p.add_argument("--scenario", "-s", required=True, help="scenario TOML file")
-    p.add_argument("--fleet", default="stlfleet", help="key-expression prefix of the fleet")
-    p.add_argument("--connect", "-c", action="append", default=[], help="Zenoh endpoint to dial")
-    p.add_argument("--listen", "-l", action="append", default=[], help="Zenoh endpoint to accept")
-    p.add_argument("--no-multicast", action="store_true", help="disable multicast scouting")
-    p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file")
-    p.add_argument("--lease-ms", type=int, default=2000, help="link lease (ms)")
-    p.add_argument("--stdin", action="store_true", help="read commands from standard input")
-    p.add_argument("--ack-timeout", type=float, default=3.0, help="seconds to wait for acks")
-    p.add_argument("--history", default=None, help="history file of the interactive console")
-    args = p.parse_args(argv)
+    """``python -m stlfleet.human_console.repl --scenario S [--stdin] [network options]``: the
+    same as ``stlfleet console``, whose command line declares the options once. Returns the
+    exit status (2 for a bad option or scenario, before anything is opened)."""
+    from stlfleet.cli import app
+
+    args = sys.argv[1:] if argv is None else argv
     try:
-        transport = TransportOptions(
-            connect=tuple(args.connect),
-            listen=tuple(args.listen),
-            config_file=args.zenoh_config,
-            multicast_scouting=not args.no_multicast,
-            lease_ms=args.lease_ms,
-        )
-        return console_main(
-            load_scenario(args.scenario),
-            fleet=args.fleet,
-            transport=transport,
-            stdin_mode=args.stdin,
-            ack_timeout=args.ack_timeout,
-            history_path=args.history,
-        )
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        app(["console", *args], prog_name="python -m stlfleet.human_console.repl")
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+    return 0
 
 
 if __name__ == "__main__":
