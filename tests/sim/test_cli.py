@@ -73,3 +73,17 @@ def test_simulate_refuses_a_shelf_inside_a_poles_clearance(tmp_path: Path) -> No
     assert r.returncode == 2
     assert "places[4].center" in r.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_process_commands_refuse_a_bad_scenario_or_transport_flag_before_starting(
+    tmp_path: Path,
+) -> None:
+    missing = str(tmp_path / "missing.toml")
+    for command in (["gateway"], ["sim"], ["view", "--save", str(tmp_path / "x.rrd")]):
+        r = stlfleet(*command, "--scenario", missing)
+        assert r.returncode == 2, (command, r.stderr)
+        assert "scenario error" in r.stderr, (command, r.stderr)
+    # the gateway takes the shared transport flags, --lease-ms among them, checked alike
+    r = stlfleet("gateway", "--scenario", "scenarios/vineyard.toml", "--lease-ms", "5")
+    assert r.returncode == 2, r.stderr
+    assert "network option error" in r.stderr and "lease_ms" in r.stderr
