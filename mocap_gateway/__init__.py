@@ -11,6 +11,7 @@ Submodules that need zenoh or qtm-rt are imported lazily, so the filter stays im
 
 from stlfleet.mocap_gateway.gateway import (
     REASONS,
+    FeedOptions,
     Gateway,
     PoseFilter,
     Rejection,
@@ -24,6 +25,7 @@ from stlfleet.mocap_gateway.sources import MocapSample, Source, SourceDrop
 
 __all__ = [
     "REASONS",
+    "FeedOptions",
     "Gateway",
     "MocapSample",
     "PoseFilter",
