@@ -452,8 +452,8 @@ def console_cmd(
     if script is None and not from_scenario:
         from stlfleet.human_console.repl import console_main
 
-        raise typer.Exit(
-            console_main(
+        try:
+            code = console_main(
                 sc,
                 fleet=fleet,
                 transport=transport,
@@ -461,7 +461,10 @@ def console_cmd(
                 ack_timeout=ack_timeout,
                 history_path=history,
             )
-        )
+        except ValueError as exc:  # a bad --ack-timeout, refused before anything is opened
+            console.print(f"[red]console error[/red] {exc}")
+            raise typer.Exit(2) from exc
+        raise typer.Exit(code)
     from stlfleet.human_console.script import ScriptError, parse_script, run_script, scenario_script
 
     try:

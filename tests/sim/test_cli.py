@@ -87,3 +87,6 @@ def test_process_commands_refuse_a_bad_scenario_or_transport_flag_before_startin
     r = stlfleet("gateway", "--scenario", "scenarios/vineyard.toml", "--lease-ms", "5")
     assert r.returncode == 2, r.stderr
     assert "network option error" in r.stderr and "lease_ms" in r.stderr
+    r = stlfleet("console", "-s", "scenarios/vineyard.toml", "--stdin", "--ack-timeout", "0")
+    assert r.returncode == 2, r.stderr
+    assert "console error" in r.stderr and "ack_timeout" in r.stderr
