@@ -6,13 +6,18 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 from rich.text import Text
+
+if TYPE_CHECKING:
+    from stlfleet.launcher.run import Placement
+    from stlfleet.planner.scenario import Scenario
+    from stlfleet.protocol.transport import TransportOptions
 
 app = typer.Typer(
     help="stlfleet: coordinate a robot fleet under Signal Temporal Logic tasks, "
@@ -36,7 +41,8 @@ def _scenario_path(value: str) -> Path:
 SCENARIO_HELP = "Scenario TOML file, or a bundled scenario's name (see `stlfleet scenarios`)."
 
 
-def _load(path: Path):
+def _load(path: Path) -> Scenario:
+    """The scenario at ``path``, loaded once per command; exit 2 naming the bad field."""
     from stlfleet.planner.scenario import ScenarioError, load_scenario
 
     try:
@@ -78,6 +84,19 @@ def _summary_table(summary: dict) -> Table:
     return table
 
 
+def _progress(label: str, quiet: bool) -> Progress:
+    """The progress bar of a run: ``label``, the scenario, steps done of all, time elapsed."""
+    return Progress(
+        TextColumn(f"[bold]{label}[/bold] {{task.description}}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("steps"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=quiet,
+    )
+
+
 def _print_summary(summary: dict) -> None:
     """The summary table and, when a hard constraint was broken, how often (in red)."""
     console.print(_summary_table(summary))
@@ -114,15 +133,7 @@ def simulate(
 
     sc = _load(scenario)
     n = sc.steps if steps is None else steps
-    with Progress(
-        TextColumn("[bold]simulate[/bold] {task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("steps"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=quiet,
-    ) as bar:
+    with _progress("simulate", quiet) as bar:
         task = bar.add_task(sc.name, total=n)
         summary = run_sim(
             sc, out, steps=steps, progress=lambda k, _n: bar.update(task, completed=k)
@@ -232,7 +243,8 @@ def _transport(
     no_multicast: bool,
     zenoh_config: Path | None,
     lease_ms: int,
-):
+) -> TransportOptions:
+    """The shared transport flags as the options every process takes; exit 2 on a bad one."""
     from stlfleet.protocol.transport import TransportOptions
 
     try:
@@ -326,13 +338,13 @@ def sim(
     """Emulate the robots (eq. 37) and the human: integrate cmd_vel, publish mocap poses, clock."""
     from stlfleet.sim.process import sim_main
 
-    _load(scenario)
+    sc = _load(scenario)
     if mode not in ("lockstep", "realtime"):
         console.print(f"[red]--mode must be lockstep or realtime, not {mode!r}[/red]")
         raise typer.Exit(2)
     raise typer.Exit(
         sim_main(
-            str(scenario),
+            sc,
             fleet=fleet,
             transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
             mode=mode,
@@ -379,6 +391,7 @@ def gateway(
     listen: ListenOpt = None,
     no_multicast: NoMulticastOpt = False,
     zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
 ) -> None:
     """Feed validated poses to the fleet: the only way poses reach agents.
 
@@ -386,24 +399,24 @@ def gateway(
     jumping samples (counted by reason), converts rotations to headings and publishes
     <fleet>/pose/<body>.
     """
-    from stlfleet.mocap_gateway.gateway import gateway_main
+    from stlfleet.mocap_gateway.gateway import FeedOptions, gateway_main
 
-    _load(scenario)
+    sc = _load(scenario)
+    transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
     try:
         code = gateway_main(
-            str(scenario),
+            sc,
             source,
             fleet=fleet,
-            connect=tuple(connect or ()),
-            listen=tuple(listen or ()),
-            multicast_scouting=not no_multicast,
-            zenoh_config_file=str(zenoh_config) if zenoh_config else None,
-            qtm_host=qtm_host,
-            qtm_port=qtm_port,
-            qtm_frequency=qtm_frequency,
-            replay_file=replay_file,
-            speed=speed,
-            loop=loop,
+            transport=transport,
+            feed_options=FeedOptions(
+                qtm_host=qtm_host,
+                qtm_port=qtm_port,
+                qtm_frequency=qtm_frequency,
+                replay_file=replay_file,
+                speed=speed,
+                loop=loop,
+            ),
             body_map=body_map,
             max_age=max_age,
             max_speed=max_speed,
@@ -438,10 +451,10 @@ def view(
     solve times, commands and allocations, on mission and wall-clock timelines."""
     from stlfleet.viewer.live import view_main
 
-    _load(scenario)
+    sc = _load(scenario)
     raise typer.Exit(
         view_main(
-            str(scenario),
+            sc,
             fleet=fleet,
             transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
             spawn=spawn,
@@ -484,11 +497,11 @@ def console_cmd(
     and allocations, and `status`, `tasks AGENT`, `help`, `quit`. With --stdin it reads commands
     from standard input; with --script FILE or --from-scenario it sends timed commands.
     """
-    import signal
     import threading
 
     from stlfleet.protocol.keys import Keys
     from stlfleet.protocol.transport import ZenohBus
+    from stlfleet.runtime import stop_on_signals
 
     sc = _load(scenario)
     transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
@@ -498,16 +511,19 @@ def console_cmd(
     if script is None and not from_scenario:
         from stlfleet.human_console.repl import console_main
 
-        raise typer.Exit(
-            console_main(
-                str(scenario),
+        try:
+            code = console_main(
+                sc,
                 fleet=fleet,
                 transport=transport,
                 stdin_mode=stdin,
                 ack_timeout=ack_timeout,
                 history_path=history,
             )
-        )
+        except ValueError as exc:  # a bad --ack-timeout, refused before anything is opened
+            console.print(f"[red]console error[/red] {exc}")
+            raise typer.Exit(2) from exc
+        raise typer.Exit(code)
     from stlfleet.human_console.script import ScriptError, parse_script, run_script, scenario_script
 
     try:
@@ -516,10 +532,9 @@ def console_cmd(
         console.print(f"[red]script error[/red] {exc}")
         raise typer.Exit(2) from exc
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    with ZenohBus(transport) as bus:
-        raise typer.Exit(run_script(cmds, bus, Keys(fleet), stop))
+    with stop_on_signals(stop, name="console"), ZenohBus(transport) as bus:
+        code = run_script(cmds, bus, Keys(fleet), stop)
+    raise typer.Exit(code)
 
 
 @app.command()
@@ -561,52 +576,49 @@ def run(
     """
     import threading
 
-    from stlfleet.launcher.run import Placement, run_fleet
+    from stlfleet.launcher.run import run_fleet
+    from stlfleet.runtime import stop_on_signals
 
     sc = _load(scenario)
-    placements = {}
-    for spec in place or []:
-        name, _, where = spec.partition("=")
-        netns, _, ip = where.partition(":")
-        if not (name and netns and ip):
-            console.print(f"[red]--place needs NAME=NETNS:IP, got {spec!r}[/red]")
-            raise typer.Exit(2)
-        placements[name] = Placement(netns, ip)
+    placements = _placements(place or [])
     n = sc.steps if steps is None else steps
     stop = threading.Event()
-    with Progress(
-        TextColumn("[bold]run[/bold] {task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("steps"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=quiet,
-    ) as bar:
+    with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
         task = bar.add_task(sc.name, total=n)
-        try:
-            summary = run_fleet(
-                scenario,
-                sc,
-                out,
-                hub_ip=hub_ip,
-                placements=placements,
-                realtime=realtime,
-                record=record,
-                live_view=live_view,
-                steps=steps,
-                stop=stop,
-                progress=lambda k, _n: bar.update(task, completed=k),
-            )
-        except KeyboardInterrupt:
-            stop.set()
-            raise
+        summary = run_fleet(
+            scenario,
+            sc,
+            out,
+            hub_ip=hub_ip,
+            placements=placements,
+            realtime=realtime,
+            record=record,
+            live_view=live_view,
+            steps=steps,
+            stop=stop,
+            progress=lambda k, _n: bar.update(task, completed=k),
+        )
     _print_summary(summary)
     if summary.get("failure"):
         console.print(f"[red]{summary['failure']}[/red]")
     console.print(f"artefacts and logs in {out}/")
     if not summary["pass"]:
         raise typer.Exit(1)
+
+
+def _placements(specs: list[str]) -> dict[str, Placement]:
+    """``--place NAME=NETNS:IP`` options as the launcher's placements; exit 2 on a bad one."""
+    from stlfleet.launcher.run import Placement
+
+    placements: dict[str, Placement] = {}
+    for spec in specs:
+        name, _, where = spec.partition("=")
+        netns, _, ip = where.partition(":")
+        if not (name and netns and ip):
+            console.print(f"[red]--place needs NAME=NETNS:IP, got {spec!r}[/red]")
+            raise typer.Exit(2)
+        placements[name] = Placement(netns, ip)
+    return placements
 
 
 @app.command()
