@@ -47,4 +47,7 @@ def resolve(name_or_path: str | Path) -> Path:
         with as_file(entry) as real:
             return Path(real)
     names = ", ".join(bundled()) or "none"
-    raise FileNotFoundError(f"no scenario file {str(name_or_path)!r} (bundled: {names})")
+    raise FileNotFoundError(
+        f"cannot read scenario {str(name_or_path)!r}: no such file, and no bundled scenario of "
+        f"that name (bundled: {names})"
+    )
