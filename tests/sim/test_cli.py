@@ -82,7 +82,10 @@ def test_process_commands_refuse_a_bad_scenario_or_transport_flag_before_startin
     for command in (["gateway"], ["sim"], ["view", "--save", str(tmp_path / "x.rrd")]):
         r = stlfleet(*command, "--scenario", missing)
         assert r.returncode == 2, (command, r.stderr)
-        assert "Invalid value for '--scenario': cannot read" in r.stderr, (command, r.stderr)
+        assert "Invalid value for '--scenario'" in r.stderr and "cannot read" in r.stderr, (
+            command,
+            r.stderr,
+        )
     # the gateway takes the shared transport flags, --lease-ms among them, checked alike
     r = stlfleet("gateway", "--scenario", "scenarios/vineyard.toml", "--lease-ms", "5")
     assert r.returncode == 2, r.stderr
