@@ -19,7 +19,10 @@ import dataclasses
 import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
+
+if TYPE_CHECKING:  # messages imports this module (AGENT_EVENTS are wire messages)
+    from stlfleet.protocol.messages import Ack, HumanCommand
 
 
 class RecordError(ValueError):
@@ -102,6 +105,11 @@ class CommandSent(RunEvent):
     text: str
     human: tuple[float, float] | None = None
 
+    @classmethod
+    def of(cls, cmd: HumanCommand) -> CommandSent:
+        """The event of a human command seen on the bus, at the command's own time."""
+        return cls(cmd.t, None, cmd.command_id, cmd.text, cmd.human)
+
     def describe(self) -> str:
         h = self.human
         where = f" at ({h[0]:.2f}, {h[1]:.2f})" if h is not None else ""
@@ -173,7 +181,8 @@ class Allocation(RunEvent):
 class TasksUpdated(RunEvent):
     """An agent's task sets after a human command (``apply_command``): what it added, whether it
     took the soft part, and the numbers of the shift (``start``, ``dt_phi``, ``dt_psi``,
-    ``delay``, ``mission_end``; ``delay`` is 0 when the soft part was not taken)."""
+    ``delay``, ``mission_end``; ``delay`` is 0 when the soft part was not taken, a number that is
+    not finite is sent as −1)."""
 
     KIND: ClassVar[str] = "tasks_updated"
     CHANNEL: ClassVar[str] = "commands"
@@ -210,6 +219,13 @@ class AckSeen(RunEvent):
     tasks: tuple[str, ...] = ()
     bids: dict[str, float] = field(default_factory=dict)
 
+    @classmethod
+    def of(cls, ack: Ack, t: float) -> AckSeen:
+        """The event of ``ack`` seen at mission time ``t`` (acks carry no time of their own)."""
+        return cls(
+            t, ack.agent, ack.command_id, ack.accepted, ack.reason, ack.took, ack.tasks, ack.bids
+        )
+
     @property
     def level(self) -> str:
         return "INFO" if self.accepted else "WARN"
@@ -228,7 +244,8 @@ class AckSeen(RunEvent):
 
 @dataclass(frozen=True)
 class PriorityChanged(RunEvent):
-    """A new priority order (highest first) with the M-values of eq. 22 (agent id as text)."""
+    """A new priority order (highest first) with the M-values of eq. 22 (agent id as text; an
+    agent with no pose sends 1e12, a neighbour ranked for want of its value −1e12)."""
 
     KIND: ClassVar[str] = "priority"
     order: tuple[int, ...]
@@ -276,7 +293,7 @@ class Fallback(RunEvent):
 @dataclass(frozen=True)
 class HardViolation(RunEvent):
     """The measured state broke a hard constraint (once per episode); ``b_hard`` is the smallest
-    hard CBF value."""
+    hard CBF value (1e3 when it is not finite, as in telemetry)."""
 
     KIND: ClassVar[str] = "hard_violation"
     reason: str
@@ -303,20 +320,22 @@ class SafetyBrake(RunEvent):
         return "WARN"
 
     def describe(self) -> str:
-        return f"{self.who} braked, nothing safe to do: {self.reason}"
+        reason = f": {self.reason}" if self.reason else ""
+        return f"{self.who} braked, nothing safe to do{reason}"
 
 
 @dataclass(frozen=True)
 class Deadlock(RunEvent):
     """A deadlock rule made agent ``yielding`` give way to agent ``to`` (0: backing off the
-    site), among the agents ``among`` (record key ``with``); ``spot`` is where it makes way."""
+    site), among the agents ``among`` (record key ``with``); ``spot`` is where it makes way
+    (None: no point found, or backing off)."""
 
     KIND: ClassVar[str] = "deadlock"
     KEYS: ClassVar[Mapping[str, str]] = {"among": "with"}
     among: tuple[int, ...]
     yielding: int
-    to: int
-    reason: str
+    to: int = 0
+    reason: str = ""
     spot: tuple[float, float] | None = None
 
     @property
