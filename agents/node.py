@@ -58,10 +58,11 @@ from stlfleet.planner.priority import Rank, higher_priority, rank_with_hysteresi
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Predicate, Task
 from stlfleet.planner.tunnel import PredictedPath
+from stlfleet.protocol import events as ev
 from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose, Telemetry
 
 Message = Any
-EventSink = Callable[[dict[str, Any]], None]
+EventSink = Callable[[ev.RunEvent], None]
 
 
 @dataclass(frozen=True)
@@ -145,16 +146,12 @@ class AgentNode:
             return
         if alive and agent_id not in self.live:
             self.live.add(agent_id)
-            self.emit(
-                {"t": t, "kind": "neighbour_joined", "agent": self.agent_id, "neighbour": agent_id}
-            )
+            self.emit(ev.NeighbourJoined(t, self.agent_id, agent_id))
         elif not alive and agent_id in self.live:
             self.live.discard(agent_id)
             self.mvalues.pop(agent_id, None)
             self.plans.pop(agent_id, None)
-            self.emit(
-                {"t": t, "kind": "neighbour_lost", "agent": self.agent_id, "neighbour": agent_id}
-            )
+            self.emit(ev.NeighbourLost(t, self.agent_id, agent_id))
 
     def receive(self, msg: Message) -> None:
         """Take in one decoded message from the bus (anything not for this agent is ignored)."""
@@ -289,17 +286,9 @@ class AgentNode:
         )
         self.planner.tasks = sets
         added = tuple(t.describe() for t in sets.all() if t.uid not in before)
+        numbers = {k: _finite(v) for k, v in info.items()}
         self.emit(
-            {
-                "t": t_h,
-                "kind": "tasks_updated",
-                "agent": self.agent_id,
-                "command_id": cmd.command_id,
-                "text": cmd.text,
-                "took_soft": takes,
-                "added": list(added),
-                **info,
-            }
+            ev.TasksUpdated(t_h, self.agent_id, cmd.command_id, cmd.text, takes, added, **numbers)
         )
         return added
 
@@ -317,27 +306,11 @@ class AgentNode:
                     parsed, places=sc.place_table(), human_position=cmd.human, defaults=sc.defaults
                 )
             except CommandError as exc:
-                self.emit(
-                    {
-                        "t": t,
-                        "kind": "command_rejected",
-                        "agent": self.agent_id,
-                        "command_id": cmd.command_id,
-                        "text": cmd.text,
-                        "reason": str(exc),
-                    }
-                )
+                self.emit(ev.CommandRejected(t, self.agent_id, cmd.command_id, cmd.text, str(exc)))
                 out.append(self._ack(cmd, False, str(exc)))
                 continue
             self.emit(
-                {
-                    "t": t,
-                    "kind": "command",
-                    "agent": self.agent_id,
-                    "command_id": cmd.command_id,
-                    "text": cmd.text,
-                    "understood": parsed.describe(),
-                }
+                ev.CommandUnderstood(t, self.agent_id, cmd.command_id, cmd.text, parsed.describe())
             )
             subj = parsed.subject
             if subj.kind == "count":
@@ -381,18 +354,16 @@ class AgentNode:
             winners = allocate(bids, min(p.parsed.subject.count, len(bids)))
             takes = self.agent_id in winners
             self.emit(
-                {
-                    "t": t,
-                    "kind": "allocation",
-                    "agent": self.agent_id,
-                    "command_id": cid,
-                    "text": p.command.text,
-                    "winners": list(winners),
-                    "bids": {str(k): v for k, v in sorted(bids.items())},
-                    "terms": {str(j): b.terms for j, b in got.items()}
-                    | {str(self.agent_id): p.terms},
-                    "missing": [j for j in nb if j not in got],
-                }
+                ev.Allocation(
+                    t,
+                    self.agent_id,
+                    cid,
+                    p.command.text,
+                    tuple(winners),
+                    {str(k): v for k, v in sorted(bids.items())},
+                    {str(j): b.terms for j, b in got.items()} | {str(self.agent_id): p.terms},
+                    tuple(j for j in nb if j not in got),
+                )
             )
             added = self._apply(p.command, p.parsed, p.human_tasks, p.t_h, takes)
             out.append(
@@ -478,14 +449,7 @@ class AgentNode:
         """End a yield whose time is up; otherwise start one if planner.deadlock's rule says this
         agent makes way for a neighbour. Each start and end is an event."""
         if self.yield_to and t >= self.yield_until:
-            self.emit(
-                {
-                    "t": t,
-                    "kind": "deadlock_resolved",
-                    "agent": self.agent_id,
-                    "yielding": self.agent_id,
-                }
-            )
+            self.emit(ev.DeadlockResolved(t, self.agent_id, self.agent_id))
             self.yield_to, self.no_yield_until = 0, t + self.deadlock.cooldown
             self.detour = None
             self.progress.reset()
@@ -531,16 +495,15 @@ class AgentNode:
                     )
                 )
                 self.emit(
-                    {
-                        "t": t,
-                        "kind": "deadlock",
-                        "agent": self.agent_id,
-                        "with": sorted((self.agent_id, j)),
-                        "yielding": self.agent_id,
-                        "to": j,
-                        "reason": why,
-                        "spot": list(spot) if spot is not None else None,
-                    }
+                    ev.Deadlock(
+                        t,
+                        self.agent_id,
+                        tuple(sorted((self.agent_id, j))),
+                        self.agent_id,
+                        j,
+                        why,
+                        (float(spot[0]), float(spot[1])) if spot is not None else None,
+                    )
                 )
                 return
         if (
@@ -559,15 +522,14 @@ class AgentNode:
             self.backoff_until = t + self.deadlock.recovery
             self.no_yield_until = self.backoff_until + self.deadlock.cooldown
             self.emit(
-                {
-                    "t": t,
-                    "kind": "deadlock",
-                    "agent": self.agent_id,
-                    "with": [self.agent_id],
-                    "yielding": self.agent_id,
-                    "to": 0,
-                    "reason": f"no progress for {self.deadlock.window:g} s: backing off",
-                }
+                ev.Deadlock(
+                    t,
+                    self.agent_id,
+                    (self.agent_id,),
+                    self.agent_id,
+                    0,
+                    f"no progress for {self.deadlock.window:g} s: backing off",
+                )
             )
 
     def finish_step(self, step: int, t: float) -> list[Message]:
@@ -582,18 +544,14 @@ class AgentNode:
         order = [r.agent for r in ranking]
         if order != [r.agent for r in self.ranking]:
             self.emit(
-                {
-                    "t": t,
-                    "kind": "priority",
-                    "agent": self.agent_id,
-                    "order": order,
-                    "m": {str(r.agent): r.m for r in ranking},
-                }
+                ev.PriorityChanged(
+                    t, self.agent_id, tuple(order), {str(r.agent): r.m for r in ranking}
+                )
             )
         self.ranking = ranking
         x, why = self.state(t)
         if x is None:
-            self.emit({"t": t, "kind": "stop", "agent": self.agent_id, "reason": why})
+            self.emit(ev.Stopped(t, self.agent_id, why))
             out.append(
                 CmdVel(self.agent_id, t, step, tuple(0.0 for _ in range(self.planner.dynamics.nu)))
             )
@@ -675,30 +633,19 @@ class AgentNode:
     def _report(self, t: float, res: Any) -> None:
         """Events for what a step did that is not ``ok``: fallbacks, hard slack, a broken hard
         CBF (once per episode), a brake (once per episode), slots the solver had no room for."""
-        base = {"t": t, "agent": self.agent_id}
+        me = self.agent_id
         if res.fallback or res.status == "hard_slack":
-            self.emit(
-                base
-                | {
-                    "kind": "fallback",
-                    "status": res.fallback or res.status,
-                    "solver_status": res.solver_status,
-                    "eps_h": _finite(res.eps_h),
-                }
-            )
+            status = res.fallback or res.status
+            self.emit(ev.Fallback(t, me, status, res.solver_status, _finite(res.eps_h)))
         if res.violation and not self._violating:
-            self.emit(
-                base | {"kind": "hard_violation", "reason": res.violation, "b_hard": res.b_hard}
-            )
+            self.emit(ev.HardViolation(t, me, res.violation, _finite(res.b_hard, 1e3)))
         self._violating = bool(res.violation)
         if res.safety == "brake" and not self._braking:
             reason = ", ".join(res.safety_binding) or "no safe input"
-            self.emit(base | {"kind": "safety_brake", "reason": f"nothing safe: {reason}"})
+            self.emit(ev.SafetyBrake(t, me, f"nothing safe: {reason}"))
         self._braking = res.safety == "brake"
         if res.dropped_slots:
-            self.emit(
-                base | {"kind": "dropped_slots", "hard": res.dropped_hard, "soft": res.dropped_soft}
-            )
+            self.emit(ev.DroppedSlots(t, me, res.dropped_hard, res.dropped_soft))
 
 
 COMMAND_CLOCK_TOLERANCE = 2.0

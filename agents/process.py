@@ -34,14 +34,14 @@ from typing import Any
 from stlfleet.agents.node import AgentNode, NodeTiming
 from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import Scenario, load_scenario
-from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.codec import DropCounter, EncodeError
+from stlfleet.protocol.events import RunEvent
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
     Ack,
     Bid,
     Clock,
     CmdVel,
-    Event,
     MValue,
     Plan,
     TaskList,
@@ -106,15 +106,15 @@ class AgentProcess:
             len(self.scenario.agents) - 1,
         )
 
-    def _emit(self, event: dict[str, Any]) -> None:
-        kind = str(event.get("kind", "event"))
-        detail = {k: v for k, v in event.items() if k not in ("kind", "t", "agent")}
-        t = float(event.get("t", self.t))
-        log.info("t=%.1f %s %s", t, kind, json.dumps(detail, default=str)[:300])
-        self.bus.publish(
-            self.keys.event(self.agent_id),
-            Event(self.agent_id, t, kind, json.dumps(detail, default=str)),
-        )
+    def _emit(self, event: RunEvent) -> None:
+        level = max(logging.INFO, logging.getLevelName(event.level))  # DEBUG ones too
+        log.log(level, "t=%.1f %s", event.t, event.describe()[:300])
+        key = self.keys.event(self.agent_id)
+        try:
+            self.bus.publish(key, event)
+        except EncodeError as exc:  # a producer bug: say so once, keep stepping
+            if self.drops.drop("encode", key, str(exc)):
+                log.warning("event not sent on %s: %s; further ones are counted", key, exc)
 
     def _publish_tasks(self, t: float, force: bool = False) -> None:
         """Publish the task sets when they change, and every ``TASKS_EVERY`` steps for consoles

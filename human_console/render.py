@@ -7,14 +7,14 @@ colour (``NO_COLOR``, pipes): every fact is in the words, colour only underlines
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 from rich import box
 from rich.console import Group, RenderableType
 from rich.table import Table
 from rich.text import Text
 from stlfleet.human_console.state import (
-    Allocation,
     CommandTracker,
     FleetState,
     SafetyNotice,
@@ -25,6 +25,13 @@ from stlfleet.human_console.state import (
 from stlfleet.planner.commands import CommandError
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Task
+from stlfleet.protocol.events import (
+    Allocation,
+    Deadlock,
+    DeadlockResolved,
+    HardViolation,
+    SafetyBrake,
+)
 from stlfleet.protocol.messages import Ack, Telemetry
 
 __all__ = [
@@ -163,16 +170,16 @@ def render_allocation(alloc: Allocation, sent: SentCommand | None = None) -> Ren
     for col in ("agent", "bid", "M_i (eq.22)", "w_n·|Φ|", "w_t·Δt", "|Φ|", "Δt_φ (s)", "Δt_ψ (s)"):
         table.add_column(col, justify="right")
     table.add_column("", no_wrap=True)
-    for agent in sorted(alloc.bids):
+    for agent in sorted(alloc.bids, key=_agent_order):
         terms = alloc.terms.get(agent, {})
 
         def term(name: str, fmt: str = ".1f", terms: Mapping[str, float] = terms) -> str:
             v = terms.get(name)
             return "-" if v is None else _num(v, fmt)
 
-        won = agent in alloc.winners
+        won = agent in {str(w) for w in alloc.winners}
         table.add_row(
-            str(agent),
+            agent,
             _num(alloc.bids[agent], ".1f"),
             term("m22"),
             term("fairness"),
@@ -184,6 +191,11 @@ def render_allocation(alloc: Allocation, sent: SentCommand | None = None) -> Ren
             style="bold green" if won else None,
         )
     return Group(head, table)
+
+
+def _agent_order(agent: str) -> tuple[int, str]:
+    """Agent ids as text (the keys of an allocation's bids) in number order."""
+    return (int(agent), "") if agent.isdigit() else (1 << 62, agent)
 
 
 def render_disagreement(alloc: Allocation, first: Allocation) -> Text:
@@ -244,42 +256,50 @@ def render_live(agent: int, alive: bool, state: FleetState) -> Text:
     )
 
 
-def _agent_list(raw: object) -> str:
-    if isinstance(raw, list | tuple):
-        return ", ".join(map(str, raw)) or "?"
-    return "?" if raw is None else str(raw)
+def _violation_text(e: HardViolation, who: str, out: Text) -> None:
+    out.append(f"HARD VIOLATION: {who}: ", style="bold red")
+    out.append(e.reason or "a hard constraint is broken", style="red")
+    if math.isfinite(e.b_hard) and e.b_hard < _B_HARD_NONE:
+        out.append(f" (b_hard {e.b_hard:+.3f})", style="red")
+
+
+def _brake_text(e: SafetyBrake, who: str, out: Text) -> None:
+    out.append(f"BRAKE: {who}: nothing safe to do, it braked", style="bold red")
+    if e.reason:
+        out.append(f" ({e.reason})", style="red")
+
+
+def _deadlock_text(e: Deadlock, who: str, out: Text) -> None:
+    among = ", ".join(map(str, e.among)) or "?"
+    out.append(f"deadlock: {who} with agents {among}", style="yellow")
+    out.append(f"; agent {e.yielding} yields", style="bold yellow")
+    if e.reason:
+        out.append(f" ({e.reason})", style="yellow")
+
+
+def _resolved_text(e: DeadlockResolved, who: str, out: Text) -> None:
+    out.append(f"deadlock resolved: {who} (agent {e.yielding} yielded)", style="green")
+
+
+_B_HARD_NONE = 1e3  # b_hard of an event when the value was not finite (protocol.events)
+_SAFETY_TEXT: dict[type, Callable[[Any, str, Text], None]] = {
+    HardViolation: _violation_text,
+    SafetyBrake: _brake_text,
+    Deadlock: _deadlock_text,
+    DeadlockResolved: _resolved_text,
+}
 
 
 def render_safety(notice: SafetyNotice) -> Text:
     """One safety event of an agent: a broken hard constraint and its reason, a brake, a
     deadlock and who yields, a deadlock resolved."""
-    d = notice.detail
-    who = f"agent {notice.agent}"
-    at = f" at t={notice.t:.1f} s"
-    reason = str(d.get("reason") or "")
+    who = f"agent {notice.agent} at t={notice.t:.1f} s"
     out = Text()
-    if notice.kind == "hard_violation":
-        out.append(f"HARD VIOLATION: {who}{at}: ", style="bold red")
-        out.append(reason or "a hard constraint is broken", style="red")
-        b = d.get("b_hard")
-        if isinstance(b, int | float) and not isinstance(b, bool) and math.isfinite(b):
-            out.append(f" (b_hard {b:+.3f})", style="red")
-    elif notice.kind == "safety_brake":
-        out.append(f"BRAKE: {who}{at}: nothing safe to do, it braked", style="bold red")
-        if reason:
-            out.append(f" ({reason})", style="red")
-    elif notice.kind == "deadlock":
-        out.append(f"deadlock: {who}{at} with agents {_agent_list(d.get('with'))}", style="yellow")
-        out.append(f"; agent {d.get('yielding', '?')} yields", style="bold yellow")
-        if reason:
-            out.append(f" ({reason})", style="yellow")
-    elif notice.kind == "deadlock_resolved":
-        out.append(
-            f"deadlock resolved: {who}{at} (agent {d.get('yielding', '?')} yielded)",
-            style="green",
-        )
+    write = _SAFETY_TEXT.get(type(notice.event))
+    if write is not None:
+        write(notice.event, who, out)
     else:
-        out.append(f"{who}{at}: {notice.kind} {reason}".rstrip())
+        out.append(notice.event.describe())
     if notice.suppressed:
         out.append(f" [+{notice.suppressed} more since the last one]", style="dim")
     return out

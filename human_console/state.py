@@ -5,9 +5,10 @@ and calls :meth:`FleetState.on_sample` / :meth:`FleetState.on_liveliness`) but i
 no zenoh import, no thread of its own, wall time injected. It keeps the live agents (liveliness
 tokens), the latest Telemetry, TaskList, human Pose and Clock, per agent the health of its
 steps (NMPC fallbacks, steps that broke a hard constraint with the last reason, hard slacks,
-filtered and braked commands), and the acknowledgements and allocation events of every command id.
-Safety events of the agents (``hard_violation``, ``safety_brake``, ``deadlock``,
-``deadlock_resolved``) become :class:`SafetyNotice` items for the person.
+filtered and braked commands), and the acknowledgements and allocation events
+(:class:`protocol.events.Allocation`) of every command id. Safety events of the agents
+(:data:`SAFETY_EVENTS`: hard violations, brakes, deadlocks and their ends) become
+:class:`SafetyNotice` items for the person.
 
 :func:`understand` is the console's check of a typed command before anything is sent: the
 planner's parser and Table II mapping (:mod:`planner.commands`), then the live fleet (the
@@ -27,7 +28,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 from stlfleet.planner.allocation import shift_for, work_end
 from stlfleet.planner.commands import (
@@ -47,15 +48,23 @@ from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Task
 from stlfleet.planner.validation import place_problem, unreachable_reason
 from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.events import (
+    AGENT_EVENTS,
+    Allocation,
+    Deadlock,
+    DeadlockResolved,
+    HardViolation,
+    RunEvent,
+    SafetyBrake,
+)
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
+from stlfleet.protocol.messages import Ack, Clock, Pose, TaskList, Telemetry
 from stlfleet.protocol.routing import misrouted
 
 __all__ = [
     "AckNotice",
     "AgentHealth",
     "AgentTasks",
-    "Allocation",
     "AllocationNotice",
     "CommandTracker",
     "FleetState",
@@ -74,10 +83,11 @@ HUMAN_MAX_AGE = 2.0
 """s: a human pose older than this (wall time since received, or mission time behind the clock)
 is not a tracked human (the agents' own limit for the human's prediction)."""
 
-_SUBSCRIBED = (Telemetry, TaskList, Ack, Event, Pose, Clock)
+_SUBSCRIBED = (Telemetry, TaskList, Ack, Pose, Clock, *AGENT_EVENTS)
 
-SAFETY_EVENTS = ("hard_violation", "safety_brake", "deadlock", "deadlock_resolved")
-"""Agent event kinds the console tells the person about as they come."""
+SafetyEvent = HardViolation | SafetyBrake | Deadlock | DeadlockResolved
+SAFETY_EVENTS: tuple[type[RunEvent], ...] = (HardViolation, SafetyBrake, Deadlock, DeadlockResolved)
+"""Agent events the console tells the person about as they come."""
 
 SAFETY_NOTICE_GAP = 1.0
 """s of mission time: a safety event of the same agent and kind within this long of the last
@@ -126,20 +136,6 @@ class AgentHealth:
 
 
 @dataclass(frozen=True)
-class Allocation:
-    """One agent's allocation decision for an "n agents" command (its ``allocation`` event):
-    the winners and the eq. 35 bids and their terms that decided it."""
-
-    agent: int
-    t: float
-    command_id: str
-    winners: tuple[int, ...]
-    bids: Mapping[int, float]
-    terms: Mapping[int, Mapping[str, float]]
-    missing: tuple[int, ...] = ()
-
-
-@dataclass(frozen=True)
 class AckNotice:
     ack: Ack
 
@@ -162,14 +158,23 @@ class MissionOverNotice:
 
 @dataclass(frozen=True)
 class SafetyNotice:
-    """A safety event of one agent (kind in :data:`SAFETY_EVENTS`) with its JSON detail;
-    ``suppressed`` counts the events of the same agent and kind not told since the last one."""
+    """A safety event of one agent (a type in :data:`SAFETY_EVENTS`); ``suppressed`` counts the
+    events of the same agent and kind not told since the last one."""
 
-    agent: int
-    t: float
-    kind: str
-    detail: Mapping[str, Any]
+    event: SafetyEvent
     suppressed: int = 0
+
+    @property
+    def agent(self) -> int:
+        return self.event.agent or 0
+
+    @property
+    def t(self) -> float:
+        return self.event.t
+
+    @property
+    def kind(self) -> str:
+        return self.event.kind
 
 
 Notice = AckNotice | AllocationNotice | LiveNotice | MissionOverNotice | SafetyNotice
@@ -180,56 +185,6 @@ def _scenario_tasks(scenario: Scenario, agent_id: int) -> tuple[Task, ...]:
     end = max(scenario.mission_end(), scenario.duration)
     hard = scenario.obstacle_tasks(end) + scenario.human_task(end)
     return hard + scenario.agent(agent_id).tasks
-
-
-def _float_map(raw: Any) -> dict[str, float]:
-    out: dict[str, float] = {}
-    if isinstance(raw, Mapping):
-        for k, v in raw.items():
-            if isinstance(v, int | float) and not isinstance(v, bool):
-                out[str(k)] = float(v)
-    return out
-
-
-def _int_keys(raw: Mapping[str, Any]) -> dict[int, Any]:
-    out: dict[int, Any] = {}
-    for k, v in raw.items():
-        try:
-            out[int(k)] = v
-        except (TypeError, ValueError):
-            continue
-    return out
-
-
-def parse_allocation(event: Event) -> Allocation | None:
-    """The :class:`Allocation` in an ``allocation`` event, None if it is not one or is garbled."""
-    if event.kind != "allocation":
-        return None
-    try:
-        detail = json.loads(event.detail)
-    except ValueError:
-        return None
-    if not isinstance(detail, dict) or not isinstance(detail.get("command_id"), str):
-        return None
-    try:
-        winners = tuple(int(w) for w in detail.get("winners", ()))
-        missing = tuple(int(w) for w in detail.get("missing", ()))
-    except (TypeError, ValueError):
-        return None
-    terms_raw = detail.get("terms", {})
-    terms = {
-        k: _float_map(v)
-        for k, v in _int_keys(terms_raw if isinstance(terms_raw, dict) else {}).items()
-    }
-    return Allocation(
-        agent=event.agent,
-        t=event.t,
-        command_id=detail["command_id"],
-        winners=winners,
-        bids=_int_keys(_float_map(detail.get("bids", {}))),
-        terms=terms,
-        missing=missing,
-    )
 
 
 # --- the fleet as the console sees it ------------------------------------------------------
@@ -333,8 +288,7 @@ class FleetState:
             with self._lock:
                 self._acks.setdefault(msg.command_id, {})[msg.agent] = msg
             return [AckNotice(msg)]
-        assert isinstance(msg, Event)
-        return self._on_event(msg)
+        return self._on_event(msg) if isinstance(msg, RunEvent) else []
 
     def _on_clock(self, msg: Clock) -> list[Notice]:
         with self._lock:
@@ -383,24 +337,17 @@ class FleetState:
         with self._lock:
             self._tasks[msg.agent] = AgentTasks(msg.agent, msg.t, tasks, "agent", self._now())
 
-    def _on_event(self, msg: Event) -> list[Notice]:
-        if msg.kind in SAFETY_EVENTS:
+    def _on_event(self, msg: RunEvent) -> list[Notice]:
+        if isinstance(msg, SAFETY_EVENTS):
             return self._on_safety_event(msg)
-        alloc = parse_allocation(msg)
-        if alloc is None:
+        if not isinstance(msg, Allocation) or msg.agent is None:
             return []
         with self._lock:
-            self._allocations.setdefault(alloc.command_id, {})[alloc.agent] = alloc
-        return [AllocationNotice(alloc)]
+            self._allocations.setdefault(msg.command_id, {})[msg.agent] = msg
+        return [AllocationNotice(msg)]
 
-    def _on_safety_event(self, msg: Event) -> list[Notice]:
-        try:
-            detail = json.loads(msg.detail) if msg.detail else {}
-        except ValueError:
-            detail = {"reason": msg.detail}
-        if not isinstance(detail, dict):
-            detail = {"reason": str(detail)}
-        key = (msg.agent, msg.kind)
+    def _on_safety_event(self, msg: SafetyEvent) -> list[Notice]:
+        key = (msg.agent or 0, msg.kind)
         with self._lock:
             last = self._safety_told.get(key)
             if last is not None and 0.0 <= msg.t - last < SAFETY_NOTICE_GAP:
@@ -408,7 +355,7 @@ class FleetState:
                 return []
             self._safety_told[key] = msg.t
             suppressed = self._safety_suppressed.pop(key, 0)
-        return [SafetyNotice(msg.agent, msg.t, msg.kind, detail, suppressed)]
+        return [SafetyNotice(msg, suppressed)]
 
     # -- queries -----------------------------------------------------------------------------
 

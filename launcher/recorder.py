@@ -6,24 +6,25 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from stlfleet.planner.evaluation import task_from_record
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.events import AGENT_EVENTS, AckSeen, CommandSent, RunEvent
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
     Ack,
-    Bid,
     Clock,
-    Event,
     HumanCommand,
-    Plan,
     Pose,
     TaskList,
     Telemetry,
 )
+from stlfleet.protocol.routing import accept
 from stlfleet.protocol.transport import Inbox, ZenohBus
 from stlfleet.sim.artefacts import RunRecorder
 
@@ -75,56 +76,52 @@ class FleetRecorder:
 
     def pump(self) -> None:
         for key, payload in self.inbox.drain():
-            msg = self.drops.decode(payload, key, log=log)
+            msg = accept(self.keys, key, payload, self.drops, log=log)
             if msg is None:
                 continue
             if self.rerun is not None:
                 self.rerun.log(msg)
-            if not isinstance(msg, Plan | Bid):
-                self._record(msg)
+            handler = self._RECORD.get(type(msg))
+            if handler is not None:
+                handler(self, msg)
 
-    def _record(self, msg: Any) -> None:
-        if isinstance(msg, Pose):
-            if msg.t > self.last_pose_t.get(msg.body, -1.0):  # one sample per body and time
-                self.last_pose_t[msg.body] = msg.t
-                self.rec.sample(msg.t, msg.body, msg.x, msg.y, msg.theta)
-        elif isinstance(msg, Telemetry):
-            self.rec.telemetry(msg)
-        elif isinstance(msg, Event):
-            try:
-                detail = json.loads(msg.detail)
-            except ValueError:
-                detail = {"detail": msg.detail}
-            self.rec.event(
-                {
-                    **(detail if isinstance(detail, dict) else {"detail": detail}),
-                    "t": msg.t,
-                    "kind": msg.kind,
-                    "agent": msg.agent,
-                    "wall": time.time(),  # when the recorder got it (±50 ms), for fault timing
-                }
-            )
-        elif isinstance(msg, Ack):
-            self.rec.event(
-                {"t": self.clock.t if self.clock else 0.0, "kind": "ack", **msg.__dict__}
-            )
-        elif isinstance(msg, TaskList):
-            try:
-                self.tasks[msg.agent] = json.loads(msg.tasks)
-            except ValueError:
-                log.warning("agent %d sent an unreadable task list", msg.agent)
-        elif isinstance(msg, HumanCommand):
-            self.rec.event(
-                {
-                    "t": msg.t,
-                    "kind": "command_sent",
-                    "command_id": msg.command_id,
-                    "text": msg.text,
-                    "human": list(msg.human) if msg.human else None,
-                }
-            )
-        elif isinstance(msg, Clock):
-            self.clock = msg
+    def _on_pose(self, msg: Pose) -> None:
+        if msg.t > self.last_pose_t.get(msg.body, -1.0):  # one sample per body and time
+            self.last_pose_t[msg.body] = msg.t
+            self.rec.sample(msg.t, msg.body, msg.x, msg.y, msg.theta)
+
+    def _on_telemetry(self, msg: Telemetry) -> None:
+        self.rec.telemetry(msg)
+
+    def _on_event(self, msg: RunEvent) -> None:
+        # stamped with when the recorder got it (±50 ms), for fault timing
+        self.rec.event(replace(msg, wall=time.time()))
+
+    def _on_ack(self, msg: Ack) -> None:
+        self.rec.event(AckSeen.of(msg, self.clock.t if self.clock else 0.0))
+
+    def _on_tasks(self, msg: TaskList) -> None:
+        try:
+            self.tasks[msg.agent] = json.loads(msg.tasks)
+        except ValueError:
+            log.warning("agent %d sent an unreadable task list", msg.agent)
+
+    def _on_command(self, msg: HumanCommand) -> None:
+        self.rec.event(CommandSent.of(msg))
+
+    def _on_clock(self, msg: Clock) -> None:
+        self.clock = msg
+
+    _RECORD: ClassVar[dict[type, Callable[[FleetRecorder, Any], None]]] = {
+        Pose: _on_pose,
+        Telemetry: _on_telemetry,
+        Ack: _on_ack,
+        TaskList: _on_tasks,
+        HumanCommand: _on_command,
+        Clock: _on_clock,
+        **dict.fromkeys(AGENT_EVENTS, _on_event),
+    }
+    """What each recorded message type does (plans and bids only go to the Rerun recording)."""
 
     def finish(self) -> dict[str, Any]:
         self.pump()

@@ -5,11 +5,17 @@ Every message is a frozen dataclass; the codec (``protocol.codec``) wraps it in 
 of mission time (``t``) unless a field says otherwise. Sequences are tuples so messages stay
 immutable
 (fields typed ``dict`` are plain dicts: treat them as read-only).
+
+An agent's events (commands taken in, allocations, priority changes, fallbacks, …) are the
+typed events of ``protocol.events`` (:data:`~protocol.events.AGENT_EVENTS`), wire messages
+like the rest; ``MESSAGE_TYPES`` holds them too.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+from stlfleet.protocol.events import AGENT_EVENTS
 
 SCHEMA_VERSION = 1
 
@@ -150,18 +156,6 @@ class Telemetry:
 
 
 @dataclass(frozen=True)
-class Event:
-    """A structured event of one agent for logs and consoles: a command taken in, an allocation
-    with the bids that decided it, a priority change, a solver fallback, a neighbour lost.
-    ``detail`` is a JSON object as text (its fields depend on ``kind``)."""
-
-    agent: int
-    t: float
-    kind: str
-    detail: str
-
-
-@dataclass(frozen=True)
 class TaskList:
     """Agent ``agent``'s task sets Φ_H, Φ_S at mission time ``t``, as a JSON list of task records
     (the ``tasks.json`` format), published whenever they change."""
@@ -195,8 +189,8 @@ MESSAGE_TYPES: dict[str, type] = {
         HumanCommand,
         Ack,
         Telemetry,
-        Event,
         TaskList,
         Clock,
+        *AGENT_EVENTS,
     )
 }

@@ -7,13 +7,13 @@ import logging
 from typing import Any
 
 from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.events import AGENT_EVENTS
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
     Ack,
     Bid,
     Clock,
     CmdVel,
-    Event,
     HumanCommand,
     MValue,
     Plan,
@@ -23,14 +23,14 @@ from stlfleet.protocol.messages import (
     Telemetry,
 )
 
-AGENT_TOPIC_TYPES: dict[str, type] = {
+AGENT_TOPIC_TYPES: dict[str, type | tuple[type, ...]] = {
     "mvalue": MValue,
     "plan": Plan,
     "bid": Bid,
     "cmd_vel": CmdVel,
     "telemetry": Telemetry,
     "ack": Ack,
-    "event": Event,
+    "event": AGENT_EVENTS,
     "tasks": TaskList,
 }
 """The message type of each per-agent topic ``<fleet>/agent/<id>/<topic>``."""

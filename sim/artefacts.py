@@ -34,6 +34,7 @@ from stlfleet.planner.evaluation import (
 )
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Task
+from stlfleet.protocol.events import RunEvent, to_record
 from stlfleet.protocol.messages import Telemetry
 
 
@@ -79,8 +80,9 @@ class RunRecorder:
         self.samples[body].append((t, x, y))
         self._csv.writerow([f"{t:.3f}", body, f"{x:.5f}", f"{y:.5f}", f"{theta:.5f}"])
 
-    def event(self, e: Mapping[str, Any]) -> None:
-        self._events.write(json.dumps(_jsonable(dict(e)), sort_keys=True) + "\n")
+    def event(self, event: RunEvent) -> None:
+        """One event of the run, as its ``events.jsonl`` line."""
+        self._events.write(json.dumps(_jsonable(to_record(event)), sort_keys=True) + "\n")
 
     def telemetry(self, msg: Telemetry) -> None:
         """One agent step's telemetry: kept for the summary and written as one JSON line."""

@@ -17,6 +17,7 @@ from typing import Any
 
 from stlfleet.agents.node import AgentNode
 from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.events import AckSeen, CommandSent
 from stlfleet.protocol.messages import Ack, CmdVel, HumanCommand, Telemetry
 from stlfleet.sim.artefacts import RunRecorder
 from stlfleet.sim.plant import Plant
@@ -66,15 +67,7 @@ class InProcessFleet:
         self.issued += 1
         hp = self.plant.human_pose(t)
         msg = HumanCommand(f"hc{self.issued}", t, text, (hp.x, hp.y) if hp else None, issuer)
-        self.rec.event(
-            {
-                "t": t,
-                "kind": "command_sent",
-                "command_id": msg.command_id,
-                "text": text,
-                "human": list(msg.human) if msg.human else None,
-            }
-        )
+        self.rec.event(CommandSent.of(msg))
         self.bus.publish(None, msg)
         return msg
 
@@ -88,7 +81,7 @@ class InProcessFleet:
         for i, node in self.bus.nodes.items():
             for msg in node.begin_step(k, t):
                 if isinstance(msg, Ack):
-                    self.rec.event({"t": t, "kind": "ack", **msg.__dict__})
+                    self.rec.event(AckSeen.of(msg, t))
                 self.bus.publish(i, msg)
         outbox: list[tuple[int, Any]] = []
         for i, node in self.bus.nodes.items():
@@ -102,7 +95,7 @@ class InProcessFleet:
                     msg = replace(msg, step_ms=step_ms)
                     self.rec.telemetry(msg)
                 elif isinstance(msg, Ack):
-                    self.rec.event({"t": t, "kind": "ack", **msg.__dict__})
+                    self.rec.event(AckSeen.of(msg, t))
                 outbox.append((i, msg))
         for i, msg in outbox:
             self.bus.publish(i, msg)

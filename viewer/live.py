@@ -70,7 +70,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from datetime import timedelta
 from pathlib import Path
 from typing import Any, ClassVar
@@ -79,12 +79,20 @@ import numpy as np
 import rerun as rr
 from stlfleet.planner.scenario import Scenario, ScenarioError, load_scenario
 from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.events import (
+    EVENT_TYPES,
+    AckSeen,
+    PriorityChanged,
+    RecordError,
+    RunEvent,
+    from_record,
+    number,
+)
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
     Ack,
     Bid,
     Clock,
-    Event,
     HumanCommand,
     Plan,
     Pose,
@@ -187,31 +195,16 @@ def _rectangle(x0: float, y0: float, x1: float, y1: float) -> list[list[float]]:
     return [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
 
 
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
-def _fmt_bids(bids: Mapping[str, Any], winners: Iterable[Any] = ()) -> str:
-    win = {str(w) for w in winners}
-    parts = []
-    for k in sorted(bids, key=lambda s: (len(str(s)), str(s))):
-        v = bids[k]
-        star = " ★" if str(k) in win else ""
-        parts.append(f"agent {k}: {v:.1f}{star}" if isinstance(v, int | float) else f"{k}: {v}")
-    return ", ".join(parts)
-
-
 # -- the logger ----------------------------------------------------------------------------------
 
 
 class FleetLogger:
     """Logs stlfleet messages of ``scenario``'s fleet to the Rerun recording ``rec``.
 
-    ``log(msg)`` takes any decoded message (Pose, Plan, Telemetry, Event, TaskList, Ack, Bid,
-    HumanCommand, Clock; others are ignored) and never raises: a message it cannot use (e.g. a
-    TaskList whose JSON does not parse) is counted in ``drops`` under kind ``invalid``.
+    ``log(msg)`` takes any decoded message (Pose, Plan, Telemetry, TaskList, Ack, Bid,
+    HumanCommand, Clock, or a run event of ``protocol.events``; others are ignored) and never
+    raises: a message it cannot use (e.g. a TaskList whose JSON does not parse) is counted in
+    ``drops`` under kind ``invalid``.
     The static scene is logged on construction (``log_scene=False`` to skip).
 
     ``wall_clock``: also stamp the ``wall`` timeline with the reception time (off for replays).
@@ -566,7 +559,7 @@ class FleetLogger:
         label = str(rec.get("label") or uid)
         win = rec.get("window")
         if isinstance(win, list | tuple) and len(win) == 2 and not rec.get("hard", False):
-            return f"{rec.get('kind', '')}[{_fmt(win[0])},{_fmt(win[1])}] {label}"
+            return f"{rec.get('kind', '')}[{number(win[0])},{number(win[1])}] {label}"
         return label
 
     def higher_than(self, agent_id: int) -> list[int]:
@@ -710,36 +703,12 @@ class FleetLogger:
 
     def _on_ack(self, msg: Ack, wall: float | None) -> None:
         self._at(self.t, self.step, wall)
-        self._text(
-            "log/commands",
-            self._ack_text(
-                msg.agent, msg.command_id, msg.accepted, msg.reason, msg.took, msg.tasks, msg.bids
-            ),
-            "INFO" if msg.accepted else "WARN",
-        )
-
-    @staticmethod
-    def _ack_text(
-        agent: int,
-        command_id: str,
-        accepted: bool,
-        reason: str,
-        took: bool,
-        tasks: Sequence[str],
-        bids: Mapping[str, Any],
-    ) -> str:
-        if not accepted:
-            return f"[{command_id}] agent {agent} rejected: {reason}"
-        text = f"[{command_id}] agent {agent} accepted, " + (
-            "took " + "; ".join(tasks) if took and tasks else "took it" if took else "not taken"
-        )
-        if bids:
-            text += f" — bids M (eq. 35): {_fmt_bids(bids)}"
-        return text
+        event = AckSeen.of(msg, self.t)
+        self._text("log/commands", event.describe(), event.level)
 
     def _on_bid(self, msg: Bid, wall: float | None) -> None:
         self._at(msg.t, None, wall)
-        terms = ", ".join(f"{k}={_fmt(v)}" for k, v in sorted(msg.terms.items()))
+        terms = ", ".join(f"{k}={number(v)}" for k, v in sorted(msg.terms.items()))
         self._text(
             "log/commands",
             f"[{msg.command_id}] agent {msg.agent} bids M={msg.m:.1f} (eq. 35: {terms})",
@@ -756,156 +725,50 @@ class FleetLogger:
         self._at(msg.t, msg.step, wall)
 
     # -- events ---------------------------------------------------------------------------------
-    def _on_event(self, msg: Event, wall: float | None) -> None:
-        try:
-            detail = json.loads(msg.detail) if msg.detail else {}
-        except ValueError:
-            detail = {"text": msg.detail}
-        if not isinstance(detail, dict):
-            detail = {"value": detail}
-        self.log_event(msg.kind, msg.agent, msg.t, detail, wall_time=wall)
+    def _on_event(self, msg: RunEvent, wall: float | None) -> None:
+        self.log_event(msg, wall_time=wall)
 
     def log_event(
-        self,
-        kind: str,
-        agent: int | None,
-        t: float,
-        detail: Mapping[str, Any],
-        *,
-        wall_time: float | None = None,
+        self, event: RunEvent | str, *legacy: Any, wall_time: float | None = None
     ) -> None:
-        """Log one structured event (an ``Event`` message's kind and JSON detail, or an
-        ``events.jsonl`` line) as a text log entry; ``priority`` events also update the order
-        used for the agent-avoidance CBFs."""
-        self._at(t, None, wall_time)
-        who = f"agent {agent}" if agent is not None else "console"
-        cid = detail.get("command_id", "")
-        text_of = detail.get("text", "")
-        if kind == "allocation":
-            winners = detail.get("winners", [])
-            bids = detail.get("bids", {}) if isinstance(detail.get("bids"), dict) else {}
-            text = (
-                f"[{cid}] allocation of “{text_of}” by {who}: winners "
-                f"{', '.join(f'agent {w}' for w in winners) or 'none'}; "
-                f"M (eq. 35, lowest wins): {_fmt_bids(bids, winners)}"
-            )
-            terms = detail.get("terms")
-            if isinstance(terms, dict) and terms:
-                text += " | terms: " + "; ".join(
-                    f"{k}: " + ", ".join(f"{n}={_fmt(v)}" for n, v in sorted(dict(tv).items()))
-                    for k, tv in sorted(terms.items())
-                    if isinstance(tv, dict)
-                )
-            if detail.get("missing"):
-                text += f" | missing bids from {detail['missing']}"
-            self._text("log/commands", text, "INFO")
-        elif kind == "command":
-            self._text(
-                "log/commands",
-                f"[{cid}] {who} understood “{text_of}” as: {detail.get('understood', '?')}",
-                "INFO",
-            )
-        elif kind == "command_rejected":
-            self._text(
-                "log/commands",
-                f"[{cid}] {who} rejected “{text_of}”: {detail.get('reason', '')}",
-                "WARN",
-            )
-        elif kind == "command_sent":
-            human = detail.get("human")
-            where = f" at ({human[0]:.2f}, {human[1]:.2f})" if isinstance(human, list) else ""
-            self._text("log/commands", f"[{cid}] human{where}: “{text_of}”", "INFO")
-        elif kind == "tasks_updated":
-            added = detail.get("added") or []
-            self._text(
-                "log/commands",
-                f"[{cid}] {who} tasks updated ({'took' if detail.get('took_soft') else 'kept'} "
-                f"the soft part): {'; '.join(map(str, added)) or 'nothing added'}",
-                "DEBUG",
-            )
-        elif kind == "ack":
-            self._text(
-                "log/commands",
-                self._ack_text(
-                    int(agent or 0),
-                    str(cid),
-                    bool(detail.get("accepted", True)),
-                    str(detail.get("reason", "")),
-                    bool(detail.get("took", False)),
-                    list(detail.get("tasks") or []),
-                    dict(detail.get("bids") or {}),
-                ),
-                "INFO" if detail.get("accepted", True) else "WARN",
-            )
-        elif kind == "priority":
-            order = [int(j) for j in detail.get("order", [])]
-            if agent is not None and order:
-                self.order[agent] = order
-            m = detail.get("m", {}) if isinstance(detail.get("m"), dict) else {}
-            ms = ", ".join(f"{j}: {_fmt(m.get(str(j)))}" for j in order)
-            self._text(
-                "log/events",
-                f"{who} priority order {' > '.join(map(str, order))} (M eq. 22: {ms})",
-                "INFO",
-            )
-        elif kind == "fallback":
-            self._text(
-                "log/events",
-                f"{who} NMPC fallback: {str(detail.get('status', '?')).removeprefix('fallback:')} "
-                f"(solver: {detail.get('solver_status', '?')})",
-                "WARN",
-            )
-        elif kind == "hard_violation":
-            b = detail.get("b_hard")
-            numeric = isinstance(b, int | float) and not isinstance(b, bool)
-            b_text = f" (b_hard {b:+.3f})" if numeric else ""
-            self._text(
-                "log/events",
-                f"{who} HARD VIOLATION: {detail.get('reason') or 'hard constraint broken'}{b_text}",
-                "ERROR",
-            )
-        elif kind == "safety_brake":
-            reason = detail.get("reason")
-            self._text(
-                "log/events",
-                f"{who} braked, nothing safe to do" + (f": {reason}" if reason else ""),
-                "WARN",
-            )
-        elif kind == "deadlock":
-            others = detail.get("with")
-            with_text = ", ".join(map(str, others)) if isinstance(others, list) else "?"
-            reason = detail.get("reason")
-            self._text(
-                "log/events",
-                f"{who} deadlock with agents {with_text}: agent {detail.get('yielding', '?')} "
-                "yields" + (f" ({reason})" if reason else ""),
-                "WARN",
-            )
-        elif kind == "deadlock_resolved":
-            self._text(
-                "log/events",
-                f"{who} deadlock resolved (agent {detail.get('yielding', '?')} yielded)",
-                "INFO",
-            )
-        elif kind == "dropped_slots":
-            self._text(
-                "log/events",
-                f"{who} dropped CBF slots: {detail.get('hard', 0)} hard, "
-                f"{detail.get('soft', 0)} soft",
-                "WARN" if detail.get("hard") else "INFO",
-            )
-        elif kind in ("neighbour_lost", "neighbour_joined"):
-            verb = "lost" if kind == "neighbour_lost" else "joined by"
-            self._text(
-                "log/events",
-                f"{who} {verb} neighbour {detail.get('neighbour', '?')}",
-                "WARN" if kind == "neighbour_lost" else "INFO",
-            )
-        elif kind == "stop":
-            self._text("log/events", f"{who} stopped: {detail.get('reason', '')}", "WARN")
-        else:
-            body = json.dumps(dict(detail), default=str, ensure_ascii=False)
-            self._text("log/events", f"{who} {kind}: {body[:400]}", "DEBUG")
+        """Log one run event (an agent's event message, or an ``events.jsonl`` line read with
+        :func:`protocol.events.from_record`) as a line of ``log/<its channel>`` at its level;
+        events that change what the viewer draws update it too (:attr:`_EVENT_STATE`: a
+        ``priority`` event sets the order used for the agent-avoidance CBFs).
+
+        Transitional: the older form ``log_event(kind, agent, t, detail)`` of a line taken apart
+        is read with ``from_record`` first; a line that does not fit its kind is counted in
+        ``drops`` under ``invalid`` and not logged."""
+        if isinstance(event, str):
+            read = self._read_legacy(event, *legacy)
+            if read is None:
+                return
+            event = read
+        self._at(event.t, None, wall_time)
+        update = self._EVENT_STATE.get(type(event))
+        if update is not None:
+            update(self, event)
+        self._text(f"log/{event.channel}", event.describe(), event.level)
+
+    def _read_legacy(
+        self, kind: str, agent: int | None, t: float, detail: Mapping[str, Any]
+    ) -> RunEvent | None:
+        rec = {**detail, "kind": kind, "t": t, **({} if agent is None else {"agent": agent})}
+        try:
+            return from_record(rec, "event")
+        except RecordError as exc:
+            if self.drops.drop("invalid", kind, str(exc)):
+                log.warning("cannot log an event: %s (counted)", exc)
+            return None
+
+    def _on_priority(self, event: PriorityChanged) -> None:
+        if event.agent is not None and event.order:
+            self.order[event.agent] = list(event.order)
+
+    _EVENT_STATE: ClassVar[dict[type[RunEvent], Callable[[FleetLogger, Any], None]]] = {
+        PriorityChanged: _on_priority,
+    }
+    """Event kinds that update the viewer's state besides their log line."""
 
     _HANDLERS: ClassVar[dict[type, Any]] = {
         Pose: _on_pose,
@@ -916,7 +779,7 @@ class FleetLogger:
         Ack: _on_ack,
         Bid: _on_bid,
         Clock: _on_clock,
-        Event: _on_event,
+        **dict.fromkeys(EVENT_TYPES.values(), _on_event),
     }
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from stlfleet.agents.node import AgentNode, command_time
 from stlfleet.planner.scenario import load_scenario
+from stlfleet.protocol.events import RunEvent, Stopped
 from stlfleet.protocol.messages import Ack, CmdVel, HumanCommand, MValue, Plan, Pose
 
 from tests.agents.paths import VINEYARD
@@ -66,15 +67,15 @@ def test_old_plans_are_read_in_absolute_time_and_stale_ones_stand_still(scenario
 
 
 def test_stale_pose_stops_the_robot_and_says_why(scenario) -> None:
-    events: list[dict] = []
+    events: list[RunEvent] = []
     node = node_at(scenario, events=events)
     feed_poses(node, 0.0, START)
     node.begin_step(10, 1.0)
     out = node.finish_step(10, 1.0)
     cmd = next(m for m in out if isinstance(m, CmdVel))
     assert cmd.u == (0.0, 0.0)
-    stop = [e for e in events if e["kind"] == "stop"]
-    assert stop and "old" in stop[0]["reason"]
+    stop = [e for e in events if isinstance(e, Stopped)]
+    assert stop and "old" in stop[0].reason and stop[0].agent == node.agent_id
 
 
 def test_bad_command_is_rejected_with_position_and_nothing_changes(scenario) -> None:

@@ -4,7 +4,7 @@ agents answer, the inspection commands, completion and the toolbar."""
 from __future__ import annotations
 
 import io
-import json
+from dataclasses import replace
 
 import pytest
 from rich.console import Console
@@ -20,7 +20,8 @@ from stlfleet.human_console.render import (
 from stlfleet.human_console.repl import ConsoleApp, ConsoleCompleter, default_history_path
 from stlfleet.human_console.state import CommandTracker, FleetState
 from stlfleet.planner.commands import CommandError, parse_command
-from stlfleet.protocol.messages import Ack, Event, HumanCommand
+from stlfleet.protocol.events import Allocation
+from stlfleet.protocol.messages import Ack, HumanCommand
 
 from tests.human_console.test_state import KEYS, SC, FakeClock, make_state, telemetry
 
@@ -105,8 +106,8 @@ def test_an_allocation_is_shown_with_its_bids_before_the_answers() -> None:
         "2": {"m22": 58.2, "fairness": 1200.0, "total_time": 75.0, "n_tasks": 12.0,
               "dt_phi": 60.0, "dt_psi": 15.0},
     }  # fmt: skip
-    detail = {"command_id": cid, "winners": [2], "bids": bids, "terms": terms, "missing": []}
-    out = h.feed(KEYS.event(2), Event(2, 45.1, "allocation", json.dumps(detail)))
+    allocation = Allocation(45.1, 2, cid, "one agent follow me later", (2,), bids, terms)
+    out = h.feed(KEYS.event(2), allocation)
     assert out.index("allocation: agent 2 takes it") < out.index("ack agent 1:")
     assert "decided by agent 2 at t=45.1 s" in out
     row2 = next(line for line in out.splitlines() if line.strip().startswith("2 "))
@@ -115,8 +116,8 @@ def test_an_allocation_is_shown_with_its_bids_before_the_answers() -> None:
     ack2 = Ack(2, cid, True, "", True, ("F[60,75] reach human r=0.6 (soft)",), bids)
     assert "ack agent 2: accepted, took it; its bid 1333.2" in h.feed(KEYS.ack(2), ack2)
     # another agent that decided differently is a warning
-    other = dict(detail, winners=[3])
-    out = h.feed(KEYS.event(3), Event(3, 45.1, "allocation", json.dumps(other)))
+    other = replace(allocation, agent=3, winners=(3,))
+    out = h.feed(KEYS.event(3), other)
     assert "warning: agent 3 allocated" in out
     out = h.feed(KEYS.ack(3), Ack(3, cid, True, "", False, (), bids))
     assert "done: taken by agent 2; answered by 1, 2, 3" in out

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgpack
 import pytest
 from rich.console import Console
 from stlfleet.human_console.render import render_safety, render_status, render_tasks, toolbar_text
@@ -18,15 +19,22 @@ from stlfleet.human_console.state import (
     LiveNotice,
     MissionOverNotice,
     SafetyNotice,
-    parse_allocation,
     understand,
 )
 from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.planner.stl import Predicate, Task
 from stlfleet.protocol.codec import encode
+from stlfleet.protocol.events import (
+    Allocation,
+    Deadlock,
+    DeadlockResolved,
+    HardViolation,
+    PriorityChanged,
+    SafetyBrake,
+)
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
+from stlfleet.protocol.messages import SCHEMA_VERSION, Ack, Clock, Pose, TaskList, Telemetry
 
 ROOT = Path(__file__).resolve().parents[2]
 SC = load_scenario(ROOT / "scenarios" / "vineyard.toml")
@@ -235,45 +243,42 @@ def test_status_shows_violations_in_red_and_the_step_honestly() -> None:
 
 def test_safety_events_become_notices_without_flooding() -> None:
     state, _ = make_state()
-    detail = {"reason": VIOLATION, "b_hard": -0.014}
-    first = state.on_message(KEYS.event(2), Event(2, 45.0, "hard_violation", json.dumps(detail)))
-    assert first == [SafetyNotice(2, 45.0, "hard_violation", detail, 0)]
+    violation = HardViolation(45.0, 2, VIOLATION, -0.014)
+    first = state.on_message(KEYS.event(2), violation)
+    assert first == [SafetyNotice(violation, 0)]
     # the same violation step after step: counted, told again a second later
     for k in range(1, 10):
-        assert (
-            state.on_message(
-                KEYS.event(2), Event(2, 45.0 + 0.1 * k, "hard_violation", json.dumps(detail))
-            )
-            == []
-        )
-    (again,) = state.on_message(KEYS.event(2), Event(2, 46.0, "hard_violation", json.dumps(detail)))
+        again = HardViolation(45.0 + 0.1 * k, 2, VIOLATION, -0.014)
+        assert state.on_message(KEYS.event(2), again) == []
+    (again,) = state.on_message(KEYS.event(2), HardViolation(46.0, 2, VIOLATION, -0.014))
     assert isinstance(again, SafetyNotice) and again.suppressed == 9
     text = render_safety(again)
     assert str(text).startswith(f"HARD VIOLATION: agent 2 at t=46.0 s: {VIOLATION} (b_hard -0.014)")
     assert "+9 more" in str(text)
     assert any("red" in str(span.style) for span in text.spans)
     # another agent's violation is told at once
-    assert len(state.on_message(KEYS.event(1), Event(1, 45.5, "hard_violation", "{}"))) == 1
-    (brake,) = state.on_message(
-        KEYS.event(3), Event(3, 45.2, "safety_brake", json.dumps({"reason": "no safe command"}))
-    )
+    assert len(state.on_message(KEYS.event(1), HardViolation(45.5, 1, "", 1e3))) == 1
+    (brake,) = state.on_message(KEYS.event(3), SafetyBrake(45.2, 3, "no safe command"))
     assert str(render_safety(brake)) == (
         "BRAKE: agent 3 at t=45.2 s: nothing safe to do, it braked (no safe command)"
     )
-    deadlock = {"with": [1, 3], "yielding": 3, "reason": "no progress for 5 s"}
-    (dl,) = state.on_message(KEYS.event(1), Event(1, 50.0, "deadlock", json.dumps(deadlock)))
+    deadlock = Deadlock(50.0, 1, (1, 3), 3, 1, "no progress for 5 s")
+    (dl,) = state.on_message(KEYS.event(1), deadlock)
     assert str(render_safety(dl)) == (
         "deadlock: agent 1 at t=50.0 s with agents 1, 3; agent 3 yields (no progress for 5 s)"
     )
-    (done,) = state.on_message(
-        KEYS.event(1), Event(1, 53.0, "deadlock_resolved", json.dumps({"yielding": 3}))
-    )
+    (done,) = state.on_message(KEYS.event(1), DeadlockResolved(53.0, 1, 3))
     assert "deadlock resolved" in str(render_safety(done)) and "agent 3 yielded" in str(
         render_safety(done)
     )
-    # a garbled detail still makes a notice
-    (odd,) = state.on_message(KEYS.event(3), Event(3, 47.0, "hard_violation", "pole 3 broken"))
-    assert isinstance(odd, SafetyNotice) and odd.detail == {"reason": "pole 3 broken"}
+    assert str(render_safety(state.on_message(KEYS.event(1), HardViolation(48.0, 1, "", 1e3))[0]))
+    assert "b_hard" not in str(render_safety(SafetyNotice(HardViolation(48.0, 1, "", 1e3))))
+    # a garbled event body is dropped with its reason, counted, and makes no notice
+    body = {"t": 47.0, "agent": 3, "reason": "pole 3 broken", "b_hard": "low"}
+    bad = msgpack.packb({"v": SCHEMA_VERSION, "type": "HardViolation", "body": body})
+    assert state.on_sample(KEYS.event(3), bad) == []
+    assert state.drops.counts() == {("wrong_type", KEYS.event(3)): 1}
+    assert "HardViolation.b_hard" in state.drops.details()[("wrong_type", KEYS.event(3))]
 
 
 def test_a_message_whose_sender_does_not_match_its_key_is_dropped() -> None:
@@ -317,26 +322,23 @@ def test_acks_and_allocations_are_kept_per_command() -> None:
     state, _ = make_state()
     ack = Ack(2, "c-1", True, "", True, ("F[60,75] reach human r=0.6 (soft)",), {"2": 10.0})
     assert state.on_message(KEYS.ack(2), ack) == [AckNotice(ack)]
-    detail = {
-        "command_id": "c-1",
-        "text": "one agent follow me later",
-        "winners": [2],
-        "bids": {"1": 30.0, "2": 10.0, "3": 20.0},
-        "terms": {"2": {"m22": 5.0, "fairness": 1200.0, "total_time": 75.0}},
-        "missing": [],
-    }
-    event = Event(3, 45.1, "allocation", json.dumps(detail))
+    event = Allocation(
+        45.1,
+        3,
+        "c-1",
+        "one agent follow me later",
+        winners=(2,),
+        bids={"1": 30.0, "2": 10.0, "3": 20.0},
+        terms={"2": {"m22": 5.0, "fairness": 1200.0, "total_time": 75.0}},
+    )
     notices = state.on_message(KEYS.event(3), event)
-    assert len(notices) == 1 and isinstance(notices[0], AllocationNotice)
-    alloc = notices[0].allocation
-    assert alloc.agent == 3 and alloc.winners == (2,) and alloc.bids == {1: 30.0, 2: 10.0, 3: 20.0}
-    assert alloc.terms[2]["fairness"] == 1200.0
+    assert notices == [AllocationNotice(event)]
     assert state.acks("c-1") == {2: ack}
-    assert state.allocations("c-1") == {3: alloc}
-    # other events are not allocations
-    assert state.on_message(KEYS.event(1), Event(1, 45.0, "priority", "{}")) == []
-    assert parse_allocation(Event(1, 45.0, "allocation", "not json")) is None
-    assert parse_allocation(Event(1, 45.0, "allocation", '{"winners": [1]}')) is None
+    assert state.allocations("c-1") == {3: event}
+    # other events are not allocations; an allocation on another agent's key is dropped
+    assert state.on_message(KEYS.event(1), PriorityChanged(45.0, 1, (1, 2, 3))) == []
+    assert state.on_message(KEYS.event(1), event) == []
+    assert state.allocations("c-1") == {3: event}
 
 
 # --- following commands ----------------------------------------------------------------------
@@ -387,13 +389,10 @@ def test_tracker_needs_the_allocation_of_an_n_agents_command() -> None:
     for a in (1, 2, 3):
         tracker.on_ack(Ack(a, "c-1", True, took=a == 2))
     assert not sent.complete
-    detail = json.dumps({"command_id": "c-1", "winners": [2], "bids": {"2": 1.0}})
-    alloc = parse_allocation(Event(1, 45.0, "allocation", detail))
-    assert alloc is not None
+    alloc = Allocation(45.0, 1, "c-1", "one agent follow me later", (2,), {"2": 1.0})
     assert tracker.on_allocation(alloc) == (sent, True)
     assert sent.complete
-    other = parse_allocation(Event(3, 45.0, "allocation", detail.replace("[2]", "[3]")))
-    assert other is not None
+    other = Allocation(45.0, 3, "c-1", "one agent follow me later", (3,), {"2": 1.0})
     assert tracker.on_allocation(other) == (sent, False)
     assert sent.disagreements == [other]
 

@@ -18,12 +18,23 @@ from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.planner.stl import Predicate, Task
 from stlfleet.protocol.codec import encode
+from stlfleet.protocol.events import (
+    Allocation,
+    Deadlock,
+    DeadlockResolved,
+    DroppedSlots,
+    Fallback,
+    HardViolation,
+    NeighbourLost,
+    PriorityChanged,
+    SafetyBrake,
+    Stopped,
+)
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
     Ack,
     Bid,
     Clock,
-    Event,
     HumanCommand,
     MValue,
     Plan,
@@ -118,14 +129,8 @@ def fleet_messages(sc: Scenario) -> list[object]:
             msgs.append(Pose(body, t, x, y, th, frame=k))
         if k == 0:
             for a in sc.agents:
-                msgs.append(
-                    Event(
-                        a.id,
-                        t,
-                        "priority",
-                        json.dumps({"order": ORDER, "m": {"1": 778.0, "2": 442.0, "3": 541.25}}),
-                    )
-                )
+                m = {"1": 778.0, "2": 442.0, "3": 541.25}
+                msgs.append(PriorityChanged(t, a.id, tuple(ORDER), m))
         if k == 20:
             msgs.append(HumanCommand("script-1", t, CMD_TEXT, (3.2, 4.0), "console"))
             msgs.append(HumanCommand("script-2", t, "one agent follow me later", (3.2, 4.0)))
@@ -133,20 +138,14 @@ def fleet_messages(sc: Scenario) -> list[object]:
                 msgs.append(Bid(a.id, "script-2", t, 1000.0 + 100 * a.id, {"m22": 1.0 * a.id}))
             for a in sc.agents:
                 msgs.append(
-                    Event(
-                        a.id,
+                    Allocation(
                         t,
-                        "allocation",
-                        json.dumps(
-                            {
-                                "command_id": "script-2",
-                                "text": "one agent follow me later",
-                                "winners": [1],
-                                "bids": {"1": 1100.0, "2": 1200.0, "3": 1300.0},
-                                "terms": {"1": {"m22": 1.0, "total_time": 90.0}},
-                                "missing": [],
-                            }
-                        ),
+                        a.id,
+                        "script-2",
+                        "one agent follow me later",
+                        winners=(1,),
+                        bids={"1": 1100.0, "2": 1200.0, "3": 1300.0},
+                        terms={"1": {"m22": 1.0, "total_time": 90.0}},
                     )
                 )
                 msgs.append(
@@ -161,20 +160,8 @@ def fleet_messages(sc: Scenario) -> list[object]:
                 )
             msgs.append(Ack(3, "script-2", False, "no tracked human"))
         if k == 30:
-            msgs.append(
-                Event(
-                    3,
-                    t,
-                    "fallback",
-                    json.dumps(
-                        {
-                            "status": "fallback:shifted",
-                            "solver_status": "Maximum_Iterations_Exceeded",
-                        }
-                    ),
-                )
-            )
-            msgs.append(Event(1, t, "neighbour_lost", json.dumps({"neighbour": 3})))
+            msgs.append(Fallback(t, 3, "fallback:shifted", "Maximum_Iterations_Exceeded"))
+            msgs.append(NeighbourLost(t, 1, 3))
         for a in sc.agents:
             x, y, _ = pos[a.body]
             n = sc.nmpc.horizon + 1
@@ -431,9 +418,9 @@ def test_unusable_messages_are_dropped_and_counted(scenario: Scenario, tmp_path:
     assert not logger.log(MValue(1, 0, 0.0, 1.0, 0.5, 0.5))  # not for the viewer: ignored
     assert not logger.log("not a message")
     assert logger.drops.total == 3
-    # an event whose detail is not JSON is still a log line
-    assert logger.log(Event(1, 0.0, "custom", "plain words"))
-    assert logger.log(Event(1, 0.0, "priority", json.dumps([1, 2])))
+    # an event is a log line, whatever its kind
+    assert logger.log(Stopped(0.0, 1, "no pose received"))
+    assert logger.log(PriorityChanged(0.0, 1, ()))
     # a plan with more xs than ys: drawn from the common part, the mismatch counted
     assert logger.log(Plan(1, 0, 0.0, 0.1, (0.5, 0.6, 0.7), (2.3, 2.3)))
     assert logger.drops.total == 4
@@ -572,15 +559,15 @@ def test_hard_violations_brakes_and_deadlocks_are_shown(scenario: Scenario, tmp_
             assert logger.log(tel)
         if k == 3:
             events = [
-                ("hard_violation", {"reason": reason, "b_hard": -0.014}),
-                ("safety_brake", {"reason": "no safe command in the filter"}),
-                ("deadlock", {"with": [1, 3], "yielding": 3, "reason": "no progress for 5 s"}),
-                ("dropped_slots", {"hard": 2, "soft": 1}),
+                HardViolation(t, 2, reason, -0.014),
+                SafetyBrake(t, 2, "no safe command in the filter"),
+                Deadlock(t, 2, (1, 3), 3, 1, "no progress for 5 s"),
+                DroppedSlots(t, 2, 2, 1),
             ]
-            for kind, detail in events:
-                assert logger.log(Event(2, t, kind, json.dumps(detail)))
+            for event in events:
+                assert logger.log(event)
         if k == 6:
-            assert logger.log(Event(2, t, "deadlock_resolved", json.dumps({"yielding": 3})))
+            assert logger.log(DeadlockResolved(t, 2, 3))
     rec.flush()
     rec.disconnect()
     rows, chunks, _static = read_rrd(rrd)

@@ -19,11 +19,11 @@ import rerun as rr
 from rerun.chunk import RrdReader
 from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import load_scenario
+from stlfleet.protocol.events import Allocation, PriorityChanged
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
     Ack,
     Clock,
-    Event,
     HumanCommand,
     Plan,
     Pose,
@@ -109,8 +109,8 @@ def play_fleet(bus: ZenohBus, keys: Keys) -> None:
     for a in sc.agents:
         records = [task_record(t) for t in sc.obstacle_tasks(end) + sc.human_task(end) + a.tasks]
         bus.publish(keys.tasks(a.id), TaskList(a.id, 0.0, json.dumps(records)))
-        detail = json.dumps({"order": [2, 3, 1], "m": {"1": 3.0, "2": 1.0, "3": 2.0}})
-        bus.publish(keys.event(a.id), Event(a.id, 0.0, "priority", detail))
+        m = {"1": 3.0, "2": 1.0, "3": 2.0}
+        bus.publish(keys.event(a.id), PriorityChanged(0.0, a.id, (2, 3, 1), m))
     time.sleep(0.1)
     for k in range(STEPS):
         t = round(0.1 * k, 6)
@@ -124,15 +124,9 @@ def play_fleet(bus: ZenohBus, keys: Keys) -> None:
             bus.publish(
                 keys.human_command(), HumanCommand("c1", t, "one agent follow me", (3.2, 4.0))
             )
-            detail = json.dumps(
-                {
-                    "command_id": "c1",
-                    "text": "one agent follow me",
-                    "winners": [2],
-                    "bids": {"1": 9.0, "2": 4.0, "3": 7.0},
-                }
-            )
-            bus.publish(keys.event(2), Event(2, t, "allocation", detail))
+            bids = {"1": 9.0, "2": 4.0, "3": 7.0}
+            allocation = Allocation(t, 2, "c1", "one agent follow me", (2,), bids)
+            bus.publish(keys.event(2), allocation)
             for a in sc.agents:
                 bus.publish(keys.ack(a.id), Ack(a.id, "c1", True, "", a.id == 2))
             for key in every_key(keys):
