@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from stlfleet.agents.node import AgentNode, command_time
 from stlfleet.planner.scenario import load_scenario
-from stlfleet.protocol.events import RunEvent, Stopped
-from stlfleet.protocol.messages import Ack, CmdVel, HumanCommand, MValue, Plan, Pose
+from stlfleet.protocol.codec import decode, encode
+from stlfleet.protocol.events import Allocation, RunEvent, Stopped, TasksUpdated
+from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose
 
 from tests.agents.paths import VINEYARD
 
@@ -133,3 +134,27 @@ def test_bids_of_one_batch_use_the_m_value_from_before_the_batch(scenario) -> No
     # 100 · ‖(0.6, 3.7) − shelf 9 (0.6, 4.1)‖² = 16, not the 6.85 m² to the human
     assert m_before == pytest.approx(16.0, abs=1e-6)
     assert node.my_m > 600.0  # this step's own value already aims at the human
+
+
+def test_an_allocation_emits_typed_events_that_go_on_the_wire(scenario) -> None:
+    """ "one agent follow me later": understood, bid, decided once the neighbours' bids are in,
+    the tasks updated, and (no fresh pose) a stop; every event is a finite wire message."""
+    events: list[RunEvent] = []
+    node = node_at(scenario, events=events)
+    feed_poses(node, 45.0, START)
+    node.receive(HumanCommand("hc2", 45.0, "one agent follow me later", (3.2, 4.0)))
+    out = node.begin_step(450, 45.0)
+    mine = next(m for m in out if isinstance(m, Bid))
+    for j, m in ((1, mine.m + 50.0), (3, mine.m + 100.0)):
+        node.receive(Bid(j, "hc2", 45.0, m, {"m22": 1.0}))
+    node.finish_step(451, 46.0)  # the pose is 1 s old by now: the robot stops
+    kinds = [e.kind for e in events]
+    joined = ["neighbour_joined"] * 2  # agents 1 and 3 came up
+    assert kinds == [*joined, "command", "allocation", "tasks_updated", "priority", "stop"]
+    alloc = next(e for e in events if isinstance(e, Allocation))
+    assert alloc.winners == (2,) and alloc.missing == () and set(alloc.bids) == {"1", "2", "3"}
+    assert alloc.terms["1"] == {"m22": 1.0} and alloc.terms["2"] == mine.terms
+    updated = next(e for e in events if isinstance(e, TasksUpdated))
+    assert updated.took_soft and updated.added and updated.mission_end > 45.0
+    for event in events:
+        assert event.agent == 2 and decode(encode(event)) == event

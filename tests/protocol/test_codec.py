@@ -31,6 +31,7 @@ from stlfleet.protocol.codec import (
     decode,
     encode,
 )
+from stlfleet.protocol.events import AGENT_EVENTS, Allocation, Deadlock, Fallback
 from stlfleet.protocol.messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,
@@ -114,6 +115,11 @@ TELEMETRY = Telemetry(
 )
 HUMAN = HumanCommand(command_id="c1", t=45.0, text="one agent follow me later", human=(3.2, 4.0))
 ACK = Ack(agent=2, command_id="c1", accepted=True, took=True, tasks=("follow",), bids={"2": 1420})
+ALLOCATION = Allocation(
+    45.5, 2, "c1", "one agent follow me later", (2,), {"2": 1420.0}, {"2": {"m22": 29.0}}
+)
+DEADLOCK = Deadlock(50.0, 1, (1, 3), 1, 3, "no progress for 5 s", (1.25, 2.5))
+FALLBACK = Fallback(2.0, 3, "fallback:shifted", "Maximum_Iterations_Exceeded", 0.2)
 
 
 # --------------------------------------------------------------------------------------------
@@ -272,6 +278,13 @@ def test_unknown_field_names_the_field() -> None:
         ("HumanCommand", {"human": [1.0, True]}, "human"),
         ("CmdVel", {"u": [msgpack.ExtType(1, b"")]}, "u"),
         ("CmdVel", {"u": [b"\x00"]}, "u"),
+        ("Allocation", {"bids": {"2": "low"}}, "bids"),
+        ("Allocation", {"winners": [2.0]}, "winners"),
+        ("Allocation", {"terms": {"2": [1.0]}}, "terms"),
+        ("Deadlock", {"among": [1, "3"]}, "among"),
+        ("Deadlock", {"spot": [1.0]}, "spot"),
+        ("Fallback", {"status": None}, "status"),
+        ("Fallback", {"wall": "now"}, "wall"),
     ],
 )
 def test_wrong_type_names_the_field(type_name: str, change: dict[str, Any], field: str) -> None:
@@ -282,6 +295,9 @@ def test_wrong_type_names_the_field(type_name: str, change: dict[str, Any], fiel
         "Ack": ACK,
         "HumanCommand": HUMAN,
         "CmdVel": CmdVel(agent=1, t=0.0, step=0, u=(0.1, 0.0)),
+        "Allocation": ALLOCATION,
+        "Deadlock": DEADLOCK,
+        "Fallback": FALLBACK,
     }[type_name]
     payload = msgpack.packb(
         {"v": SCHEMA_VERSION, "type": type_name, "body": body_of(base) | change},
@@ -312,6 +328,14 @@ def test_wrong_type_message_locates_the_element() -> None:
         ("RawPose", RAW, lambda b: {"quaternion": [1.0, b, 0.0, 0.0]}, r"RawPose\.quaternion\[1\]"),
         ("Telemetry", TELEMETRY, lambda b: {"cbf": {"a": 1.0, "b": b}}, r"Telemetry\.cbf\['b'\]"),
         ("HumanCommand", HUMAN, lambda b: {"human": [b, 1.0]}, r"HumanCommand\.human\[0\]"),
+        ("Fallback", FALLBACK, lambda b: {"eps_h": b}, r"Fallback\.eps_h"),
+        (
+            "Allocation",
+            ALLOCATION,
+            lambda b: {"terms": {"2": {"m22": b}}},
+            r"Allocation\.terms\['2'\]\['m22'\]",
+        ),
+        ("Deadlock", DEADLOCK, lambda b: {"spot": [0.0, b]}, r"Deadlock\.spot\[1\]"),
     ],
 )
 def test_non_finite_floats_rejected_everywhere(
@@ -374,6 +398,9 @@ def test_encode_refuses_oversize_message() -> None:
         dataclasses.replace(POSE, frame=True),
         dataclasses.replace(POSE, body="\ud800"),  # lone surrogate: not UTF-8
         dataclasses.replace(RAW, position=(1.0, 2.0)),
+        dataclasses.replace(FALLBACK, eps_h=math.inf),  # producers map it to -1 (agents.node)
+        dataclasses.replace(ALLOCATION, bids={"2": math.nan}),
+        dataclasses.replace(ALLOCATION, bids={2: 1.0}),  # map keys are text on the wire
     ],
 )
 def test_encode_rejects_what_decode_would_reject(msg: Any) -> None:
@@ -519,6 +546,15 @@ def test_error_hierarchy() -> None:
     assert issubclass(DecodeError, ValueError)
     assert len({c.kind for c in DecodeError.__subclasses__()}) == 8
     assert codec.MAX_MESSAGE_BYTES == 256 * 1024
+
+
+def test_event_type_names_are_the_envelope_types() -> None:
+    payload = msgpack.unpackb(encode(DEADLOCK))
+    assert payload["type"] == "Deadlock"
+    assert payload["body"]["among"] == [1, 3] and payload["body"]["wall"] is None
+    assert decode(encode(DEADLOCK), expected=AGENT_EVENTS) == DEADLOCK
+    with pytest.raises(UnknownType, match="not expected here"):
+        decode(encode(POSE), expected=AGENT_EVENTS)
 
 
 def test_constructed_objects_are_the_message_classes() -> None:

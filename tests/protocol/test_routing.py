@@ -1,6 +1,25 @@
+"""Routing: the message types each key takes, and the senders its key names."""
+
+import logging
+
+import msgpack
+import pytest
+from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.events import AGENT_EVENTS, Fallback, HardViolation, Stopped
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import Clock, HumanCommand, MValue, Plan, Pose, RawPose
-from stlfleet.protocol.routing import misrouted
+from stlfleet.protocol.messages import (
+    SCHEMA_VERSION,
+    Clock,
+    HumanCommand,
+    MValue,
+    Plan,
+    Pose,
+    RawPose,
+    Telemetry,
+)
+from stlfleet.protocol.routing import accept, misrouted
+
+from tests.protocol.test_events import SAMPLES
 
 K = Keys("fleetA")
 
@@ -38,3 +57,46 @@ def test_accept_counts_undecodable_and_misrouted_payloads() -> None:
     assert accept(K, K.mvalue(2), b"\x00junk", drops) is None
     kinds = {kind for kind, _key in drops.counts()}
     assert drops.total == 2 and "wrong_sender" in kinds and len(kinds) == 2
+
+
+def test_the_event_topic_takes_exactly_the_agent_events() -> None:
+    for cls in AGENT_EVENTS:
+        event = SAMPLES[cls][0]
+        assert misrouted(K, K.event(event.agent), event) is None, cls.__name__
+    tel = Telemetry(2, 0, 0.0, "ok", 1.0, 3, 0.0, 0.0, 1, 1.0)
+    assert misrouted(K, K.event(2), tel)[0] == "wrong_type"  # telemetry on the event key
+    kind, detail = misrouted(K, K.telemetry(2), Stopped(1.0, 2, "no pose"))
+    assert kind == "wrong_type" and "Stopped" in detail  # an event on another topic
+    kind, detail = misrouted(K, K.event(3), Fallback(1.0, 2, "hard_slack"))
+    assert kind == "wrong_sender" and "agent 2" in detail and "agent 3" in detail
+    assert misrouted(K, K.event(2), HardViolation(1.0, None, "x", -1.0))[0] == "wrong_sender"
+
+
+def test_a_malformed_event_body_is_dropped_with_its_reason(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    drops = DropCounter()
+    log = logging.getLogger("test.routing.events")
+    bodies = [
+        {"t": 1.0, "agent": 2, "reason": "pole 3", "b_hard": "low"},  # mistyped
+        {"t": 1.0, "agent": 2, "reason": "pole 3"},  # no b_hard
+        {"t": 1.0, "agent": 2, "reason": "pole 3", "b_hard": -0.1, "detail": "{}"},  # unknown
+        {"t": float("nan"), "agent": 2, "reason": "pole 3", "b_hard": -0.1},
+    ]
+    with caplog.at_level(logging.WARNING, logger=log.name):
+        for body in bodies:
+            payload = msgpack.packb({"v": SCHEMA_VERSION, "type": "HardViolation", "body": body})
+            assert accept(K, K.event(2), payload, drops, log=log) is None
+    key = K.event(2)
+    assert drops.counts() == {
+        ("wrong_type", key): 1,
+        ("missing_field", key): 1,
+        ("unknown_field", key): 1,
+        ("non_finite", key): 1,
+    }
+    details = drops.details()
+    assert "HardViolation.b_hard" in details[("wrong_type", key)]
+    assert "HardViolation.b_hard" in details[("missing_field", key)]
+    assert "'detail'" in details[("unknown_field", key)]
+    assert "HardViolation.t" in details[("non_finite", key)]
+    assert len(caplog.records) == 4 and all(key in r.getMessage() for r in caplog.records)

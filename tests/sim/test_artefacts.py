@@ -4,12 +4,16 @@ the files it writes."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.protocol.events import Stopped, from_record, to_record
 from stlfleet.protocol.messages import Telemetry
 from stlfleet.sim.artefacts import RunRecorder
+
+from tests.protocol.test_events import SAMPLES
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 10
@@ -111,3 +115,18 @@ def test_a_hard_violation_is_counted_and_fails_the_run(scenario: Scenario, tmp_p
     ]
     assert [r["safety"] for r in bad] == ["", "brake"]
     assert sum(r["yielding"] == 2 for r in rows) == 2
+
+
+def test_events_are_written_as_their_records(scenario: Scenario, tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path)
+    written = [event for event, _text in SAMPLES.values()]
+    written.append(replace(SAMPLES[Stopped][0], wall=1.7e9))
+    for event in written:
+        rec.event(event)
+    for t in (0.0, 0.1):
+        for a in scenario.agents:
+            rec.sample(t, a.body, *a.start)
+    rec.finish(scenario, {})
+    lines = (tmp_path / "events.jsonl").read_text().splitlines()
+    assert [json.loads(x) for x in lines] == [to_record(e) for e in written]
+    assert [from_record(json.loads(x), f"line {i}") for i, x in enumerate(lines)] == written
