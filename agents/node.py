@@ -494,17 +494,9 @@ class AgentNode:
                         uid=f"a{self.agent_id}:yield@{t:.1f}",
                     )
                 )
-                self.emit(
-                    ev.Deadlock(
-                        t,
-                        self.agent_id,
-                        tuple(sorted((self.agent_id, j))),
-                        self.agent_id,
-                        j,
-                        why,
-                        (float(spot[0]), float(spot[1])) if spot is not None else None,
-                    )
-                )
+                among = tuple(sorted((self.agent_id, j)))
+                where = None if spot is None else (float(spot[0]), float(spot[1]))
+                self.emit(ev.Deadlock(t, self.agent_id, among, self.agent_id, j, why, where))
                 return
         if (
             self.blocked
@@ -521,16 +513,8 @@ class AgentNode:
             # blocked (one driving past is not what holds it): back off the nearest obstacle
             self.backoff_until = t + self.deadlock.recovery
             self.no_yield_until = self.backoff_until + self.deadlock.cooldown
-            self.emit(
-                ev.Deadlock(
-                    t,
-                    self.agent_id,
-                    (self.agent_id,),
-                    self.agent_id,
-                    0,
-                    f"no progress for {self.deadlock.window:g} s: backing off",
-                )
-            )
+            reason = f"no progress for {self.deadlock.window:g} s: backing off"
+            self.emit(ev.Deadlock(t, self.agent_id, (self.agent_id,), self.agent_id, 0, reason))
 
     def finish_step(self, step: int, t: float) -> list[Message]:
         """Step 2 of Fig. 2 and the NMPC: order, allocate, tunnels, P3, command.
@@ -543,11 +527,8 @@ class AgentNode:
         ranking = self._order(t)
         order = [r.agent for r in ranking]
         if order != [r.agent for r in self.ranking]:
-            self.emit(
-                ev.PriorityChanged(
-                    t, self.agent_id, tuple(order), {str(r.agent): r.m for r in ranking}
-                )
-            )
+            m = {str(r.agent): r.m for r in ranking}
+            self.emit(ev.PriorityChanged(t, self.agent_id, tuple(order), m))
         self.ranking = ranking
         x, why = self.state(t)
         if x is None:

@@ -621,6 +621,37 @@ def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
     take it (:func:`planner.validation.place_problem`)."""
     parsed = parse_command(text, places=list(scenario.places), agent_ids=scenario.agent_ids)
     live = state.live
+    _check_live(text, parsed, live)
+    human = state.human_position()
+    ht = _human_tasks(text, parsed, scenario, state, human)
+    t_now = state.mission_time()
+    t_h = 0.0 if t_now is None else t_now
+    subj = parsed.subject
+    takers = tuple(a for a in subj.agents if a in live) if subj.kind == "agents" else live
+    _check_goals(text, parsed, scenario, state, takers, human)
+    prio = parsed.priority
+    starts: dict[int, float] = {}
+    for a in live:
+        shift = shift_for(prio.kind, prio.time, t_h, state.tasks(a).soft, ht.duration)
+        starts[a] = shift.start
+    placed = _place(ht.soft, takers, starts) + _place(ht.hard, live, starts)
+    return Understood(
+        text=text,
+        parsed=parsed,
+        human_tasks=ht,
+        t_h=t_h,
+        human=human,
+        takers=tuple(takers),
+        receivers=live,
+        starts=starts,
+        placed=tuple(placed),
+        notes=_notes(parsed, scenario, state, ht, live, takers, human, t_now),
+        clock_known=t_now is not None,
+    )
+
+
+def _check_live(text: str, parsed: ParsedCommand, live: tuple[int, ...]) -> None:
+    """CommandError unless some agent is live and every agent the command names is."""
     first_task = parsed.atoms()[0].start if parsed.atoms() else len(text)
     if not live:
         raise CommandError(
@@ -656,9 +687,19 @@ def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
                 t.start,
                 "a robot that is not live shares no trajectory to avoid",
             )
-    human = state.human_position()
+
+
+def _human_tasks(
+    text: str,
+    parsed: ParsedCommand,
+    scenario: Scenario,
+    state: FleetState,
+    human: tuple[float, float] | None,
+) -> HumanTasks:
+    """The command's tasks (Table II); a command that needs the human while no fresh pose is in
+    says how old the last one is."""
     try:
-        ht = command_tasks(
+        return command_tasks(
             parsed, places=scenario.place_table(), human_position=human, defaults=scenario.defaults
         )
     except CommandError as exc:
@@ -673,16 +714,19 @@ def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
             ) from None
         raise
 
-    t_now = state.mission_time()
-    t_h = 0.0 if t_now is None else t_now
-    takers = tuple(a for a in subj.agents if a in live) if subj.kind == "agents" else live
-    _check_goals(text, parsed, scenario, state, takers, human)
+
+def _notes(
+    parsed: ParsedCommand,
+    scenario: Scenario,
+    state: FleetState,
+    ht: HumanTasks,
+    live: Sequence[int],
+    takers: Sequence[int],
+    human: tuple[float, float] | None,
+    t_now: float | None,
+) -> tuple[str, ...]:
+    """What the person should know about how the command will be taken."""
     prio = parsed.priority
-    starts: dict[int, float] = {}
-    for a in live:
-        shift = shift_for(prio.kind, prio.time, t_h, state.tasks(a).soft, ht.duration)
-        starts[a] = shift.start
-    placed = _place(ht.soft, takers, starts) + _place(ht.hard, live, starts)
     notes: list[str] = []
     if ht.hard:
         notes.append("hard tasks (Ψ_H) go to every agent")
@@ -700,19 +744,7 @@ def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
     absent = [a for a in scenario.agent_ids if a not in live]
     if absent:
         notes.append(f"not live (will not hear it): {_live_list(absent)}")
-    return Understood(
-        text=text,
-        parsed=parsed,
-        human_tasks=ht,
-        t_h=t_h,
-        human=human,
-        takers=tuple(takers),
-        receivers=live,
-        starts=starts,
-        placed=tuple(placed),
-        notes=tuple(notes),
-        clock_known=t_now is not None,
-    )
+    return tuple(notes)
 
 
 def _place(

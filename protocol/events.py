@@ -43,6 +43,7 @@ class RunEvent:
     KIND: ClassVar[str] = ""
     CHANNEL: ClassVar[str] = "events"  # "commands": the human-command log; "events": the rest
     KEYS: ClassVar[Mapping[str, str]] = {}  # field name → record key, where they differ
+    LEVEL: ClassVar[str] = "INFO"  # of describe(): DEBUG, INFO, WARN or ERROR
 
     t: float
     agent: int | None
@@ -59,7 +60,7 @@ class RunEvent:
     @property
     def level(self) -> str:
         """Log level of :meth:`describe`: DEBUG, INFO, WARN or ERROR."""
-        return "INFO"
+        return self.LEVEL
 
     @property
     def who(self) -> str:
@@ -85,11 +86,8 @@ class NeighbourJoined(RunEvent):
 @dataclass(frozen=True)
 class NeighbourLost(RunEvent):
     KIND: ClassVar[str] = "neighbour_lost"
+    LEVEL: ClassVar[str] = "WARN"
     neighbour: int
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         return f"{self.who} lost neighbour {self.neighbour}"
@@ -134,13 +132,10 @@ class CommandUnderstood(RunEvent):
 class CommandRejected(RunEvent):
     KIND: ClassVar[str] = "command_rejected"
     CHANNEL: ClassVar[str] = "commands"
+    LEVEL: ClassVar[str] = "WARN"
     command_id: str
     text: str
     reason: str
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         return f"[{self.command_id}] {self.who} rejected “{self.text}”: {self.reason}"
@@ -186,6 +181,7 @@ class TasksUpdated(RunEvent):
 
     KIND: ClassVar[str] = "tasks_updated"
     CHANNEL: ClassVar[str] = "commands"
+    LEVEL: ClassVar[str] = "DEBUG"
     command_id: str
     text: str
     took_soft: bool
@@ -195,10 +191,6 @@ class TasksUpdated(RunEvent):
     dt_psi: float = 0.0
     delay: float = 0.0
     mission_end: float = 0.0
-
-    @property
-    def level(self) -> str:
-        return "DEBUG"
 
     def describe(self) -> str:
         took = "took" if self.took_soft else "kept"
@@ -261,11 +253,8 @@ class Stopped(RunEvent):
     """The agent commanded zero: no valid state (stale or missing pose)."""
 
     KIND: ClassVar[str] = "stop"
+    LEVEL: ClassVar[str] = "WARN"
     reason: str
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         return f"{self.who} stopped: {self.reason}"
@@ -277,13 +266,10 @@ class Fallback(RunEvent):
     ``hard_slack``), the solver's own status, and the hard slack ε_h (−1 when unknown)."""
 
     KIND: ClassVar[str] = "fallback"
+    LEVEL: ClassVar[str] = "WARN"
     status: str
     solver_status: str = ""
     eps_h: float = -1.0
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         status = self.status.removeprefix("fallback:")
@@ -296,12 +282,9 @@ class HardViolation(RunEvent):
     hard CBF value (1e3 when it is not finite, as in telemetry)."""
 
     KIND: ClassVar[str] = "hard_violation"
+    LEVEL: ClassVar[str] = "ERROR"
     reason: str
     b_hard: float
-
-    @property
-    def level(self) -> str:
-        return "ERROR"
 
     def describe(self) -> str:
         reason = self.reason or "hard constraint broken"
@@ -313,11 +296,8 @@ class SafetyBrake(RunEvent):
     """Nothing safe was left for the last safety layer: the robot braked (once per episode)."""
 
     KIND: ClassVar[str] = "safety_brake"
+    LEVEL: ClassVar[str] = "WARN"
     reason: str
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         reason = f": {self.reason}" if self.reason else ""
@@ -331,16 +311,13 @@ class Deadlock(RunEvent):
     (None: no point found, or backing off)."""
 
     KIND: ClassVar[str] = "deadlock"
+    LEVEL: ClassVar[str] = "WARN"
     KEYS: ClassVar[Mapping[str, str]] = {"among": "with"}
     among: tuple[int, ...]
     yielding: int
     to: int = 0
     reason: str = ""
     spot: tuple[float, float] | None = None
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         among = ", ".join(map(str, self.among))

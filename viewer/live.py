@@ -287,6 +287,11 @@ class FleetLogger:
             ),
             static=True,
         )
+        self._log_poles()
+        self._log_shelves()
+
+    def _log_poles(self) -> None:
+        sc, rec = self.scenario, self.rec
         if sc.obstacles:
             rec.log(
                 "world/poles",
@@ -312,6 +317,9 @@ class FleetLogger:
                 ),
                 static=True,
             )
+
+    def _log_shelves(self) -> None:
+        sc, rec = self.scenario, self.rec
         if sc.places:
             places = list(sc.places.values())
             rec.log(

@@ -4,19 +4,11 @@ import logging
 
 import msgpack
 import pytest
+from stlfleet.protocol import messages
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.events import AGENT_EVENTS, Fallback, HardViolation, Stopped
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import (
-    SCHEMA_VERSION,
-    Clock,
-    HumanCommand,
-    MValue,
-    Plan,
-    Pose,
-    RawPose,
-    Telemetry,
-)
+from stlfleet.protocol.messages import Clock, HumanCommand, MValue, Plan, Pose, RawPose
 from stlfleet.protocol.routing import accept, misrouted
 
 from tests.protocol.test_events import SAMPLES
@@ -63,7 +55,7 @@ def test_the_event_topic_takes_exactly_the_agent_events() -> None:
     for cls in AGENT_EVENTS:
         event = SAMPLES[cls][0]
         assert misrouted(K, K.event(event.agent), event) is None, cls.__name__
-    tel = Telemetry(2, 0, 0.0, "ok", 1.0, 3, 0.0, 0.0, 1, 1.0)
+    tel = messages.Telemetry(2, 0, 0.0, "ok", 1.0, 3, 0.0, 0.0, 1, 1.0)
     assert misrouted(K, K.event(2), tel)[0] == "wrong_type"  # telemetry on the event key
     kind, detail = misrouted(K, K.telemetry(2), Stopped(1.0, 2, "no pose"))
     assert kind == "wrong_type" and "Stopped" in detail  # an event on another topic
@@ -85,7 +77,8 @@ def test_a_malformed_event_body_is_dropped_with_its_reason(
     ]
     with caplog.at_level(logging.WARNING, logger=log.name):
         for body in bodies:
-            payload = msgpack.packb({"v": SCHEMA_VERSION, "type": "HardViolation", "body": body})
+            envelope = {"v": messages.SCHEMA_VERSION, "type": "HardViolation", "body": body}
+            payload = msgpack.packb(envelope)
             assert accept(K, K.event(2), payload, drops, log=log) is None
     key = K.event(2)
     assert drops.counts() == {

@@ -115,6 +115,26 @@ def positions(sc: Scenario, k: int) -> dict[str, tuple[float, float, float]]:
     return out
 
 
+def command_messages(sc: Scenario, t: float) -> list[object]:
+    """Two human commands, the bids and allocations of the second, the acks of both."""
+    follow = "one agent follow me later"
+    msgs: list[object] = [
+        HumanCommand("script-1", t, CMD_TEXT, (3.2, 4.0), "console"),
+        HumanCommand("script-2", t, follow, (3.2, 4.0)),
+    ]
+    for a in sc.agents:
+        msgs.append(Bid(a.id, "script-2", t, 1000.0 + 100 * a.id, {"m22": 1.0 * a.id}))
+    bids = {"1": 1100.0, "2": 1200.0, "3": 1300.0}
+    terms = {"1": {"m22": 1.0, "total_time": 90.0}}
+    for a in sc.agents:
+        msgs.append(Allocation(t, a.id, "script-2", follow, (1,), bids, terms))
+        took = a.id in (1, 2)
+        tasks = ("F[2,17] reach human r=0.6 (soft)",) if took else ()
+        msgs.append(Ack(a.id, "script-1", True, "", took, tasks))
+    msgs.append(Ack(3, "script-2", False, "no tracked human"))
+    return msgs
+
+
 def fleet_messages(sc: Scenario) -> list[object]:
     """What the fleet publishes over 50 steps, in the order the viewer would receive it."""
     lists = task_lists(sc)
@@ -132,33 +152,7 @@ def fleet_messages(sc: Scenario) -> list[object]:
                 m = {"1": 778.0, "2": 442.0, "3": 541.25}
                 msgs.append(PriorityChanged(t, a.id, tuple(ORDER), m))
         if k == 20:
-            msgs.append(HumanCommand("script-1", t, CMD_TEXT, (3.2, 4.0), "console"))
-            msgs.append(HumanCommand("script-2", t, "one agent follow me later", (3.2, 4.0)))
-            for a in sc.agents:
-                msgs.append(Bid(a.id, "script-2", t, 1000.0 + 100 * a.id, {"m22": 1.0 * a.id}))
-            for a in sc.agents:
-                msgs.append(
-                    Allocation(
-                        t,
-                        a.id,
-                        "script-2",
-                        "one agent follow me later",
-                        winners=(1,),
-                        bids={"1": 1100.0, "2": 1200.0, "3": 1300.0},
-                        terms={"1": {"m22": 1.0, "total_time": 90.0}},
-                    )
-                )
-                msgs.append(
-                    Ack(
-                        a.id,
-                        "script-1",
-                        True,
-                        "",
-                        a.id in (1, 2),
-                        ("F[2,17] reach human r=0.6 (soft)",) if a.id in (1, 2) else (),
-                    )
-                )
-            msgs.append(Ack(3, "script-2", False, "no tracked human"))
+            msgs += command_messages(sc, t)
         if k == 30:
             msgs.append(Fallback(t, 3, "fallback:shifted", "Maximum_Iterations_Exceeded"))
             msgs.append(NeighbourLost(t, 1, 3))
