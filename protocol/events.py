@@ -19,7 +19,10 @@ import dataclasses
 import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
+
+if TYPE_CHECKING:  # messages imports this module (AGENT_EVENTS are wire messages)
+    from stlfleet.protocol.messages import Ack, HumanCommand
 
 
 class RecordError(ValueError):
@@ -40,6 +43,7 @@ class RunEvent:
     KIND: ClassVar[str] = ""
     CHANNEL: ClassVar[str] = "events"  # "commands": the human-command log; "events": the rest
     KEYS: ClassVar[Mapping[str, str]] = {}  # field name → record key, where they differ
+    LEVEL: ClassVar[str] = "INFO"  # of describe(): DEBUG, INFO, WARN or ERROR
 
     t: float
     agent: int | None
@@ -56,7 +60,7 @@ class RunEvent:
     @property
     def level(self) -> str:
         """Log level of :meth:`describe`: DEBUG, INFO, WARN or ERROR."""
-        return "INFO"
+        return self.LEVEL
 
     @property
     def who(self) -> str:
@@ -82,11 +86,8 @@ class NeighbourJoined(RunEvent):
 @dataclass(frozen=True)
 class NeighbourLost(RunEvent):
     KIND: ClassVar[str] = "neighbour_lost"
+    LEVEL: ClassVar[str] = "WARN"
     neighbour: int
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         return f"{self.who} lost neighbour {self.neighbour}"
@@ -101,6 +102,11 @@ class CommandSent(RunEvent):
     command_id: str
     text: str
     human: tuple[float, float] | None = None
+
+    @classmethod
+    def of(cls, cmd: HumanCommand) -> CommandSent:
+        """The event of a human command seen on the bus, at the command's own time."""
+        return cls(cmd.t, None, cmd.command_id, cmd.text, cmd.human)
 
     def describe(self) -> str:
         h = self.human
@@ -126,13 +132,10 @@ class CommandUnderstood(RunEvent):
 class CommandRejected(RunEvent):
     KIND: ClassVar[str] = "command_rejected"
     CHANNEL: ClassVar[str] = "commands"
+    LEVEL: ClassVar[str] = "WARN"
     command_id: str
     text: str
     reason: str
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         return f"[{self.command_id}] {self.who} rejected “{self.text}”: {self.reason}"
@@ -173,10 +176,12 @@ class Allocation(RunEvent):
 class TasksUpdated(RunEvent):
     """An agent's task sets after a human command (``apply_command``): what it added, whether it
     took the soft part, and the numbers of the shift (``start``, ``dt_phi``, ``dt_psi``,
-    ``delay``, ``mission_end``; ``delay`` is 0 when the soft part was not taken)."""
+    ``delay``, ``mission_end``; ``delay`` is 0 when the soft part was not taken, a number that is
+    not finite is sent as −1)."""
 
     KIND: ClassVar[str] = "tasks_updated"
     CHANNEL: ClassVar[str] = "commands"
+    LEVEL: ClassVar[str] = "DEBUG"
     command_id: str
     text: str
     took_soft: bool
@@ -186,10 +191,6 @@ class TasksUpdated(RunEvent):
     dt_psi: float = 0.0
     delay: float = 0.0
     mission_end: float = 0.0
-
-    @property
-    def level(self) -> str:
-        return "DEBUG"
 
     def describe(self) -> str:
         took = "took" if self.took_soft else "kept"
@@ -210,6 +211,13 @@ class AckSeen(RunEvent):
     tasks: tuple[str, ...] = ()
     bids: dict[str, float] = field(default_factory=dict)
 
+    @classmethod
+    def of(cls, ack: Ack, t: float) -> AckSeen:
+        """The event of ``ack`` seen at mission time ``t`` (acks carry no time of their own)."""
+        return cls(
+            t, ack.agent, ack.command_id, ack.accepted, ack.reason, ack.took, ack.tasks, ack.bids
+        )
+
     @property
     def level(self) -> str:
         return "INFO" if self.accepted else "WARN"
@@ -228,7 +236,8 @@ class AckSeen(RunEvent):
 
 @dataclass(frozen=True)
 class PriorityChanged(RunEvent):
-    """A new priority order (highest first) with the M-values of eq. 22 (agent id as text)."""
+    """A new priority order (highest first) with the M-values of eq. 22 (agent id as text; an
+    agent with no pose sends 1e12, a neighbour ranked for want of its value −1e12)."""
 
     KIND: ClassVar[str] = "priority"
     order: tuple[int, ...]
@@ -244,11 +253,8 @@ class Stopped(RunEvent):
     """The agent commanded zero: no valid state (stale or missing pose)."""
 
     KIND: ClassVar[str] = "stop"
+    LEVEL: ClassVar[str] = "WARN"
     reason: str
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         return f"{self.who} stopped: {self.reason}"
@@ -260,13 +266,10 @@ class Fallback(RunEvent):
     ``hard_slack``), the solver's own status, and the hard slack ε_h (−1 when unknown)."""
 
     KIND: ClassVar[str] = "fallback"
+    LEVEL: ClassVar[str] = "WARN"
     status: str
     solver_status: str = ""
     eps_h: float = -1.0
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         status = self.status.removeprefix("fallback:")
@@ -276,15 +279,12 @@ class Fallback(RunEvent):
 @dataclass(frozen=True)
 class HardViolation(RunEvent):
     """The measured state broke a hard constraint (once per episode); ``b_hard`` is the smallest
-    hard CBF value."""
+    hard CBF value (1e3 when it is not finite, as in telemetry)."""
 
     KIND: ClassVar[str] = "hard_violation"
+    LEVEL: ClassVar[str] = "ERROR"
     reason: str
     b_hard: float
-
-    @property
-    def level(self) -> str:
-        return "ERROR"
 
     def describe(self) -> str:
         reason = self.reason or "hard constraint broken"
@@ -296,32 +296,28 @@ class SafetyBrake(RunEvent):
     """Nothing safe was left for the last safety layer: the robot braked (once per episode)."""
 
     KIND: ClassVar[str] = "safety_brake"
+    LEVEL: ClassVar[str] = "WARN"
     reason: str
 
-    @property
-    def level(self) -> str:
-        return "WARN"
-
     def describe(self) -> str:
-        return f"{self.who} braked, nothing safe to do: {self.reason}"
+        reason = f": {self.reason}" if self.reason else ""
+        return f"{self.who} braked, nothing safe to do{reason}"
 
 
 @dataclass(frozen=True)
 class Deadlock(RunEvent):
     """A deadlock rule made agent ``yielding`` give way to agent ``to`` (0: backing off the
-    site), among the agents ``among`` (record key ``with``); ``spot`` is where it makes way."""
+    site), among the agents ``among`` (record key ``with``); ``spot`` is where it makes way
+    (None: no point found, or backing off)."""
 
     KIND: ClassVar[str] = "deadlock"
+    LEVEL: ClassVar[str] = "WARN"
     KEYS: ClassVar[Mapping[str, str]] = {"among": "with"}
     among: tuple[int, ...]
     yielding: int
-    to: int
-    reason: str
+    to: int = 0
+    reason: str = ""
     spot: tuple[float, float] | None = None
-
-    @property
-    def level(self) -> str:
-        return "WARN"
 
     def describe(self) -> str:
         among = ", ".join(map(str, self.among))
