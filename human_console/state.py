@@ -276,7 +276,7 @@ class FleetState:
                     self._agent_poses[self._agent_bodies[msg.body]] = msg
             return []
         if getattr(msg, "agent", None) not in self.scenario.agent_ids:
-            self.drops.drop("wrong_sender", key, "not an agent of this scenario")
+            self.drops.drop("unknown_agent", key, "not an agent of this scenario")
             return []
         if isinstance(msg, Telemetry):
             self._on_telemetry(msg)

@@ -4,7 +4,8 @@ a message published on the wrong key, or claiming another sender than its key, i
 The reasons, as every process counts them: the codec's kinds (``malformed``, ``oversize``,
 ``unknown_version``, ...) for a payload that does not decode; ``wrong_key`` for a clock, pose,
 raw pose or human command on a key not its own; ``wrong_type`` for a message on a per-agent topic
-of another type; ``wrong_sender`` for a message of one agent on another agent's key.
+of another type; ``wrong_sender`` for a message of one agent on another agent's key;
+``unknown_agent`` (counted by the sim and the console) for an agent the scenario does not have.
 :func:`check` names the reason, :func:`accept` also counts and logs it.
 """
 
