@@ -201,3 +201,14 @@ class CbfSchedule:
 
     def anchored(self, task: Task) -> Gamma | None:
         return self._anchors.get((task.uid or repr(task), task.a, task.b))
+
+
+def agent_separation(
+    p_i: np.ndarray | Sequence[float], p_j: np.ndarray | Sequence[float], d_safe: float
+) -> np.ndarray | float:
+    """The agent–agent CBF value h = ‖p_i − p_j‖ − d_safe of the safe tunnel (eq. 24–25, the
+    curves of Fig. 4e): ≥ 0 while agent i keeps d_safe from agent j. ``p_i``, ``p_j`` are one
+    position (x, y) each (a float back) or equally sampled paths (n, 2) (an array back)."""
+    a, b = np.asarray(p_i, dtype=float), np.asarray(p_j, dtype=float)
+    h = np.linalg.norm(a - b, axis=-1) - d_safe
+    return float(h) if np.ndim(h) == 0 else h

@@ -2,11 +2,17 @@
 until as G ∧ F (Remark 1), and quantitative robustness on sampled trajectories (Table I).
 
 Positions are metres in the arena frame, times are seconds of mission time.
+
+The task groups of Fig. 4 (:data:`FIG4_GROUPS`, :func:`fig4_group`): soft tasks of the scenario
+(Φ_S at t = 0, Fig. 4a) and of human commands (section IV, Fig. 4b); hard tasks (Φ_H, eq. 19)
+that keep out of a static region (the poles of eq. 38, "avoid …" commands), of the tracked human
+(HC3) and of another agent (Fig. 4e).
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -17,6 +23,17 @@ PredicateKind = Literal["reach", "avoid"]
 Op = Literal["F", "G"]
 
 _EPS_TIME = 1e-9
+
+SOFT_ORIGINAL = "soft_original"
+SOFT_HUMAN = "soft_human"
+HARD_OBSTACLE = "hard_obstacle"
+HARD_HUMAN = "hard_human"
+HARD_AGENT = "hard_agent"
+FIG4_GROUPS: tuple[str, ...] = (SOFT_ORIGINAL, SOFT_HUMAN, HARD_OBSTACLE, HARD_HUMAN, HARD_AGENT)
+"""The Fig. 4 task groups, in the order of the figure's rows."""
+
+_AGENT_BODY = re.compile(r"agent[0-9]{1,9}")
+_SCENARIO_SOFT_UID = re.compile(r"a[0-9]+:s[0-9]+")
 
 
 @dataclass(frozen=True)
@@ -273,3 +290,53 @@ def until_tasks(left: Predicate, right: Predicate, a: float, b: float, **kw: obj
 def conjunction_robustness(tasks: Sequence[Task], trace: Trace) -> float:
     """ρ of eq. 5, φ = ∧_k φ_k: the minimum of the tasks' robustness (+∞ for no task)."""
     return min((t.robustness(trace) for t in tasks), default=math.inf)
+
+
+def fig4_group(
+    *,
+    hard: bool | None = None,
+    origin: str = "scenario",
+    body: str | None = None,
+    uid: str = "",
+    human_body: str = "human",
+) -> str:
+    """The Fig. 4 group (one of :data:`FIG4_GROUPS`) of a task, from its fields (a
+    :class:`Task`'s, or a task record's) or, when ``hard`` is None (no record known), from its
+    ``uid`` alone (the patterns of ``planner.scenario`` and ``planner.allocation``).
+
+    Soft: ``soft_original`` (origin "scenario") or ``soft_human`` (origin: a command's text).
+    Hard: ``hard_human`` (the predicate tracks ``human_body``), ``hard_agent`` (it tracks
+    ``agent<j>``), else ``hard_obstacle`` (a static region: poles, "avoid …" commands).
+    By uid: ``obstacle:<name>`` → hard_obstacle, ``human:…`` → hard_human, ``a<i>:s<k>`` →
+    soft_original, ``<command>:h:<k>`` → hard_obstacle, ``<command>:s:<k>`` → soft_human.
+    """
+    if hard is None:
+        return _uid_group(uid)
+    if not hard:
+        return SOFT_ORIGINAL if origin == "scenario" else SOFT_HUMAN
+    if body == human_body:
+        return HARD_HUMAN
+    if body is not None and _AGENT_BODY.fullmatch(body):
+        return HARD_AGENT
+    return HARD_OBSTACLE
+
+
+def task_group(task: Task, human_body: str = "human") -> str:
+    """:func:`fig4_group` of ``task``."""
+    return fig4_group(
+        hard=task.hard, origin=task.origin, body=task.predicate.body, human_body=human_body
+    )
+
+
+def _uid_group(uid: str) -> str:
+    if uid.startswith("obstacle:"):
+        return HARD_OBSTACLE
+    if uid.startswith("human:"):
+        return HARD_HUMAN
+    if _SCENARIO_SOFT_UID.fullmatch(uid):
+        return SOFT_ORIGINAL
+    if ":h:" in uid:
+        return HARD_OBSTACLE
+    if ":s:" in uid:
+        return SOFT_HUMAN
+    return SOFT_ORIGINAL
