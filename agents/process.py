@@ -32,7 +32,6 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from stlfleet.agents.node import AgentNode, NodeTiming
-from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.keys import Keys
@@ -47,8 +46,10 @@ from stlfleet.protocol.messages import (
     TaskList,
     Telemetry,
 )
+from stlfleet.protocol.records import TaskRecord
 from stlfleet.protocol.routing import accept
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
+from stlfleet.runlog.tasks import records_of
 
 log = logging.getLogger("stlfleet.agent")
 
@@ -86,7 +87,7 @@ class AgentProcess:
         self.drops = DropCounter()
         self.clock: Clock | None = None
         self.t = 0.0
-        self._tasks_sent: str = ""
+        self._tasks_sent: tuple[TaskRecord, ...] | None = None
         self.steps_done = 0
 
     # -- wiring ----------------------------------------------------------------------------------
@@ -119,11 +120,10 @@ class AgentProcess:
     def _publish_tasks(self, t: float, force: bool = False) -> None:
         """Publish the task sets when they change, and every ``TASKS_EVERY`` steps for consoles
         and viewers that join late."""
-        records = [task_record(task) for task in self.node.planner.tasks.all()]
-        text = json.dumps(records)
-        if force or text != self._tasks_sent:
-            self.bus.publish(self.keys.tasks(self.agent_id), TaskList(self.agent_id, t, text))
-            self._tasks_sent = text
+        records = records_of(self.node.planner.tasks.all())
+        if force or records != self._tasks_sent:
+            self.bus.publish(self.keys.tasks(self.agent_id), TaskList(self.agent_id, t, records))
+            self._tasks_sent = records
 
     # -- inputs ------------------------------------------------------------------------------
 

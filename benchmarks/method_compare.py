@@ -25,7 +25,7 @@ from rich.table import Table
 from stlfleet.planner.evaluation import percentiles, task_from_record
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.planner.stl import Trace
-from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.runlog.write import RunRecorder
 from stlfleet.sim.inprocess import InProcessFleet
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -23,7 +23,7 @@ from rich.progress import Progress
 from rich.table import Table
 from stlfleet.planner.evaluation import percentiles
 from stlfleet.planner.scenario import load_scenario
-from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.runlog.write import RunRecorder
 from stlfleet.sim.inprocess import InProcessFleet
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -42,7 +42,6 @@ from stlfleet.planner.commands import (
     command_tasks,
     parse_command,
 )
-from stlfleet.planner.evaluation import task_from_record
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Task
 from stlfleet.planner.validation import place_problem, unreachable_reason
@@ -50,6 +49,7 @@ from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
 from stlfleet.protocol.routing import misrouted
+from stlfleet.runlog.tasks import tasks_of
 
 __all__ = [
     "AckNotice",
@@ -373,11 +373,8 @@ class FleetState:
 
     def _on_tasks(self, msg: TaskList, key: str) -> None:
         try:
-            records = json.loads(msg.tasks)
-            if not isinstance(records, list):
-                raise ValueError("not a list")
-            tasks = tuple(task_from_record(r) for r in records)
-        except (ValueError, KeyError, TypeError, IndexError) as exc:
+            tasks = tasks_of(msg.tasks)
+        except ValueError as exc:  # a task the planner refuses (its window)
             self.drops.drop("bad_tasks", key, str(exc))
             return
         with self._lock:

@@ -9,7 +9,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from stlfleet.planner.evaluation import task_from_record
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.keys import Keys
@@ -24,8 +23,10 @@ from stlfleet.protocol.messages import (
     TaskList,
     Telemetry,
 )
+from stlfleet.protocol.records import TaskRecord
 from stlfleet.protocol.transport import Inbox, ZenohBus
-from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.runlog.tasks import tasks_of
+from stlfleet.runlog.write import RunRecorder
 
 log = logging.getLogger("stlfleet.recorder")
 
@@ -46,7 +47,7 @@ class FleetRecorder:
         self.scenario, self.bus, self.keys, self.rec = scenario, bus, keys, recorder
         self.inbox = Inbox(maxsize=200_000)
         self.drops = DropCounter()
-        self.tasks: dict[int, list[dict[str, Any]]] = {}
+        self.tasks: dict[int, tuple[TaskRecord, ...]] = {}
         self.clock: Clock | None = None
         self.last_pose_t: dict[str, float] = {}
         for expr in (
@@ -109,10 +110,7 @@ class FleetRecorder:
                 {"t": self.clock.t if self.clock else 0.0, "kind": "ack", **msg.__dict__}
             )
         elif isinstance(msg, TaskList):
-            try:
-                self.tasks[msg.agent] = json.loads(msg.tasks)
-            except ValueError:
-                log.warning("agent %d sent an unreadable task list", msg.agent)
+            self.tasks[msg.agent] = msg.tasks
         elif isinstance(msg, HumanCommand):
             self.rec.event(
                 {
@@ -133,5 +131,5 @@ class FleetRecorder:
             self.rerun.rec.disconnect()
         final = {}
         for agent, records in self.tasks.items():
-            final[agent] = [task_from_record(r) for r in records]
+            final[agent] = list(tasks_of(records))
         return self.rec.finish(self.scenario, final)

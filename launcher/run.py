@@ -28,7 +28,7 @@ from stlfleet.launcher.recorder import FleetRecorder
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
-from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.runlog.write import RunRecorder
 
 log = logging.getLogger("stlfleet.run")
 

@@ -1,7 +1,8 @@
 """The msgpack codec of stlfleet messages: bytes ⇄ validated frozen dataclasses.
 
 Wire format: a msgpack map ``{"v": SCHEMA_VERSION, "type": <class name>, "body": {field: value}}``.
-Tuples travel as arrays, dicts as maps. Decoding checks every field against the dataclass
+Tuples travel as arrays, dicts as maps, a nested frozen dataclass (``protocol.records``) as the map
+of its fields. Decoding checks every field against the dataclass
 annotations (``protocol.messages``) and raises a :class:`DecodeError` subclass naming the field;
 no other exception ever leaves :func:`decode`, whatever the bytes. Pure: stdlib and msgpack only.
 """
@@ -249,10 +250,57 @@ def _optional(inner: _Check) -> _Check:
     return check
 
 
+def _nested(cls: type) -> _Check:
+    """A frozen dataclass inside a message (a :class:`~protocol.records.TaskRecord`): a map of
+    its fields on the wire, validated like a message body; errors name the nested field."""
+
+    spec = _spec(cls)
+
+    def check(value: Any) -> Any:
+        if isinstance(value, cls):  # encoding: validate the instance's fields
+            value = {f.name: getattr(value, f.name) for f in dataclasses.fields(cls)}
+        if not isinstance(value, Mapping):
+            raise _FieldError(
+                WrongType, f"expected map of {cls.__name__}, got {_tname(value)} {_short(value)}"
+            )
+        for name in value:
+            if name not in spec.checks:
+                raise _FieldError(UnknownField, f"unknown field {_short(name)}")
+        for name in sorted(spec.required - value.keys()):
+            err = _FieldError(MissingField, "missing required field")
+            err.path.append(f".{name}")
+            raise err
+        kwargs = {}
+        for name, inner in spec.checks.items():
+            if name in value:
+                try:
+                    kwargs[name] = inner(value[name])
+                except _FieldError as exc:
+                    exc.path.append(f".{name}")
+                    raise
+        try:
+            return cls(**kwargs)
+        except (TypeError, ValueError) as exc:  # its __post_init__ refused the values
+            raise _FieldError(WrongType, f"invalid {cls.__name__}: {exc}") from None
+
+    return check
+
+
+def _packable(value: Any) -> Any:
+    """msgpack ``default`` hook: a nested dataclass goes on the wire as the map of its fields."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+    raise TypeError(f"cannot pack {_tname(value)}")
+
+
 def _build(annotation: Any) -> _Check:
     """A validator for one field annotation; TypeError for an annotation the codec cannot carry."""
     if annotation in _SCALARS:
         return _SCALARS[annotation]
+    if dataclasses.is_dataclass(annotation) and isinstance(annotation, type):
+        if not annotation.__dataclass_params__.frozen:  # type: ignore[attr-defined]
+            raise TypeError(f"codec carries frozen dataclasses only, not {annotation!r}")
+        return _nested(annotation)
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
     if origin is tuple:
@@ -339,7 +387,9 @@ def encode(msg: Any) -> bytes:
     body = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
     try:
         body = _validate_body(spec, type_name, body)
-        data = msgpack.packb({"v": SCHEMA_VERSION, "type": type_name, "body": body})
+        data = msgpack.packb(
+            {"v": SCHEMA_VERSION, "type": type_name, "body": body}, default=_packable
+        )
     except DecodeError as exc:
         raise EncodeError(str(exc)) from exc
     except (OverflowError, ValueError, TypeError) as exc:  # int beyond 64 bits, lone surrogate

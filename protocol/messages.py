@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from stlfleet.protocol.records import TaskRecord
+
 SCHEMA_VERSION = 1
 
 
@@ -163,12 +165,12 @@ class Event:
 
 @dataclass(frozen=True)
 class TaskList:
-    """Agent ``agent``'s task sets Φ_H, Φ_S at mission time ``t``, as a JSON list of task records
-    (the ``tasks.json`` format), published whenever they change."""
+    """Agent ``agent``'s task sets Φ_H, Φ_S at mission time ``t``, one record per task (the
+    entries of ``tasks.json``, unscored), published whenever they change."""
 
     agent: int
     t: float
-    tasks: str
+    tasks: tuple[TaskRecord, ...]
 
 
 @dataclass(frozen=True)

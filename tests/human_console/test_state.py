@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -21,12 +22,12 @@ from stlfleet.human_console.state import (
     parse_allocation,
     understand,
 )
-from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.planner.stl import Predicate, Task
 from stlfleet.protocol.codec import encode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Ack, Clock, Event, Pose, TaskList, Telemetry
+from stlfleet.runlog.tasks import records_of
 
 ROOT = Path(__file__).resolve().parents[2]
 SC = load_scenario(ROOT / "scenarios" / "vineyard.toml")
@@ -302,14 +303,15 @@ def test_task_lists_replace_the_scenario_tasks() -> None:
     assert [t.uid for t in initial.soft] == ["a2:s0", "a2:s1"]
     assert state.work_end(2, 45.0) == 60.0 and state.work_end(2, 70.0) == 70.0
     extra = Task("F", Predicate("reach", (3.2, 4.0), 0.6), 60.0, 75.0, label="human", uid="c:s:0")
-    records = [task_record(t) for t in (*initial.tasks, extra)]
-    state.on_message(KEYS.tasks(2), TaskList(2, 46.0, json.dumps(records)))
+    records = records_of((*initial.tasks, extra))
+    state.on_message(KEYS.tasks(2), TaskList(2, 46.0, records))
     now = state.tasks(2)
     assert now.source == "agent" and now.t == 46.0 and len(now.tasks) == 13
     assert state.work_end(2, 45.0) == 75.0
-    # a garbled list is dropped and the last good one kept
-    state.on_message(KEYS.tasks(2), TaskList(2, 47.0, "[{not json"))
-    state.on_message(KEYS.tasks(2), TaskList(2, 47.0, json.dumps([{"kind": "F"}])))
+    # a list with a task the planner refuses (its window) is dropped and the last good one kept
+    for window in ((75.0, 60.0), (-1.0, 5.0)):
+        bad = replace(records[-1], window=window)
+        state.on_message(KEYS.tasks(2), TaskList(2, 47.0, (*records[:-1], bad)))
     assert state.tasks(2).t == 46.0 and state.drops.total == 2
 
 

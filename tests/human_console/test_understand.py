@@ -3,17 +3,16 @@ of what was understood with windows in mission time (section IV rules i–iii)."
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 
 import pytest
 from stlfleet.human_console.render import render_error, render_understood
 from stlfleet.human_console.state import understand
 from stlfleet.planner.commands import CommandError
-from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import Obstacle, Place, Scenario
 from stlfleet.planner.stl import Predicate, Task
 from stlfleet.protocol.messages import Pose, TaskList
+from stlfleet.runlog.tasks import records_of
 
 from tests.human_console.test_state import KEYS, SC, make_state
 
@@ -246,8 +245,8 @@ def test_later_depends_on_each_agents_work_end() -> None:
 def test_later_follows_the_published_task_list() -> None:
     state, _ = make_state(t=45.0)
     extra = Task("F", Predicate("reach", (3.2, 2.3), 0.2), 80.0, 95.0, label="shelf 12", uid="x")
-    records = [task_record(t) for t in (*state.tasks(2).tasks, extra)]
-    state.on_message(KEYS.tasks(2), TaskList(2, 45.0, json.dumps(records)))
+    records = records_of((*state.tasks(2).tasks, extra))
+    state.on_message(KEYS.tasks(2), TaskList(2, 45.0, records))
     u = understand("agent 2 go to shelf 4 later", SC, state)
     assert [p.describe() for p in u.placed] == ["F[95,110] reach shelf 4 r=0.2 (soft)"]
 

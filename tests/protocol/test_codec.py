@@ -43,10 +43,21 @@ from stlfleet.protocol.messages import (
     Plan,
     Pose,
     RawPose,
+    TaskList,
     Telemetry,
 )
+from stlfleet.protocol.records import PredicateRecord, TaskRecord
 
 ALL_TYPES = list(MESSAGE_TYPES.values())
+TASK = TaskRecord(
+    kind="F",
+    predicate=PredicateRecord("reach", (3.2, 4.0), 0.6, body="human"),
+    window=(75.0, 90.0),
+    hard=False,
+    origin="one agent follow me later",
+    label="human",
+    uid="script-2:s:0",
+)
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
 settings.register_profile(
     "codec", deadline=None, suppress_health_check=[HealthCheck.too_slow], max_examples=60
@@ -77,12 +88,29 @@ def strategy_for(annotation: Any) -> st.SearchStrategy[Any]:
     if type(None) in args:
         (inner,) = [a for a in args if a is not type(None)]
         return st.none() | strategy_for(inner)
+    if dataclasses.is_dataclass(annotation):  # a nested record (protocol.records)
+        return message_strategy(annotation)
     raise AssertionError(f"no strategy for {annotation!r}")
+
+
+# fields whose values a record's __post_init__ restricts
+RESTRICTED = {
+    (PredicateRecord, "type"): st.sampled_from(["reach", "avoid"]),
+    (TaskRecord, "kind"): st.sampled_from(["F", "G"]),
+}
 
 
 def message_strategy(cls: type) -> st.SearchStrategy[Any]:
     hints = typing.get_type_hints(cls)
-    return st.builds(cls, **{f.name: strategy_for(hints[f.name]) for f in dataclasses.fields(cls)})
+    return st.builds(
+        cls,
+        **{
+            f.name: RESTRICTED[(cls, f.name)]
+            if (cls, f.name) in RESTRICTED
+            else strategy_for(hints[f.name])
+            for f in dataclasses.fields(cls)
+        },
+    )
 
 
 any_message = st.sampled_from(ALL_TYPES).flatmap(message_strategy)
@@ -533,3 +561,65 @@ def test_constructed_objects_are_the_message_classes() -> None:
         MValue(1, 2, 0.0, 1.0, 0.5, 0.5),
     ):
         assert decode(encode(msg)) == msg
+
+
+# --------------------------------------------------------------------------------------------
+# task records nested in TaskList
+
+
+def test_task_list_carries_task_records() -> None:
+    msg = TaskList(agent=2, t=45.0, tasks=(TASK, dataclasses.replace(TASK, robustness=0.5)))
+    back = decode(encode(msg), TaskList)
+    assert back == msg and isinstance(back.tasks[0], TaskRecord)
+    assert isinstance(back.tasks[0].predicate, PredicateRecord)
+    body = msgpack.unpackb(encode(msg))["body"]
+    assert body["tasks"][0]["predicate"] == {
+        "type": "reach",
+        "center": [3.2, 4.0],
+        "radius": 0.6,
+        "body": "human",
+    }
+
+
+def _task_body(**change: Any) -> dict[str, Any]:
+    task = {**body_of(TASK), "predicate": body_of(TASK.predicate)}
+    for key, value in change.items():
+        if key.startswith("predicate."):
+            task["predicate"][key.removeprefix("predicate.")] = value
+        else:
+            task[key] = value
+    return {"agent": 2, "t": 45.0, "tasks": [task]}
+
+
+@pytest.mark.parametrize(
+    ("change", "error", "where"),
+    [
+        ({"window": [75.0]}, WrongType, "TaskList.tasks[0].window"),
+        ({"predicate.radius": "wide"}, WrongType, "TaskList.tasks[0].predicate.radius"),
+        ({"predicate.center": [math.nan, 1.0]}, NonFinite, "TaskList.tasks[0].predicate.center[0]"),
+        ({"hard": None}, WrongType, "TaskList.tasks[0].hard"),
+        ({"kind": "X"}, WrongType, "TaskList.tasks[0]: invalid TaskRecord"),
+        ({"predicate.type": "near"}, WrongType, "TaskList.tasks[0].predicate: invalid"),
+        ({"colour": "red"}, UnknownField, "TaskList.tasks[0]: unknown field 'colour'"),
+    ],
+)
+def test_bad_task_records_name_the_nested_field(
+    change: dict[str, Any], error: type[DecodeError], where: str
+) -> None:
+    with pytest.raises(error) as exc:
+        decode(raw("TaskList", _task_body(**change)))
+    assert str(exc.value).startswith(where)
+    assert exc.value.field == "tasks"
+
+
+def test_missing_nested_field_is_named() -> None:
+    body = _task_body()
+    del body["tasks"][0]["predicate"]["radius"]
+    with pytest.raises(MissingField, match=r"TaskList\.tasks\[0\]\.predicate\.radius"):
+        decode(raw("TaskList", body))
+
+
+def test_encode_refuses_an_invalid_nested_record() -> None:
+    bad = dataclasses.replace(TASK, window=(math.inf, 90.0))
+    with pytest.raises(EncodeError, match=r"TaskList\.tasks\[0\]\.window\[0\]"):
+        encode(TaskList(2, 45.0, (bad,)))

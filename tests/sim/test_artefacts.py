@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.protocol.messages import Telemetry
-from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.runlog.write import RunRecorder
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 10

@@ -17,7 +17,6 @@ from pathlib import Path
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
-from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
@@ -31,6 +30,7 @@ from stlfleet.protocol.messages import (
     Telemetry,
 )
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
+from stlfleet.runlog.tasks import records_of
 from stlfleet.viewer import view_main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -107,8 +107,8 @@ def play_fleet(bus: ZenohBus, keys: Keys) -> None:
     # keys are not ordered with each other on the wire: what a step's telemetry needs
     # (task lists, the priority order, the poses) goes out first, with a pause
     for a in sc.agents:
-        records = [task_record(t) for t in sc.obstacle_tasks(end) + sc.human_task(end) + a.tasks]
-        bus.publish(keys.tasks(a.id), TaskList(a.id, 0.0, json.dumps(records)))
+        records = records_of(sc.obstacle_tasks(end) + sc.human_task(end) + a.tasks)
+        bus.publish(keys.tasks(a.id), TaskList(a.id, 0.0, records))
         detail = json.dumps({"order": [2, 3, 1], "m": {"1": 3.0, "2": 1.0, "3": 2.0}})
         bus.publish(keys.event(a.id), Event(a.id, 0.0, "priority", detail))
     time.sleep(0.1)
