@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -19,15 +20,11 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Rectangle
 from matplotlib.patheffects import withStroke
-from stlfleet.report.build import (
-    AVOID_HARD,
-    HUMAN_SOFT,
-    OBSTACLE_HARD,
-    ORIGINAL_SOFT,
-    RunData,
-    cbf_lines,
-    command_texts,
-)
+from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.stl import HARD_AGENT, HARD_HUMAN, HARD_OBSTACLE, SOFT_HUMAN, SOFT_ORIGINAL
+from stlfleet.protocol.events import CommandSent, CommandUnderstood
+from stlfleet.report.analysis import CbfLine, cbf_lines, command_texts
+from stlfleet.report.run import RunData
 
 DPI = 130
 HUMAN_COLOR = "#222222"
@@ -54,9 +51,8 @@ def _command_times(run: RunData) -> list[tuple[float, str]]:
     texts = command_texts(run)
     seen: dict[str, float] = {}
     for e in run.events:
-        if e["kind"] in ("command_sent", "command") and "command_id" in e:
-            cid = str(e["command_id"])
-            seen[cid] = min(seen.get(cid, math.inf), e["t"])
+        if isinstance(e, CommandSent | CommandUnderstood):
+            seen[e.command_id] = min(seen.get(e.command_id, math.inf), e.t)
     return sorted((t, texts.get(cid, cid)) for cid, t in seen.items())
 
 
@@ -65,6 +61,23 @@ def plot_trajectories(run: RunData, path: Path) -> None:
     w, h = s.arena.width, s.arena.height
     fig = _new_figure(9.0, 7.6)
     ax = fig.add_axes((0.07, 0.07, 0.6, 0.87))
+    _draw_arena(ax, s)
+    handles = _draw_paths(ax, run)
+    _legend(ax, handles, s)
+    ax.set_xlim(-0.15, w + 0.15)
+    ax.set_ylim(-0.15, h + 0.15)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(True, color="#eeeeee", lw=0.6, zorder=0)
+    ax.set_axisbelow(True)
+    ax.set_title(f"{s.name}: trajectories, t = 0–{run.duration:g} s", fontsize=11)
+    _save(fig, path)
+
+
+def _draw_arena(ax: Any, s: Scenario) -> None:
+    """The arena outline and wall margin, the poles with their clearance discs, the shelves."""
+    w, h = s.arena.width, s.arena.height
     ax.add_patch(Rectangle((0, 0), w, h, fill=False, edgecolor="black", lw=1.6, zorder=1))
     m = s.arena.wall_margin
     if m > 0:
@@ -114,6 +127,10 @@ def plot_trajectories(run: RunData, path: Path) -> None:
             path_effects=HALO,
         )
 
+
+def _draw_paths(ax: Any, run: RunData) -> list[Any]:
+    """The robots' and the human's paths with start and end markers; their legend handles."""
+    s = run.scenario
     handles = []
     for a in s.agents:
         samples = run.trajectories.get(a.body)
@@ -154,7 +171,12 @@ def plot_trajectories(run: RunData, path: Path) -> None:
                 )
             )
             handles.append(Line2D([], [], color=HUMAN_COLOR, lw=1.6, ls="--", label="human"))
-    handles += [
+    return handles
+
+
+def _legend(ax: Any, handles: list[Any], s: Scenario) -> None:
+    handles = [
+        *handles,
         Line2D([], [], ls="", marker="o", color="grey", mec="white", ms=11, label="start (id)"),
         Line2D([], [], ls="", marker="^", color="grey", mec="black", ms=10, label="end"),
         Line2D([], [], ls="", marker="s", color="#5b3a1a", ms=6, label="pole"),
@@ -170,83 +192,52 @@ def plot_trajectories(run: RunData, path: Path) -> None:
     ax.legend(
         handles=handles, loc="upper left", bbox_to_anchor=(1.03, 1.0), fontsize=9, frameon=False
     )
-    ax.set_xlim(-0.15, w + 0.15)
-    ax.set_ylim(-0.15, h + 0.15)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.grid(True, color="#eeeeee", lw=0.6, zorder=0)
-    ax.set_axisbelow(True)
-    ax.set_title(f"{s.name}: trajectories, t = 0–{run.duration:g} s", fontsize=11)
-    _save(fig, path)
 
 
-GROUP_TITLES = {
-    ORIGINAL_SOFT: "(a) original soft tasks",
-    HUMAN_SOFT: "(b) human soft tasks",
-    OBSTACLE_HARD: "(c) obstacle hard tasks (min over poles)",
-    AVOID_HARD: "(d) agent & human avoidance, hard",
-}
+ROWS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("(a) original soft tasks", (SOFT_ORIGINAL,)),
+    ("(b) human soft tasks", (SOFT_HUMAN,)),
+    ("(c) obstacle hard tasks (min over poles)", (HARD_OBSTACLE,)),
+    ("(d) agent & human avoidance, hard", (HARD_HUMAN, HARD_AGENT)),
+)
+"""The rows of the CBF figure (Fig. 4): a title and the task groups drawn in it."""
+
+_AVOID_ROW = ROWS[-1][0]
+
+
+def _rows(run: RunData) -> dict[str, list[CbfLine]]:
+    groups = cbf_lines(run)
+    out = {}
+    for title, members in ROWS:
+        lines = [line for g in members for line in groups[g]]
+        if len(members) > 1:
+            lines.sort(key=lambda line: (line.agent, line.style))
+        out[title] = lines
+    return out
+
+
+CBF_NOTE = (
+    "b = h(x) − γ(t) from the agents' telemetry (gaps: task not engaged); b < 0 shaded; "
+    "dotted verticals: human commands.\nRow (d): dashed = avoid the human (HC3, hard CBF); "
+    "dash-dot = hard tasks from commands; "
+    "solid = ‖p_i − p_j‖ − d_safe to the nearest higher-priority agent j (δ_j < δ_i), from "
+    "the trajectories\n(the safe-tunnel tasks are not in the telemetry; none while agent i "
+    "has the highest priority)."
+)
 
 
 def plot_cbf(run: RunData, path: Path) -> None:
-    groups = cbf_lines(run)
+    groups = _rows(run)
     fig = _new_figure(12.0, 11.0)
     axes = fig.subplots(len(groups), 1, sharex=True)
     fig.subplots_adjust(left=0.07, right=0.70, top=0.94, bottom=0.105, hspace=0.2)
     t_end = max(run.duration, 1e-9)
     cmds = _command_times(run)
     for ax, (group, lines) in zip(axes, groups.items(), strict=True):
-        per_agent: dict[int, int] = {}
-        for line in lines:
-            k = per_agent.get(line.agent, 0)
-            per_agent[line.agent] = k + 1
-            style = line.style if group == AVOID_HARD else LINESTYLES[k % len(LINESTYLES)]
-            ax.plot(
-                line.t,
-                line.values,
-                ls=style,
-                color=agent_color(run, line.agent),
-                lw=1.3,
-                label=f"A{line.agent} {line.label}"
-                + ("" if np.isfinite(line.values).any() else " (none in this run)"),
-            )
-        ax.axhline(0.0, color="black", lw=1.0, zorder=1)
-        finite = np.concatenate(
-            [ln.values[np.isfinite(ln.values)] for ln in lines] or [np.empty(0)]
-        )
-        if finite.size:
-            lo, hi = float(finite.min()), float(finite.max())
-            pad = 0.08 * max(hi - lo, 0.1)
-            ax.set_ylim(min(lo, 0.0) - pad, max(hi, 0.0) + pad)
-        else:
-            ax.set_ylim(-0.5, 0.5)
-            ax.text(
-                0.5,
-                0.75,
-                "no tasks of this group in the run",
-                transform=ax.transAxes,
-                ha="center",
-                va="center",
-                color="grey",
-            )
-        ax.axhspan(ax.get_ylim()[0], 0.0, color="#ffe5e5", zorder=0)
+        _cbf_row(ax, run, group, lines)
         for t, _ in cmds:
             ax.axvline(t, color="#7f7f7f", lw=0.9, ls=":", zorder=1)
-        ax.set_title(GROUP_TITLES[group], loc="left", fontsize=10)
-        ax.set_ylabel("CBF b" if group != AVOID_HARD else "b / margin (m)")
-        ax.grid(True, color="#eeeeee", lw=0.6)
         ax.set_xlim(0.0, t_end)
-        if lines:
-            ncol = 2 if len(lines) > 10 else 1
-            ax.legend(
-                loc="upper left",
-                bbox_to_anchor=(1.01, 1.02),
-                fontsize=7,
-                frameon=False,
-                ncol=ncol,
-                handlelength=2.6,
-            )
     by_time: dict[float, list[int]] = {}
     for k, (t, _) in enumerate(cmds, start=1):
         by_time.setdefault(round(t, 3), []).append(k)
@@ -262,21 +253,57 @@ def plot_cbf(run: RunData, path: Path) -> None:
             va="bottom",
         )
     axes[-1].set_xlabel("mission time t (s)")
-    fig.text(
-        0.07,
-        0.012,
-        "b = h(x) − γ(t) from the agents' telemetry (gaps: task not engaged); b < 0 shaded; "
-        "dotted verticals: human commands.\nRow (d): dashed = avoid the human (HC3, hard CBF); "
-        "dash-dot = hard tasks from commands; "
-        "solid = ‖p_i − p_j‖ − d_safe to the nearest higher-priority agent j (δ_j < δ_i), from "
-        "the trajectories\n(the safe-tunnel tasks are not in the telemetry; none while agent i "
-        "has the highest priority).",
-        fontsize=7.5,
-        color="#444444",
-        va="bottom",
-    )
+    fig.text(0.07, 0.012, CBF_NOTE, fontsize=7.5, color="#444444", va="bottom")
     fig.suptitle(f"{run.scenario.name}: CBF evolution (cf. Fig. 4)", fontsize=12)
     _save(fig, path)
+
+
+def _cbf_row(ax: Any, run: RunData, group: str, lines: list[CbfLine]) -> None:
+    """One row of the CBF figure: its curves, the zero line, b < 0 shaded, its legend."""
+    per_agent: dict[int, int] = {}
+    for line in lines:
+        k = per_agent.get(line.agent, 0)
+        per_agent[line.agent] = k + 1
+        style = line.style if group == _AVOID_ROW else LINESTYLES[k % len(LINESTYLES)]
+        ax.plot(
+            line.t,
+            line.values,
+            ls=style,
+            color=agent_color(run, line.agent),
+            lw=1.3,
+            label=f"A{line.agent} {line.label}"
+            + ("" if np.isfinite(line.values).any() else " (none in this run)"),
+        )
+    ax.axhline(0.0, color="black", lw=1.0, zorder=1)
+    finite = np.concatenate([ln.values[np.isfinite(ln.values)] for ln in lines] or [np.empty(0)])
+    if finite.size:
+        lo, hi = float(finite.min()), float(finite.max())
+        pad = 0.08 * max(hi - lo, 0.1)
+        ax.set_ylim(min(lo, 0.0) - pad, max(hi, 0.0) + pad)
+    else:
+        ax.set_ylim(-0.5, 0.5)
+        ax.text(
+            0.5,
+            0.75,
+            "no tasks of this group in the run",
+            transform=ax.transAxes,
+            ha="center",
+            va="center",
+            color="grey",
+        )
+    ax.axhspan(ax.get_ylim()[0], 0.0, color="#ffe5e5", zorder=0)
+    ax.set_title(group, loc="left", fontsize=10)
+    ax.set_ylabel("CBF b" if group != _AVOID_ROW else "b / margin (m)")
+    ax.grid(True, color="#eeeeee", lw=0.6)
+    if lines:
+        ax.legend(
+            loc="upper left",
+            bbox_to_anchor=(1.01, 1.02),
+            fontsize=7,
+            frameon=False,
+            ncol=2 if len(lines) > 10 else 1,
+            handlelength=2.6,
+        )
 
 
 def plot_solve_times(run: RunData, path: Path) -> None:

@@ -26,6 +26,7 @@ from stlfleet.protocol.records import (
     json_bool,
     json_field,
     json_int,
+    json_key_id,
     json_number,
     json_object,
     json_str,
@@ -98,8 +99,9 @@ class AgentSummary:
         return {k: getattr(self, k) for k in HARD_COUNTS}
 
     def with_counts(self, counted: Mapping[str, int]) -> AgentSummary:
-        """The summary with the :data:`HARD_COUNTS` it lacks (None) taken from ``counted``."""
-        missing = {k: int(counted[k]) for k in HARD_COUNTS if getattr(self, k) is None}
+        """The summary with the :data:`HARD_COUNTS` it lacks (None) taken from ``counted`` (0
+        where that has none)."""
+        missing = {k: int(counted.get(k, 0)) for k in HARD_COUNTS if getattr(self, k) is None}
         return replace(self, **missing) if missing else self
 
     def to_json(self) -> dict[str, Any]:
@@ -125,15 +127,15 @@ class AgentSummary:
         def num(key: str) -> float:
             return json_number(json_field(a, key, where, name), where, f"{name}.{key}")
 
-        def count(key: str, default: int | None) -> int | None:
-            v = a.get(key)
+        def count(key: str, default: int | None, required: bool = False) -> Any:
+            v = json_field(a, key, where, name) if required else a.get(key)
             if v is None:
                 return default
-            return json_int(json_number(v, where, f"{name}.{key}"), where, f"{name}.{key}")
+            return json_int(v, where, f"{name}.{key}")
 
         return cls(
-            tasks_met=json_int(num("tasks_met"), where, f"{name}.tasks_met"),
-            tasks_total=json_int(num("tasks_total"), where, f"{name}.tasks_total"),
+            tasks_met=count("tasks_met", None, required=True),
+            tasks_total=count("tasks_total", None, required=True),
             min_obstacle_distance=num("min_obstacle_distance"),
             min_agent_distance=num("min_agent_distance"),
             min_human_distance=num("min_human_distance"),
@@ -144,7 +146,7 @@ class AgentSummary:
             step_ms=Percentiles.from_json(a.get("step_ms", {}), where, f"{name}.step_ms"),
             iterations=Percentiles.from_json(a.get("iterations", {}), where, f"{name}.iterations"),
             solver_failures=count("solver_failures", 0) or 0,
-            fallbacks=json_int(num("fallbacks"), where, f"{name}.fallbacks"),
+            fallbacks=count("fallbacks", None, required=True),
             **{k: count(k, None) for k in HARD_COUNTS},
         )
 
@@ -196,13 +198,11 @@ class RunSummary:
             scenario=json_str(json_field(s, "scenario", where, root), where, "scenario"),
             duration=json_number(json_field(s, "duration", where, root), where, "duration"),
             agents={
-                json_int(aid, where, f"agents.{aid}: agent id"): AgentSummary.from_json(
+                json_key_id(aid, where, f"agents.{aid}"): AgentSummary.from_json(
                     a, where, f"agents.{aid}"
                 )
                 for aid, a in agents.items()
             },
             passed=json_bool(json_field(s, "pass", where, root), where, "pass"),
-            hard_violations=None
-            if total is None
-            else json_int(json_number(total, where, "hard_violations"), where, "hard_violations"),
+            hard_violations=None if total is None else json_int(total, where, "hard_violations"),
         )

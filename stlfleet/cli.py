@@ -12,7 +12,6 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
-from rich.text import Text
 
 app = typer.Typer(
     help="stlfleet: coordinate a robot fleet under Signal Temporal Logic tasks, "
@@ -34,35 +33,13 @@ def _load(path: Path):
 
 
 def _summary_table(summary: dict) -> Table:
-    """The run's summary as a table: one row per agent, hard violations in red."""
-    table = Table(title=f"{summary['scenario']} — {'PASS' if summary['pass'] else 'FAIL'}")
-    for col in (
-        "agent",
-        "tasks met",
-        "min pole (m)",
-        "min agent (m)",
-        "min human (m)",
-        "solve p50/p99/max (ms)",
-        "fallbacks",
-        "hard viol.",
-        "filtered/brake",
-    ):
-        table.add_column(col, justify="right")
-    for aid, a in summary["agents"].items():
-        s = a["solve_ms"]
-        n_viol = int(a.get("hard_violations", 0))
-        table.add_row(
-            aid,
-            f"{a['tasks_met']}/{a['tasks_total']}",
-            f"{a['min_obstacle_distance']:.3f}",
-            f"{a['min_agent_distance']:.3f}",
-            f"{a['min_human_distance']:.3f}" if isinstance(a["min_human_distance"], float) else "-",
-            f"{s['p50']:.1f}/{s['p99']:.1f}/{s['max']:.1f}",
-            str(a["fallbacks"]),
-            Text(str(n_viol), style="bold red" if n_viol else ""),
-            f"{a.get('filtered_steps', 0)}/{a.get('brake_steps', 0)}",
-        )
-    return table
+    """The run's summary (the ``summary.json`` object) as a table: one row per agent (the
+    rows of :func:`runlog.table.summary_table`), broken limits and hard violations in red."""
+    from stlfleet.runlog.summary import RunSummary
+    from stlfleet.runlog.table import summary_table
+
+    run = RunSummary.from_json(summary, "summary")
+    return summary_table(run).rich(f"{run.scenario} — {'PASS' if run.passed else 'FAIL'}")
 
 
 def _print_summary(summary: dict) -> None:

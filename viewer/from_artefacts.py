@@ -1,6 +1,6 @@
 """Replay a finished stlfleet run's artefacts into a Rerun recording (post-mortems, reports).
 
-A run directory (``stlfleet simulate`` / ``stlfleet run``, see ``sim.artefacts``) holds
+A run directory (``stlfleet simulate`` / ``stlfleet run``, see ``runlog.write``) holds
 ``trajectories.csv`` (poses every Δt), ``telemetry.jsonl`` (every agent step, with its hard
 violations, safety layer and yielding), ``events.jsonl`` (commands, allocations, acks, priority
 changes, fallbacks, hard violations, brakes, deadlocks) and ``tasks.json`` (every agent's final
@@ -13,117 +13,113 @@ Not in the artefacts, hence not in a replay: the predicted plans and safe tunnel
 them) and the ``wall`` timeline. ``tasks.json`` records written before uids were recorded get
 their uid back from the scenario's and allocation's uid patterns, so the CBFs are grouped by
 their records.
+
+The files are read with :mod:`runlog.read`, leniently: a missing file replays as an empty one
+and a line that does not read (the cut last line of a run killed halfway) is skipped and listed
+in the result's ``skipped``.
 """
 
 from __future__ import annotations
 
-import csv
-import json
-import math
+import dataclasses
 from collections import defaultdict
-from collections.abc import Callable, Iterator, Mapping
-from dataclasses import fields
+from collections.abc import Callable, Iterable, Sequence
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 import rerun as rr
 from stlfleet.planner.scenario import Scenario, load_scenario
+from stlfleet.protocol.events import RunEvent, to_record
 from stlfleet.protocol.messages import Clock, Pose, TaskList, Telemetry
+from stlfleet.protocol.records import TaskRecord
+from stlfleet.runlog.read import read_events, read_tasks, read_telemetry, read_trajectories
 from stlfleet.viewer.blueprint import fleet_blueprint
 from stlfleet.viewer.live import FleetLogger, make_recording
 
 __all__ = ["read_task_lists", "rrd_from_artefacts"]
 
-_TELEMETRY_FIELDS = {f.name for f in fields(Telemetry)}
-
-
-def _number(v: Any) -> float:
-    """A JSON number of the artefacts (``sim.artefacts._jsonable``: NaN → null, ±inf → text)."""
-    if v is None:
-        return math.nan
-    if v == "inf":
-        return math.inf
-    if v == "-inf":
-        return -math.inf
-    return float(v)
-
-
-def _telemetry(row: Mapping[str, Any]) -> Telemetry:
-    """A ``telemetry.jsonl`` row as the Telemetry it was; fields a row lacks (files written
-    before ``violation``, ``safety`` and ``yielding`` were recorded) take their defaults."""
-    kw = {k: v for k, v in row.items() if k in _TELEMETRY_FIELDS}
-    for name in ("t", "solve_ms", "eps_h", "eps_s", "m", "b_hard", "step_ms", "exchange_ms"):
-        if name in kw:
-            kw[name] = _number(kw[name])
-    kw["cbf"] = {str(k): _number(v) for k, v in dict(kw.get("cbf") or {}).items()}
-    for name in ("status", "fallback", "violation", "safety"):
-        if name in kw:
-            kw[name] = "" if kw[name] is None else str(kw[name])
-    if "yielding" in kw:
-        kw["yielding"] = int(kw["yielding"] or 0)
-    return Telemetry(**kw)
-
 
 def read_task_lists(
-    run_dir: str | Path, scenario: Scenario, events: list[dict[str, Any]] | None = None
-) -> dict[int, list[dict[str, Any]]]:
-    """Every agent's final task records from ``tasks.json``, each with its ``uid`` (restored
-    when missing: ``obstacle:<name>``, ``human:avoid``, ``a<i>:s<k>``, and ``<command>:s|h:<k>``
-    for the tasks of the human command whose text is the record's origin)."""
+    run_dir: str | Path, scenario: Scenario, events: Iterable[RunEvent] = ()
+) -> dict[int, tuple[TaskRecord, ...]]:
+    """Every agent's final task records from ``tasks.json`` (none when the file is missing),
+    each with its ``uid`` (restored when missing: ``obstacle:<name>``, ``human:avoid``,
+    ``a<i>:s<k>``, and ``<command>:s|h:<k>`` for the tasks of the human command whose text is
+    the record's origin, its id from ``events``)."""
     path = Path(run_dir) / "tasks.json"
     if not path.is_file():
         return {}
-    data = json.loads(path.read_text())
-    agents = data.get("agents", {}) if isinstance(data, dict) else {}
     command_ids: dict[str, str] = {}
-    for e in events or []:
-        if e.get("text") and e.get("command_id"):
-            command_ids.setdefault(str(e["text"]), str(e["command_id"]))
+    for e in events:
+        text, cid = getattr(e, "text", ""), getattr(e, "command_id", "")
+        if text and cid:
+            command_ids.setdefault(text, cid)
     obstacles = {o.name for o in scenario.obstacles}
-    out: dict[int, list[dict[str, Any]]] = {}
-    for aid_text, records in agents.items():
-        aid = int(aid_text)
-        soft_k = 0
-        cmd_k: dict[tuple[str, str], int] = defaultdict(int)
-        fixed = []
-        for rec in records:
-            rec = dict(rec)
-            if not rec.get("uid"):
-                label, hard = str(rec.get("label", "")), bool(rec.get("hard"))
-                origin = str(rec.get("origin", "scenario"))
-                body = (rec.get("predicate") or {}).get("body")
-                if origin == "scenario":
-                    if hard and label in obstacles:
-                        rec["uid"] = f"obstacle:{label}"
-                    elif hard and body is not None:
-                        rec["uid"] = f"{body}:avoid"
-                    elif not hard:
-                        rec["uid"] = f"a{aid}:s{soft_k}"
-                        soft_k += 1
-                elif origin in command_ids:
-                    part = "h" if hard else "s"
-                    cid = command_ids[origin]
-                    rec["uid"] = f"{cid}:{part}:{cmd_k[(cid, part)]}"
-                    cmd_k[(cid, part)] += 1
-            fixed.append(rec)
-        out[aid] = fixed
-    return out
+    return {
+        aid: _with_uids(aid, records, obstacles, command_ids)
+        for aid, records in read_tasks(path).items()
+    }
 
 
-def _jsonl(path: Path) -> Iterator[dict[str, Any]]:
-    if not path.is_file():
-        return
-    with path.open() as f:
-        for line in f:
-            line = line.strip()
-            if line:
-                try:
-                    row = json.loads(line)
-                except ValueError:
-                    continue
-                if isinstance(row, dict):
-                    yield row
+def _with_uids(
+    aid: int, records: Sequence[TaskRecord], obstacles: set[str], command_ids: dict[str, str]
+) -> tuple[TaskRecord, ...]:
+    soft_k = 0
+    cmd_k: dict[tuple[str, str], int] = defaultdict(int)
+    fixed = []
+    for rec in records:
+        uid = rec.uid
+        if not uid and rec.origin in ("scenario", ""):
+            body = rec.predicate.body
+            if rec.hard and rec.label in obstacles:
+                uid = f"obstacle:{rec.label}"
+            elif rec.hard and body is not None:
+                uid = f"{body}:avoid"
+            elif not rec.hard:
+                uid = f"a{aid}:s{soft_k}"
+                soft_k += 1
+        elif not uid and rec.origin in command_ids:
+            part = "h" if rec.hard else "s"
+            cid = command_ids[rec.origin]
+            uid = f"{cid}:{part}:{cmd_k[(cid, part)]}"
+            cmd_k[(cid, part)] += 1
+        fixed.append(dataclasses.replace(rec, uid=uid))
+    return tuple(fixed)
+
+
+def _read(read: Callable[..., Any], path: Path, empty: Any, skipped: list[str]) -> Any:
+    """``read(path)`` leniently (a run killed halfway may end in a cut line), ``empty`` when the
+    file is missing."""
+    return read(path, lenient=True, skipped=skipped) if path.is_file() else empty
+
+
+def _replay_items(
+    run: Path, sc: Scenario, skipped: list[str]
+) -> list[tuple[float, int, int, Callable[[FleetLogger], Any]]]:
+    """What to feed the logger, as (mission time, rank, sequence, call): task lists first, then
+    per time poses, events and telemetry, each in file order."""
+    events: list[RunEvent] = _read(read_events, run / "events.jsonl", [], skipped)
+    items: list[tuple[float, int, int, Callable[[FleetLogger], Any]]] = []
+
+    def add(t: float, rank: int, fn: Callable[[FleetLogger], Any]) -> None:
+        items.append((t, rank, len(items), fn))
+
+    for aid, records in read_task_lists(run, sc, events).items():
+        msg = TaskList(aid, 0.0, records)
+        add(-1.0, 0, lambda lg, m=msg: lg.log(m))
+    trajectories = _read(read_trajectories, run / "trajectories.csv", {}, skipped)
+    for body, samples in trajectories.items():
+        for t, x, y, theta in samples:
+            pose = Pose(body, float(t), float(x), float(y), float(theta))
+            add(pose.t, 1, lambda lg, m=pose: lg.log(m))
+    steps: list[Telemetry] = _read(read_telemetry, run / "telemetry.jsonl", [], skipped)
+    for tel in steps:
+        add(tel.t, 3, lambda lg, m=tel: lg.log(m))
+    for e in events:
+        detail = {k: v for k, v in to_record(e).items() if k not in ("kind", "t", "agent")}
+        add(e.t, 2, lambda lg, e=e, d=detail: lg.log_event(e.kind, e.agent, e.t, d))
+    return items
 
 
 def rrd_from_artefacts(
@@ -146,51 +142,8 @@ def rrd_from_artefacts(
     out = Path(out_rrd) if out_rrd is not None else run / "run.rrd"
     out.parent.mkdir(parents=True, exist_ok=True)
 
-    events = list(_jsonl(run / "events.jsonl"))
-    items: list[tuple[float, int, int, Callable[[FleetLogger], Any]]] = []
-    seq = 0
-
-    def add(t: float, rank: int, fn: Callable[[FleetLogger], Any]) -> None:
-        nonlocal seq
-        items.append((t, rank, seq, fn))
-        seq += 1
-
-    for aid, records in read_task_lists(run, sc, events).items():
-        msg = TaskList(aid, 0.0, json.dumps(records))
-        add(-1.0, 0, lambda lg, m=msg: lg.log(m))
-    traj = run / "trajectories.csv"
-    if traj.is_file():
-        with traj.open(newline="") as f:
-            for row in csv.DictReader(f):
-                try:
-                    pose = Pose(
-                        row["body"],
-                        float(row["t"]),
-                        float(row["x"]),
-                        float(row["y"]),
-                        float(row["theta"]),
-                    )
-                except (KeyError, TypeError, ValueError):
-                    continue
-                add(pose.t, 1, lambda lg, m=pose: lg.log(m))
-    for row in _jsonl(run / "telemetry.jsonl"):
-        try:
-            tel = _telemetry(row)
-        except (TypeError, ValueError):
-            continue
-        add(tel.t, 3, lambda lg, m=tel: lg.log(m))
-    for e in events:
-        kind = str(e.get("kind", "event"))
-        t = _number(e.get("t", 0.0))
-        agent = e.get("agent")
-        detail = {k: v for k, v in e.items() if k not in ("kind", "t", "agent")}
-        add(
-            t,
-            2,
-            lambda lg, k=kind, a=agent, t=t, d=detail: lg.log_event(
-                k, int(a) if isinstance(a, int) else None, t, d
-            ),
-        )
+    skipped: list[str] = []
+    items = _replay_items(run, sc, skipped)
     items.sort(key=lambda it: (it[0], it[1], it[2]))
     t_end = max((it[0] for it in items), default=0.0)
 
@@ -216,6 +169,7 @@ def rrd_from_artefacts(
         "rrd": str(out),
         "recording_id": rec.get_recording_id(),
         "counts": dict(logger.counts),
-        "events": len(events),
+        "events": sum(1 for it in items if it[1] == 2),
+        "skipped": skipped,
         "drops": {f"{k}:{key}": n for (k, key), n in logger.drops.counts().items()},
     }

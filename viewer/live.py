@@ -77,7 +77,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 import rerun as rr
+from stlfleet.planner.cbf import agent_separation
 from stlfleet.planner.scenario import Scenario, ScenarioError, load_scenario
+from stlfleet.planner.stl import fig4_group
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
@@ -91,6 +93,7 @@ from stlfleet.protocol.messages import (
     TaskList,
     Telemetry,
 )
+from stlfleet.protocol.records import TaskRecord
 from stlfleet.protocol.routing import accept
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 from stlfleet.viewer.blueprint import (
@@ -130,7 +133,6 @@ FLUSH_TIMEOUT = 10.0
 
 _CIRCLE_SEGMENTS = 48
 _AGENT_BODY_RE = re.compile(r"agent([0-9]{1,9})")
-_SCENARIO_SOFT_RE = re.compile(r"a[0-9]+:s[0-9]+")
 _M_SENTINEL = 1e11  # agents send M = 1e12 when they have no pose
 VIOLATION_COLOUR = (235, 45, 45, 255)
 """Ring and label of a robot on a step that broke a hard constraint."""
@@ -140,39 +142,17 @@ _B_HARD_SENTINEL = 1e3  # telemetry b_hard when no hard CBF is engaged
 # -- task classification ------------------------------------------------------------------------
 
 
-def classify_task(record: Mapping[str, Any], human_body: str = "human") -> str:
-    """The Fig. 4 group of one TaskList record (the ``tasks.json`` format).
-
-    soft → ``soft_original`` (origin "scenario") or ``soft_human`` (origin: a command's text);
-    hard → ``hard_human`` (its predicate tracks ``human_body``), ``hard_agent`` (tracks
-    ``agent<j>``) or ``hard_obstacle`` (a static region: poles, "avoid …" commands).
-    """
-    pred = record.get("predicate")
-    body = pred.get("body") if isinstance(pred, Mapping) else None
-    if not record.get("hard", False):
-        return "soft_original" if record.get("origin", "scenario") == "scenario" else "soft_human"
-    if body == human_body:
-        return "hard_human"
-    if isinstance(body, str) and _AGENT_BODY_RE.fullmatch(body):
-        return "hard_agent"
-    return "hard_obstacle"
+def classify_task(record: TaskRecord, human_body: str = "human") -> str:
+    """The Fig. 4 group of one TaskList record (:func:`planner.stl.fig4_group`)."""
+    return fig4_group(
+        hard=record.hard, origin=record.origin, body=record.predicate.body, human_body=human_body
+    )
 
 
 def classify_uid(uid: str) -> str:
-    """The Fig. 4 group of a task uid when no TaskList record is known, from the uid patterns of
-    ``planner.scenario`` and ``planner.allocation``: ``obstacle:<name>``, ``human:avoid``,
-    ``a<i>:s<k>`` (scenario soft), ``<command>:s:<k>`` / ``<command>:h:<k>`` (human)."""
-    if uid.startswith("obstacle:"):
-        return "hard_obstacle"
-    if uid.startswith("human:"):
-        return "hard_human"
-    if _SCENARIO_SOFT_RE.fullmatch(uid):
-        return "soft_original"
-    if ":h:" in uid:
-        return "hard_obstacle"
-    if ":s:" in uid:
-        return "soft_human"
-    return "soft_original"
+    """The Fig. 4 group of a task uid when no TaskList record is known
+    (:func:`planner.stl.fig4_group` by uid)."""
+    return fig4_group(uid=uid)
 
 
 # -- geometry helpers -----------------------------------------------------------------------------
@@ -241,7 +221,7 @@ class FleetLogger:
         self.step = 0
         self.mission_over = False
         self.counts: collections.Counter[str] = collections.Counter()
-        self.tasks: dict[int, dict[str, dict[str, Any]]] = {}
+        self.tasks: dict[int, dict[str, TaskRecord]] = {}
         self.priority: dict[int, int] = {}
         self.order: dict[int, list[int]] = {}
         self.history: dict[str, collections.deque[tuple[float, float, float]]] = {}
@@ -563,10 +543,9 @@ class FleetLogger:
         rec = self.tasks.get(agent_id, {}).get(uid)
         if rec is None:
             return uid
-        label = str(rec.get("label") or uid)
-        win = rec.get("window")
-        if isinstance(win, list | tuple) and len(win) == 2 and not rec.get("hard", False):
-            return f"{rec.get('kind', '')}[{_fmt(win[0])},{_fmt(win[1])}] {label}"
+        label = rec.label or uid
+        if not rec.hard:
+            return f"{rec.kind}[{_fmt(rec.window[0])},{_fmt(rec.window[1])}] {label}"
         return label
 
     def higher_than(self, agent_id: int) -> list[int]:
@@ -618,7 +597,7 @@ class FleetLogger:
                 pj = self._position_at(other, msg.t)
             except LookupError:
                 continue
-            h = math.dist(pi, pj) - self.scenario.agent_safe
+            h = agent_separation(pi, pj, self.scenario.agent_safe)
             self._scalar(
                 ["cbf", str(aid), "hard_agent", f"agent{j}"],
                 h,
@@ -672,20 +651,14 @@ class FleetLogger:
 
     # -- tasks --------------------------------------------------------------------------------
     def _on_tasks(self, msg: TaskList, wall: float | None) -> None:
-        records = json.loads(msg.tasks)
-        if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
-            raise ValueError("TaskList.tasks is not a JSON list of task records")
-        table: dict[str, dict[str, Any]] = {}
-        for r in records:
-            uid = r.get("uid") or r.get("label")
-            if isinstance(uid, str):
-                table[uid] = r
+        records = msg.tasks
+        table = {r.uid or r.label: r for r in records}
         before = self.tasks.get(msg.agent)
         self.tasks[msg.agent] = table
         if before is not None and before.keys() == table.keys():
             return  # windows shifted, same tasks: nothing worth a log line
         self._at(msg.t, None, wall)
-        n_hard = sum(1 for r in records if r.get("hard"))
+        n_hard = sum(1 for r in records if r.hard)
         text = f"agent {msg.agent} task list: {n_hard} hard, {len(records) - n_hard} soft"
         if before is not None:
             added = [self._label_of(msg.agent, u) for u in table if u not in before]

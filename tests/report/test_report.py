@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 from stlfleet.planner.scenario import load_scenario
+from stlfleet.planner.stl import HARD_AGENT, HARD_HUMAN, HARD_OBSTACLE, SOFT_HUMAN, SOFT_ORIGINAL
 from stlfleet.report import ReportError, ReportResult, build_report, load_run, report_main
-from stlfleet.report.build import AVOID_HARD, HUMAN_SOFT, OBSTACLE_HARD, ORIGINAL_SOFT, cbf_lines
+from stlfleet.report.analysis import cbf_lines
 from stlfleet.sim.inprocess import simulate
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -112,16 +113,16 @@ def test_plots_are_real_pngs(
 def test_cbf_groups_from_tasks_and_telemetry(run_dir: Path) -> None:
     run = load_run(run_dir, SCENARIO)
     groups = cbf_lines(run)
-    orig = groups[ORIGINAL_SOFT]
+    orig = groups[SOFT_ORIGINAL]
     assert {line.agent for line in orig} == {1, 2, 3}
     assert any(line.agent == 1 and line.label == "F shelf 11 [15, 30]" for line in orig)
-    assert groups[HUMAN_SOFT] == []
-    obstacles = groups[OBSTACLE_HARD]
+    assert groups[SOFT_HUMAN] == []
+    obstacles = groups[HARD_OBSTACLE]
     assert [line.agent for line in obstacles] == [1, 2, 3]
     for line in obstacles:
         assert line.label == "min over 9 poles"
         assert np.nanmin(line.values) > -1e-3  # hard CBFs stay non-negative
-    avoid = groups[AVOID_HARD]
+    avoid = groups[HARD_HUMAN] + groups[HARD_AGENT]
     assert {(line.agent, line.label) for line in avoid} >= {
         (1, "human (HC3)"),
         (1, "vs higher-priority agents"),
@@ -238,9 +239,9 @@ def test_runs_without_the_hard_constraint_fields_still_load(run_dir: Path, tmp_p
     (run / "summary.json").write_text(json.dumps(s))
     loaded = load_run(run, SCENARIO)
     aid = rows[0]["agent"]
-    assert loaded.summary["hard_violations"] == 1
-    assert loaded.summary["agents"][aid]["hard_violations"] == 1
-    assert all(a["filtered_steps"] == 0 for a in loaded.summary["agents"].values())
+    assert loaded.summary.hard_violations == 1
+    assert loaded.summary.agents[aid].hard_violations == 1
+    assert all(a.filtered_steps == 0 for a in loaded.summary.agents.values())
     assert loaded.telemetry[aid].violation[0] == "" and loaded.telemetry[aid].yielding[0] == 0
     md = build_report(run, scenario_path=SCENARIO).markdown
     assert "**1 step(s) broke a hard constraint" in md

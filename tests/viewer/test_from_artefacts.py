@@ -13,6 +13,7 @@ from rerun.chunk import RrdReader
 from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import ScenarioError, load_scenario
 from stlfleet.planner.stl import Predicate, Task
+from stlfleet.runlog.read import read_events
 from stlfleet.viewer import rrd_from_artefacts
 from stlfleet.viewer.from_artefacts import read_task_lists
 
@@ -23,7 +24,7 @@ FOLLOW = "one agent follow me later"
 
 
 def write_run(run: Path) -> None:
-    """A small run directory in the format of sim.artefacts; tasks.json without uids (as runs
+    """A small run directory in the format of runlog.write; tasks.json without uids (as runs
     recorded before uids were kept) so the replay has to restore them."""
     sc = load_scenario(VINEYARD)
     run.mkdir(parents=True, exist_ok=True)
@@ -124,11 +125,9 @@ def write_run(run: Path) -> None:
 
 def test_uids_are_restored(tmp_path: Path) -> None:
     write_run(tmp_path / "run")
-    events = [
-        json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().split("\n") if x
-    ]
+    events = read_events(tmp_path / "run" / "events.jsonl")
     lists = read_task_lists(tmp_path / "run", load_scenario(VINEYARD), events)
-    uids = {aid: [r["uid"] for r in recs] for aid, recs in lists.items()}
+    uids = {aid: [r.uid for r in recs] for aid, recs in lists.items()}
     assert uids[1][:10] == [f"obstacle:pole {i}" for i in range(1, 10)] + ["human:avoid"]
     assert uids[1][10:] == ["a1:s0", "a1:s1", "a1:s2", "a1:s3"]
     assert uids[2][-2:] == ["script-2:s:0", "script-2:s:1"]

@@ -31,6 +31,8 @@ from stlfleet.protocol.messages import (
     TaskList,
     Telemetry,
 )
+from stlfleet.protocol.records import TaskRecord
+from stlfleet.runlog.tasks import record_of
 from stlfleet.viewer import (
     FleetLogger,
     classify_task,
@@ -45,6 +47,11 @@ VINEYARD = ROOT / "scenarios" / "vineyard.toml"
 STEPS = 50
 ORDER = [2, 3, 1]  # the priority order every agent reports (δ: agent 2 = 1, 3 = 2, 1 = 3)
 CMD_TEXT = "agent 1 and 2 go to my position now"
+
+
+def as_records(dicts: list[dict]) -> tuple[TaskRecord, ...]:
+    """The TaskList body of task records in the tasks.json format."""
+    return tuple(TaskRecord.from_json(d, "test") for d in dicts)
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +116,7 @@ def fleet_messages(sc: Scenario) -> list[object]:
     lists = task_lists(sc)
     msgs: list[object] = []
     for a in sc.agents:
-        msgs.append(TaskList(a.id, 0.0, json.dumps(lists[a.id])))
+        msgs.append(TaskList(a.id, 0.0, as_records(lists[a.id])))
     for k in range(STEPS):
         t = round(0.1 * k, 6)
         msgs.append(Clock(t, k, 0.1))
@@ -293,7 +300,7 @@ def test_cbf_series_by_group_with_one_scalar_per_step(recorded, scenario: Scenar
     lists = task_lists(scenario)
     for aid, records in lists.items():
         for r in records:
-            p = path("cbf", str(aid), classify_task(r), r["uid"])
+            p = path("cbf", str(aid), classify_task(TaskRecord.from_json(r, "test")), r["uid"])
             assert rows[p] == STEPS, p
             assert p in static  # its SeriesLines style
     assert rows[path("cbf", "1", "hard_obstacle", "obstacle:pole 1")] == STEPS
@@ -373,18 +380,16 @@ def test_commands_acks_and_allocations(recorded) -> None:
 
 
 def test_classification() -> None:
-    rec = task_record(Task("G", Predicate("avoid", (1, 1), 0.4), 0, 10, hard=True))
+    rec = record_of(Task("G", Predicate("avoid", (1, 1), 0.4), 0, 10, hard=True))
     assert classify_task(rec) == "hard_obstacle"
-    assert classify_task({**rec, "origin": "avoid shelf 3"}) == "hard_obstacle"
-    assert classify_task({**rec, "predicate": {**rec["predicate"], "body": "human"}}) == (
-        "hard_human"
-    )
-    assert classify_task({**rec, "predicate": {**rec["predicate"], "body": "agent2"}}) == (
-        "hard_agent"
-    )
-    soft = {**rec, "hard": False}
+    assert classify_task(replace(rec, origin="avoid shelf 3")) == "hard_obstacle"
+    human = replace(rec, predicate=replace(rec.predicate, body="human"))
+    assert classify_task(human) == "hard_human"
+    agent = replace(rec, predicate=replace(rec.predicate, body="agent2"))
+    assert classify_task(agent) == "hard_agent"
+    soft = replace(rec, hard=False)
     assert classify_task(soft) == "soft_original"
-    assert classify_task({**soft, "origin": "agent 1 go to shelf 2"}) == "soft_human"
+    assert classify_task(replace(soft, origin="agent 1 go to shelf 2")) == "soft_human"
     assert classify_uid("obstacle:pole 3") == "hard_obstacle"
     assert classify_uid("human:avoid") == "hard_human"
     assert classify_uid("a12:s3") == "soft_original"
@@ -483,7 +488,9 @@ def test_garbage_on_every_key_is_dropped_and_the_viewer_goes_on(
     viewer.accept(keys.pose("agent2"), encode(Pose("agent1", 0.0, 0.5, 2.3, 0.0)))
     viewer.accept(keys.clock(), encode(HumanCommand("c", 0.0, "agent 1 stop")))
     viewer.accept(keys.human_command(), encode(Clock(0.0, -1, 0.1)))
-    viewer.accept(keys.tasks(1), encode(TaskList(1, 0.0, "{{{")))
+    # a task list that is not a list of task records: refused by the codec
+    body = {"agent": 1, "t": 0.0, "tasks": "{{{"}
+    viewer.accept(keys.tasks(1), msgpack.packb({"v": 1, "type": "TaskList", "body": body}))
     assert viewer.drops.total == n + 6
     kinds = {kind for kind, _key in viewer.drops.counts()}
     assert {
@@ -494,7 +501,6 @@ def test_garbage_on_every_key_is_dropped_and_the_viewer_goes_on(
         "wrong_key",
         "wrong_type",
         "wrong_sender",
-        "invalid",
     } <= kinds
     assert not viewer.logger.mission_over
     # and real traffic still gets through
@@ -514,11 +520,11 @@ def test_task_lists_are_logged_when_the_tasks_change(scenario: Scenario, tmp_pat
     rec.save(rrd)
     logger = FleetLogger(scenario, rec)
     records = task_lists(scenario)[2]
-    assert logger.log(TaskList(2, 0.0, json.dumps(records)))
+    assert logger.log(TaskList(2, 0.0, as_records(records)))
     # agents republish when windows shift: the same uids again are not news
     shifted = [{**r, "window": [r["window"][0] + 5, r["window"][1] + 5]} for r in records]
-    assert logger.log(TaskList(2, 5.0, json.dumps(shifted)))
-    assert logger.tasks[2]["a2:s0"]["window"] == [20.0, 35.0]
+    assert logger.log(TaskList(2, 5.0, as_records(shifted)))
+    assert logger.tasks[2]["a2:s0"].window == (20.0, 35.0)
     follow = task_record(
         Task(
             "F",
@@ -530,7 +536,7 @@ def test_task_lists_are_logged_when_the_tasks_change(scenario: Scenario, tmp_pat
             uid="script-2:s:0",
         )
     )
-    assert logger.log(TaskList(2, 45.0, json.dumps([*records, follow])))
+    assert logger.log(TaskList(2, 45.0, as_records([*records, follow])))
     assert logger.group_of(2, "script-2:s:0") == "soft_human"
     rec.flush()
     rec.disconnect()
