@@ -26,6 +26,7 @@ __all__ = [
     "json_bool",
     "json_field",
     "json_int",
+    "json_key_id",
     "json_number",
     "json_object",
     "json_str",
@@ -65,15 +66,20 @@ def json_number(v: Any, where: str, field: str) -> float:
 
 
 def json_int(v: Any, where: str, field: str) -> int:
-    """An integer (an id, a count); a whole float and a decimal string are taken too."""
-    if isinstance(v, bool):
-        raise RecordError(where, f"{field}: expected an integer, got {v!r}")
+    """An integer (an id, a count); a whole float is taken too."""
+    if isinstance(v, int) and not isinstance(v, bool):
+        return v
     if isinstance(v, float) and v.is_integer():
         return int(v)
+    raise RecordError(where, f"{field}: expected an integer, got {v!r}")
+
+
+def json_key_id(v: str, where: str, field: str) -> int:
+    """An agent id that is an object key (``"2"`` in ``agents``)."""
     try:
         return int(v)
-    except (TypeError, ValueError):
-        raise RecordError(where, f"{field}: expected an integer, got {v!r}") from None
+    except ValueError:
+        raise RecordError(where, f"{field}: agent id {v!r} is not an integer") from None
 
 
 def json_str(v: Any, where: str, field: str) -> str:
