@@ -30,6 +30,7 @@ from stlfleet.report.analysis import (
     violations,
 )
 from stlfleet.report.run import RunData, TaskRow
+from stlfleet.runlog.summary import AgentSummary
 from stlfleet.runlog.table import fmt, fmt_small, summary_table
 
 __all__ = ["md_table", "render_markdown", "when"]
@@ -177,10 +178,7 @@ def _hard_constraints_md(run: RunData) -> list[str]:
     ]
     drops = dropped_slots(run)
     rows = []
-    for aid in run.agent_ids:
-        a = run.summary.agents.get(aid)
-        if a is None:
-            continue
+    for aid, a in _agents(run):
         n = a.hard_violations
         hard, soft = drops.get(aid, (0, 0))
         rows.append(
@@ -214,6 +212,11 @@ def _violations_md(run: RunData) -> list[str]:
         ),
         "",
     ]
+
+
+def _agents(run: RunData) -> list[tuple[int, AgentSummary]]:
+    """(id, summary) of the scenario's agents that the summary has, in scenario order."""
+    return [(aid, run.summary.agents[aid]) for aid in run.agent_ids if aid in run.summary.agents]
 
 
 def _who(agent: int | None) -> str:
@@ -338,10 +341,7 @@ def _priority_md(run: RunData) -> list[str]:
 def _solver_md(run: RunData) -> list[str]:
     fb = fallback_events(run)
     rows = []
-    for aid in run.agent_ids:
-        a = run.summary.agents.get(aid)
-        if a is None:
-            continue
+    for aid, a in _agents(run):
         sm, st, it = a.solve_ms, a.step_ms, a.iterations
         kinds: dict[str, int] = defaultdict(int)
         for e in fb.get(aid, []):

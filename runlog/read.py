@@ -27,7 +27,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from stlfleet.planner.scenario import Scenario, ScenarioError, load_scenario
@@ -173,11 +173,23 @@ def read_events(
 ) -> list[RunEvent]:
     """Every event of ``events.jsonl`` in file order (``where`` of a bad one:
     ``events.jsonl line N``)."""
-    p = Path(path)
+    return _records(Path(path), from_record, lenient, skipped)
+
+
+_R = TypeVar("_R")
+
+
+def _records(
+    p: Path,
+    parse: Callable[[Mapping[str, Any], str], _R],
+    lenient: bool,
+    skipped: list[str] | None,
+) -> list[_R]:
+    """``parse(object, where)`` of every line of a JSON-lines file, in file order."""
     out = []
-    for n, rec in _lines(p, lenient, skipped):
+    for n, obj in _lines(p, lenient, skipped):
         try:
-            out.append(from_record(rec, f"{p.name} line {n}"))
+            out.append(parse(obj, f"{p.name} line {n}"))
         except RecordError as exc:
             _skip_or_raise(RunLogError.of(exc, p.name, n), lenient, skipped)
     return out
@@ -219,14 +231,7 @@ def read_telemetry(
     path: str | Path, *, lenient: bool = False, skipped: list[str] | None = None
 ) -> list[Telemetry]:
     """Every agent step of ``telemetry.jsonl``, in file order."""
-    p = Path(path)
-    out = []
-    for n, row in _lines(p, lenient, skipped):
-        try:
-            out.append(telemetry_of(row, f"{p.name} line {n}"))
-        except RecordError as exc:
-            _skip_or_raise(RunLogError.of(exc, p.name, n), lenient, skipped)
-    return out
+    return _records(Path(path), telemetry_of, lenient, skipped)
 
 
 def read_trajectories(
