@@ -55,7 +55,10 @@ class Cell:
 
 @dataclass(frozen=True)
 class SummaryTable:
+    """``columns`` titles the columns in full (Markdown), ``short`` for a terminal."""
+
     columns: tuple[str, ...]
+    short: tuple[str, ...]
     rows: tuple[tuple[Cell, ...], ...]
     align: str  # per column: "l", "r" or "c"
 
@@ -67,8 +70,8 @@ class SummaryTable:
         from rich.table import Table
         from rich.text import Text
 
-        table = Table(title=title)
-        for col in self.columns:
+        table = Table(title=title, show_edge=False, pad_edge=False)
+        for col in self.short:
             table.add_column(col, justify="right")
         for row in self.rows:
             table.add_row(*(Text(c.text, style="bold red" if c.bad else "") for c in row))
@@ -112,20 +115,26 @@ def summary_table(
     summary lacks), distances checked against ``limits`` when given."""
     order = list(agents) if agents is not None else list(summary.agents)
 
-    def limit(title: str, v: float | None) -> str:
-        return title if v is None or math.isnan(v) else f"{title} (≥ {v:g} m)"
+    def limit(title: str, v: float | None, short: bool) -> str:
+        if v is None or math.isnan(v):
+            return title
+        return f"{title} ≥{v:g}" if short else f"{title} (≥ {v:g} m)"
 
-    columns = (
-        "agent",
-        limit("pole", limits.clearance if limits else None),
-        limit("agent", limits.d_safe if limits else None),
-        limit("human", limits.human if limits else None),
-        "min hard CBF b_hard",
-        "tasks met",
-        "solve p50/p99/max (ms)",
-        "fallbacks",
-        "hard viol.",
-        "filtered/brake",
-    )
+    def titles(short: bool) -> tuple[str, ...]:
+        lim = limits or Limits(math.nan, math.nan, None)
+        return (
+            "agent",
+            limit("pole", lim.clearance, short),
+            limit("agent", lim.d_safe, short),
+            limit("human", lim.human, short),
+            "min b_hard" if short else "min hard CBF b_hard",
+            "tasks" if short else "tasks met",
+            "solve ms p50/p99/max" if short else "solve p50/p99/max (ms)",
+            "fallb." if short else "fallbacks",
+            "hard viol.",
+            "filt./brake" if short else "filtered/brake",
+        )
+
     rows = tuple(_row(aid, summary.agents[aid], limits) for aid in order if aid in summary.agents)
-    return SummaryTable(columns, rows, "r" * len(columns))
+    columns = titles(False)
+    return SummaryTable(columns, titles(True), rows, "r" * len(columns))
