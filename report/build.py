@@ -13,18 +13,18 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from stlfleet.report import plots
 from stlfleet.report.console import print_short
 from stlfleet.report.files import write_all
 from stlfleet.report.markdown import render_markdown
+from stlfleet.report.plots import plot_cbf, plot_solve_times, plot_trajectories
 from stlfleet.report.run import ReportError, RunData, load_run
 
 __all__ = ["PLOT_FILES", "ReportResult", "build_report", "report_main"]
 
 PLOT_FILES: dict[str, Callable[[RunData, Path], None]] = {
-    "trajectories.png": plots.plot_trajectories,
-    "cbf.png": plots.plot_cbf,
-    "solve_times.png": plots.plot_solve_times,
+    "trajectories.png": plot_trajectories,
+    "cbf.png": plot_cbf,
+    "solve_times.png": plot_solve_times,
 }
 """The figures of a report, by file name."""
 

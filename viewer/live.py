@@ -36,7 +36,8 @@ Entity layout (every path under one recording, application id ``stlfleet``)::
                                       brakes, deadlocks, dropped CBF slots (WARN), neighbours,
                                       presence, mission
 
-CBF groups (``cbf/<id>/<group>/…``), from the agent's latest TaskList record of the uid:
+CBF groups (``cbf/<id>/<group>/…``, :func:`planner.stl.fig4_group`), from the agent's latest
+TaskList record of the uid:
 soft & origin "scenario" → ``soft_original``; soft & other origin (a human command) →
 ``soft_human``; hard & predicate body = the tracked human → ``hard_human``; hard & body
 ``agent<j>`` → ``hard_agent``; any other hard task (poles, static regions from "avoid …"
@@ -191,7 +192,7 @@ class FleetLogger:
 
     ``log(msg)`` takes any decoded message (Pose, Plan, Telemetry, Event, TaskList, Ack, Bid,
     HumanCommand, Clock; others are ignored) and never raises: a message it cannot use (e.g. a
-    TaskList whose JSON does not parse) is counted in ``drops`` under kind ``invalid``.
+    Plan without points) is counted in ``drops`` under kind ``invalid``.
     The static scene is logged on construction (``log_scene=False`` to skip).
 
     ``wall_clock``: also stamp the ``wall`` timeline with the reception time (off for replays).
