@@ -133,7 +133,8 @@ def rrd_from_artefacts(
 
     ``scenario``: the run's scenario (object or TOML path; default ``run_dir/scenario.toml``);
     ``out_rrd``: default ``run_dir/run.rrd``. Returns what was replayed: message counts, the
-    recording path and id, and the logger's drop counts.
+    recording path and id, the logger's drop counts and the artefact lines skipped (as
+    :class:`runlog.read.RunLogError` messages).
     """
     run = Path(run_dir)
     if scenario is None:
