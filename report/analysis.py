@@ -16,6 +16,7 @@ import re
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from stlfleet.planner.cbf import agent_separation
@@ -83,7 +84,10 @@ def task_title(row: TaskRow) -> str:
     return f"{row.op} {row.label or row.predicate} {fmt_window(row.window)}"
 
 
-def of_kind(run: RunData, kind: type[RunEvent]) -> list:
+_E = TypeVar("_E", bound=RunEvent)
+
+
+def of_kind(run: RunData, kind: type[_E]) -> list[_E]:
     """The events of one class (``SafetyBrake``, ``Deadlock`` …) by time (stable)."""
     return sorted((e for e in run.events if isinstance(e, kind)), key=lambda e: e.t)
 

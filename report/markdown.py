@@ -225,7 +225,7 @@ def _who(agent: int | None) -> str:
 
 def _brakes_md(run: RunData) -> list[str]:
     out = []
-    brakes: list[SafetyBrake] = of_kind(run, SafetyBrake)
+    brakes = of_kind(run, SafetyBrake)
     if brakes:
         out += [
             f"Safety brakes ({len(brakes)}): "
@@ -237,7 +237,7 @@ def _brakes_md(run: RunData) -> list[str]:
             + ".",
             "",
         ]
-    deadlocks: list[Deadlock] = of_kind(run, Deadlock)
+    deadlocks = of_kind(run, Deadlock)
     if deadlocks:
         rows = [
             (
@@ -370,7 +370,7 @@ def _solver_md(run: RunData) -> list[str]:
             for e in all_fb
         ]
         out += [md_table(("t (s)", "agent", "fallback", "solver status"), fb_rows, "rrll"), ""]
-    lost: list[NeighbourLost] = of_kind(run, NeighbourLost)
+    lost = of_kind(run, NeighbourLost)
     if lost:
         text = "; ".join(f"agent {_who(e.agent)} lost {e.neighbour} at {e.t:.1f} s" for e in lost)
         out += [f"Neighbours lost: {text}.", ""]
