@@ -1,9 +1,8 @@
 """The run recorder: a read-only Zenoh peer that turns what the fleet publishes into the same
-artefacts ``stlfleet simulate`` writes (``sim.artefacts``), so the two modes can be compared."""
+artefacts ``stlfleet simulate`` writes (``runlog.write``), so the two modes can be compared."""
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -11,7 +10,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, ClassVar
 
-from stlfleet.planner.evaluation import task_from_record
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.events import AGENT_EVENTS, AckSeen, CommandSent, RunEvent
@@ -24,9 +22,11 @@ from stlfleet.protocol.messages import (
     TaskList,
     Telemetry,
 )
+from stlfleet.protocol.records import TaskRecord
 from stlfleet.protocol.routing import accept
 from stlfleet.protocol.transport import Inbox, ZenohBus
-from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.runlog.tasks import tasks_of
+from stlfleet.runlog.write import RunRecorder
 
 log = logging.getLogger("stlfleet.recorder")
 
@@ -47,7 +47,7 @@ class FleetRecorder:
         self.scenario, self.bus, self.keys, self.rec = scenario, bus, keys, recorder
         self.inbox = Inbox(maxsize=200_000)
         self.drops = DropCounter()
-        self.tasks: dict[int, list[dict[str, Any]]] = {}
+        self.tasks: dict[int, tuple[TaskRecord, ...]] = {}
         self.clock: Clock | None = None
         self.last_pose_t: dict[str, float] = {}
         for expr in (
@@ -101,10 +101,7 @@ class FleetRecorder:
         self.rec.event(AckSeen.of(msg, self.clock.t if self.clock else 0.0))
 
     def _on_tasks(self, msg: TaskList) -> None:
-        try:
-            self.tasks[msg.agent] = json.loads(msg.tasks)
-        except ValueError:
-            log.warning("agent %d sent an unreadable task list", msg.agent)
+        self.tasks[msg.agent] = msg.tasks
 
     def _on_command(self, msg: HumanCommand) -> None:
         self.rec.event(CommandSent.of(msg))
@@ -130,5 +127,5 @@ class FleetRecorder:
             self.rerun.rec.disconnect()
         final = {}
         for agent, records in self.tasks.items():
-            final[agent] = [task_from_record(r) for r in records]
+            final[agent] = list(tasks_of(records))
         return self.rec.finish(self.scenario, final)

@@ -1,6 +1,6 @@
 """Replay source of the stlfleet mocap gateway: a recorded ``trajectories.csv`` played as if live.
 
-The file is what ``stlfleet simulate`` writes (``sim/artefacts.py``): a header row
+The file is what ``stlfleet simulate`` writes (``runlog/write.py``): a header row
 ``t,body,x,y,theta`` (extra columns ignored) and one row per body per step, t in seconds of
 mission time, x, y in metres, θ in radians. Rows are played in time order at ``speed`` × real
 time (``math.inf``: as fast as possible), each as a sample in metres with the quaternion of θ.

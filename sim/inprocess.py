@@ -19,7 +19,7 @@ from stlfleet.agents.node import AgentNode
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.events import AckSeen, CommandSent
 from stlfleet.protocol.messages import Ack, CmdVel, HumanCommand, Telemetry
-from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.runlog.write import RunRecorder
 from stlfleet.sim.plant import Plant
 
 

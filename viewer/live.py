@@ -36,7 +36,8 @@ Entity layout (every path under one recording, application id ``stlfleet``)::
                                       brakes, deadlocks, dropped CBF slots (WARN), neighbours,
                                       presence, mission
 
-CBF groups (``cbf/<id>/<group>/…``), from the agent's latest TaskList record of the uid:
+CBF groups (``cbf/<id>/<group>/…``, :func:`planner.stl.fig4_group`), from the agent's latest
+TaskList record of the uid:
 soft & origin "scenario" → ``soft_original``; soft & other origin (a human command) →
 ``soft_human``; hard & predicate body = the tracked human → ``hard_human``; hard & body
 ``agent<j>`` → ``hard_agent``; any other hard task (poles, static regions from "avoid …"
@@ -61,7 +62,6 @@ message's step, else round(t / Δt)) and ``wall`` (timestamp of reception; off i
 from __future__ import annotations
 
 import collections
-import json
 import logging
 import math
 import queue
@@ -76,7 +76,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 import rerun as rr
+from stlfleet.planner.cbf import agent_separation
 from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.stl import fig4_group
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.events import (
     EVENT_TYPES,
@@ -98,6 +100,7 @@ from stlfleet.protocol.messages import (
     TaskList,
     Telemetry,
 )
+from stlfleet.protocol.records import TaskRecord
 from stlfleet.protocol.routing import accept
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 from stlfleet.viewer.blueprint import (
@@ -139,7 +142,6 @@ FLUSH_TIMEOUT = 10.0
 
 _CIRCLE_SEGMENTS = 48
 _AGENT_BODY_RE = re.compile(r"agent([0-9]{1,9})")
-_SCENARIO_SOFT_RE = re.compile(r"a[0-9]+:s[0-9]+")
 _M_SENTINEL = 1e11  # agents send M = 1e12 when they have no pose
 VIOLATION_COLOUR = (235, 45, 45, 255)
 """Ring and label of a robot on a step that broke a hard constraint."""
@@ -149,39 +151,17 @@ _B_HARD_SENTINEL = 1e3  # telemetry b_hard when no hard CBF is engaged
 # -- task classification ------------------------------------------------------------------------
 
 
-def classify_task(record: Mapping[str, Any], human_body: str = "human") -> str:
-    """The Fig. 4 group of one TaskList record (the ``tasks.json`` format).
-
-    soft → ``soft_original`` (origin "scenario") or ``soft_human`` (origin: a command's text);
-    hard → ``hard_human`` (its predicate tracks ``human_body``), ``hard_agent`` (tracks
-    ``agent<j>``) or ``hard_obstacle`` (a static region: poles, "avoid …" commands).
-    """
-    pred = record.get("predicate")
-    body = pred.get("body") if isinstance(pred, Mapping) else None
-    if not record.get("hard", False):
-        return "soft_original" if record.get("origin", "scenario") == "scenario" else "soft_human"
-    if body == human_body:
-        return "hard_human"
-    if isinstance(body, str) and _AGENT_BODY_RE.fullmatch(body):
-        return "hard_agent"
-    return "hard_obstacle"
+def classify_task(record: TaskRecord, human_body: str = "human") -> str:
+    """The Fig. 4 group of one TaskList record (:func:`planner.stl.fig4_group`)."""
+    return fig4_group(
+        hard=record.hard, origin=record.origin, body=record.predicate.body, human_body=human_body
+    )
 
 
 def classify_uid(uid: str) -> str:
-    """The Fig. 4 group of a task uid when no TaskList record is known, from the uid patterns of
-    ``planner.scenario`` and ``planner.allocation``: ``obstacle:<name>``, ``human:avoid``,
-    ``a<i>:s<k>`` (scenario soft), ``<command>:s:<k>`` / ``<command>:h:<k>`` (human)."""
-    if uid.startswith("obstacle:"):
-        return "hard_obstacle"
-    if uid.startswith("human:"):
-        return "hard_human"
-    if _SCENARIO_SOFT_RE.fullmatch(uid):
-        return "soft_original"
-    if ":h:" in uid:
-        return "hard_obstacle"
-    if ":s:" in uid:
-        return "soft_human"
-    return "soft_original"
+    """The Fig. 4 group of a task uid when no TaskList record is known
+    (:func:`planner.stl.fig4_group` by uid)."""
+    return fig4_group(uid=uid)
 
 
 # -- geometry helpers -----------------------------------------------------------------------------
@@ -204,8 +184,8 @@ class FleetLogger:
 
     ``log(msg)`` takes any decoded message (Pose, Plan, Telemetry, TaskList, Ack, Bid,
     HumanCommand, Clock, or a run event of ``protocol.events``; others are ignored) and never
-    raises: a message it cannot use (e.g. a TaskList whose JSON does not parse) is counted in
-    ``drops`` under kind ``invalid``.
+    raises: a message it cannot use (e.g. a Plan without points) is counted in ``drops`` under
+    kind ``invalid``.
     The static scene is logged on construction (``log_scene=False`` to skip).
 
     ``wall_clock``: also stamp the ``wall`` timeline with the reception time (off for replays).
@@ -235,7 +215,7 @@ class FleetLogger:
         self.step = 0
         self.mission_over = False
         self.counts: collections.Counter[str] = collections.Counter()
-        self.tasks: dict[int, dict[str, dict[str, Any]]] = {}
+        self.tasks: dict[int, dict[str, TaskRecord]] = {}
         self.priority: dict[int, int] = {}
         self.order: dict[int, list[int]] = {}
         self.history: dict[str, collections.deque[tuple[float, float, float]]] = {}
@@ -565,10 +545,9 @@ class FleetLogger:
         rec = self.tasks.get(agent_id, {}).get(uid)
         if rec is None:
             return uid
-        label = str(rec.get("label") or uid)
-        win = rec.get("window")
-        if isinstance(win, list | tuple) and len(win) == 2 and not rec.get("hard", False):
-            return f"{rec.get('kind', '')}[{number(win[0])},{number(win[1])}] {label}"
+        label = rec.label or uid
+        if not rec.hard:
+            return f"{rec.kind}[{number(rec.window[0])},{number(rec.window[1])}] {label}"
         return label
 
     def higher_than(self, agent_id: int) -> list[int]:
@@ -620,7 +599,7 @@ class FleetLogger:
                 pj = self._position_at(other, msg.t)
             except LookupError:
                 continue
-            h = math.dist(pi, pj) - self.scenario.agent_safe
+            h = agent_separation(pi, pj, self.scenario.agent_safe)
             self._scalar(
                 ["cbf", str(aid), "hard_agent", f"agent{j}"],
                 h,
@@ -674,20 +653,14 @@ class FleetLogger:
 
     # -- tasks --------------------------------------------------------------------------------
     def _on_tasks(self, msg: TaskList, wall: float | None) -> None:
-        records = json.loads(msg.tasks)
-        if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
-            raise ValueError("TaskList.tasks is not a JSON list of task records")
-        table: dict[str, dict[str, Any]] = {}
-        for r in records:
-            uid = r.get("uid") or r.get("label")
-            if isinstance(uid, str):
-                table[uid] = r
+        records = msg.tasks
+        table = {r.uid or r.label: r for r in records}
         before = self.tasks.get(msg.agent)
         self.tasks[msg.agent] = table
         if before is not None and before.keys() == table.keys():
             return  # windows shifted, same tasks: nothing worth a log line
         self._at(msg.t, None, wall)
-        n_hard = sum(1 for r in records if r.get("hard"))
+        n_hard = sum(1 for r in records if r.hard)
         text = f"agent {msg.agent} task list: {n_hard} hard, {len(records) - n_hard} soft"
         if before is not None:
             added = [self._label_of(msg.agent, u) for u in table if u not in before]

@@ -24,7 +24,7 @@ from stlfleet.protocol.events import (
 )
 from stlfleet.protocol.messages import SCHEMA_VERSION, Ack, Clock, HumanCommand, Pose
 from stlfleet.protocol.transport import ZenohBus
-from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.runlog.write import RunRecorder
 
 from tests.protocol.test_transport import free_endpoint, fresh_keys, loopback
 

@@ -4,7 +4,6 @@ multicast): the test plays the fleet, garbage included, and ends the mission wit
 from __future__ import annotations
 
 import collections
-import json
 import os
 import signal
 import socket
@@ -17,7 +16,6 @@ from pathlib import Path
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
-from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.events import Allocation, PriorityChanged
 from stlfleet.protocol.keys import Keys
@@ -31,6 +29,7 @@ from stlfleet.protocol.messages import (
     Telemetry,
 )
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
+from stlfleet.runlog.tasks import records_of
 from stlfleet.viewer import view_main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -108,8 +107,8 @@ def play_fleet(bus: ZenohBus, keys: Keys) -> None:
     # keys are not ordered with each other on the wire: what a step's telemetry needs
     # (task lists, the priority order, the poses) goes out first, with a pause
     for a in sc.agents:
-        records = [task_record(t) for t in sc.obstacle_tasks(end) + sc.human_task(end) + a.tasks]
-        bus.publish(keys.tasks(a.id), TaskList(a.id, 0.0, json.dumps(records)))
+        records = records_of(sc.obstacle_tasks(end) + sc.human_task(end) + a.tasks)
+        bus.publish(keys.tasks(a.id), TaskList(a.id, 0.0, records))
         m = {"1": 3.0, "2": 1.0, "3": 2.0}
         bus.publish(keys.event(a.id), PriorityChanged(0.0, a.id, (2, 3, 1), m))
     time.sleep(0.1)

@@ -11,7 +11,7 @@ import pytest
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.protocol.events import Stopped, from_record, to_record
 from stlfleet.protocol.messages import Telemetry
-from stlfleet.sim.artefacts import RunRecorder
+from stlfleet.runlog.write import RunRecorder
 
 from tests.protocol.test_events import SAMPLES
 

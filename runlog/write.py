@@ -1,15 +1,19 @@
-"""Run artefacts on disk, the same for ``stlfleet simulate`` and ``stlfleet run``:
+"""Writing a run's artefacts, the same for ``stlfleet simulate`` and ``stlfleet run``:
 
 * ``trajectories.csv`` — ``t,body,x,y,theta`` of every body every Δt;
-* ``tasks.json`` — every agent's final task list with robustness and whether it was met;
+* ``tasks.json`` — every agent's final task list with robustness and whether it was met
+  (:class:`protocol.records.TaskRecord`);
 * ``events.jsonl`` — commands, allocations (with the M-values that decided them), priority
-  changes, solver fallbacks, one JSON object per line;
+  changes, solver fallbacks, one JSON object per line (:mod:`protocol.events`);
 * ``telemetry.jsonl`` — every agent step: status, slacks, solve time, δ, M and CBF values;
 * ``scenario.toml`` — a copy of the scenario the run used;
-* ``summary.json`` — per agent: tasks met, closest approaches, NMPC solve-time percentiles,
-  NMPC failures and fallbacks, and how many steps broke a hard CBF, needed a hard slack, had
-  their command filtered or replaced by a brake, or yielded in a deadlock; the total of hard
+* ``summary.json`` — :class:`runlog.summary.RunSummary`: per agent tasks met, closest
+  approaches, NMPC solve-time percentiles, failures and fallbacks, and the steps that broke a
+  hard CBF, needed a hard slack, were filtered or braked, or yielded; the total of hard
   violations and the overall ``pass`` (False when any step broke a hard CBF).
+
+Non-finite numbers are written as :func:`protocol.records.json_value` says (NaN → null,
+±inf → "inf"/"-inf"); :mod:`runlog.read` reads every file back.
 """
 
 from __future__ import annotations
@@ -30,24 +34,22 @@ from stlfleet.planner.evaluation import (
     min_obstacle_distance,
     percentiles,
     score_tasks,
-    task_record,
 )
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Task
 from stlfleet.protocol.events import RunEvent, to_record
 from stlfleet.protocol.messages import Telemetry
+from stlfleet.protocol.records import TaskRecord
+from stlfleet.protocol.records import json_value as _jsonable
+from stlfleet.runlog.summary import AgentSummary, Percentiles, RunSummary
+from stlfleet.runlog.tasks import record_of
+
+__all__ = ["RunRecorder", "write_json"]
 
 
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.generic):
-        return _jsonable(v.item())
-    return v
+def write_json(path: Path, obj: Any) -> None:
+    """``obj`` as the indented JSON of ``tasks.json`` and ``summary.json``."""
+    path.write_text(json.dumps(_jsonable(obj), indent=1))
 
 
 class RunRecorder:
@@ -141,7 +143,8 @@ class RunRecorder:
     def finish(
         self, scenario: Scenario, final_tasks: Mapping[int, Sequence[Task]]
     ) -> dict[str, Any]:
-        """Score the run, write ``tasks.json`` and ``summary.json``, close the files."""
+        """Score the run, write ``tasks.json`` and ``summary.json``, close the files; returns
+        the ``summary.json`` object (:attr:`summary` holds it typed)."""
         self._traj.close()
         self._events.close()
         self._telemetry.close()
@@ -151,53 +154,25 @@ class RunRecorder:
         bodies = dict(paths)
         if human_body:
             bodies[human_body] = self._path(human_body, times)
-        obstacle_centres = [o.center for o in scenario.obstacles]
-        clearance = min((o.clearance for o in scenario.obstacles), default=0.0)
-        tasks_out: dict[str, list[dict[str, Any]]] = {}
-        agents_out: dict[str, dict[str, Any]] = {}
+        tasks: dict[int, tuple[TaskRecord, ...]] = {}
+        agents: dict[int, AgentSummary] = {}
         ok = True
         for a in scenario.agents:
             scores = score_tasks(final_tasks.get(a.id, ()), times, paths[a.body], bodies)
-            tasks_out[str(a.id)] = [task_record(s.task, s.robustness, s.satisfied) for s in scores]
-            others = [
-                min_distance(paths[a.body], paths[b.body]) for b in scenario.agents if b.id != a.id
-            ]
-            d_obs = min_obstacle_distance(paths[a.body], obstacle_centres)
-            d_agent = min(others, default=math.inf)
-            d_human = min_distance(paths[a.body], bodies[human_body]) if human_body else math.inf
-            met = sum(s.satisfied for s in scores)
-            agents_out[str(a.id)] = {
-                "tasks_met": met,
-                "tasks_total": len(scores),
-                "min_obstacle_distance": d_obs,
-                "min_agent_distance": d_agent,
-                "min_human_distance": d_human,
-                "min_hard_cbf": self.min_b_hard.get(a.id, math.inf),
-                "solve_ms": percentiles(self.solve_ms.get(a.id, [])),
-                "step_ms": percentiles(self.step_ms.get(a.id, [])),
-                "iterations": percentiles([float(i) for i in self.iterations.get(a.id, [])]),
-                "solver_failures": self.failures.get(a.id, 0),
-                # every failed solve is answered by a fallback command (agent.py's chain)
-                "fallbacks": self.failures.get(a.id, 0),
-                "hard_violations": self.hard_violations.get(a.id, 0),
-                "hard_slack_steps": self.hard_slack.get(a.id, 0),
-                "filtered_steps": self.filtered.get(a.id, 0),
-                "brake_steps": self.brakes.get(a.id, 0),
-                "yield_steps": self.yields.get(a.id, 0),
-            }
-            ok &= met == len(scores)
-            ok &= self.hard_violations.get(a.id, 0) == 0
-            ok &= d_obs >= clearance and d_agent >= scenario.agent_safe
-            if scenario.human is not None:
-                ok &= d_human >= scenario.human.safe_distance
-        summary = {
-            "scenario": scenario.name,
-            "duration": float(times[-1]) if times.size else 0.0,
-            "agents": agents_out,
-            "hard_violations": sum(a["hard_violations"] for a in agents_out.values()),
-            "pass": bool(ok),
-        }
-        (self.out / "tasks.json").write_text(json.dumps(_jsonable({"agents": tasks_out}), indent=1))
+            tasks[a.id] = tuple(record_of(s.task, s.robustness, s.satisfied) for s in scores)
+            agents[a.id] = self._agent_summary(scenario, a.id, a.body, paths, bodies, scores)
+            ok &= self._passed(scenario, agents[a.id])
+        self.summary = RunSummary(
+            scenario=scenario.name,
+            duration=float(times[-1]) if times.size else 0.0,
+            agents=agents,
+            passed=bool(ok),
+            hard_violations=sum(int(a.hard_violations or 0) for a in agents.values()),
+        )
+        write_json(
+            self.out / "tasks.json",
+            {"agents": {str(aid): [r.to_json() for r in rs] for aid, rs in tasks.items()}},
+        )
         src = Path(scenario.source) if scenario.source else None
         if (
             src is not None
@@ -205,5 +180,52 @@ class RunRecorder:
             and src.resolve() != (self.out / "scenario.toml").resolve()
         ):
             shutil.copyfile(src, self.out / "scenario.toml")  # the run's own copy, for reports
-        (self.out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))
+        summary = self.summary.to_json()
+        write_json(self.out / "summary.json", summary)
         return summary
+
+    def _agent_summary(
+        self,
+        scenario: Scenario,
+        aid: int,
+        body: str,
+        paths: Mapping[str, np.ndarray],
+        bodies: Mapping[str, np.ndarray],
+        scores: Sequence[Any],
+    ) -> AgentSummary:
+        own = paths[body]
+        others = [min_distance(own, paths[b.body]) for b in scenario.agents if b.id != aid]
+        human = scenario.human.body if scenario.human else None
+        return AgentSummary(
+            tasks_met=sum(bool(s.satisfied) for s in scores),
+            tasks_total=len(scores),
+            min_obstacle_distance=min_obstacle_distance(
+                own, [o.center for o in scenario.obstacles]
+            ),
+            min_agent_distance=min(others, default=math.inf),
+            min_human_distance=min_distance(own, bodies[human]) if human else math.inf,
+            min_hard_cbf=self.min_b_hard.get(aid, math.inf),
+            solve_ms=Percentiles.of(percentiles(self.solve_ms.get(aid, []))),
+            step_ms=Percentiles.of(percentiles(self.step_ms.get(aid, []))),
+            iterations=Percentiles.of(
+                percentiles([float(i) for i in self.iterations.get(aid, [])])
+            ),
+            solver_failures=self.failures.get(aid, 0),
+            # every failed solve is answered by a fallback command (agent.py's chain)
+            fallbacks=self.failures.get(aid, 0),
+            hard_violations=self.hard_violations.get(aid, 0),
+            hard_slack_steps=self.hard_slack.get(aid, 0),
+            filtered_steps=self.filtered.get(aid, 0),
+            brake_steps=self.brakes.get(aid, 0),
+            yield_steps=self.yields.get(aid, 0),
+        )
+
+    @staticmethod
+    def _passed(scenario: Scenario, a: AgentSummary) -> bool:
+        """Every task met, no hard violation, every safe distance kept."""
+        clearance = min((o.clearance for o in scenario.obstacles), default=0.0)
+        ok = a.tasks_met == a.tasks_total and a.hard_violations == 0
+        ok &= a.min_obstacle_distance >= clearance and a.min_agent_distance >= scenario.agent_safe
+        if scenario.human is not None:
+            ok &= a.min_human_distance >= scenario.human.safe_distance
+        return ok
