@@ -214,10 +214,10 @@ def test_codec_and_keys_do_not_import_zenoh() -> None:
         b"\xc1",  # reserved msgpack byte
         msgpack.packb([1, 2, 3]),
         msgpack.packb("Pose"),
-        msgpack.packb({"v": 1, "type": "Pose"}),
-        msgpack.packb({"v": 1, "type": "Pose", "body": {}, "extra": 0}),
+        msgpack.packb({"v": SCHEMA_VERSION, "type": "Pose"}),
+        msgpack.packb({"v": SCHEMA_VERSION, "type": "Pose", "body": {}, "extra": 0}),
         msgpack.packb({1: 1}),
-        msgpack.packb({"v": 1, "type": "Pose", "body": [1, 2]}),
+        msgpack.packb({"v": SCHEMA_VERSION, "type": "Pose", "body": [1, 2]}),
         b"\x83\xa1v\x01\xa1v\x01\xa4type\xa5Clock",  # duplicate key "v"
         encode(POSE) + b"\x00",
         encode(POSE) + encode(POSE),

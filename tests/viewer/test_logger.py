@@ -32,6 +32,7 @@ from stlfleet.protocol.events import (
 )
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
+    SCHEMA_VERSION,
     Ack,
     Bid,
     Clock,
@@ -453,9 +454,9 @@ def test_garbage_on_every_key_is_dropped_and_the_viewer_goes_on(
         b"\x00\xff garbage \xc1",
         bytes(range(256)) * 8,
         b"\x93\x01\x02\x03",
-        msgpack.packb({"v": 1, "type": "NoSuchMessage", "body": {}}),
+        msgpack.packb({"v": SCHEMA_VERSION, "type": "NoSuchMessage", "body": {}}),
         msgpack.packb({"v": 99, "type": "Pose", "body": {}}),
-        msgpack.packb({"v": 1, "type": "Pose", "body": {"body": "agent1", "t": 0.0}}),
+        msgpack.packb({"v": SCHEMA_VERSION, "type": "Pose", "body": {"body": "agent1", "t": 0.0}}),
         encode(MValue(1, 0, 0.0, 1.0, 0.5, 0.5)),  # a real message on the wrong key
     ]
     n = 0
@@ -471,7 +472,9 @@ def test_garbage_on_every_key_is_dropped_and_the_viewer_goes_on(
     viewer.accept(keys.human_command(), encode(Clock(0.0, -1, 0.1)))
     # a task list that is not a list of task records: refused by the codec
     body = {"agent": 1, "t": 0.0, "tasks": "{{{"}
-    viewer.accept(keys.tasks(1), msgpack.packb({"v": 1, "type": "TaskList", "body": body}))
+    viewer.accept(
+        keys.tasks(1), msgpack.packb({"v": SCHEMA_VERSION, "type": "TaskList", "body": body})
+    )
     assert viewer.drops.total == n + 6
     kinds = {kind for kind, _key in viewer.drops.counts()}
     assert {
