@@ -30,7 +30,7 @@ from typing import Any
 
 import rerun as rr
 from stlfleet.planner.scenario import Scenario, load_scenario
-from stlfleet.protocol.events import RunEvent, to_record
+from stlfleet.protocol.events import RunEvent
 from stlfleet.protocol.messages import Clock, Pose, TaskList, Telemetry
 from stlfleet.protocol.records import TaskRecord
 from stlfleet.runlog.read import read_events, read_tasks, read_telemetry, read_trajectories
@@ -117,8 +117,7 @@ def _replay_items(
     for tel in steps:
         add(tel.t, 3, lambda lg, m=tel: lg.log(m))
     for e in events:
-        detail = {k: v for k, v in to_record(e).items() if k not in ("kind", "t", "agent")}
-        add(e.t, 2, lambda lg, e=e, d=detail: lg.log_event(e.kind, e.agent, e.t, d))
+        add(e.t, 2, lambda lg, e=e: lg.log_event(e))
     return items
 
 

@@ -69,7 +69,7 @@ import re
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from datetime import timedelta
 from pathlib import Path
 from typing import Any, ClassVar
@@ -84,9 +84,7 @@ from stlfleet.protocol.events import (
     EVENT_TYPES,
     AckSeen,
     PriorityChanged,
-    RecordError,
     RunEvent,
-    from_record,
     number,
 )
 from stlfleet.protocol.keys import Keys
@@ -710,38 +708,16 @@ class FleetLogger:
     def _on_event(self, msg: RunEvent, wall: float | None) -> None:
         self.log_event(msg, wall_time=wall)
 
-    def log_event(
-        self, event: RunEvent | str, *legacy: Any, wall_time: float | None = None
-    ) -> None:
+    def log_event(self, event: RunEvent, *, wall_time: float | None = None) -> None:
         """Log one run event (an agent's event message, or an ``events.jsonl`` line read with
         :func:`protocol.events.from_record`) as a line of ``log/<its channel>`` at its level;
         events that change what the viewer draws update it too (:attr:`_EVENT_STATE`: a
-        ``priority`` event sets the order used for the agent-avoidance CBFs).
-
-        Transitional: the older form ``log_event(kind, agent, t, detail)`` of a line taken apart
-        is read with ``from_record`` first; a line that does not fit its kind is counted in
-        ``drops`` under ``invalid`` and not logged."""
-        if isinstance(event, str):
-            read = self._read_legacy(event, *legacy)
-            if read is None:
-                return
-            event = read
+        ``priority`` event sets the order used for the agent-avoidance CBFs)."""
         self._at(event.t, None, wall_time)
         update = self._EVENT_STATE.get(type(event))
         if update is not None:
             update(self, event)
         self._text(f"log/{event.channel}", event.describe(), event.level)
-
-    def _read_legacy(
-        self, kind: str, agent: int | None, t: float, detail: Mapping[str, Any]
-    ) -> RunEvent | None:
-        rec = {**detail, "kind": kind, "t": t, **({} if agent is None else {"agent": agent})}
-        try:
-            return from_record(rec, "event")
-        except RecordError as exc:
-            if self.drops.drop("invalid", kind, str(exc)):
-                log.warning("cannot log an event: %s (counted)", exc)
-            return None
 
     def _on_priority(self, event: PriorityChanged) -> None:
         if event.agent is not None and event.order:
