@@ -64,7 +64,6 @@ from __future__ import annotations
 import collections
 import logging
 import math
-import queue
 import re
 import sys
 import threading
@@ -827,7 +826,7 @@ class FleetViewer:
         self.logger, self.keys = logger, keys
         self.drops = logger.drops
         self.inbox = Inbox(maxsize=100_000)
-        self.presence: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
+        self.presence: Inbox[tuple[str, bool]] = Inbox()
         self.received = 0
 
     def subscriptions(self) -> tuple[str, ...]:
@@ -862,11 +861,7 @@ class FleetViewer:
 
     def pump(self) -> None:
         """Log everything that arrived (presence changes first)."""
-        while True:
-            try:
-                key, alive = self.presence.get_nowait()
-            except queue.Empty:
-                break
+        for key, alive in self.presence.drain():
             j = self.keys.agent_id(key)
             if j is not None:
                 self.logger.presence(j, alive)
