@@ -1,5 +1,7 @@
-"""Zenoh transport of stlfleet: session configuration, a small publish/subscribe/liveliness bus
-and a thread-safe inbox. The only module of the project that imports zenoh.
+"""Zenoh transport of stlfleet: session configuration, :class:`ZenohBus` (the Zenoh
+implementation of :class:`protocol.bus.Bus`: publish/subscribe/liveliness) and a thread-safe
+inbox. With ``protocol.bus`` (which uses Zenoh's key expressions) the only modules that import
+zenoh.
 
 Subscriber and liveliness callbacks run on Zenoh's threads; handlers given to
 :meth:`ZenohBus.subscribe` / :meth:`ZenohBus.watch_liveliness` must only enqueue (e.g.
@@ -194,7 +196,8 @@ class Declaration:
 
 class ZenohBus:
     """One Zenoh session of an stlfleet process: publish messages, subscribe to key expressions,
-    declare and watch liveliness tokens. Use as a context manager; closing is idempotent.
+    declare and watch liveliness tokens (a :class:`protocol.bus.Bus`; ``protocol.bus.MemoryBus``
+    is the same without a network). Use as a context manager; closing is idempotent.
 
     Handlers run on Zenoh threads: they must only enqueue (see :class:`Inbox`) and return.
     An exception in a handler is logged and swallowed so it cannot kill Zenoh's thread.
