@@ -1,8 +1,11 @@
 """The agent node: one robot's side of the two-step exchange (Fig. 2) and Algorithm 1.
 
 It is transport-free and clock-free: messages go in through :meth:`AgentNode.receive`, mission
-time comes in as an argument, and every step returns the messages to publish. The in-process
-simulator connects nodes with a memory bus; the agent process connects one node to Zenoh.
+time comes in as an argument, and every step returns the messages to publish. Structured events
+(commands, allocations, priority changes, fallbacks) go to its :attr:`~AgentNode.outbox`, which
+the shell drains with :meth:`~AgentNode.take_events`. The node says itself when a step can go on
+(:meth:`~AgentNode.readiness`). One step driver (``agents.driver``) connects a node to a bus:
+Zenoh in the agent process, memory in ``stlfleet simulate``.
 
 A step has two halves, with a message exchange between them:
 
@@ -37,7 +40,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,7 +63,8 @@ from stlfleet.planner.tunnel import PredictedPath
 from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose, Telemetry
 
 Message = Any
-EventSink = Callable[[dict[str, Any]], None]
+NodeEvent = dict[str, Any]
+"""One structured event of the run log (``kind``, ``t``, ``agent`` and details)."""
 
 
 @dataclass(frozen=True)
@@ -85,14 +88,48 @@ class _PendingAllocation:
     deadline: float
 
 
+@dataclass(frozen=True)
+class Readiness:
+    """What an agent still waits for in a step (:meth:`AgentNode.readiness`).
+
+    - ``pose``: its own pose at the step time has arrived (step 1 may start);
+    - ``mvalues_missing``: live neighbours whose M-value of this step is not in;
+    - ``plans_missing``: live neighbours that sent plans before but not the previous step's;
+    - ``bids_missing``: "n agents" commands whose allocation still waits for bids.
+    """
+
+    pose: bool
+    mvalues_missing: tuple[int, ...] = ()
+    plans_missing: tuple[int, ...] = ()
+    bids_missing: tuple[str, ...] = ()
+
+    @property
+    def exchanged(self) -> bool:
+        """True when step 2 (the NMPC) may run: nothing of the exchange is missing."""
+        return not (self.mvalues_missing or self.plans_missing or self.bids_missing)
+
+    def describe(self) -> str:
+        """What is missing, for a log line ("" when nothing is)."""
+        parts = [
+            text
+            for text, missing in (
+                ("own pose", not self.pose),
+                (f"M-values from {list(self.mvalues_missing)}", self.mvalues_missing),
+                (f"plans from {list(self.plans_missing)}", self.plans_missing),
+                (f"bids for {list(self.bids_missing)}", self.bids_missing),
+            )
+            if missing
+        ]
+        return ", ".join(parts)
+
+
 @dataclass
 class AgentNode:
-    """One robot of ``scenario``; ``emit`` receives structured events (commands, allocations,
-    priority changes, fallbacks) for the run log."""
+    """One robot of ``scenario``; structured events (commands, allocations, priority changes,
+    fallbacks) for the run log collect in :attr:`outbox` until :meth:`take_events`."""
 
     scenario: Scenario
     agent_id: int
-    emit: EventSink = field(default=lambda e: None)
     timing: NodeTiming = field(default_factory=NodeTiming)
 
     def __post_init__(self) -> None:
@@ -137,6 +174,17 @@ class AgentNode:
         self.step_index = -1
         self.my_m = math.nan
         self.my_terms: dict[str, float] = {}
+        self.outbox: list[NodeEvent] = []
+
+    # -- events ------------------------------------------------------------------------------
+    def emit(self, event: NodeEvent) -> None:
+        """Queue one structured event for the shell (see :meth:`take_events`)."""
+        self.outbox.append(event)
+
+    def take_events(self) -> list[NodeEvent]:
+        """The events queued since the last call, oldest first."""
+        events, self.outbox = self.outbox, []
+        return events
 
     # -- inputs ------------------------------------------------------------------------------
     def set_live(self, agent_id: int, alive: bool, t: float) -> None:
@@ -361,13 +409,6 @@ class AgentNode:
             del self.batch_m22[old]
         return out
 
-    def allocation_ready(self, t: float) -> bool:
-        nb = self.neighbours()
-        return all(
-            all(j in self.bids.get(cid, {}) for j in nb) or t >= p.deadline
-            for cid, p in self.pending.items()
-        )
-
     def _decide_allocations(self, t: float) -> list[Message]:
         out: list[Message] = []
         nb = self.neighbours()
@@ -432,11 +473,30 @@ class AgentNode:
             )
         return out
 
-    def ready(self, t: float) -> bool:
-        """True once every live neighbour's M-value for this step (and every pending bid) is in."""
+    def has_pose(self, t: float) -> bool:
+        """True once this robot's own pose at mission time ``t`` (or later) is in."""
+        pose = self.poses.get(self.body)
+        return pose is not None and pose.t >= t - 1e-6
+
+    def readiness(self, step: int, t: float) -> Readiness:
+        """What step ``step`` at time ``t`` still waits for: the own pose (before
+        :meth:`begin_step`), every live neighbour's M-value of this step, the previous step's
+        plan of every neighbour that has sent plans, and the bids of pending allocations."""
         nb = self.neighbours()
-        have = all(j in self.mvalues and self.mvalues[j].step >= self.step_index for j in nb)
-        return have and self.allocation_ready(t)
+        mvalues = tuple(j for j in nb if j not in self.mvalues or self.mvalues[j].step < step)
+        plans = tuple(
+            j for j in nb if step > 0 and j in self.plans and self.plans[j].step < step - 1
+        )
+        bids = tuple(
+            cid
+            for cid, p in self.pending.items()
+            if t < p.deadline and not all(j in self.bids.get(cid, {}) for j in nb)
+        )
+        return Readiness(self.has_pose(t), mvalues, plans, bids)
+
+    def ready(self, t: float) -> bool:
+        """True once the exchange of the current step is complete (see :meth:`readiness`)."""
+        return self.readiness(self.step_index, t).exchanged
 
     def _order(self, t: float) -> tuple[Rank, ...]:
         values: dict[int, float] = {self.agent_id: self.my_m if math.isfinite(self.my_m) else 1e12}
@@ -716,4 +776,4 @@ def _finite(v: float, default: float = -1.0) -> float:
     return float(v) if math.isfinite(v) else default
 
 
-__all__ = ["AgentNode", "NodeTiming"]
+__all__ = ["AgentNode", "NodeEvent", "NodeTiming", "Readiness"]

@@ -213,13 +213,13 @@ def agent(
     """
     from stlfleet.agents.process import agent_main
 
-    _load(scenario)
+    sc = _load(scenario)
     raise typer.Exit(
         agent_main(
-            str(scenario),
+            sc,
             id,
+            _transport(connect, listen, no_multicast, zenoh_config, lease_ms),
             fleet=fleet,
-            transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
         )
     )
 

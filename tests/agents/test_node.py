@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from stlfleet.agents.node import AgentNode, command_time
 from stlfleet.planner.scenario import load_scenario
-from stlfleet.protocol.messages import Ack, CmdVel, HumanCommand, MValue, Plan, Pose
+from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose
 
 from tests.agents.paths import VINEYARD
 
@@ -18,9 +18,8 @@ def scenario():
     return load_scenario(VINEYARD)
 
 
-def node_at(scenario, agent: int = 2, events: list | None = None) -> AgentNode:
-    sink = events if events is not None else []
-    node = AgentNode(scenario, agent, emit=sink.append)
+def node_at(scenario, agent: int = 2) -> AgentNode:
+    node = AgentNode(scenario, agent)
     for j in scenario.agent_ids:
         node.set_live(j, True, 0.0)
     return node
@@ -66,14 +65,13 @@ def test_old_plans_are_read_in_absolute_time_and_stale_ones_stand_still(scenario
 
 
 def test_stale_pose_stops_the_robot_and_says_why(scenario) -> None:
-    events: list[dict] = []
-    node = node_at(scenario, events=events)
+    node = node_at(scenario)
     feed_poses(node, 0.0, START)
     node.begin_step(10, 1.0)
     out = node.finish_step(10, 1.0)
     cmd = next(m for m in out if isinstance(m, CmdVel))
     assert cmd.u == (0.0, 0.0)
-    stop = [e for e in events if e["kind"] == "stop"]
+    stop = [e for e in node.take_events() if e["kind"] == "stop"]
     assert stop and "old" in stop[0]["reason"]
 
 
@@ -132,3 +130,56 @@ def test_bids_of_one_batch_use_the_m_value_from_before_the_batch(scenario) -> No
     # 100 · ‖(0.6, 3.7) − shelf 9 (0.6, 4.1)‖² = 16, not the 6.85 m² to the human
     assert m_before == pytest.approx(16.0, abs=1e-6)
     assert node.my_m > 600.0  # this step's own value already aims at the human
+
+
+def test_readiness_waits_for_own_pose_m_values_and_previous_plans(scenario) -> None:
+    node = node_at(scenario)
+    assert not node.readiness(0, 0.0).pose
+    feed_poses(node, 0.0, START)
+    assert node.readiness(0, 0.0).pose and node.has_pose(0.0)
+    assert not node.has_pose(0.1)  # the pose of the previous step is not the one of this step
+    node.begin_step(0, 0.0)
+    r = node.readiness(0, 0.0)
+    assert r.mvalues_missing == (1, 3) and not r.exchanged
+    assert "M-values from [1, 3]" in r.describe()
+    node.receive(MValue(1, 0, 0.0, 778.0, 0.5, 2.3))
+    assert node.readiness(0, 0.0).mvalues_missing == (3,)
+    node.receive(MValue(3, 0, 0.0, 541.0, 0.9, 1.25))
+    assert node.readiness(0, 0.0).exchanged and node.ready(0.0)
+
+    # step 5: agent 1 sent plans, its last one is two steps old; agent 3 never sent one
+    xs = ys = tuple(1.0 for _ in range(31))
+    node.receive(Plan(1, 3, 0.3, 0.1, xs, ys))
+    for j in (1, 3):
+        node.receive(MValue(j, 5, 0.5, 500.0, 0.5, 2.3))
+    assert node.readiness(5, 0.5).plans_missing == (1,)
+    node.receive(Plan(1, 4, 0.4, 0.1, xs, ys))
+    assert node.readiness(5, 0.5).exchanged
+
+
+def test_readiness_ignores_neighbours_that_left(scenario) -> None:
+    node = node_at(scenario)
+    feed_poses(node, 0.0, START)
+    node.begin_step(0, 0.0)
+    node.receive(MValue(1, 0, 0.0, 778.0, 0.5, 2.3))
+    node.set_live(3, False, 0.0)
+    assert node.readiness(0, 0.0).exchanged
+    kinds = [e["kind"] for e in node.take_events()]
+    assert kinds.count("neighbour_joined") == 2 and kinds[-1] == "neighbour_lost"
+    assert node.take_events() == []  # taken once
+
+
+def test_readiness_waits_for_bids_until_their_deadline(scenario) -> None:
+    node = node_at(scenario)
+    feed_poses(node, 45.0, START)
+    node.receive(HumanCommand("hc2", 45.0, "one agent follow me later", (3.2, 4.0)))
+    node.begin_step(450, 45.0)
+    for j in (1, 3):
+        node.receive(MValue(j, 450, 45.0, 500.0, *START[f"agent{j}"][:2]))
+    r = node.readiness(450, 45.0)
+    assert r.bids_missing == ("hc2",) and not r.exchanged
+    deadline = 45.0 + node.timing.bid_max_wait
+    assert node.readiness(450, deadline).bids_missing == ()  # decided without the late bids
+    for j in (1, 3):
+        node.receive(Bid(j, "hc2", 45.0, 1000.0 + j))
+    assert node.readiness(450, 45.0).exchanged

@@ -1,0 +1,308 @@
+"""The step driver of one agent: an :class:`agents.node.AgentNode` on any bus (``protocol.bus``).
+
+The same driver runs the agent process on Zenoh (``agents.process``) and every agent of
+``stlfleet simulate`` on a :class:`~protocol.bus.MemoryBus` (``sim.inprocess``), so both decode
+every message with the codec, check it with :func:`protocol.routing.accept` and publish on the
+same keys. Bus handlers only enqueue; :meth:`AgentDriver.pump` decodes, checks and feeds the node
+from the thread that runs the step. A message that does not decode, or whose key does not fit it,
+is dropped, counted in :attr:`AgentDriver.drops` and logged once per (reason, key).
+
+A step is two phases around the M-value exchange (Fig. 2), with the node saying what it still
+waits for (:meth:`AgentNode.readiness`):
+
+1. :meth:`~AgentDriver.begin` — once this robot's pose at the step time is in: M_i, bids and acks
+   out (step 1);
+2. :meth:`~AgentDriver.finish` — once every live neighbour's M-value of the step and their plans
+   of the previous step are in (or the caller's deadline passed): the NMPC, then plan, telemetry,
+   acks and finally ``cmd_vel`` out (the simulator starts the next step once it has every command).
+
+:meth:`~AgentDriver.run_step` puts the phases together with bounded waits for a process on its own
+(Zenoh); an in-process fleet calls the phases of all its agents in turn and delivers in between,
+so nothing waits. Telemetry carries ``exchange_ms`` (step start → NMPC start) and ``step_ms``
+(step start → command out), counting only this agent's own waits and work.
+
+Presence is the liveliness token ``<fleet>/alive/agent/<id>``; neighbours appear and disappear
+with theirs. The node's events are logged, published on ``<fleet>/agent/<id>/event`` and handed
+to ``on_event`` if given (the in-process run records them directly).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+from typing import Any
+
+from stlfleet.agents.node import AgentNode, NodeEvent, NodeTiming, Readiness
+from stlfleet.planner.evaluation import task_record
+from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.bus import Bus
+from stlfleet.protocol.codec import DropCounter
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Clock, CmdVel, Event, TaskList, Telemetry
+from stlfleet.protocol.routing import AGENT_TOPIC_TYPES, accept
+from stlfleet.protocol.transport import Inbox
+
+__all__ = ["TASKS_EVERY", "AgentDriver", "AgentTiming"]
+
+log = logging.getLogger("stlfleet.agent")
+
+TASKS_EVERY = 50
+"""Steps between unconditional task-list publications (for consoles and viewers joining late)."""
+
+_POLL = 0.01  # s: longest a wait blocks on the inbox before it looks at presence again
+
+
+@dataclass(frozen=True)
+class AgentTiming:
+    """Wall-clock bounds of one step (s) when the driver waits on its own (:meth:`run_step`)."""
+
+    pose_wait: float = 0.2
+    exchange_wait: float = 2.0  # lockstep; in real time a fraction of Δt is used instead
+    idle_log: float = 10.0
+    realtime_share: float = 0.4  # of Δt: the exchange wait in real time
+
+
+class AgentDriver:
+    """Agent ``agent_id`` of ``scenario`` on ``bus``: subscriptions, presence, the two step phases
+    and the clock loop (see the module docstring). The driver does not own the bus.
+
+    ``on_event`` gets every node event as well (the in-process run records them from there);
+    ``log_level`` is the level of the routine lines (start-up, one per event): the in-process
+    fleet, whose events go to ``events.jsonl`` anyway, passes DEBUG.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        agent_id: int,
+        bus: Bus,
+        keys: Keys,
+        *,
+        timing: AgentTiming | None = None,
+        node_timing: NodeTiming | None = None,
+        on_event: Callable[[NodeEvent], None] | None = None,
+        log_level: int = logging.INFO,
+    ) -> None:
+        self.scenario = scenario
+        self.agent_id = agent_id
+        self.bus = bus
+        self.keys = keys
+        self.timing = timing or AgentTiming()
+        self.node = AgentNode(scenario, agent_id, timing=node_timing or NodeTiming())
+        self.on_event = on_event
+        self.log_level = log_level
+        self.inbox = Inbox()
+        self.presence: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
+        self.drops = DropCounter()
+        self.clock: Clock | None = None
+        """The newest fleet clock received."""
+        self.current: Clock | None = None
+        """The clock of the step being run (or last run)."""
+        self.t = 0.0
+        self.steps_done = 0
+        self._key_of: dict[type, str] = {
+            cls: getattr(keys, topic)(agent_id) for topic, cls in AGENT_TOPIC_TYPES.items()
+        }
+        self._handlers: dict[type, Callable[[Any], None]] = {Clock: self._on_clock}
+        self._tasks_of: object = None
+        self._tasks_sent = ""
+        self._spent = 0.0  # s of this agent's own waiting and work in the current step
+        self._block_start: float | None = None
+
+    # -- wiring ----------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Subscribe to the agent's inputs, watch presence, declare its token, publish its tasks."""
+        k = self.keys
+        for expr in (k.poses(), k.mvalues(), k.plans(), k.bids(), k.human_command(), k.clock()):
+            self.bus.subscribe(expr, self.inbox.handler)
+        self.bus.watch_liveliness(k.alive_agents(), self._on_presence)
+        self.bus.declare_token(k.alive_agent(self.agent_id))
+        self._publish_tasks(0.0)
+        log.log(
+            self.log_level,
+            "agent %d up on fleet %r (%d neighbours in scenario)",
+            self.agent_id,
+            k.fleet,
+            len(self.scenario.agents) - 1,
+        )
+
+    def _on_presence(self, key: str, alive: bool) -> None:
+        self.presence.put((key, alive))
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def pump(self) -> None:
+        """Feed everything that arrived to the node: presence first, then messages in order."""
+        while True:
+            try:
+                key, alive = self.presence.get_nowait()
+            except queue.Empty:
+                break
+            j = self.keys.agent_id(key)
+            if j is not None and j in self.scenario.agent_ids:
+                self.node.set_live(j, alive, self.t)
+        for key, payload in self.inbox.drain():
+            self._accept(key, payload)
+        self._flush_events()
+
+    def _accept(self, key: str, payload: bytes) -> None:
+        msg = accept(self.keys, key, payload, self.drops, log=log)
+        if msg is not None:
+            self._handlers.get(type(msg), self.node.receive)(msg)
+
+    def _on_clock(self, msg: Clock) -> None:
+        if self.clock is None or msg.step > self.clock.step or msg.step < 0:
+            self.clock = msg
+
+    def next_clock(self) -> Clock | None:
+        """The newest clock if it starts a step not run yet (or ends the mission), else None."""
+        c = self.clock
+        if c is None or (self.current is not None and 0 <= c.step <= self.current.step):
+            return None
+        return c
+
+    # -- outputs ---------------------------------------------------------------------------------
+    def _publish(self, msg: Any) -> None:
+        self.bus.publish(self._key_of[type(msg)], msg)
+
+    def _flush_events(self) -> None:
+        for event in self.node.take_events():
+            self._emit(event)
+
+    def _emit(self, event: NodeEvent) -> None:
+        kind = str(event.get("kind", "event"))
+        detail = json.dumps(
+            {k: v for k, v in event.items() if k not in ("kind", "t", "agent")}, default=str
+        )
+        t = float(event.get("t", self.t))
+        log.log(self.log_level, "t=%.1f %s %s", t, kind, detail[:300])
+        self._publish(Event(self.agent_id, t, kind, detail))
+        if self.on_event is not None:
+            self.on_event(event)
+
+    def _publish_tasks(self, t: float, force: bool = False) -> None:
+        """Publish the task sets when they change, and when ``force``d."""
+        tasks = self.node.planner.tasks
+        if tasks is self._tasks_of and not force:
+            return  # the same (immutable) sets as last time: the same text
+        self._tasks_of = tasks
+        text = json.dumps([task_record(task) for task in tasks.all()])
+        if force or text != self._tasks_sent:
+            self._publish(TaskList(self.agent_id, t, text))
+            self._tasks_sent = text
+
+    # -- the step --------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _timed(self) -> Iterator[None]:
+        """Count the time inside as this agent's own (waiting or working) in the step."""
+        self._block_start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._spent += time.perf_counter() - self._block_start
+            self._block_start = None
+
+    def _elapsed_ms(self) -> float:
+        running = 0.0 if self._block_start is None else time.perf_counter() - self._block_start
+        return 1e3 * (self._spent + running)
+
+    def start_step(self, clock: Clock) -> None:
+        """Take ``clock`` as the step to run now (warns when clock steps were skipped)."""
+        last = self.current
+        if last is not None and clock.step > last.step + 1:
+            log.warning(
+                "skipped %d clock steps (computing too slowly?)", clock.step - last.step - 1
+            )
+        self.current, self.t = clock, clock.t
+        self._spent = 0.0
+
+    def readiness(self) -> Readiness:
+        """What the current step still waits for (see :meth:`AgentNode.readiness`)."""
+        assert self.current is not None, "no step started"
+        return self.node.readiness(self.current.step, self.current.t)
+
+    def begin(self) -> None:
+        """Step 1 of Fig. 2: compute and publish M_i, bids and acks of the current step."""
+        assert self.current is not None, "no step started"
+        with self._timed():
+            out = self.node.begin_step(self.current.step, self.current.t)
+            self._flush_events()
+            for msg in out:
+                self._publish(msg)
+
+    def finish(self) -> None:
+        """Step 2 and the NMPC: publish plan, telemetry and acks, then ``cmd_vel``. Logs what the
+        exchange still missed if it is not complete (its deadline passed)."""
+        clock = self.current
+        assert clock is not None, "no step started"
+        with self._timed():
+            missing = self.readiness()
+            if not missing.exchanged:
+                log.warning(
+                    "step %d: exchange deadline passed, missing %s", clock.step, missing.describe()
+                )
+            exchange_ms = self._elapsed_ms()
+            out = self.node.finish_step(clock.step, clock.t)
+            self._flush_events()
+            step_ms = self._elapsed_ms()
+            # plans and telemetry first: with every cmd_vel in, the simulator starts the next step
+            for msg in sorted(out, key=lambda m: isinstance(m, CmdVel)):
+                if isinstance(msg, Telemetry):
+                    msg = replace(msg, step_ms=step_ms, exchange_ms=exchange_ms)
+                self._publish(msg)
+            self._publish_tasks(clock.t, force=clock.step % TASKS_EVERY == 0)
+        self.steps_done += 1
+
+    def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:
+        """Pump until ``done()`` or ``timeout`` s pass, blocking on the inbox in between; True
+        if ``done``. With a timeout of 0 it pumps once and never blocks."""
+        with self._timed():
+            until = time.monotonic() + timeout
+            while True:
+                self.pump()
+                if done():
+                    return True
+                remaining = until - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self.inbox.wait(min(remaining, _POLL))
+
+    def run_step(self, clock: Clock) -> None:
+        """One whole step on its own: wait (bounded) for the own pose, step 1, wait (bounded)
+        for the exchange, step 2. In real time the exchange gets a share of Δt."""
+        self.start_step(clock)
+        self.wait_until(lambda: self.node.has_pose(clock.t), self.timing.pose_wait)
+        self.begin()
+        if clock.lockstep:
+            wait = self.timing.exchange_wait
+        else:
+            wait = self.timing.realtime_share * clock.dt
+        self.wait_until(lambda: self.readiness().exchanged, wait)
+        self.finish()
+
+    def run(self, stop: threading.Event) -> int:
+        """Follow the fleet clock until the mission is over (clock step −1) or ``stop`` is set;
+        returns 0."""
+        last_log = time.monotonic()
+        while not stop.is_set():
+            self.pump()
+            c = self.next_clock()
+            if c is not None and c.step < 0:
+                log.info("mission over after %d steps", self.steps_done)
+                break
+            if c is not None:
+                self.run_step(c)
+                last_log = time.monotonic()
+                continue
+            if time.monotonic() - last_log > self.timing.idle_log:
+                log.info("waiting for the fleet clock on %s", self.keys.clock())
+                last_log = time.monotonic()
+            self.inbox.wait(_POLL)
+        if self.drops.total:
+            log.info("dropped messages: %s", self.drops.counts())
+        return 0

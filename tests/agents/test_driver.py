@@ -1,0 +1,157 @@
+"""The agent step driver on the in-memory bus: what it publishes where, what it drops, how two
+agents exchange in one thread without waiting, and the clock loop on a thread of its own."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import pytest
+from stlfleet.agents.driver import AgentDriver, AgentTiming
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.protocol.bus import MemoryBus
+from stlfleet.protocol.codec import decode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import Clock, CmdVel, Event, MValue, Plan, Pose, TaskList, Telemetry
+from stlfleet.protocol.transport import Inbox
+
+from tests.agents.paths import VINEYARD
+
+KEYS = Keys("test")
+START = {
+    "agent1": (0.5, 2.3, 0.0),
+    "agent2": (0.5, 0.9, math.pi / 2),
+    "agent3": (0.9, 1.25, 0.0),
+    "human": (3.5, 4.4, 0.0),
+}
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario(VINEYARD)
+
+
+def sim_step(bus: MemoryBus, k: int, bodies=START) -> Clock:
+    """What the simulator and the gateway send at step k: poses, then the clock."""
+    t = 0.1 * k
+    for body, (x, y, th) in bodies.items():
+        bus.publish(KEYS.pose(body), Pose(body, t, x, y, th, frame=k))
+    clock = Clock(t, k, 0.1)
+    bus.publish(KEYS.clock(), clock)
+    return clock
+
+
+def listen(bus: MemoryBus) -> Inbox:
+    inbox = Inbox()
+    bus.subscribe(KEYS.everything(), inbox.handler)
+    return inbox
+
+
+def test_one_step_publishes_on_the_agents_keys_and_drops_bad_input(scenario) -> None:
+    sim = MemoryBus()
+    out = listen(sim)
+    driver = AgentDriver(scenario, 2, sim.peer(), KEYS)
+    driver.start()
+    assert sim.network.tokens(KEYS.alive_agents()) == [KEYS.alive_agent(2)]
+    # garbage, a sender that does not match its key, a type that does not fit its key
+    sim.publish_bytes(KEYS.mvalue(1), b"\x00\xffnot msgpack")
+    sim.publish(KEYS.mvalue(3), MValue(1, 0, 0.0, 1.0, 0.0, 0.0))
+    sim.publish(KEYS.plan(1), MValue(1, 0, 0.0, 1.0, 0.0, 0.0))
+    sim.publish(KEYS.pose("agent1"), Pose("agent3", 0.0, 0.9, 1.25, 0.0))
+    clock = sim_step(sim, 0)
+    out.drain()
+
+    driver.pump()
+    assert driver.next_clock() == clock
+    start = time.monotonic()
+    driver.run_step(clock)  # no live neighbour: nothing to wait for
+    assert time.monotonic() - start < 5.0
+    assert driver.next_clock() is None  # step 0 is done
+
+    got = {(key, type(m)) for key, m in ((k, decode(p)) for k, p in out.drain())}
+    for cls, key in (
+        (MValue, KEYS.mvalue(2)),
+        (Plan, KEYS.plan(2)),
+        (Telemetry, KEYS.telemetry(2)),
+        (CmdVel, KEYS.cmd_vel(2)),
+    ):
+        assert (key, cls) in got
+    assert {kind for kind, _key in driver.drops.counts()} == {
+        "malformed",
+        "wrong_sender",
+        "wrong_type",
+        "wrong_key",
+    }
+    assert driver.drops.total == 4
+
+
+def test_events_go_out_on_the_bus_and_to_the_sink(scenario) -> None:
+    sim = MemoryBus()
+    out = listen(sim)
+    recorded: list[dict] = []
+    driver = AgentDriver(scenario, 2, sim.peer(), KEYS, on_event=recorded.append)
+    driver.start()
+    sim.peer().declare_token(KEYS.alive_agent(3))
+    driver.pump()
+    assert recorded == [{"t": 0.0, "kind": "neighbour_joined", "agent": 2, "neighbour": 3}]
+    msgs = [decode(p) for _k, p in out.drain()]
+    assert [m.kind for m in msgs if isinstance(m, Event)] == ["neighbour_joined"]
+    assert any(isinstance(m, TaskList) and m.agent == 2 for m in msgs)
+
+
+def test_two_agents_exchange_in_one_thread_phase_by_phase(scenario) -> None:
+    sim = MemoryBus()
+    drivers = [AgentDriver(scenario, i, sim.peer(), KEYS) for i in (1, 2)]
+    for d in drivers:
+        d.start()
+    clock = sim_step(sim, 0)
+    for d in drivers:
+        d.pump()
+        d.start_step(d.next_clock())
+        assert d.readiness().pose
+    drivers[0].begin()
+    drivers[0].pump()
+    assert drivers[0].readiness().mvalues_missing == (2,)  # agent 2 has not begun
+    drivers[1].pump()
+    assert drivers[1].readiness().exchanged  # agent 1's M-value of step 0 is in
+    drivers[1].begin()
+    drivers[0].pump()
+    assert drivers[0].readiness().exchanged
+    for d in drivers:
+        d.finish()
+    assert [d.steps_done for d in drivers] == [1, 1]
+    assert clock.step == 0
+
+    sim_step(sim, 1)
+    for d in drivers:
+        d.pump()
+        d.start_step(d.next_clock())
+    assert drivers[0].readiness().mvalues_missing == (2,)
+    assert drivers[0].readiness().plans_missing == ()  # agent 2's plan of step 0 is in
+
+
+def test_the_clock_loop_waits_on_any_bus_and_ends_with_the_mission(scenario) -> None:
+    sim = MemoryBus()
+    out = listen(sim)
+    driver = AgentDriver(scenario, 2, sim.peer(), KEYS, timing=AgentTiming(pose_wait=0.5))
+    driver.start()
+    stop = threading.Event()
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: result.append(driver.run(stop)), daemon=True)
+    thread.start()
+    try:
+        for k in range(2):
+            sim_step(sim, k)
+            deadline = time.monotonic() + 30
+            while driver.steps_done <= k and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert driver.steps_done == k + 1
+        sim.publish(KEYS.clock(), Clock(0.2, -1, 0.1))  # mission over
+        thread.join(10)
+        assert result == [0]
+    finally:
+        stop.set()
+        thread.join(10)
+    cmds = [m for m in (decode(p) for _k, p in out.drain()) if isinstance(m, CmdVel)]
+    assert [c.step for c in cmds] == [0, 1]
