@@ -20,9 +20,8 @@ def scenario():
     return load_scenario(VINEYARD)
 
 
-def node_at(scenario, agent: int = 2, events: list | None = None) -> AgentNode:
-    sink = events if events is not None else []
-    node = AgentNode(scenario, agent, emit=sink.append)
+def node_at(scenario, agent: int = 2) -> AgentNode:
+    node = AgentNode(scenario, agent)
     for j in scenario.agent_ids:
         node.set_live(j, True, 0.0)
     return node
@@ -68,14 +67,13 @@ def test_old_plans_are_read_in_absolute_time_and_stale_ones_stand_still(scenario
 
 
 def test_stale_pose_stops_the_robot_and_says_why(scenario) -> None:
-    events: list[RunEvent] = []
-    node = node_at(scenario, events=events)
+    node = node_at(scenario)
     feed_poses(node, 0.0, START)
     node.begin_step(10, 1.0)
     out = node.finish_step(10, 1.0)
     cmd = next(m for m in out if isinstance(m, CmdVel))
     assert cmd.u == (0.0, 0.0)
-    stop = [e for e in events if isinstance(e, Stopped)]
+    stop = [e for e in node.take_events() if isinstance(e, Stopped)]
     assert stop and "old" in stop[0].reason and stop[0].agent == node.agent_id
 
 
@@ -139,8 +137,7 @@ def test_bids_of_one_batch_use_the_m_value_from_before_the_batch(scenario) -> No
 def test_an_allocation_emits_typed_events_that_go_on_the_wire(scenario) -> None:
     """ "one agent follow me later": understood, bid, decided once the neighbours' bids are in,
     the tasks updated, and (no fresh pose) a stop; every event is a finite wire message."""
-    events: list[RunEvent] = []
-    node = node_at(scenario, events=events)
+    node = node_at(scenario)
     feed_poses(node, 45.0, START)
     node.receive(HumanCommand("hc2", 45.0, "one agent follow me later", (3.2, 4.0)))
     out = node.begin_step(450, 45.0)
@@ -148,6 +145,7 @@ def test_an_allocation_emits_typed_events_that_go_on_the_wire(scenario) -> None:
     for j, m in ((1, mine.m + 50.0), (3, mine.m + 100.0)):
         node.receive(Bid(j, "hc2", 45.0, m, {"m22": 1.0}))
     node.finish_step(451, 46.0)  # the pose is 1 s old by now: the robot stops
+    events: list[RunEvent] = node.take_events()
     kinds = [e.kind for e in events]
     joined = ["neighbour_joined"] * 2  # agents 1 and 3 came up
     assert kinds == [*joined, "command", "allocation", "tasks_updated", "priority", "stop"]
@@ -158,3 +156,56 @@ def test_an_allocation_emits_typed_events_that_go_on_the_wire(scenario) -> None:
     assert updated.took_soft and updated.added and updated.mission_end > 45.0
     for event in events:
         assert event.agent == 2 and decode(encode(event)) == event
+
+
+def test_readiness_waits_for_own_pose_m_values_and_previous_plans(scenario) -> None:
+    node = node_at(scenario)
+    assert not node.readiness(0, 0.0).pose
+    feed_poses(node, 0.0, START)
+    assert node.readiness(0, 0.0).pose and node.has_pose(0.0)
+    assert not node.has_pose(0.1)  # the pose of the previous step is not the one of this step
+    node.begin_step(0, 0.0)
+    r = node.readiness(0, 0.0)
+    assert r.mvalues_missing == (1, 3) and not r.exchanged
+    assert "M-values from [1, 3]" in r.describe()
+    node.receive(MValue(1, 0, 0.0, 778.0, 0.5, 2.3))
+    assert node.readiness(0, 0.0).mvalues_missing == (3,)
+    node.receive(MValue(3, 0, 0.0, 541.0, 0.9, 1.25))
+    assert node.readiness(0, 0.0).exchanged and node.ready(0.0)
+
+    # step 5: agent 1 sent plans, its last one is two steps old; agent 3 never sent one
+    xs = ys = tuple(1.0 for _ in range(31))
+    node.receive(Plan(1, 3, 0.3, 0.1, xs, ys))
+    for j in (1, 3):
+        node.receive(MValue(j, 5, 0.5, 500.0, 0.5, 2.3))
+    assert node.readiness(5, 0.5).plans_missing == (1,)
+    node.receive(Plan(1, 4, 0.4, 0.1, xs, ys))
+    assert node.readiness(5, 0.5).exchanged
+
+
+def test_readiness_ignores_neighbours_that_left(scenario) -> None:
+    node = node_at(scenario)
+    feed_poses(node, 0.0, START)
+    node.begin_step(0, 0.0)
+    node.receive(MValue(1, 0, 0.0, 778.0, 0.5, 2.3))
+    node.set_live(3, False, 0.0)
+    assert node.readiness(0, 0.0).exchanged
+    kinds = [e.kind for e in node.take_events()]
+    assert kinds.count("neighbour_joined") == 2 and kinds[-1] == "neighbour_lost"
+    assert node.take_events() == []  # taken once
+
+
+def test_readiness_waits_for_bids_until_their_deadline(scenario) -> None:
+    node = node_at(scenario)
+    feed_poses(node, 45.0, START)
+    node.receive(HumanCommand("hc2", 45.0, "one agent follow me later", (3.2, 4.0)))
+    node.begin_step(450, 45.0)
+    for j in (1, 3):
+        node.receive(MValue(j, 450, 45.0, 500.0, *START[f"agent{j}"][:2]))
+    r = node.readiness(450, 45.0)
+    assert r.bids_missing == ("hc2",) and not r.exchanged
+    deadline = 45.0 + node.timing.bid_max_wait
+    assert node.readiness(450, deadline).bids_missing == ()  # decided without the late bids
+    for j in (1, 3):
+        node.receive(Bid(j, "hc2", 45.0, 1000.0 + j))
+    assert node.readiness(450, 45.0).exchanged
