@@ -40,8 +40,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from stlfleet.planner.agent import AgentPlanner, MeasuredBody
@@ -203,22 +204,43 @@ class AgentNode:
 
     def receive(self, msg: Message) -> None:
         """Take in one decoded message from the bus (anything not for this agent is ignored)."""
-        if isinstance(msg, Pose):
-            old = self.poses.get(msg.body)
-            if old is not None and msg.t <= old.t:
-                return  # a repeat or an older pose: the track only moves forward
-            self.poses[msg.body] = msg
-            track = self.tracks.setdefault(msg.body, deque(maxlen=128))
-            track.append((msg.t, msg.x, msg.y))
-        elif isinstance(msg, MValue) and msg.agent != self.agent_id:
+        handler = self._RECEIVE.get(type(msg))
+        if handler is not None:
+            handler(self, msg)
+
+    def _on_pose(self, msg: Pose) -> None:
+        old = self.poses.get(msg.body)
+        if old is not None and msg.t <= old.t:
+            return  # a repeat or an older pose: the track only moves forward
+        self.poses[msg.body] = msg
+        track = self.tracks.setdefault(msg.body, deque(maxlen=128))
+        track.append((msg.t, msg.x, msg.y))
+
+    def _on_mvalue(self, msg: MValue) -> None:
+        if msg.agent != self.agent_id:
             self.mvalues[msg.agent] = msg
-        elif isinstance(msg, Plan) and msg.agent != self.agent_id:
+
+    def _on_plan(self, msg: Plan) -> None:
+        if msg.agent != self.agent_id:
             self.plans[msg.agent] = msg
-        elif isinstance(msg, Bid) and msg.agent != self.agent_id:
+
+    def _on_bid(self, msg: Bid) -> None:
+        if msg.agent != self.agent_id:
             self.bids.setdefault(msg.command_id, {})[msg.agent] = msg
-        elif isinstance(msg, HumanCommand) and msg.command_id not in self.seen_commands:
+
+    def _on_command(self, msg: HumanCommand) -> None:
+        if msg.command_id not in self.seen_commands:
             self.seen_commands.add(msg.command_id)
             self.commands.append(msg)
+
+    _RECEIVE: ClassVar[dict[type, Callable[[AgentNode, Any], None]]] = {
+        Pose: _on_pose,
+        MValue: _on_mvalue,
+        Plan: _on_plan,
+        Bid: _on_bid,
+        HumanCommand: _on_command,
+    }
+    """What each message type the node takes in does (others are ignored)."""
 
     # -- helpers -----------------------------------------------------------------------------
     def neighbours(self) -> list[int]:
@@ -597,38 +619,7 @@ class AgentNode:
                 CmdVel(self.agent_id, t, step, tuple(0.0 for _ in range(self.planner.dynamics.nu)))
             )
             return out
-        above = higher_priority(self.agent_id, ranking)
-        higher = [p for j in above if (p := self.neighbour_path(j, t))]
-        higher += self.silent_robots(t)
-        lower = [
-            p for j in self.neighbours() if j not in above and (p := self.neighbour_path(j, t))
-        ]
-        bodies: dict[str, PredictedPath] = {}
-        persons: dict[str, PersonPrediction] = {}
-        if (pp := self.person_prediction(t)) is not None:
-            persons[pp.path.body] = pp
-        for j in self.live:
-            if (pj := self.neighbour_path(j, t)) is not None:
-                bodies[pj.body] = pj
-        if self.scenario.method.deadlock:
-            self._deadlock(t, ranking, persons)
-        yield_body = f"agent{self.yield_to}" if self.yield_to else None
-        if yield_body is not None and yield_body not in bodies and yield_body in self.poses:
-            pose = self.poses[yield_body]
-            bodies[yield_body] = PredictedPath.stationary(yield_body, t, (pose.x, pose.y))
-        res = self.planner.step(
-            t,
-            x,
-            higher,
-            bodies,
-            lower=lower,
-            robots=self.measured_robots(t),
-            persons=persons,
-            yield_to=yield_body,
-            yield_clearance=self.deadlock.clearance,
-            backoff=self.deadlock.backoff if t < self.backoff_until else 0.0,
-            detour=self.detour if self.yield_to else None,
-        )
+        res = self._plan(t, x, ranking)
         if self.yield_to or t < self.backoff_until:
             self.progress.reset()
             self.blocked = False
@@ -670,6 +661,43 @@ class AgentNode:
             )
         )
         return out
+
+    def _plan(self, t: float, x: np.ndarray, ranking: tuple[Rank, ...]) -> Any:
+        """The planner's step with what this agent knows at ``t``: the plans of higher-priority
+        neighbours (and robots that went silent) to avoid (eq. 24), lower ones for the two-way
+        tunnels, every body's predicted path, the person's prediction, and the deadlock state."""
+        above = higher_priority(self.agent_id, ranking)
+        higher = [p for j in above if (p := self.neighbour_path(j, t))]
+        higher += self.silent_robots(t)
+        lower = [
+            p for j in self.neighbours() if j not in above and (p := self.neighbour_path(j, t))
+        ]
+        bodies: dict[str, PredictedPath] = {}
+        persons: dict[str, PersonPrediction] = {}
+        if (pp := self.person_prediction(t)) is not None:
+            persons[pp.path.body] = pp
+        for j in self.live:
+            if (pj := self.neighbour_path(j, t)) is not None:
+                bodies[pj.body] = pj
+        if self.scenario.method.deadlock:
+            self._deadlock(t, ranking, persons)
+        yield_body = f"agent{self.yield_to}" if self.yield_to else None
+        if yield_body is not None and yield_body not in bodies and yield_body in self.poses:
+            pose = self.poses[yield_body]
+            bodies[yield_body] = PredictedPath.stationary(yield_body, t, (pose.x, pose.y))
+        return self.planner.step(
+            t,
+            x,
+            higher,
+            bodies,
+            lower=lower,
+            robots=self.measured_robots(t),
+            persons=persons,
+            yield_to=yield_body,
+            yield_clearance=self.deadlock.clearance,
+            backoff=self.deadlock.backoff if t < self.backoff_until else 0.0,
+            detour=self.detour if self.yield_to else None,
+        )
 
     def _report(self, t: float, res: Any) -> None:
         """Events for what a step did that is not ``ok``: fallbacks, hard slack, a broken hard
