@@ -25,7 +25,7 @@ from stlfleet.protocol.messages import RawPose
 from stlfleet.protocol.routing import Refusal, check
 
 if TYPE_CHECKING:
-    from stlfleet.protocol.transport import ZenohBus
+    from stlfleet.protocol.bus import Bus
 
 __all__ = [
     "IDLE_TICK",
@@ -217,13 +217,13 @@ class SimSource(Source):
 
     name = "sim"
 
-    def __init__(self, bus: ZenohBus, keys: Keys, maxsize: int = 10_000) -> None:
+    def __init__(self, bus: Bus, keys: Keys, maxsize: int = 10_000) -> None:
         self._bus = bus
         self._keys = keys
         self._maxsize = maxsize
 
-    def _convert(self, sample: tuple[str, bytes]) -> SourceItem:
-        key, payload = sample
+    def convert(self, key: str, payload: bytes) -> SourceItem:
+        """One payload of ``key`` as the gateway takes it: a sample, or a drop saying why."""
         raw = check(self._keys, key, payload, RawPose)
         if isinstance(raw, Refusal):
             return SourceDrop(raw.kind, self._keys.body(key) or key, raw.detail)
@@ -235,7 +235,7 @@ class SimSource(Source):
         # tells the simulator this gateway listens now: it holds step 0 until then
         token = self._bus.declare_token(self._keys.alive_gateway())
         try:
-            yield from relay(box, stop, "<sim>", self._convert)
+            yield from relay(box, stop, "<sim>", lambda sample: self.convert(*sample))
         finally:
             token.undeclare()
             decl.undeclare()

@@ -30,13 +30,14 @@ from pathlib import Path
 from typing import Any
 
 from stlfleet.agents.driver import AgentDriver
-from stlfleet.mocap_gateway import Gateway, MocapSample, PoseFilter
+from stlfleet.mocap_gateway import Gateway, PoseFilter
+from stlfleet.mocap_gateway.sources import SimSource
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.bus import MemoryBus
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.events import AckSeen, CommandSent
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import Ack, Clock, CmdVel, HumanCommand, RawPose, Telemetry
+from stlfleet.protocol.messages import Ack, Clock, CmdVel, HumanCommand, Telemetry
 from stlfleet.protocol.routing import accept
 from stlfleet.protocol.transport import Inbox
 from stlfleet.runlog.write import RunRecorder
@@ -50,7 +51,8 @@ log = logging.getLogger("stlfleet.simulate")
 
 class PoseGateway:
     """The mocap gateway of the in-process fleet: raw poses from ``<fleet>/mocap/raw/*`` through
-    the codec and the routing check, then :class:`~mocap_gateway.gateway.Gateway` (the pose
+    the gateway's own sim source (:meth:`~mocap_gateway.sources.SimSource.convert`: the codec and
+    the routing check), then :class:`~mocap_gateway.gateway.Gateway` (the pose
     filter with the gateway's defaults and the scenario's arena and bodies), published on
     ``<fleet>/pose/<body>``. Every drop is counted in :attr:`drops` and logged once."""
 
@@ -64,6 +66,7 @@ class PoseGateway:
             lambda pose: bus.publish(keys.pose(pose.body), pose),
             name="mocap_gateway[inprocess]",
         )
+        self.source = SimSource(bus, keys)
         self.inbox = Inbox()
         bus.subscribe(keys.mocap_raws(), self.inbox.handler)
         bus.declare_token(keys.alive_gateway())
@@ -76,9 +79,7 @@ class PoseGateway:
     def pump(self) -> None:
         """Filter and publish every raw sample that arrived."""
         for key, payload in self.inbox.drain():
-            raw = accept(self.keys, key, payload, self.drops, expected=RawPose, log=log)
-            if raw is not None:
-                self.gateway.handle(MocapSample.from_raw_pose(raw, source="sim"))
+            self.gateway.handle(self.source.convert(key, payload))
 
 
 class InProcessFleet:
