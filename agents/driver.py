@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -98,7 +97,7 @@ class AgentDriver:
         self.on_event = on_event
         self.log_level = log_level
         self.inbox = Inbox()
-        self.presence: queue.SimpleQueue[tuple[str, bool]] = queue.SimpleQueue()
+        self.presence: Inbox[tuple[str, bool]] = Inbox()
         self.drops = DropCounter()
         self.clock: Clock | None = None
         """The newest fleet clock received."""
@@ -138,11 +137,7 @@ class AgentDriver:
     # -- inputs ----------------------------------------------------------------------------------
     def pump(self) -> None:
         """Feed everything that arrived to the node: presence first, then messages in order."""
-        while True:
-            try:
-                key, alive = self.presence.get_nowait()
-            except queue.Empty:
-                break
+        for key, alive in self.presence.drain():
             j = self.keys.agent_id(key)
             if j is not None and j in self.scenario.agent_ids:
                 self.node.set_live(j, alive, self.t)
