@@ -30,6 +30,8 @@ from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
 from stlfleet.runlog.write import RunRecorder
 
+from stlfleet.runtime import PARENT_ENV
+
 log = logging.getLogger("stlfleet.run")
 
 
@@ -243,7 +245,8 @@ def run_fleet(
     stop = stop or threading.Event()
     n_steps = scenario.steps if steps is None else steps
     opts = TransportOptions(listen=(f"tcp/{hub_ip}:{hub}",), multicast_scouting=False)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # children stop when the launcher dies, even by SIGKILL (stlfleet.runtime.stop_with_parent)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
     kids = plan_children(
         scenario_path,
         scenario,

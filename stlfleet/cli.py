@@ -624,6 +624,9 @@ def main() -> None:
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
         stream=sys.stderr,
     )
+    from stlfleet.runtime import stop_with_parent
+
+    stop_with_parent()
     app()
 
 

@@ -4,15 +4,22 @@
 terminal or ``systemctl`` sends it) into a clean stop: inside the ``with`` block each signal sets a
 :class:`threading.Event` that the process's loop watches, so the loop ends at its next check,
 commands its robots to zero and writes its artefacts, instead of dying wherever the signal hit.
+
+:func:`stop_with_parent` covers the one signal no handler sees: a process that ``stlfleet run``
+started asks the kernel for SIGTERM when the launcher dies, so a SIGKILLed launcher leaves no
+process behind; each then stops through :func:`stop_on_signals` as on any SIGTERM.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
+import os
 import signal
+import sys
 import threading
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 
 log = logging.getLogger("stlfleet")
 
@@ -43,3 +50,25 @@ def stop_on_signals(
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+PARENT_ENV = "STLFLEET_PARENT_PID"
+"""Set by ``stlfleet run`` for the processes it starts: the launcher's pid."""
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def stop_with_parent(environ: Mapping[str, str] = os.environ) -> bool:
+    """In a process started by the launcher (``PARENT_ENV`` set): have SIGTERM delivered when the
+    launcher dies (Linux ``prctl(PR_SET_PDEATHSIG)``), and stop at once if it is already gone.
+    True when the request is in place; elsewhere a no-op that returns False."""
+    parent = environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return False
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+        log.warning("cannot ask to stop with the launcher: errno %d", ctypes.get_errno())
+        return False
+    if str(os.getppid()) != parent:  # the launcher died before the request was in place
+        os.kill(os.getpid(), signal.SIGTERM)
+    return True
