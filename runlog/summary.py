@@ -5,7 +5,8 @@ Per agent: tasks met of the total, the closest approaches to a pole, another age
 iteration percentiles, NMPC failures and the fallbacks that answered them, and the steps that
 broke a hard CBF, needed a hard slack, had their command filtered or replaced by a brake, or
 yielded in a deadlock. For the run: the scenario, the mission time reached, the total of hard
-violations and ``pass``.
+violations and ``pass``; a centrally planned run (``simulate --planner centralized``) adds
+``centralized: {solve_ms: {p50, p90, p99, max}}``, the joint P3 solve per step.
 
 :meth:`RunSummary.to_json` gives exactly the object ``summary.json`` holds (before non-finite
 numbers are mapped by :func:`protocol.records.json_value`); :meth:`RunSummary.from_json` reads
@@ -162,6 +163,7 @@ class RunSummary:
     agents: dict[int, AgentSummary]
     passed: bool
     hard_violations: int | None = None
+    centralized: Percentiles | None = None  # joint P3 solve per step (ms), centralized runs only
 
     def with_counts(self, counted: Mapping[int, Mapping[str, int]]) -> RunSummary:
         """The summary with every missing hard-constraint count taken from ``counted`` (agent →
@@ -181,6 +183,8 @@ class RunSummary:
         }
         if self.hard_violations is not None:
             out["hard_violations"] = self.hard_violations
+        if self.centralized is not None:
+            out["centralized"] = {"solve_ms": self.centralized.to_json()}
         out["pass"] = self.passed
         return out
 
@@ -194,6 +198,12 @@ class RunSummary:
         if not isinstance(agents, Mapping):
             raise RecordError(where, "agents: expected an object keyed by agent id")
         total = s.get("hard_violations")
+        central = s.get("centralized")
+        if central is not None:
+            c = json_object(central, where, "centralized")
+            central = Percentiles.from_json(
+                json_field(c, "solve_ms", where, "centralized"), where, "centralized.solve_ms"
+            )
         return cls(
             scenario=json_str(json_field(s, "scenario", where, root), where, "scenario"),
             duration=json_number(json_field(s, "duration", where, root), where, "duration"),
@@ -205,4 +215,5 @@ class RunSummary:
             },
             passed=json_bool(json_field(s, "pass", where, root), where, "pass"),
             hard_violations=None if total is None else json_int(total, where, "hard_violations"),
+            centralized=central,
         )

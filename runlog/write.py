@@ -10,7 +10,8 @@
 * ``summary.json`` — :class:`runlog.summary.RunSummary`: per agent tasks met, closest
   approaches, NMPC solve-time percentiles, failures and fallbacks, and the steps that broke a
   hard CBF, needed a hard slack, were filtered or braked, or yielded; the total of hard
-  violations and the overall ``pass`` (False when any step broke a hard CBF).
+  violations and the overall ``pass`` (False when any step broke a hard CBF); a centrally
+  planned run adds ``centralized.solve_ms``, the percentiles of the joint solve per step.
 
 Non-finite numbers are written as :func:`protocol.records.json_value` says (NaN → null,
 ±inf → "inf"/"-inf"); :mod:`runlog.read` reads every file back.
@@ -75,6 +76,8 @@ class RunRecorder:
         self.brakes: dict[int, int] = defaultdict(int)
         self.yields: dict[int, int] = defaultdict(int)
         self.min_b_hard: dict[int, float] = defaultdict(lambda: math.inf)
+        self.centralized_ms: list[float] | None = None
+        """The joint solve time of every step of a centrally planned run (None otherwise)."""
 
     def sample(self, t: float, body: str, x: float, y: float, theta: float) -> None:
         if not self.times or t > self.times[-1]:
@@ -134,6 +137,13 @@ class RunRecorder:
             self.yields[agent] += 1
         self.min_b_hard[agent] = min(self.min_b_hard[agent], b_hard)
 
+    def joint_solve(self, solve_ms: float) -> None:
+        """One step's joint P3 solve of a centrally planned run (``summary.json``'s
+        ``centralized`` block)."""
+        if self.centralized_ms is None:
+            self.centralized_ms = []
+        self.centralized_ms.append(solve_ms)
+
     def _path(self, body: str, times: np.ndarray) -> np.ndarray:
         s = np.asarray(self.samples.get(body, []), dtype=float)
         if s.size == 0:
@@ -168,6 +178,11 @@ class RunRecorder:
             agents=agents,
             passed=bool(ok),
             hard_violations=sum(int(a.hard_violations or 0) for a in agents.values()),
+            centralized=(
+                None
+                if self.centralized_ms is None
+                else Percentiles.of(percentiles(self.centralized_ms))
+            ),
         )
         write_json(
             self.out / "tasks.json",

@@ -20,17 +20,24 @@ as fast as the NMPC solves. Step k at t = k·Δt:
 
 Trajectories are recorded from the plant, telemetry and acks from the bus, node events from the
 drivers, into the same artefacts as a distributed run (``runlog.write``).
+
+``simulate(..., planner="centralized")`` (:class:`CentralizedFleet`) runs the same agents but
+replaces their P3 solves of step 3 by one joint P3 over every agent (``planner.centralized``),
+the centralized baseline of the paper's Fig. 5.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from stlfleet.agents.driver import AgentDriver
 from stlfleet.mocap_gateway import Gateway, MocapSample, PoseFilter
+from stlfleet.planner.centralized import JointMember, JointNmpc
+from stlfleet.planner.nmpc import NmpcInput, NmpcSolution
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.bus import MemoryBus
 from stlfleet.protocol.codec import DropCounter
@@ -43,7 +50,7 @@ from stlfleet.runlog.write import RunRecorder
 from stlfleet.sim.plant import Plant
 from stlfleet.sim.process import MISSION_OVER, raw_pose
 
-__all__ = ["InProcessFleet", "PoseGateway", "simulate"]
+__all__ = ["PLANNERS", "CentralizedFleet", "InProcessFleet", "PoseGateway", "simulate"]
 
 log = logging.getLogger("stlfleet.simulate")
 
@@ -177,11 +184,15 @@ class InProcessFleet:
             self.pump()
         for driver in self.drivers.values():
             driver.pump()
+        self._finish_agents()
+        self.plant.advance(t, dt)
+        self.k += 1
+
+    def _finish_agents(self) -> None:
+        """Step 2 of every agent in turn (each solves its own P3), delivering after each."""
         for driver in self.drivers.values():
             driver.finish()
             self.pump()
-        self.plant.advance(t, dt)
-        self.k += 1
 
     def drop_counts(self) -> dict[str, dict[tuple[str, str], int]]:
         """Messages dropped so far by each part (simulator, gateway, agents), per (reason, key);
@@ -203,15 +214,117 @@ class InProcessFleet:
         return self.rec.finish(self.scenario, final)
 
 
+class _Parked:
+    """One agent's step 2 on a thread of its own that stops at its P3 solve and waits there for
+    the joint solution. Only one thread runs at a time — the caller's or this one, handing over
+    explicitly — so the run stays deterministic."""
+
+    def __init__(self, run: Callable[[], None]) -> None:
+        self._run = run
+        self.inp: NmpcInput | None = None
+        self._sol: NmpcSolution | None = None
+        self.done = False
+        self._error: BaseException | None = None
+        self._go = threading.Semaphore(0)
+        self._back = threading.Semaphore(0)
+        self._thread = threading.Thread(target=self._main, daemon=True)
+
+    def _main(self) -> None:
+        try:
+            self._run()
+        except BaseException as exc:  # handed to the caller by check()
+            self._error = exc
+        finally:
+            self.done = True
+            self._back.release()
+
+    def start(self) -> None:
+        """Run until the agent asks for its P3 solution (:attr:`inp` set) or its step is done."""
+        self._thread.start()
+        self._back.acquire()
+
+    def park(self, inp: NmpcInput) -> NmpcSolution:
+        """On the agent's thread: hand over ``inp`` and wait for the solution."""
+        if self.inp is not None:
+            raise RuntimeError("one P3 solve per agent and step")
+        self.inp = inp
+        self._back.release()
+        self._go.acquire()
+        assert self._sol is not None
+        return self._sol
+
+    def resume(self, sol: NmpcSolution) -> None:
+        """Give the parked agent its solution and run its step to the end."""
+        self._sol = sol
+        self._go.release()
+        self._back.acquire()
+        self._thread.join()
+
+    def check(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+
+class CentralizedFleet(InProcessFleet):
+    """The in-process fleet planned centrally (the baseline of the paper's Fig. 5): the same
+    agent nodes — commands, allocation (Algorithm 1), task sets, CBF slots, fallbacks and the
+    last safety layer — but one joint P3 over every agent per step (``planner.centralized``),
+    with pairwise collision constraints instead of tunnels. The joint solve time of every step
+    is each agent's ``solve_ms`` and goes to ``summary.json``'s ``centralized`` block."""
+
+    def __init__(self, scenario: Scenario, recorder: RunRecorder, keys: Keys | None = None) -> None:
+        super().__init__(scenario, recorder, keys)
+        bodies = frozenset(a.body for a in scenario.agents)
+        for driver in self.drivers.values():
+            node = driver.node
+            node.planner = JointMember.of(node.planner, bodies, self._ask)
+        self.joint = JointNmpc(
+            {i: d.node.planner.p3 for i, d in self.drivers.items()},
+            scenario.agent_safe,
+            scenario.cbf,
+        )
+        self._jobs: dict[int, _Parked] = {}
+        recorder.centralized_ms = []
+
+    def _ask(self, agent_id: int, inp: NmpcInput) -> NmpcSolution:
+        return self._jobs[agent_id].park(inp)
+
+    def _finish_agents(self) -> None:
+        """Step 2 of every agent up to its P3, one joint solve, then the rest of every step."""
+        self._jobs = {i: _Parked(d.finish) for i, d in self.drivers.items()}
+        for job in self._jobs.values():
+            job.start()
+            job.check()
+            self.pump()
+        waiting = {i: job.inp for i, job in self._jobs.items() if job.inp is not None}
+        if waiting:
+            res = self.joint.solve(waiting)
+            self.rec.joint_solve(res.solver_ms)
+            for i, job in self._jobs.items():
+                if i in waiting:
+                    job.resume(res.by_agent[i])
+                    job.check()
+                    self.pump()
+        self._jobs = {}
+
+
+PLANNERS = {"distributed": InProcessFleet, "centralized": CentralizedFleet}
+"""``simulate --planner``: each agent its own P3 (the paper's method), or one joint P3."""
+
+
 def simulate(
     scenario: Scenario,
     out_dir: str | Path,
     *,
     progress: Callable[[int, int], None] | None = None,
     steps: int | None = None,
+    planner: str = "distributed",
 ) -> dict[str, Any]:
-    """Run ``scenario`` to its end (or ``steps`` steps) and write the run artefacts."""
-    fleet = InProcessFleet(scenario, RunRecorder(out_dir))
+    """Run ``scenario`` to its end (or ``steps`` steps) and write the run artefacts; ``planner``
+    is one of :data:`PLANNERS`."""
+    if planner not in PLANNERS:
+        raise ValueError(f"unknown planner {planner!r}; use one of {sorted(PLANNERS)}")
+    fleet = PLANNERS[planner](scenario, RunRecorder(out_dir))
     n_steps = scenario.steps if steps is None else steps
     for k in range(n_steps):
         fleet.step()

@@ -98,6 +98,12 @@ def simulate(
         typer.Option(help="Stop after this many control steps (default: the whole scenario)."),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    planner: Annotated[
+        str,
+        typer.Option(
+            help="distributed (each agent its own P3) or centralized (one joint P3, Fig. 5).",
+        ),
+    ] = "distributed",
 ) -> None:
     """Run every agent, the human and the robots in one process (memory bus, no network).
 
@@ -106,14 +112,21 @@ def simulate(
     --out, prints a summary table, and exits 1 if the run did not pass (a task missed, a
     distance limit crossed, or a step that broke a hard constraint).
     """
+    from stlfleet.sim.inprocess import PLANNERS
     from stlfleet.sim.inprocess import simulate as run_sim
 
+    if planner not in PLANNERS:
+        raise typer.BadParameter(f"use one of {', '.join(PLANNERS)}", param_hint="--planner")
     sc = _load(scenario)
     n = sc.steps if steps is None else steps
     with _progress("simulate", quiet) as bar:
         task = bar.add_task(sc.name, total=n)
         summary = run_sim(
-            sc, out, steps=steps, progress=lambda k, _n: bar.update(task, completed=k)
+            sc,
+            out,
+            steps=steps,
+            progress=lambda k, _n: bar.update(task, completed=k),
+            planner=planner,
         )
     _print_summary(summary)
     console.print(f"artefacts in {out}/ (trajectories.csv, tasks.json, events.jsonl, summary.json)")
