@@ -130,3 +130,25 @@ def test_events_are_written_as_their_records(scenario: Scenario, tmp_path: Path)
     lines = (tmp_path / "events.jsonl").read_text().splitlines()
     assert [json.loads(x) for x in lines] == [to_record(e) for e in written]
     assert [from_record(json.loads(x), f"line {i}") for i, x in enumerate(lines)] == written
+
+
+def test_a_centralized_run_adds_the_joint_solve_block(scenario: Scenario, tmp_path: Path) -> None:
+    from stlfleet.runlog.summary import RunSummary
+
+    plain = record(scenario, tmp_path / "plain", {})
+    assert "centralized" not in plain  # a distributed run's summary is as before
+    rec = RunRecorder(tmp_path / "joint")
+    for k in range(STEPS):
+        for a in scenario.agents:
+            rec.sample(0.1 * k, a.body, *a.start)
+        rec.joint_solve(10.0 + k)
+    summary = rec.finish(scenario, {})
+    assert set(summary["centralized"]) == {"solve_ms"}
+    ms = summary["centralized"]["solve_ms"]
+    assert set(ms) == {"p50", "p90", "p99", "max"}
+    assert ms["max"] == 19.0 and ms["p50"] == pytest.approx(14.5)
+    written = json.loads((tmp_path / "joint" / "summary.json").read_text())
+    back = RunSummary.from_json(written)
+    assert back.centralized is not None and back.centralized.max == 19.0
+    assert RunSummary.from_json(plain).centralized is None
+    assert back.to_json()["centralized"] == written["centralized"]

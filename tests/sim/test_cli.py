@@ -93,3 +93,29 @@ def test_process_commands_refuse_a_bad_scenario_or_transport_flag_before_startin
     r = stlfleet("console", "-s", "scenarios/vineyard.toml", "--stdin", "--ack-timeout", "0")
     assert r.returncode == 2, r.stderr
     assert "console error" in r.stderr and "ack_timeout" in r.stderr
+
+
+def test_simulate_centralized_a_few_steps(tmp_path: Path) -> None:
+    r = stlfleet(
+        "simulate",
+        "scenarios/vineyard.toml",
+        "--out",
+        str(tmp_path),
+        "--steps",
+        "15",
+        "-q",
+        "--planner",
+        "centralized",
+    )
+    assert r.returncode == 1, r.stderr  # cut short: the later tasks are missed
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary["agents"]) == {"1", "2", "3"}
+    assert set(summary["centralized"]["solve_ms"]) == {"p50", "p90", "p99", "max"}
+    assert summary["centralized"]["solve_ms"]["p50"] > 0
+    tele = [json.loads(line) for line in (tmp_path / "telemetry.jsonl").read_text().splitlines()]
+    assert {t["agent"] for t in tele} == {1, 2, 3} and len(tele) == 3 * 15
+    # every agent's step reports the one joint solve of that step
+    for k in range(15):
+        assert len({t["solve_ms"] for t in tele if t["step"] == k}) == 1
+    bad = stlfleet("simulate", "scenarios/vineyard.toml", "--planner", "nope", "-q")
+    assert bad.returncode != 0 and "--planner" in bad.stderr + bad.stdout
