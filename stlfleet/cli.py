@@ -180,6 +180,64 @@ def scenarios(
     console.print(f"wrote {dest} (bundled scenario {name!r})")
 
 
+@app.command()
+def generate(
+    agents: Annotated[int, typer.Option("--agents", "-n", help="Number of robots (at least 2).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The scenario file to write (.toml).")],
+    seed: Annotated[int, typer.Option("--seed", "-s", help="Seed of the layout and tasks.")] = 0,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite OUT if it exists.")] = False,
+) -> None:
+    """Write a generated vineyard scenario for N robots: an arena that grows with N, rows of
+    poles, shelves beside them, per-robot tasks, a walking person and the two human commands.
+    The same N and seed give the same file; it is checked like `stlfleet check` before writing."""
+    import tomllib
+
+    from stlfleet.planner.generate import GenerateError
+    from stlfleet.planner.generate import generate as build
+    from stlfleet.planner.scenario import ScenarioError, parse_scenario
+    from stlfleet.planner.validation import scenario_problems
+
+    if agents < 2:
+        console.print(f"[red]--agents must be at least 2, got {agents}[/red]")
+        raise typer.Exit(2)
+    if seed < 0:
+        console.print(f"[red]--seed must be ≥ 0, got {seed}[/red]")
+        raise typer.Exit(2)
+    if out.suffix != ".toml":
+        console.print(f"[red]--out must be a .toml file, got {str(out)!r}[/red]")
+        raise typer.Exit(2)
+    if out.is_dir():
+        console.print(f"[red]--out {out} is a directory[/red]")
+        raise typer.Exit(2)
+    if not out.parent.is_dir():
+        console.print(f"[red]--out {out}: no directory {out.parent}[/red]")
+        raise typer.Exit(2)
+    if out.exists() and not force:
+        console.print(f"[red]{out} exists[/red]; not overwriting it (use --force)")
+        raise typer.Exit(2)
+    try:
+        text = build(agents, seed)
+        sc = parse_scenario(tomllib.loads(text), str(out))
+        problems = scenario_problems(sc)
+        if problems:
+            raise problems[0]
+    except (GenerateError, ScenarioError, tomllib.TOMLDecodeError) as exc:
+        console.print(
+            f"[red]could not generate a valid scenario[/red] ({agents} agents, seed {seed}): {exc}"
+        )
+        raise typer.Exit(1) from exc
+    try:
+        out.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        console.print(f"[red]cannot write {out}[/red]: {exc.strerror}")
+        raise typer.Exit(2) from exc
+    console.print(
+        f"wrote {out}: {sc.name}, {sc.arena.width:g} × {sc.arena.height:g} m, "
+        f"{len(sc.obstacles)} poles, {len(sc.places)} shelves, {len(sc.agents)} agents, "
+        f"{sc.duration:g} s"
+    )
+
+
 # -- shared network options ----------------------------------------------------------------------
 
 FleetOpt = Annotated[
