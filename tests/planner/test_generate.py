@@ -194,7 +194,7 @@ def test_cli_generate_never_writes_an_invalid_scenario(tmp_path: Path, monkeypat
     assert not out.exists()
 
 
-STEPS = 1000  # the first 100 s: the full 170 s of six robots take 4-8 min on a shared machine
+STEPS = 1000  # the first 100 s: the whole 170 s of six robots take about 4 min (over 3 min)
 
 
 @pytest.mark.scenario
