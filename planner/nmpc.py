@@ -47,6 +47,11 @@ class NmpcConfig:
     max_iter: int = 100
     tol: float = 1e-4
     retry_solver: str = "ipopt"  # a second try on the same problem when the first fails ("": none)
+    # real-time iteration: one SQP step (exact Hessian, eigenvalues clipped, one hpipm QP) from
+    # the shifted plan; when its largest constraint violation exceeds ``rti_guard`` (or the QP
+    # fails) ``solver`` refines from the RTI point, then ``retry_solver`` as for any failure
+    rti: bool = False
+    rti_guard: float = 1e-4
 
 
 @dataclass(frozen=True)
@@ -113,6 +118,8 @@ class _Variant:
     solver: ca.Function
     lbg: np.ndarray
     ubg: np.ndarray
+    g: ca.Function  # the constraint rows g(w, p), for the violation of an RTI step
+    rti: bool = False
 
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
@@ -125,6 +132,7 @@ def _status_name(raw: object) -> str:
     return str(raw)
 
 
+_RTI_STATUS = {"Maximum_Iterations_Exceeded", "Solve_Succeeded", "Succeeded"}
 _OK_STATUS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Succeeded"}
 
 
@@ -269,14 +277,45 @@ class NmpcSolver:
                 "error_on_fail": False,
                 "equality": [k == "eq" for k in g_kind],
             }
+        elif solver == "rti":
+            # hpipm takes the stage structure explicitly: per stage k the dynamics rows (nz) and
+            # then ng_k rows on (z_k, v_k) — the initial condition at stage 0, the CBF rows after
+            nrow = nH + (1 if nS else 0)
+            opts = {
+                "qpsol": "hpipm",
+                "max_iter": 1,
+                "max_iter_ls": 0,
+                "hessian_approximation": "exact",
+                "convexify_strategy": "eigen-clip",
+                "print_header": False,
+                "print_iteration": False,
+                "print_status": False,
+                "print_time": False,
+                "record_time": True,
+                "error_on_fail": False,
+                "qpsol_options": {
+                    "N": N,
+                    "nx": [self._nz] * (N + 1),
+                    "nu": [self._nv] * N + [0],
+                    "ng": [self._nz] + [nrow] * N,
+                    "error_on_fail": False,
+                    "print_time": False,
+                    "hpipm": {"mode": "balance", "iter_max": 50},
+                },
+            }
+            solver_plugin = "sqpmethod"
         else:
             raise ValueError(f"unknown NMPC solver {solver!r}; use 'ipopt' or 'fatrop'")
+        if solver != "rti":
+            solver_plugin = solver
         return _Variant(
             n_hard=nH,
             n_soft=nS,
-            solver=ca.nlpsol(f"p3_{solver}_{nH}_{nS}", solver, nlp, opts),
+            solver=ca.nlpsol(f"p3_{solver}_{nH}_{nS}", solver_plugin, nlp, opts),
             lbg=np.zeros(len(g_kind)),
             ubg=np.array([0.0 if k == "eq" else np.inf for k in g_kind]),
+            g=ca.Function(f"g_{nH}_{nS}", [nlp["x"], nlp["p"]], [nlp["g"]]),
+            rti=solver == "rti",
         )
 
     # -- helpers ---------------------------------------------------------------------------
@@ -378,7 +417,36 @@ class NmpcSolver:
             if turns:
                 w2[a : N * s + a + 1 : s] += 2.0 * np.pi * turns
         w2[:nz] = z0
+        if self.config.rti:
+            # the exact-Hessian QP weighs the constraints by their multipliers: shift them too
+            lam_x, lam_g = self._shift_stages(lam_x), self._shift_rows(lam_g)
         return w2, lam_x, lam_g
+
+    def _shift_stages(self, v: np.ndarray) -> np.ndarray:
+        """A vector laid out like w (stage blocks of ``_stride``) moved one stage earlier."""
+        s, N = self._stride, self.config.horizon
+        out = v.copy()
+        out[: (N - 1) * s] = v[s : N * s]
+        out[(N - 1) * s : (N - 1) * s + self._nz] = v[N * s :]
+        return out
+
+    def _shift_rows(self, lam: np.ndarray) -> np.ndarray:
+        """Constraint multipliers moved one stage earlier. Rows: dynamics 0 and the initial
+        condition (nz each), then dynamics k and the m CBF rows of stage k for k = 1..N−1, then
+        the m rows of stage N."""
+        nz, N = self._nz, self.config.horizon
+        m = (lam.size - 2 * nz - (N - 1) * nz) // N
+        b = nz + m
+        out = lam.copy()
+        if N < 3:
+            return out
+        body = lam[2 * nz : 2 * nz + (N - 1) * b].reshape(N - 1, b)
+        new = body.copy()
+        new[:-1] = body[1:]  # stage k ← stage k+1 (k = 1..N−2)
+        new[-1, nz:] = lam[2 * nz + (N - 1) * b :]  # stage N−1's CBF rows ← stage N's
+        out[:nz] = body[0, :nz]  # dynamics 0 ← dynamics 1
+        out[2 * nz : 2 * nz + (N - 1) * b] = new.reshape(-1)
+        return out
 
     def _failed(self, status: str) -> NmpcSolution:
         N, d = self.config.horizon, self.dynamics
@@ -419,15 +487,39 @@ class NmpcSolver:
             # a NaN state or parameter would send the solver on a long, pointless search
             self.reset()
             return self._failed("non-finite input")
+        spent, before = 0.0, ""
+        if c.rti:
+            rti = self.variant(*key, solver="rti")
+            step = self._run(rti, args)
+            w_rti = step[1]
+            viol = self.violation(rti, w_rti, p, lbw, ubw) if w_rti.size else np.inf
+            if step[0] and viol <= c.rti_guard:
+                return self._finish(step, key, 0.0)
+            # the guard: refine with the NLP solver from the RTI point when that point is finite
+            spent, before = step[-1].solver_ms, f"rti violation {viol:.1e}"
+            if w_rti.size and np.all(np.isfinite(w_rti)):
+                args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
         first = self._run(var, args)
         if first[0] or not c.retry_solver or c.retry_solver == c.solver:
-            return self._finish(first, key, 0.0)
+            return self._finish(first, key, spent, before)
         # the fallback chain starts with a second solver on the same problem and initial guess:
         # interior-point solvers fail in different places (fatrop's iteration cap in tight turns)
         retry = self.variant(*key, solver=c.retry_solver)
         args = {k: v for k, v in args.items() if k != "lam_g0"}
         second = self._run(retry, args)
-        return self._finish(second, key, first[-1].solver_ms, first[-1].status)
+        status = f"{first[-1].status}, after {before}" if before else first[-1].status
+        return self._finish(second, key, spent + first[-1].solver_ms, status)
+
+    @staticmethod
+    def violation(
+        var: _Variant, w: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray
+    ) -> float:
+        """Largest constraint violation of ``w``: constraint rows (dynamics defects, initial
+        condition, CBF rows) and variable bounds."""
+        g = np.asarray(var.g(w, p)).reshape(-1)
+        rows = np.maximum(var.lbg - g, g - var.ubg)
+        box = np.maximum(lbw - w, w - ubw)
+        return float(max(rows.max(initial=0.0), box.max(initial=0.0)))
 
     def _run(self, var: _Variant, args: dict) -> tuple[bool, np.ndarray, dict, NmpcSolution]:
         try:
@@ -439,7 +531,11 @@ class NmpcSolver:
         w = np.asarray(sol["x"]).reshape(-1)
         status = _status_name(stats.get("return_status", "unknown"))
         finite = bool(np.all(np.isfinite(w)))
-        ok = finite and (bool(stats.get("success", False)) or status in _OK_STATUS)
+        if var.rti:  # one SQP step: it "fails" by design at its iteration cap, not on a QP error
+            ok = finite and status in _RTI_STATUS
+            status = "rti" if ok else f"rti: {status}"
+        else:
+            ok = finite and (bool(stats.get("success", False)) or status in _OK_STATUS)
         X, U, eh, es = self._split(w if finite else np.zeros_like(w))
         out = NmpcSolution(
             ok=ok,

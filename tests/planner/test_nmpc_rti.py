@@ -1,0 +1,117 @@
+"""The real-time-iteration variant of P3 (``NmpcConfig.rti``): one SQP step with hpipm from the
+shifted plan, the guard that refines with the NLP solver when the step leaves a constraint
+violation above ``rti_guard``, and the fallback chain when the step fails."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
+from stlfleet.planner.nmpc import NmpcConfig, NmpcSolver
+
+from tests.planner.test_nmpc import GOAL, POLE, N, assert_finite, make_input
+
+RTI = NmpcConfig(horizon=N, n_hard=2, n_soft=2, rti=True)
+
+
+def closed_loop(solver: NmpcSolver, x0, steps: int, **kw):
+    x, sols = np.asarray(x0, float), []
+    for _ in range(steps):
+        sol = solver.solve(make_input(x, **kw))
+        sols.append(sol)
+        x = solver.dynamics.step(x, sol.U[0], solver.config.dt)
+    return x, sols
+
+
+def test_rti_steps_take_one_qp_and_keep_the_hard_slot():
+    s = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_guard=np.inf))
+    _, sols = closed_loop(s, [0.0, 0.0, 0.3], 20, hard=[POLE], soft=[GOAL], nu=2)
+    assert all(sol.ok for sol in sols)
+    assert all(sol.status == "rti" for sol in sols)
+    assert all(sol.iterations <= 1 for sol in sols)
+    for sol in sols:
+        assert_finite(sol)
+        d = np.linalg.norm(sol.X[1:, :2] - np.array(POLE[0]), axis=1)
+        assert np.all(d >= 0.41 - 1e-4)  # radius + γ, within the guard tolerance
+
+
+def test_rti_matches_the_converged_plan_after_a_few_steps():
+    """Warm-started RTI tracks the NLP's solution: from the same start the two closed loops end
+    within a centimetre of each other."""
+    fat = NmpcSolver(Unicycle(), NmpcConfig(horizon=N, n_hard=2, n_soft=2))
+    rti = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_guard=np.inf))
+    xa, _ = closed_loop(fat, [0.0, -0.3, 0.0], 15, hard=[POLE], soft=[GOAL], nu=2)
+    xb, _ = closed_loop(rti, [0.0, -0.3, 0.0], 15, hard=[POLE], soft=[GOAL], nu=2)
+    assert np.linalg.norm(xa[:2] - xb[:2]) < 0.01
+
+
+def test_rti_violation_within_the_guard():
+    s = NmpcSolver(SingleIntegrator(), RTI)
+    x = np.zeros(2)
+    for _ in range(10):
+        inp = make_input(x, hard=[POLE], soft=[GOAL])
+        sol = s.solve(inp)
+        assert sol.ok
+        var = s.variant(2, 2, solver="rti")
+        lbw, ubw = s._bounds(inp)
+        w = s._warm[0]  # the accepted solution, whichever solver made it
+        p = s._param_vector(inp, var)
+        assert s.violation(var, w, p, lbw, ubw) <= RTI.rti_guard + 1e-9
+        x = s.dynamics.step(x, sol.U[0], 0.1)
+
+
+def test_guard_refines_with_the_nlp_solver():
+    # a cold start far from the solution: the single QP step leaves dynamics defects (unicycle)
+    s = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_guard=0.0))
+    sol = s.solve(make_input([0.0, 0.0, np.pi], hard=[POLE], soft=[GOAL]))
+    assert sol.ok
+    assert "after rti violation" in sol.status
+    assert sol.iterations > 1  # fatrop's iterations
+    assert_finite(sol)
+
+
+def test_failed_rti_step_falls_back_to_the_nlp_solver(monkeypatch):
+    s = NmpcSolver(SingleIntegrator(), RTI)
+    real = s.variant
+
+    class Broken:
+        def __call__(self, **kw):
+            raise RuntimeError("hpipm blew up")
+
+        def stats(self):
+            return {}
+
+    def variant(n_hard, n_soft, solver=None):
+        v = real(n_hard, n_soft, solver)
+        return dataclasses.replace(v, solver=Broken()) if solver == "rti" else v
+
+    monkeypatch.setattr(s, "variant", variant)
+    sol = s.solve(make_input([0.0, 0.0], hard=[POLE], soft=[GOAL]))
+    assert sol.ok
+    assert "after rti violation inf" in sol.status
+    assert_finite(sol)
+
+
+def test_failed_rti_and_nlp_reach_the_retry_solver(monkeypatch):
+    s = NmpcSolver(SingleIntegrator(), dataclasses.replace(RTI, max_iter=1))
+    real = s.variant
+
+    class Broken:
+        def __call__(self, **kw):
+            raise RuntimeError("hpipm blew up")
+
+        def stats(self):
+            return {}
+
+    def variant(n_hard, n_soft, solver=None):
+        v = real(n_hard, n_soft, solver)
+        return dataclasses.replace(v, solver=Broken()) if solver == "rti" else v
+
+    monkeypatch.setattr(s, "variant", variant)
+    sol = s.solve(make_input([0.0, 0.0], hard=[POLE], soft=[GOAL]))
+    # fatrop capped at one iteration fails, ipopt (retry_solver, same cap) fails too: ok False,
+    # nothing NaN, and the status names the whole chain
+    assert not sol.ok
+    assert "rti violation" in sol.status
+    assert_finite(sol)
