@@ -1,16 +1,29 @@
-"""Per-step NMPC solve time on the vineyard scenario (the in-process fleet, real exchange).
+"""P3 solve time of NMPC variants on the same recorded instances, side by side in one run.
 
-Prints p50/p90/p99/max of every agent's P3 solve (CasADi's own wall time for the NLP) and of the
-whole agent step (slots, solve, fallbacks), the iteration counts and the fallbacks, and writes them
-as JSON. Solver variants are compared as ratios within one run.
+First the scenario runs once in process with its own NMPC settings (the shipped setup), and every
+P3 instance each agent solves is recorded (state, previous input, CBF slots, position bounds).
+Then each variant solves every agent's recorded sequence in order with a fresh solver, so each is
+warm-started from its own shifted solution, as in closed loop. Per variant: CasADi's solver time
+and the wall time of ``NmpcSolver.solve`` (Python around the call included) as p50/p90/p99/max,
+iterations, failures (``ok`` False), the largest constraint violation of the accepted solutions
+and how many exceed 1e-4, how far the first input is from the shipped setup's, and ratios against
+the shipped setup. Prints a table and writes JSON.
 
-    python benchmarks/nmpc_solve.py [--scenario FILE] [--steps N] [--solver ipopt,fatrop]
+    python benchmarks/nmpc_solve.py [--scenario FILE] [--steps N] [--variants shipped,rti,...]
+        [--instances FILE.pkl]   # reuse (or save) the recorded instances
+
+Variants: shipped (the scenario's [nmpc]), ipopt, fatrop, fatrop-mu3 (mu_init 1e-3), rti (one
+QP per step, no guard), rti-guard (fatrop refines when the violation exceeds 1e-4), and
+``<name>+c`` for any of them with the functions compiled to C (``planner.codegen``; the first
+build per problem shape compiles, the cache under ~/.cache/stlfleet is reused after that).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import pickle
 import platform
 import tempfile
 import time
@@ -19,46 +32,107 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Console
-from rich.progress import Progress
 from rich.table import Table
 from stlfleet.planner.evaluation import percentiles
+from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.runlog.write import RunRecorder
 from stlfleet.sim.inprocess import InProcessFleet
 
 ROOT = Path(__file__).resolve().parents[1]
+VIOLATION = 1e-4
 
 
-def run_variant(scenario_path: Path, solver: str, steps: int | None) -> dict:
+def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
+    base, _, compiled = name.partition("+")
+    table = {
+        "shipped": {},
+        "ipopt": {"solver": "ipopt"},
+        "fatrop": {"solver": "fatrop"},
+        "fatrop-mu3": {"solver": "fatrop", "fatrop_mu_init": 1e-3},
+        "rti": {"rti": True, "rti_guard": math.inf},
+        "rti-guard": {"rti": True, "rti_guard": VIOLATION},
+    }
+    if base not in table:
+        raise SystemExit(f"unknown variant {name!r}; known: {', '.join(table)} (+c compiled)")
+    kw = {k: v for k, v in table[base].items() if hasattr(shipped, k)}
+    if compiled:
+        kw["codegen"] = True
+    return replace(shipped, **kw)
+
+
+def record(scenario_path: Path, steps: int | None) -> dict:
+    """Run the scenario once with its own settings and keep every agent's P3 inputs in order."""
     sc = load_scenario(scenario_path)
-    sc = replace(sc, nmpc=replace(sc.nmpc, solver=solver))
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        fleet = InProcessFleet(sc, RunRecorder(tmp))
-        build_s = time.perf_counter() - t0
-        n = sc.steps if steps is None else steps
-        with Progress(transient=True) as bar:
-            task = bar.add_task(f"{solver}", total=n)
+    seqs: dict[int, list[NmpcInput]] = {}
+    owners: dict[int, NmpcSolver] = {}
+    real = NmpcSolver.solve
+
+    def spy(self: NmpcSolver, inp: NmpcInput):
+        seqs.setdefault(id(self), []).append(inp)
+        owners[id(self)] = self
+        return real(self, inp)
+
+    NmpcSolver.solve = spy  # type: ignore[method-assign]
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            fleet = InProcessFleet(sc, RunRecorder(tmp))
+            n = sc.steps if steps is None else steps
             for _ in range(n):
                 fleet.step()
-                bar.advance(task)
-        summary = fleet.finish()
-        rec = fleet.rec
-        solve = [v for a in rec.solve_ms.values() for v in a]
-        step = [v for a in rec.step_ms.values() for v in a]
-        iters = [float(v) for a in rec.iterations.values() for v in a]
+            summary = fleet.finish()
+    finally:
+        NmpcSolver.solve = real  # type: ignore[method-assign]
     return {
-        "solver": solver,
-        "steps": n,
-        "agents": len(sc.agents),
-        "build_s": build_s,
-        "solve_ms": percentiles(solve),
-        "step_ms": percentiles(step),
-        "iterations": percentiles(iters),
-        "mean_iterations": float(np.mean(iters)),
-        "per_agent_solve_ms": {str(a): percentiles(v) for a, v in rec.solve_ms.items()},
-        "fallbacks": {str(a): n for a, n in rec.failures.items()},
+        "scenario": scenario_path.name,
+        "config": sc.nmpc,
         "pass": summary["pass"],
+        "agents": [(owners[k].dynamics, seqs[k]) for k in seqs],
+    }
+
+
+def replay(rec: dict, name: str, u_ref: list[list[np.ndarray]] | None) -> dict:
+    cfg = variant_config(name, rec["config"])
+    solve_ms, wall_ms, iters, viols = [], [], [], []
+    failures, du, firsts = 0, [], []
+    t0 = time.perf_counter()
+    solvers = [NmpcSolver(dyn, cfg) for dyn, _ in rec["agents"]]
+    build_s = time.perf_counter() - t0
+    for a, (s, (_, seq)) in enumerate(zip(solvers, rec["agents"], strict=True)):
+        first_u = []
+        for i, inp in enumerate(seq):
+            t = time.perf_counter()
+            sol = s.solve(inp)
+            wall_ms.append(1e3 * (time.perf_counter() - t))
+            solve_ms.append(sol.solver_ms)
+            iters.append(float(sol.iterations))
+            first_u.append(sol.U[0] if sol.ok else np.full(s.dynamics.nu, np.nan))
+            if not sol.ok:
+                failures += 1
+                continue
+            key = (
+                s.bucket(inp.hard.radius.size, cfg.n_hard),
+                s.bucket(inp.soft.radius.size, cfg.n_soft),
+            )
+            var = s.variant(*key)
+            lbw, ubw = s._bounds(inp)
+            viols.append(s.violation(var, s._warm[0], s._param_vector(inp, var), lbw, ubw))
+            if u_ref is not None and np.all(np.isfinite(u_ref[a][i])):
+                du.append(float(np.max(np.abs(sol.U[0] - u_ref[a][i]))))
+        firsts.append(first_u)
+    v = np.asarray(viols)
+    return {
+        "variant": name,
+        "instances": len(solve_ms),
+        "build_s": build_s,
+        "solve_ms": percentiles(solve_ms),
+        "wall_ms": percentiles(wall_ms),
+        "iterations": percentiles(iters),
+        "failures": failures,
+        "max_violation": float(v.max()) if v.size else math.nan,
+        "violations_above_1e-4": int(np.sum(v > VIOLATION)),
+        "du0_vs_shipped": percentiles(du) if du else None,
+        "_first_u": firsts,
     }
 
 
@@ -67,50 +141,66 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--scenario", type=Path, default=ROOT / "scenarios" / "vineyard.toml")
-    ap.add_argument(
-        "--steps", type=int, default=None, help="control steps (default: whole scenario)"
-    )
-    ap.add_argument("--solver", default="ipopt", help="comma-separated: ipopt,fatrop")
+    ap.add_argument("--steps", type=int, default=None, help="control steps to record")
+    ap.add_argument("--variants", default="shipped,fatrop-mu3,rti,rti-guard")
+    ap.add_argument("--instances", type=Path, default=None, help="pickle to reuse or save")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_solve.json")
     args = ap.parse_args()
-    results = [run_variant(args.scenario, s.strip(), args.steps) for s in args.solver.split(",")]
-    table = Table(title=f"P3 solve per agent step — {args.scenario.name}")
-    for col in (
-        "solver",
-        "solve p50",
-        "p90",
-        "p99",
-        "max (ms)",
-        "step p99 (ms)",
-        "iter p50/p99",
-        "fallbacks",
-        "pass",
-    ):
+    con = Console(width=220)
+    if args.instances is not None and args.instances.exists():
+        rec = pickle.loads(args.instances.read_bytes())
+    else:
+        con.print(f"recording P3 instances of {args.scenario.name} …")
+        rec = record(args.scenario, args.steps)
+        if args.instances is not None:
+            args.instances.write_bytes(pickle.dumps(rec))
+    names = [s.strip() for s in args.variants.split(",") if s.strip()]
+    if names[0] != "shipped":
+        names.insert(0, "shipped")
+    results: list[dict] = []
+    for name in names:
+        con.print(f"replaying {name} …")
+        ref = results[0]["_first_u"] if results else None
+        results.append(replay(rec, name, ref))
+    base = results[0]
+    table = Table(title=f"P3 on {results[0]['instances']} recorded instances — {rec['scenario']}")
+    cols = ["variant", "p50", "p90", "p99", "max ms", "wall p50/p99", "iter p50/p99"]
+    cols += ["fail", "max viol", ">1e-4", "|Δu0| p99", "p50×", "p99×", "build s"]
+    for col in cols:
         table.add_column(col, justify="right")
     for r in results:
-        s = r["solve_ms"]
+        s, w, it = r["solve_ms"], r["wall_ms"], r["iterations"]
+        r["ratio_vs_shipped"] = {k: s[k] / base["solve_ms"][k] for k in ("p50", "p90", "p99")}
+        du = r["du0_vs_shipped"]
         table.add_row(
-            r["solver"],
+            r["variant"],
             f"{s['p50']:.2f}",
             f"{s['p90']:.2f}",
             f"{s['p99']:.2f}",
             f"{s['max']:.1f}",
-            f"{r['step_ms']['p99']:.2f}",
-            f"{r['iterations']['p50']:.0f}/{r['iterations']['p99']:.0f}",
-            str(sum(r["fallbacks"].values())),
-            str(r["pass"]),
+            f"{w['p50']:.2f}/{w['p99']:.2f}",
+            f"{it['p50']:.0f}/{it['p99']:.0f}",
+            str(r["failures"]),
+            f"{r['max_violation']:.1e}",
+            str(r["violations_above_1e-4"]),
+            "—" if du is None else f"{du['p99']:.3f}",
+            f"{r['ratio_vs_shipped']['p50']:.2f}",
+            f"{r['ratio_vs_shipped']['p99']:.2f}",
+            f"{r['build_s']:.1f}",
         )
-    Console().print(table)
-    if len(results) > 1:
-        base = results[0]["solve_ms"]
-        for r in results[1:]:
-            ratios = {k: r["solve_ms"][k] / base[k] for k in ("p50", "p99")}
-            name = f"{r['solver']} / {results[0]['solver']}"
-            Console().print(f"{name}: p50 ×{ratios['p50']:.2f}, p99 ×{ratios['p99']:.2f}")
+    con.print(table)
+    for r in results:
+        del r["_first_u"]
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"machine": platform.platform(), "processor": platform.processor(), "results": results}
+    doc = {
+        "machine": platform.platform(),
+        "processor": platform.processor(),
+        "scenario": rec["scenario"],
+        "recorded_run_pass": rec["pass"],
+        "results": results,
+    }
     args.out.write_text(json.dumps(doc, indent=1))
-    print(f"wrote {args.out}")
+    con.print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ class NmpcConfig:
     solver: str = "fatrop"
     max_iter: int = 100
     tol: float = 1e-4
+    fatrop_mu_init: float = 1e-2
     retry_solver: str = "ipopt"  # a second try on the same problem when the first fails ("": none)
     # real-time iteration: one SQP step (exact Hessian, eigenvalues clipped, one hpipm QP) from
     # the shifted plan; when its largest constraint violation exceeds ``rti_guard`` (or the QP
@@ -272,7 +273,7 @@ class NmpcSolver:
                 "structure_detection": "auto",
                 "fatrop.max_iter": c.max_iter,
                 "fatrop.tol": c.tol,
-                "fatrop.mu_init": 1e-2,
+                "fatrop.mu_init": c.fatrop_mu_init,
                 "fatrop.bound_push": 1e-4,
                 "error_on_fail": False,
                 "equality": [k == "eq" for k in g_kind],
