@@ -22,10 +22,12 @@ from the shifted previous solution.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 from stlfleet.planner.cbf import INACTIVE, smooth_min_sym
+from stlfleet.planner.codegen import CodegenCache, Pending
 from stlfleet.planner.dynamics import Dynamics
 
 
@@ -53,6 +55,10 @@ class NmpcConfig:
     # fails) ``solver`` refines from the RTI point, then ``retry_solver`` as for any failure
     rti: bool = False
     rti_guard: float = 1e-4
+    # the solvers' functions as generated C, compiled once per problem shape in the background
+    # and cached (planner.codegen); the interpreted solver runs until the library is ready
+    codegen: bool = False
+    codegen_dir: str = ""  # "" → $STLFLEET_CACHE or ~/.cache/stlfleet
 
 
 @dataclass(frozen=True)
@@ -121,6 +127,9 @@ class _Variant:
     ubg: np.ndarray
     g: ca.Function  # the constraint rows g(w, p), for the violation of an RTI step
     rti: bool = False
+    plugin: str = ""
+    opts: dict = field(default_factory=dict)
+    compiled: bool = False
 
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
@@ -158,6 +167,10 @@ class NmpcSolver:
         self._fixed_bounds: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm_key: tuple[int, int] | None = None
+        self._pending: dict[tuple[str, int, int], Pending] = {}
+        self.codegen: CodegenCache | None = None
+        if c.codegen:
+            self.codegen = CodegenCache(Path(c.codegen_dir)) if c.codegen_dir else CodegenCache()
 
     @staticmethod
     def bucket(n: int, cap: int) -> int:
@@ -176,8 +189,39 @@ class NmpcSolver:
         name = solver or self.config.solver
         key = (name, n_hard, n_soft)
         if key not in self._variants:
-            self._variants[key] = self._build(n_hard, n_soft, name)
+            var = self._variants[key] = self._build(n_hard, n_soft, name)
+            if self.codegen is not None:
+                pending = self.codegen.request(var.solver, f"p3_{name}_{n_hard}_{n_soft}")
+                if pending is not None:
+                    self._pending[key] = pending
+        if key in self._pending:
+            self._swap_in_compiled(key)
         return self._variants[key]
+
+    def _swap_in_compiled(self, key: tuple[str, int, int]) -> None:
+        """Replace the interpreted solver of ``key`` by the compiled one once its library is
+        built; a library that failed to build or load leaves the interpreted one for good."""
+        pending = self._pending[key]
+        lib = pending.library()
+        if lib is None:
+            if pending.failed:
+                del self._pending[key]
+            return
+        del self._pending[key]
+        var = self._variants[key]
+        try:
+            fn = ca.nlpsol(f"p3c_{key[0]}_{key[1]}_{key[2]}", var.plugin, str(lib), var.opts)
+        except RuntimeError:
+            return
+        self._variants[key] = replace(var, solver=fn, compiled=True)
+
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """Block until every library requested so far is built (tests, benchmarks); True when
+        all of them are swapped in."""
+        for key, pending in list(self._pending.items()):
+            pending.wait(timeout)
+            self._swap_in_compiled(key)
+        return not self._pending
 
     # -- construction ----------------------------------------------------------------------
     def _build(self, nH: int, nS: int, solver: str) -> _Variant:
@@ -317,6 +361,8 @@ class NmpcSolver:
             ubg=np.array([0.0 if k == "eq" else np.inf for k in g_kind]),
             g=ca.Function(f"g_{nH}_{nS}", [nlp["x"], nlp["p"]], [nlp["g"]]),
             rti=solver == "rti",
+            plugin=solver_plugin,
+            opts=opts,
         )
 
     # -- helpers ---------------------------------------------------------------------------
