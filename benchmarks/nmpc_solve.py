@@ -91,12 +91,25 @@ def record(scenario_path: Path, steps: int | None) -> dict:
     }
 
 
+def shape(s: NmpcSolver, inp: NmpcInput, cfg: NmpcConfig) -> tuple[int, int]:
+    return s.bucket(inp.hard.radius.size, cfg.n_hard), s.bucket(inp.soft.radius.size, cfg.n_soft)
+
+
 def replay(rec: dict, name: str, u_ref: list[list[np.ndarray]] | None) -> dict:
     cfg = variant_config(name, rec["config"])
     solve_ms, wall_ms, iters, viols = [], [], [], []
     failures, du, firsts = 0, [], []
     t0 = time.perf_counter()
     solvers = [NmpcSolver(dyn, cfg) for dyn, _ in rec["agents"]]
+    if cfg.codegen:  # compile every shape the instances use before timing (cached on disk)
+        shared = solvers[0].codegen
+        for s, (_, seq) in zip(solvers, rec["agents"], strict=True):
+            s.codegen = shared
+            for key in {shape(s, inp, cfg) for inp in seq}:
+                for name in (cfg.solver, "rti") if cfg.rti else (cfg.solver,):
+                    s.variant(*key, solver=name)
+        for s in solvers:
+            s.wait_compiled()
     build_s = time.perf_counter() - t0
     for a, (s, (_, seq)) in enumerate(zip(solvers, rec["agents"], strict=True)):
         first_u = []
@@ -110,11 +123,7 @@ def replay(rec: dict, name: str, u_ref: list[list[np.ndarray]] | None) -> dict:
             if not sol.ok:
                 failures += 1
                 continue
-            key = (
-                s.bucket(inp.hard.radius.size, cfg.n_hard),
-                s.bucket(inp.soft.radius.size, cfg.n_soft),
-            )
-            var = s.variant(*key)
+            var = s.variant(*shape(s, inp, cfg))
             lbw, ubw = s._bounds(inp)
             viols.append(s.violation(var, s._warm[0], s._param_vector(inp, var), lbw, ubw))
             if u_ref is not None and np.all(np.isfinite(u_ref[a][i])):
@@ -142,7 +151,10 @@ def main() -> None:
     )
     ap.add_argument("--scenario", type=Path, default=ROOT / "scenarios" / "vineyard.toml")
     ap.add_argument("--steps", type=int, default=None, help="control steps to record")
-    ap.add_argument("--variants", default="shipped,fatrop-mu3,rti,rti-guard")
+    ap.add_argument(
+        "--variants",
+        default="shipped,fatrop-mu3,fatrop-mu3+c,rti,rti-guard,rti+c,rti-guard+c",
+    )
     ap.add_argument("--instances", type=Path, default=None, help="pickle to reuse or save")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_solve.json")
     args = ap.parse_args()

@@ -168,6 +168,8 @@ class NmpcSolver:
         self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm_key: tuple[int, int] | None = None
         self._pending: dict[tuple[str, int, int], Pending] = {}
+        self._pbuf: dict[tuple[int, int], np.ndarray] = {}
+        self._pbuf_pad: dict[tuple[int, int], np.ndarray] = {}
         self.codegen: CodegenCache | None = None
         if c.codegen:
             self.codegen = CodegenCache(Path(c.codegen_dir)) if c.codegen_dir else CodegenCache()
@@ -190,7 +192,7 @@ class NmpcSolver:
         key = (name, n_hard, n_soft)
         if key not in self._variants:
             var = self._variants[key] = self._build(n_hard, n_soft, name)
-            if self.codegen is not None:
+            if self.codegen is not None and name != "ipopt":  # compiled ipopt is no faster
                 pending = self.codegen.request(var.solver, f"p3_{name}_{n_hard}_{n_soft}")
                 if pending is not None:
                     self._pending[key] = pending
@@ -367,23 +369,38 @@ class NmpcSolver:
 
     # -- helpers ---------------------------------------------------------------------------
     def _param_vector(self, inp: NmpcInput, var: _Variant) -> np.ndarray:
+        """The parameter vector of ``var`` for ``inp``, written into a buffer kept per problem
+        size: the slots of ``inp`` first, the rest left as inactive padding."""
         N = self.config.horizon
-        hard = inp.hard.padded(var.n_hard, N)
-        soft = inp.soft.padded(var.n_soft, N)
-        return np.concatenate(
-            [
-                np.asarray(inp.x0, float).reshape(-1),
-                np.asarray(inp.u_prev, float).reshape(-1),
-                hard.centers.reshape(-1),
-                hard.gamma.reshape(-1),
-                hard.radius,
-                hard.sign,
-                soft.centers.reshape(-1),
-                soft.gamma.reshape(-1),
-                soft.radius,
-                soft.sign,
-            ]
-        )
+        nH, nS = var.n_hard, var.n_soft
+        buf = self._pbuf.get((nH, nS))
+        if buf is None:
+            pad_h, pad_s = Slots.empty(nH, N), Slots.empty(nS, N)
+            buf = np.concatenate(
+                [np.zeros(self.dynamics.nx + self.dynamics.nu)]
+                + [a.reshape(-1) for a in (pad_h.centers, pad_h.gamma, pad_h.radius, pad_h.sign)]
+                + [a.reshape(-1) for a in (pad_s.centers, pad_s.gamma, pad_s.radius, pad_s.sign)]
+            )
+            self._pbuf[(nH, nS)] = buf
+            self._pbuf_pad[(nH, nS)] = buf.copy()
+        buf[:] = self._pbuf_pad[(nH, nS)]
+        nx, nu = self.dynamics.nx, self.dynamics.nu
+        buf[:nx] = inp.x0
+        buf[nx : nx + nu] = inp.u_prev
+        o = nx + nu
+        for s, n in ((inp.hard, nH), (inp.soft, nS)):
+            m = s.radius.size
+            if m > n:
+                raise ValueError(f"{m} slots do not fit in {n}")
+            buf[o : o + 2 * m * N] = s.centers.reshape(-1)
+            o += 2 * n * N
+            buf[o : o + m * N] = s.gamma.reshape(-1)
+            o += n * N
+            buf[o : o + m] = s.radius
+            o += n
+            buf[o : o + m] = s.sign
+            o += n
+        return buf
 
     def _bounds(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds: the fixed input box (eq. 17) and slack signs, built once, with the
