@@ -55,6 +55,7 @@ class NmpcConfig:
     # fails) ``solver`` refines from the RTI point, then ``retry_solver`` as for any failure
     rti: bool = False
     rti_guard: float = 1e-4
+    rti_extra_steps: int = 0  # further SQP steps, each checked by the guard, before ``solver``
     # the solvers' functions as generated C, compiled once per problem shape in the background
     # and cached (planner.codegen); the interpreted solver runs until the library is ready
     codegen: bool = False
@@ -557,10 +558,26 @@ class NmpcSolver:
             step = self._run(rti, args)
             w_rti = step[1]
             viol = self.violation(rti, w_rti, p, lbw, ubw) if w_rti.size else np.inf
+            qps = 1
+            while step[0] and viol > c.rti_guard and qps <= c.rti_extra_steps:
+                # a further SQP step from the last one (its point and multipliers)
+                spent += step[-1].solver_ms
+                again = {
+                    **args,
+                    "x0": np.clip(w_rti, lbw, ubw),
+                    "lam_x0": np.asarray(step[2]["lam_x"]).reshape(-1),
+                    "lam_g0": np.asarray(step[2]["lam_g"]).reshape(-1),
+                }
+                step = self._run(rti, again)
+                w_rti = step[1]
+                viol = self.violation(rti, w_rti, p, lbw, ubw) if w_rti.size else np.inf
+                qps += 1
             if step[0] and viol <= c.rti_guard:
-                return self._finish(step, key, 0.0)
+                sol = step[-1]
+                step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
+                return self._finish(step, key, spent)
             # the guard: refine with the NLP solver from the RTI point when that point is finite
-            spent, before = step[-1].solver_ms, f"rti violation {viol:.1e}"
+            spent, before = spent + step[-1].solver_ms, f"rti violation {viol:.1e}"
             if w_rti.size and np.all(np.isfinite(w_rti)):
                 args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
         first = self._run(var, args)

@@ -115,3 +115,38 @@ def test_failed_rti_and_nlp_reach_the_retry_solver(monkeypatch):
     assert not sol.ok
     assert "rti violation" in sol.status
     assert_finite(sol)
+
+
+def turn_around(s: NmpcSolver):
+    """A plan to (2, 0), then the goal jumps to (0, 2): the QP linearised about the straight
+    plan leaves dynamics defects when the new plan turns."""
+    s.solve(make_input([0.0, 0.0, 0.0], soft=[GOAL]))
+    inp = make_input([0.0, 0.0, 0.0], soft=[((0.0, 2.0), 0.05, 0.2, 1.0)])
+    return inp, s.solve(inp)
+
+
+def violation_of(s: NmpcSolver, inp) -> float:
+    var = s.variant(2, 2, solver="rti")
+    lbw, ubw = s._bounds(inp)
+    return s.violation(var, s._warm[0], s._param_vector(inp, var), lbw, ubw)
+
+
+def test_extra_sqp_steps_come_before_the_nlp_solver():
+    one = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_guard=np.inf))
+    inp, first = turn_around(one)
+    v1 = violation_of(one, inp)
+    assert v1 > 1e-2 and first.iterations == 1
+    more = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_guard=1e-4, rti_extra_steps=6))
+    inp, sol = turn_around(more)
+    assert sol.ok
+    assert sol.status == "rti"  # accepted without the NLP solver
+    assert 2 <= sol.iterations <= 7
+    assert violation_of(more, inp) <= 1e-4
+
+
+def test_the_guard_catches_a_large_rti_violation():
+    s = NmpcSolver(Unicycle(), RTI)
+    inp, sol = turn_around(s)
+    assert sol.ok
+    assert "after rti violation" in sol.status
+    assert violation_of(s, inp) <= 1e-4
