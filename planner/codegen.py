@@ -47,16 +47,33 @@ def default_compiler() -> str | None:
     return None
 
 
+_ONE_AT_A_TIME = threading.Semaphore(1)  # compiles of one process run one after another
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 @dataclass
 class Pending:
-    """One library being compiled (or already in the cache)."""
+    """One library being compiled (or already in the cache). ``elsewhere``: another process
+    holds the lock and compiles it; it is ready when the file appears."""
 
     path: Path
     done: threading.Event = field(default_factory=threading.Event)
     error: str = ""
+    elsewhere: bool = False
 
     def library(self) -> Path | None:
         """The library once it is compiled, else None (still building, or it failed)."""
+        if self.elsewhere and self.path.exists():
+            self.done.set()
         if self.done.is_set() and not self.error and self.path.exists():
             return self.path
         return None
@@ -118,13 +135,45 @@ class CodegenCache:
         if lib.exists():
             pending.done.set()
             return pending
+        if not self._lock_file(lib):
+            pending.elsewhere = True  # another process compiles it
+            return pending
         if self.background:
             threading.Thread(target=self._compile, args=(source, pending), daemon=True).start()
         else:
             self._compile(source, pending)
         return pending
 
+    @staticmethod
+    def _lock_file(lib: Path) -> bool:
+        """Take ``lib``'s lock file (holding this process id); False when a live process holds
+        it. A lock left by a dead process is taken over."""
+        lock = lib.with_suffix(".lock")
+        for _ in range(2):
+            try:
+                fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    pid = int(lock.read_text() or "0")
+                except (OSError, ValueError):
+                    pid = 0
+                if pid and _alive(pid):
+                    return False
+                lock.unlink(missing_ok=True)
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(str(os.getpid()))
+            return True
+        return False
+
     def _compile(self, source: str, pending: Pending) -> None:
+        with _ONE_AT_A_TIME:
+            try:
+                self._compile_now(source, pending)
+            finally:
+                pending.path.with_suffix(".lock").unlink(missing_ok=True)
+
+    def _compile_now(self, source: str, pending: Pending) -> None:
         lib = pending.path
         try:
             with tempfile.TemporaryDirectory(dir=self.directory) as tmp:

@@ -5,6 +5,7 @@ when it fails to build and when there is no compiler."""
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -111,3 +112,32 @@ def test_a_failed_compile_keeps_the_interpreted_solver(tmp_path):
     assert not any(v.compiled for v in s._variants.values())
     assert not list(tmp_path.glob("*.so"))
     assert s.solve(make_input([0.0, 0.0], soft=[GOAL])).ok
+
+
+def plain_solver():
+    return NmpcSolver(SingleIntegrator(), NmpcConfig(horizon=N, n_hard=2, n_soft=2)).variant(2, 2)
+
+
+def test_a_library_another_process_compiles_is_waited_for(tmp_path):
+    var = plain_solver()
+    cache = CodegenCache(tmp_path, compiler="/bin/false", background=False)
+    name = cache.request(var.solver, "p3").path  # fails to build: nothing in the cache
+    name.with_suffix(".lock").write_text(str(os.getpid()))  # a live process holds the lock
+    pending = CodegenCache(tmp_path, compiler="/bin/false").request(var.solver, "p3")
+    assert pending is not None and pending.elsewhere
+    assert pending.library() is None  # not there yet
+    name.write_bytes(b"")  # the other process renames its library into place
+    assert pending.library() == name
+
+
+def test_a_lock_of_a_dead_process_is_taken_over(tmp_path):
+    var = plain_solver()
+    cache = CodegenCache(tmp_path, compiler="/bin/false", background=False)
+    name = cache.request(var.solver, "p3").path
+    name.with_suffix(".lock").write_text("999999999")  # no such process
+    pending = CodegenCache(tmp_path, compiler="/bin/false", background=False).request(
+        var.solver, "p3"
+    )
+    assert pending is not None and not pending.elsewhere
+    assert pending.failed  # it compiled (with /bin/false) instead of waiting
+    assert not name.with_suffix(".lock").exists()
