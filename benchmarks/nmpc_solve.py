@@ -13,9 +13,10 @@ the shipped setup. Prints a table and writes JSON.
         [--instances FILE.pkl]   # reuse (or save) the recorded instances
 
 Variants: shipped (the scenario's [nmpc]), ipopt, fatrop, fatrop-mu3 (mu_init 1e-3), rti (one
-QP per step, no guard), rti-guard (fatrop refines when the violation exceeds 1e-4), and
-``<name>+c`` for any of them with the functions compiled to C (``planner.codegen``; the first
-build per problem shape compiles, the cache under ~/.cache/stlfleet is reused after that).
+QP per step, no guard), rti-guard (fatrop refines when the violation exceeds 1e-4),
+rti-guard-x1 (one more SQP step before fatrop), and ``<name>+c`` for any of them with the
+functions compiled to C (``planner.codegen``, -O1; the first build per problem shape compiles,
+the cache under ~/.cache/stlfleet is reused after that).
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
         "fatrop-mu3": {"solver": "fatrop", "fatrop_mu_init": 1e-3},
         "rti": {"rti": True, "rti_guard": math.inf},
         "rti-guard": {"rti": True, "rti_guard": VIOLATION},
+        "rti-guard-x1": {"rti": True, "rti_guard": VIOLATION, "rti_extra_steps": 1},
     }
     if base not in table:
         raise SystemExit(f"unknown variant {name!r}; known: {', '.join(table)} (+c compiled)")
@@ -153,7 +155,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None, help="control steps to record")
     ap.add_argument(
         "--variants",
-        default="shipped,fatrop-mu3,fatrop-mu3+c,rti,rti-guard,rti+c,rti-guard+c",
+        default="shipped,fatrop-mu3,rti,rti-guard,rti-guard-x1,rti-guard+c,fatrop-mu3+c,rti+c",
     )
     ap.add_argument("--instances", type=Path, default=None, help="pickle to reuse or save")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_solve.json")

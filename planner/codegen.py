@@ -28,7 +28,7 @@ from pathlib import Path
 import casadi as ca
 
 CACHE_ENV = "STLFLEET_CACHE"
-DEFAULT_FLAGS = ("-O3",)  # no -march=native: a cache directory may be shared by machines
+DEFAULT_FLAGS = ("-O1",)  # no -march=native: a cache directory may be shared by machines
 
 
 def default_cache_dir() -> Path:

@@ -60,6 +60,7 @@ class NmpcConfig:
     # and cached (planner.codegen); the interpreted solver runs until the library is ready
     codegen: bool = False
     codegen_dir: str = ""  # "" → $STLFLEET_CACHE or ~/.cache/stlfleet
+    codegen_flags: str = "-O1"  # -O3 runs a little faster and compiles several times longer
 
 
 @dataclass(frozen=True)
@@ -173,7 +174,9 @@ class NmpcSolver:
         self._pbuf_pad: dict[tuple[int, int], np.ndarray] = {}
         self.codegen: CodegenCache | None = None
         if c.codegen:
-            self.codegen = CodegenCache(Path(c.codegen_dir)) if c.codegen_dir else CodegenCache()
+            flags = tuple(c.codegen_flags.split())
+            where = {"directory": Path(c.codegen_dir)} if c.codegen_dir else {}
+            self.codegen = CodegenCache(flags=flags, **where)
 
     @staticmethod
     def bucket(n: int, cap: int) -> int:
