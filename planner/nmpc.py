@@ -51,8 +51,9 @@ class NmpcConfig:
     fatrop_mu_init: float = 1e-2
     retry_solver: str = "ipopt"  # a second try on the same problem when the first fails ("": none)
     # real-time iteration: one SQP step (exact Hessian, eigenvalues clipped, one hpipm QP) from
-    # the shifted plan; when its largest constraint violation exceeds ``rti_guard`` (or the QP
-    # fails) ``solver`` refines from the RTI point, then ``retry_solver`` as for any failure
+    # the shifted plan; when its largest constraint violation exceeds ``rti_guard``, its hard
+    # slack exceeds ``tol`` or the QP fails, ``solver`` refines from the RTI point, then
+    # ``retry_solver`` as for any failure
     rti: bool = False
     rti_guard: float = 1e-4
     rti_extra_steps: int = 0  # further SQP steps, each checked by the guard, before ``solver``
@@ -575,12 +576,15 @@ class NmpcSolver:
                 w_rti = step[1]
                 viol = self.violation(rti, w_rti, p, lbw, ubw) if w_rti.size else np.inf
                 qps += 1
-            if step[0] and viol <= c.rti_guard:
+            # an RTI point that leans on the hard slack is refined too: one QP from the last
+            # plan need not find the slack-free solution that the NLP finds
+            if step[0] and viol <= c.rti_guard and float(np.max(step[-1].eps_h)) <= c.tol:
                 sol = step[-1]
                 step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
                 return self._finish(step, key, spent)
             # the guard: refine with the NLP solver from the RTI point when that point is finite
-            spent, before = spent + step[-1].solver_ms, f"rti violation {viol:.1e}"
+            slack = float(np.max(step[-1].eps_h)) if step[0] else np.inf
+            spent, before = spent + step[-1].solver_ms, f"rti violation {viol:.1e}, ε_H {slack:.1e}"
             if w_rti.size and np.all(np.isfinite(w_rti)):
                 args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
         first = self._run(var, args)

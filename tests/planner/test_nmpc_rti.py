@@ -150,3 +150,14 @@ def test_the_guard_catches_a_large_rti_violation():
     assert sol.ok
     assert "after rti violation" in sol.status
     assert violation_of(s, inp) <= 1e-4
+
+
+def test_an_rti_plan_that_needs_hard_slack_is_refined():
+    # two hard reach discs 6 m apart cannot both hold: the QP's plan uses ε_H, so the NLP
+    # solver checks it (and, here, needs the slack too)
+    hard = [((0.0, 3.0), 0.05, 0.2, 1.0), ((0.0, -3.0), 0.05, 0.2, 1.0)]
+    s = NmpcSolver(SingleIntegrator(), RTI)
+    sol = s.solve(make_input([0.0, 0.0], hard=hard))
+    assert "ε_H" in sol.status and "after rti" in sol.status
+    assert_finite(sol)
+    assert sol.eps_h.max() >= 2.7
