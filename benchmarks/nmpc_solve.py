@@ -12,8 +12,9 @@ the shipped setup. Prints a table and writes JSON.
     python benchmarks/nmpc_solve.py [--scenario FILE] [--steps N] [--variants shipped,rti,...]
         [--instances FILE.pkl]   # reuse (or save) the recorded instances
 
-Variants: shipped (the scenario's [nmpc]), ipopt, fatrop, fatrop-mu3 (mu_init 1e-3), rti (one
-QP per step, no guard), rti-guard (fatrop refines when the violation exceeds 1e-4),
+Variants (``--solver`` is an alias of ``--variants``): shipped (the scenario's [nmpc]), ipopt,
+fatrop, fatrop-mu2 / fatrop-mu3 (mu_init 1e-2, the setting before, / 1e-3), rti (one QP per
+step, no guard), rti-guard (fatrop refines when the violation exceeds 1e-4),
 rti-guard-x1 (one more SQP step before fatrop), and ``<name>+c`` for any of them with the
 functions compiled to C (``planner.codegen``, -O1; the first build per problem shape compiles,
 the cache under ~/.cache/stlfleet is reused after that).
@@ -50,6 +51,7 @@ def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
         "shipped": {},
         "ipopt": {"solver": "ipopt"},
         "fatrop": {"solver": "fatrop"},
+        "fatrop-mu2": {"solver": "fatrop", "fatrop_mu_init": 1e-2},
         "fatrop-mu3": {"solver": "fatrop", "fatrop_mu_init": 1e-3},
         "rti": {"rti": True, "rti_guard": math.inf},
         "rti-guard": {"rti": True, "rti_guard": VIOLATION},
@@ -155,7 +157,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None, help="control steps to record")
     ap.add_argument(
         "--variants",
-        default="shipped,fatrop-mu3,rti,rti-guard,rti-guard-x1,rti-guard+c,fatrop-mu3+c,rti+c",
+        "--solver",
+        default="shipped,fatrop-mu2,rti,rti-guard,rti-guard-x1,rti-guard+c,fatrop-mu3+c,rti+c",
     )
     ap.add_argument("--instances", type=Path, default=None, help="pickle to reuse or save")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_solve.json")
