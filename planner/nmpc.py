@@ -48,7 +48,7 @@ class NmpcConfig:
     solver: str = "fatrop"
     max_iter: int = 100
     tol: float = 1e-4
-    fatrop_mu_init: float = 1e-2
+    fatrop_mu_init: float = 1e-3  # 1e-2 before: warm starts are near the solution
     retry_solver: str = "ipopt"  # a second try on the same problem when the first fails ("": none)
     # real-time iteration: one SQP step (exact Hessian, eigenvalues clipped, one hpipm QP) from
     # the shifted plan; when its largest constraint violation exceeds ``rti_guard``, its hard
