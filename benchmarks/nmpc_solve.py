@@ -2,9 +2,11 @@
 
 First the scenario runs once in process with its own NMPC settings (the shipped setup), and every
 P3 instance each agent solves is recorded (state, previous input, CBF slots, position bounds).
-Then each variant solves every agent's recorded sequence in order with a fresh solver, so each is
-warm-started from its own shifted solution, as in closed loop. Per variant: CasADi's solver time
-and the wall time of ``NmpcSolver.solve`` (Python around the call included) as p50/p90/p99/max,
+Then each variant solves every agent's recorded sequence in order with solvers of its own, so
+each is warm-started from its own shifted solution, as in closed loop; the variants take turns
+instance by instance, so a shared machine's load falls on all of them alike. Per variant:
+CasADi's solver time and the wall time of ``NmpcSolver.solve`` (Python around the call
+included) as p50/p90/p99/max,
 iterations, failures (``ok`` False), the largest constraint violation of the accepted solutions
 and how many exceed 1e-4, how far the first input is from the shipped setup's, and ratios against
 the shipped setup. Prints a table and writes JSON.
@@ -99,54 +101,80 @@ def shape(s: NmpcSolver, inp: NmpcInput, cfg: NmpcConfig) -> tuple[int, int]:
     return s.bucket(inp.hard.radius.size, cfg.n_hard), s.bucket(inp.soft.radius.size, cfg.n_soft)
 
 
-def replay(rec: dict, name: str, u_ref: list[list[np.ndarray]] | None) -> dict:
-    cfg = variant_config(name, rec["config"])
-    solve_ms, wall_ms, iters, viols = [], [], [], []
-    failures, du, firsts = 0, [], []
-    t0 = time.perf_counter()
-    solvers = [NmpcSolver(dyn, cfg) for dyn, _ in rec["agents"]]
-    if cfg.codegen:  # compile every shape the instances use before timing (cached on disk)
-        shared = solvers[0].codegen
-        for s, (_, seq) in zip(solvers, rec["agents"], strict=True):
-            s.codegen = shared
-            for key in {shape(s, inp, cfg) for inp in seq}:
-                for name in (cfg.solver, "rti") if cfg.rti else (cfg.solver,):
-                    s.variant(*key, solver=name)
-        for s in solvers:
-            s.wait_compiled()
-    build_s = time.perf_counter() - t0
-    for a, (s, (_, seq)) in enumerate(zip(solvers, rec["agents"], strict=True)):
-        first_u = []
-        for i, inp in enumerate(seq):
-            t = time.perf_counter()
-            sol = s.solve(inp)
-            wall_ms.append(1e3 * (time.perf_counter() - t))
-            solve_ms.append(sol.solver_ms)
-            iters.append(float(sol.iterations))
-            first_u.append(sol.U[0] if sol.ok else np.full(s.dynamics.nu, np.nan))
-            if not sol.ok:
-                failures += 1
-                continue
-            var = s.variant(*shape(s, inp, cfg))
-            lbw, ubw = s._bounds(inp)
-            viols.append(s.violation(var, s._warm[0], s._param_vector(inp, var), lbw, ubw))
-            if u_ref is not None and np.all(np.isfinite(u_ref[a][i])):
-                du.append(float(np.max(np.abs(sol.U[0] - u_ref[a][i]))))
-        firsts.append(first_u)
-    v = np.asarray(viols)
-    return {
-        "variant": name,
-        "instances": len(solve_ms),
-        "build_s": build_s,
-        "solve_ms": percentiles(solve_ms),
-        "wall_ms": percentiles(wall_ms),
-        "iterations": percentiles(iters),
-        "failures": failures,
-        "max_violation": float(v.max()) if v.size else math.nan,
-        "violations_above_1e-4": int(np.sum(v > VIOLATION)),
-        "du0_vs_shipped": percentiles(du) if du else None,
-        "_first_u": firsts,
-    }
+class Variant:
+    """One variant's solvers (one per agent) and what they measured."""
+
+    def __init__(self, rec: dict, name: str) -> None:
+        self.name, self.cfg = name, variant_config(name, rec["config"])
+        self.solve_ms: list[float] = []
+        self.wall_ms: list[float] = []
+        self.iters: list[float] = []
+        self.viols: list[float] = []
+        self.du: list[float] = []
+        self.failures = 0
+        t0 = time.perf_counter()
+        self.solvers = [NmpcSolver(dyn, self.cfg) for dyn, _ in rec["agents"]]
+        if self.cfg.codegen:  # compile every shape the instances use before timing (cached)
+            shared = self.solvers[0].codegen
+            for s, (_, seq) in zip(self.solvers, rec["agents"], strict=True):
+                s.codegen = shared
+                for key in {shape(s, inp, self.cfg) for inp in seq}:
+                    for solver in (self.cfg.solver, "rti") if self.cfg.rti else (self.cfg.solver,):
+                        s.variant(*key, solver=solver)
+            for s in self.solvers:
+                s.wait_compiled()
+        self.build_s = time.perf_counter() - t0
+
+    def solve(self, a: int, inp: NmpcInput) -> np.ndarray:
+        """Solve agent ``a``'s next instance; the first input (NaN on failure)."""
+        s = self.solvers[a]
+        t = time.perf_counter()
+        sol = s.solve(inp)
+        self.wall_ms.append(1e3 * (time.perf_counter() - t))
+        self.solve_ms.append(sol.solver_ms)
+        self.iters.append(float(sol.iterations))
+        if not sol.ok:
+            self.failures += 1
+            return np.full(s.dynamics.nu, np.nan)
+        var = s.variant(*shape(s, inp, self.cfg))
+        lbw, ubw = s._bounds(inp)
+        self.viols.append(s.violation(var, s._warm[0], s._param_vector(inp, var), lbw, ubw))
+        return sol.U[0]
+
+    def result(self) -> dict:
+        v = np.asarray(self.viols)
+        return {
+            "variant": self.name,
+            "instances": len(self.solve_ms),
+            "build_s": self.build_s,
+            "solve_ms": percentiles(self.solve_ms),
+            "wall_ms": percentiles(self.wall_ms),
+            "iterations": percentiles(self.iters),
+            "failures": self.failures,
+            "max_violation": float(v.max()) if v.size else math.nan,
+            "violations_above_1e-4": int(np.sum(v > VIOLATION)),
+            "du0_vs_shipped": percentiles(self.du) if self.du else None,
+        }
+
+
+def replay(rec: dict, names: list[str], con: Console) -> list[dict]:
+    """Every variant on every instance, interleaved instance by instance (so that the load of
+    a shared machine falls on all variants alike); each agent's instances in order."""
+    variants = []
+    for name in names:
+        con.print(f"building {name} …")
+        variants.append(Variant(rec, name))
+    con.print("replaying …")
+    for a, (_, seq) in enumerate(rec["agents"]):
+        for inp in seq:
+            u_ref = None
+            for k, var in enumerate(variants):
+                u = var.solve(a, inp)
+                if k == 0:
+                    u_ref = u
+                elif np.all(np.isfinite(u_ref)) and np.all(np.isfinite(u)):
+                    var.du.append(float(np.max(np.abs(u - u_ref))))
+    return [v.result() for v in variants]
 
 
 def main() -> None:
@@ -158,7 +186,7 @@ def main() -> None:
     ap.add_argument(
         "--variants",
         "--solver",
-        default="shipped,fatrop-mu2,rti,rti-guard,rti-guard-x1,rti-guard+c,fatrop-mu3+c,rti+c",
+        default="shipped,fatrop-mu2,rti,rti-guard,rti-guard-x1,fatrop-mu3+c,rti+c,rti-guard+c",
     )
     ap.add_argument("--instances", type=Path, default=None, help="pickle to reuse or save")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_solve.json")
@@ -174,11 +202,7 @@ def main() -> None:
     names = [s.strip() for s in args.variants.split(",") if s.strip()]
     if names[0] != "shipped":
         names.insert(0, "shipped")
-    results: list[dict] = []
-    for name in names:
-        con.print(f"replaying {name} …")
-        ref = results[0]["_first_u"] if results else None
-        results.append(replay(rec, name, ref))
+    results = replay(rec, names, con)
     base = results[0]
     table = Table(title=f"P3 on {results[0]['instances']} recorded instances — {rec['scenario']}")
     cols = ["variant", "p50", "p90", "p99", "max ms", "wall p50/p99", "iter p50/p99"]
@@ -206,8 +230,6 @@ def main() -> None:
             f"{r['build_s']:.1f}",
         )
     con.print(table)
-    for r in results:
-        del r["_first_u"]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     doc = {
         "machine": platform.platform(),
