@@ -17,6 +17,13 @@ Every time-varying quantity — state, previous input, each slot's centre per st
 moving bodies), γ_k(t_k) per stage (which also encodes o_k and engagement: INACTIVE switches a slot
 off), radius and predicate sign — is a parameter, so the solver is built once and warm-started
 from the shifted previous solution.
+
+Solver setups (``NmpcConfig``; ``benchmarks/nmpc_solve.py`` compares them on recorded instances):
+fatrop (default, ``mu_init`` 1e-3) or IPOPT, then ``retry_solver`` on failure; ``rti``: one SQP
+step with hpipm per control step, accepted only if its constraint violation is within
+``rti_guard`` and it needs no hard slack, else refined by ``solver`` (it missed tasks in the
+tight vineyard, so it stays off); ``codegen``: the functions as C compiled once per problem
+shape into a disk cache in the background (``planner.codegen``), interpreted until ready.
 """
 
 from __future__ import annotations
