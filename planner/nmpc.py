@@ -17,15 +17,24 @@ Every time-varying quantity — state, previous input, each slot's centre per st
 moving bodies), γ_k(t_k) per stage (which also encodes o_k and engagement: INACTIVE switches a slot
 off), radius and predicate sign — is a parameter, so the solver is built once and warm-started
 from the shifted previous solution.
+
+Solver setups (``NmpcConfig``; ``benchmarks/nmpc_solve.py`` compares them on recorded instances):
+fatrop (default, ``mu_init`` 1e-3) or IPOPT, then ``retry_solver`` on failure; ``rti``: one SQP
+step with hpipm per control step, accepted only if its constraint violation is within
+``rti_guard`` and it needs no hard slack, else refined by ``solver`` (it missed tasks in the
+tight vineyard, so it stays off); ``codegen``: the functions as C compiled once per problem
+shape into a disk cache in the background (``planner.codegen``), interpreted until ready.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 from stlfleet.planner.cbf import INACTIVE, smooth_min_sym
+from stlfleet.planner.codegen import CodegenCache, Pending
 from stlfleet.planner.dynamics import Dynamics
 
 
@@ -46,7 +55,20 @@ class NmpcConfig:
     solver: str = "fatrop"
     max_iter: int = 100
     tol: float = 1e-4
+    fatrop_mu_init: float = 1e-3  # 1e-2 before: warm starts are near the solution
     retry_solver: str = "ipopt"  # a second try on the same problem when the first fails ("": none)
+    # real-time iteration: one SQP step (exact Hessian, eigenvalues clipped, one hpipm QP) from
+    # the shifted plan; when its largest constraint violation exceeds ``rti_guard``, its hard
+    # slack exceeds ``tol`` or the QP fails, ``solver`` refines from the RTI point, then
+    # ``retry_solver`` as for any failure
+    rti: bool = False
+    rti_guard: float = 1e-4
+    rti_extra_steps: int = 0  # further SQP steps, each checked by the guard, before ``solver``
+    # the solvers' functions as generated C, compiled once per problem shape in the background
+    # and cached (planner.codegen); the interpreted solver runs until the library is ready
+    codegen: bool = False
+    codegen_dir: str = ""  # "" → $STLFLEET_CACHE or ~/.cache/stlfleet
+    codegen_flags: str = "-O1"  # -O3 runs a little faster and compiles several times longer
 
 
 @dataclass(frozen=True)
@@ -113,6 +135,11 @@ class _Variant:
     solver: ca.Function
     lbg: np.ndarray
     ubg: np.ndarray
+    g: ca.Function  # the constraint rows g(w, p), for the violation of an RTI step
+    rti: bool = False
+    plugin: str = ""
+    opts: dict = field(default_factory=dict)
+    compiled: bool = False
 
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
@@ -125,6 +152,7 @@ def _status_name(raw: object) -> str:
     return str(raw)
 
 
+_RTI_STATUS = {"Maximum_Iterations_Exceeded", "Solve_Succeeded", "Succeeded"}
 _OK_STATUS = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Succeeded"}
 
 
@@ -149,6 +177,14 @@ class NmpcSolver:
         self._fixed_bounds: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm_key: tuple[int, int] | None = None
+        self._pending: dict[tuple[str, int, int], Pending] = {}
+        self._pbuf: dict[tuple[int, int], np.ndarray] = {}
+        self._pbuf_pad: dict[tuple[int, int], np.ndarray] = {}
+        self.codegen: CodegenCache | None = None
+        if c.codegen:
+            flags = tuple(c.codegen_flags.split())
+            where = {"directory": Path(c.codegen_dir)} if c.codegen_dir else {}
+            self.codegen = CodegenCache(flags=flags, **where)
 
     @staticmethod
     def bucket(n: int, cap: int) -> int:
@@ -167,8 +203,39 @@ class NmpcSolver:
         name = solver or self.config.solver
         key = (name, n_hard, n_soft)
         if key not in self._variants:
-            self._variants[key] = self._build(n_hard, n_soft, name)
+            var = self._variants[key] = self._build(n_hard, n_soft, name)
+            if self.codegen is not None and name != "ipopt":  # compiled ipopt is no faster
+                pending = self.codegen.request(var.solver, f"p3_{name}_{n_hard}_{n_soft}")
+                if pending is not None:
+                    self._pending[key] = pending
+        if key in self._pending:
+            self._swap_in_compiled(key)
         return self._variants[key]
+
+    def _swap_in_compiled(self, key: tuple[str, int, int]) -> None:
+        """Replace the interpreted solver of ``key`` by the compiled one once its library is
+        built; a library that failed to build or load leaves the interpreted one for good."""
+        pending = self._pending[key]
+        lib = pending.library()
+        if lib is None:
+            if pending.failed:
+                del self._pending[key]
+            return
+        del self._pending[key]
+        var = self._variants[key]
+        try:
+            fn = ca.nlpsol(f"p3c_{key[0]}_{key[1]}_{key[2]}", var.plugin, str(lib), var.opts)
+        except RuntimeError:
+            return
+        self._variants[key] = replace(var, solver=fn, compiled=True)
+
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """Block until every library requested so far is built (tests, benchmarks); True when
+        all of them are swapped in."""
+        for key, pending in list(self._pending.items()):
+            pending.wait(timeout)
+            self._swap_in_compiled(key)
+        return not self._pending
 
     # -- construction ----------------------------------------------------------------------
     def _build(self, nH: int, nS: int, solver: str) -> _Variant:
@@ -264,40 +331,88 @@ class NmpcSolver:
                 "structure_detection": "auto",
                 "fatrop.max_iter": c.max_iter,
                 "fatrop.tol": c.tol,
-                "fatrop.mu_init": 1e-2,
+                "fatrop.mu_init": c.fatrop_mu_init,
                 "fatrop.bound_push": 1e-4,
                 "error_on_fail": False,
                 "equality": [k == "eq" for k in g_kind],
             }
+        elif solver == "rti":
+            # hpipm takes the stage structure explicitly: per stage k the dynamics rows (nz) and
+            # then ng_k rows on (z_k, v_k) — the initial condition at stage 0, the CBF rows after
+            nrow = nH + (1 if nS else 0)
+            opts = {
+                "qpsol": "hpipm",
+                "max_iter": 1,
+                "max_iter_ls": 0,
+                "hessian_approximation": "exact",
+                "convexify_strategy": "eigen-clip",
+                "print_header": False,
+                "print_iteration": False,
+                "print_status": False,
+                "print_time": False,
+                "record_time": True,
+                "error_on_fail": False,
+                "qpsol_options": {
+                    "N": N,
+                    "nx": [self._nz] * (N + 1),
+                    "nu": [self._nv] * N + [0],
+                    "ng": [self._nz] + [nrow] * N,
+                    "error_on_fail": False,
+                    "print_time": False,
+                    "hpipm": {"mode": "balance", "iter_max": 50},
+                },
+            }
+            solver_plugin = "sqpmethod"
         else:
             raise ValueError(f"unknown NMPC solver {solver!r}; use 'ipopt' or 'fatrop'")
+        if solver != "rti":
+            solver_plugin = solver
         return _Variant(
             n_hard=nH,
             n_soft=nS,
-            solver=ca.nlpsol(f"p3_{solver}_{nH}_{nS}", solver, nlp, opts),
+            solver=ca.nlpsol(f"p3_{solver}_{nH}_{nS}", solver_plugin, nlp, opts),
             lbg=np.zeros(len(g_kind)),
             ubg=np.array([0.0 if k == "eq" else np.inf for k in g_kind]),
+            g=ca.Function(f"g_{nH}_{nS}", [nlp["x"], nlp["p"]], [nlp["g"]]),
+            rti=solver == "rti",
+            plugin=solver_plugin,
+            opts=opts,
         )
 
     # -- helpers ---------------------------------------------------------------------------
     def _param_vector(self, inp: NmpcInput, var: _Variant) -> np.ndarray:
+        """The parameter vector of ``var`` for ``inp``, written into a buffer kept per problem
+        size: the slots of ``inp`` first, the rest left as inactive padding."""
         N = self.config.horizon
-        hard = inp.hard.padded(var.n_hard, N)
-        soft = inp.soft.padded(var.n_soft, N)
-        return np.concatenate(
-            [
-                np.asarray(inp.x0, float).reshape(-1),
-                np.asarray(inp.u_prev, float).reshape(-1),
-                hard.centers.reshape(-1),
-                hard.gamma.reshape(-1),
-                hard.radius,
-                hard.sign,
-                soft.centers.reshape(-1),
-                soft.gamma.reshape(-1),
-                soft.radius,
-                soft.sign,
-            ]
-        )
+        nH, nS = var.n_hard, var.n_soft
+        buf = self._pbuf.get((nH, nS))
+        if buf is None:
+            pad_h, pad_s = Slots.empty(nH, N), Slots.empty(nS, N)
+            buf = np.concatenate(
+                [np.zeros(self.dynamics.nx + self.dynamics.nu)]
+                + [a.reshape(-1) for a in (pad_h.centers, pad_h.gamma, pad_h.radius, pad_h.sign)]
+                + [a.reshape(-1) for a in (pad_s.centers, pad_s.gamma, pad_s.radius, pad_s.sign)]
+            )
+            self._pbuf[(nH, nS)] = buf
+            self._pbuf_pad[(nH, nS)] = buf.copy()
+        buf[:] = self._pbuf_pad[(nH, nS)]
+        nx, nu = self.dynamics.nx, self.dynamics.nu
+        buf[:nx] = inp.x0
+        buf[nx : nx + nu] = inp.u_prev
+        o = nx + nu
+        for s, n in ((inp.hard, nH), (inp.soft, nS)):
+            m = s.radius.size
+            if m > n:
+                raise ValueError(f"{m} slots do not fit in {n}")
+            buf[o : o + 2 * m * N] = s.centers.reshape(-1)
+            o += 2 * n * N
+            buf[o : o + m * N] = s.gamma.reshape(-1)
+            o += n * N
+            buf[o : o + m] = s.radius
+            o += n
+            buf[o : o + m] = s.sign
+            o += n
+        return buf
 
     def _bounds(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds: the fixed input box (eq. 17) and slack signs, built once, with the
@@ -378,7 +493,36 @@ class NmpcSolver:
             if turns:
                 w2[a : N * s + a + 1 : s] += 2.0 * np.pi * turns
         w2[:nz] = z0
+        if self.config.rti:
+            # the exact-Hessian QP weighs the constraints by their multipliers: shift them too
+            lam_x, lam_g = self._shift_stages(lam_x), self._shift_rows(lam_g)
         return w2, lam_x, lam_g
+
+    def _shift_stages(self, v: np.ndarray) -> np.ndarray:
+        """A vector laid out like w (stage blocks of ``_stride``) moved one stage earlier."""
+        s, N = self._stride, self.config.horizon
+        out = v.copy()
+        out[: (N - 1) * s] = v[s : N * s]
+        out[(N - 1) * s : (N - 1) * s + self._nz] = v[N * s :]
+        return out
+
+    def _shift_rows(self, lam: np.ndarray) -> np.ndarray:
+        """Constraint multipliers moved one stage earlier. Rows: dynamics 0 and the initial
+        condition (nz each), then dynamics k and the m CBF rows of stage k for k = 1..N−1, then
+        the m rows of stage N."""
+        nz, N = self._nz, self.config.horizon
+        m = (lam.size - 2 * nz - (N - 1) * nz) // N
+        b = nz + m
+        out = lam.copy()
+        if N < 3:
+            return out
+        body = lam[2 * nz : 2 * nz + (N - 1) * b].reshape(N - 1, b)
+        new = body.copy()
+        new[:-1] = body[1:]  # stage k ← stage k+1 (k = 1..N−2)
+        new[-1, nz:] = lam[2 * nz + (N - 1) * b :]  # stage N−1's CBF rows ← stage N's
+        out[:nz] = body[0, :nz]  # dynamics 0 ← dynamics 1
+        out[2 * nz : 2 * nz + (N - 1) * b] = new.reshape(-1)
+        return out
 
     def _failed(self, status: str) -> NmpcSolution:
         N, d = self.config.horizon, self.dynamics
@@ -419,15 +563,58 @@ class NmpcSolver:
             # a NaN state or parameter would send the solver on a long, pointless search
             self.reset()
             return self._failed("non-finite input")
+        spent, before = 0.0, ""
+        if c.rti:
+            rti = self.variant(*key, solver="rti")
+            step = self._run(rti, args)
+            w_rti = step[1]
+            viol = self.violation(rti, w_rti, p, lbw, ubw) if w_rti.size else np.inf
+            qps = 1
+            while step[0] and viol > c.rti_guard and qps <= c.rti_extra_steps:
+                # a further SQP step from the last one (its point and multipliers)
+                spent += step[-1].solver_ms
+                again = {
+                    **args,
+                    "x0": np.clip(w_rti, lbw, ubw),
+                    "lam_x0": np.asarray(step[2]["lam_x"]).reshape(-1),
+                    "lam_g0": np.asarray(step[2]["lam_g"]).reshape(-1),
+                }
+                step = self._run(rti, again)
+                w_rti = step[1]
+                viol = self.violation(rti, w_rti, p, lbw, ubw) if w_rti.size else np.inf
+                qps += 1
+            # an RTI point that leans on the hard slack is refined too: one QP from the last
+            # plan need not find the slack-free solution that the NLP finds
+            if step[0] and viol <= c.rti_guard and float(np.max(step[-1].eps_h)) <= c.tol:
+                sol = step[-1]
+                step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
+                return self._finish(step, key, spent)
+            # the guard: refine with the NLP solver from the RTI point when that point is finite
+            slack = float(np.max(step[-1].eps_h)) if step[0] else np.inf
+            spent, before = spent + step[-1].solver_ms, f"rti violation {viol:.1e}, ε_H {slack:.1e}"
+            if w_rti.size and np.all(np.isfinite(w_rti)):
+                args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
         first = self._run(var, args)
         if first[0] or not c.retry_solver or c.retry_solver == c.solver:
-            return self._finish(first, key, 0.0)
+            return self._finish(first, key, spent, before)
         # the fallback chain starts with a second solver on the same problem and initial guess:
         # interior-point solvers fail in different places (fatrop's iteration cap in tight turns)
         retry = self.variant(*key, solver=c.retry_solver)
         args = {k: v for k, v in args.items() if k != "lam_g0"}
         second = self._run(retry, args)
-        return self._finish(second, key, first[-1].solver_ms, first[-1].status)
+        status = f"{first[-1].status}, after {before}" if before else first[-1].status
+        return self._finish(second, key, spent + first[-1].solver_ms, status)
+
+    @staticmethod
+    def violation(
+        var: _Variant, w: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray
+    ) -> float:
+        """Largest constraint violation of ``w``: constraint rows (dynamics defects, initial
+        condition, CBF rows) and variable bounds."""
+        g = np.asarray(var.g(w, p)).reshape(-1)
+        rows = np.maximum(var.lbg - g, g - var.ubg)
+        box = np.maximum(lbw - w, w - ubw)
+        return float(max(rows.max(initial=0.0), box.max(initial=0.0)))
 
     def _run(self, var: _Variant, args: dict) -> tuple[bool, np.ndarray, dict, NmpcSolution]:
         try:
@@ -439,7 +626,11 @@ class NmpcSolver:
         w = np.asarray(sol["x"]).reshape(-1)
         status = _status_name(stats.get("return_status", "unknown"))
         finite = bool(np.all(np.isfinite(w)))
-        ok = finite and (bool(stats.get("success", False)) or status in _OK_STATUS)
+        if var.rti:  # one SQP step: it "fails" by design at its iteration cap, not on a QP error
+            ok = finite and status in _RTI_STATUS
+            status = "rti" if ok else f"rti: {status}"
+        else:
+            ok = finite and (bool(stats.get("success", False)) or status in _OK_STATUS)
         X, U, eh, es = self._split(w if finite else np.zeros_like(w))
         out = NmpcSolution(
             ok=ok,
