@@ -43,6 +43,7 @@ from stlfleet.planner.nmpc import (
     NmpcSolution,
     NmpcSolver,
     _status_name,
+    nlp_options,
 )
 from stlfleet.planner.stl import Predicate, Task
 from stlfleet.planner.tunnel import PredictedPath
@@ -189,7 +190,7 @@ class JointNmpc:
         g, lbg, ubg, g_of = _with_pairs(order, ids, lb, ub, by_stage, N)
         eq = [lo_ == hi_ for lo_, hi_ in zip(lbg, ubg, strict=True)]
         nlp = {"x": w, "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
-        opts = _solver_options(solver, c, eq)
+        opts = nlp_options(solver, c, eq)
         n = len(ids)
         return _Joint(
             solver=ca.nlpsol(f"p3_joint{n}_{solver}", solver, nlp, opts),
@@ -359,43 +360,6 @@ def _with_pairs(
             lbg.append(0.0)
             ubg.append(float("inf"))
     return g, lbg, ubg, g_of
-
-
-def _solver_options(solver: str, c: NmpcConfig, equality: list[bool]) -> dict[str, Any]:
-    """The settings of the per-agent P3 (``planner.nmpc``) for the joint problem."""
-    if solver == "ipopt":
-        return {
-            "ipopt.print_level": 0,
-            "print_time": False,
-            "record_time": True,
-            "ipopt.sb": "yes",
-            "ipopt.max_iter": c.max_iter,
-            "ipopt.tol": c.tol,
-            "ipopt.acceptable_tol": 1e-3,
-            "ipopt.acceptable_iter": 5,
-            "ipopt.mu_strategy": "adaptive",
-            "ipopt.mu_init": 1e-3,
-            "ipopt.warm_start_init_point": "yes",
-            "ipopt.warm_start_bound_push": 1e-6,
-            "ipopt.warm_start_mult_bound_push": 1e-6,
-            "ipopt.warm_start_slack_bound_push": 1e-6,
-            "ipopt.linear_solver": "mumps",
-            "error_on_fail": False,
-        }
-    if solver == "fatrop":
-        return {
-            "fatrop.print_level": 0,
-            "print_time": False,
-            "record_time": True,
-            "structure_detection": "auto",
-            "fatrop.max_iter": c.max_iter,
-            "fatrop.tol": c.tol,
-            "fatrop.mu_init": 1e-2,
-            "fatrop.bound_push": 1e-4,
-            "error_on_fail": False,
-            "equality": equality,
-        }
-    raise ValueError(f"unknown NMPC solver {solver!r}; use 'ipopt' or 'fatrop'")
 
 
 @dataclass

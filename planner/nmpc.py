@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -304,38 +305,8 @@ class NmpcSolver:
         cost += path(N)  # terminal stage: the set C_F of eq. 30
 
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
-        if solver == "ipopt":
-            opts = {
-                "ipopt.print_level": 0,
-                "print_time": False,
-                "record_time": True,
-                "ipopt.sb": "yes",
-                "ipopt.max_iter": c.max_iter,
-                "ipopt.tol": c.tol,
-                "ipopt.acceptable_tol": 1e-3,
-                "ipopt.acceptable_iter": 5,
-                "ipopt.mu_strategy": "adaptive",
-                "ipopt.mu_init": 1e-3,
-                "ipopt.warm_start_init_point": "yes",
-                "ipopt.warm_start_bound_push": 1e-6,
-                "ipopt.warm_start_mult_bound_push": 1e-6,
-                "ipopt.warm_start_slack_bound_push": 1e-6,
-                "ipopt.linear_solver": "mumps",
-                "error_on_fail": False,
-            }
-        elif solver == "fatrop":
-            opts = {
-                "fatrop.print_level": 0,
-                "print_time": False,
-                "record_time": True,
-                "structure_detection": "auto",
-                "fatrop.max_iter": c.max_iter,
-                "fatrop.tol": c.tol,
-                "fatrop.mu_init": c.fatrop_mu_init,
-                "fatrop.bound_push": 1e-4,
-                "error_on_fail": False,
-                "equality": [k == "eq" for k in g_kind],
-            }
+        if solver in ("ipopt", "fatrop"):
+            opts = nlp_options(solver, c, [k == "eq" for k in g_kind])
         elif solver == "rti":
             # hpipm takes the stage structure explicitly: per stage k the dynamics rows (nz) and
             # then ng_k rows on (z_k, v_k) — the initial condition at stage 0, the CBF rows after
@@ -665,3 +636,42 @@ class NmpcSolver:
             self.reset()
         status = f"{sol.status} (after {first_status})" if first_status else sol.status
         return replace(sol, status=status, solver_ms=sol.solver_ms + extra_ms)
+
+
+def nlp_options(solver: str, c: NmpcConfig, equality: list[bool]) -> dict[str, Any]:
+    """CasADi options of the interior-point solvers of P3 (and of the centralized joint P3):
+    warm-started IPOPT, or fatrop with its stage structure detected and ``equality`` marking the
+    equality rows of g."""
+    if solver == "ipopt":
+        return {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "record_time": True,
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": c.max_iter,
+            "ipopt.tol": c.tol,
+            "ipopt.acceptable_tol": 1e-3,
+            "ipopt.acceptable_iter": 5,
+            "ipopt.mu_strategy": "adaptive",
+            "ipopt.mu_init": 1e-3,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.warm_start_bound_push": 1e-6,
+            "ipopt.warm_start_mult_bound_push": 1e-6,
+            "ipopt.warm_start_slack_bound_push": 1e-6,
+            "ipopt.linear_solver": "mumps",
+            "error_on_fail": False,
+        }
+    if solver == "fatrop":
+        return {
+            "fatrop.print_level": 0,
+            "print_time": False,
+            "record_time": True,
+            "structure_detection": "auto",
+            "fatrop.max_iter": c.max_iter,
+            "fatrop.tol": c.tol,
+            "fatrop.mu_init": c.fatrop_mu_init,
+            "fatrop.bound_push": 1e-4,
+            "error_on_fail": False,
+            "equality": equality,
+        }
+    raise ValueError(f"unknown NLP solver {solver!r}; use 'ipopt' or 'fatrop'")
