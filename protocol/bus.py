@@ -25,7 +25,7 @@ import logging
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, Self, runtime_checkable
 
 import zenoh
 from stlfleet.protocol import codec
@@ -117,6 +117,27 @@ def parse_key_expr(expr: str) -> zenoh.KeyExpr:
 
 # --------------------------------------------------------------------------------------------
 # in memory
+
+
+class Session:
+    """What every bus session shares: a context manager that closes it, and :attr:`closed`.
+    A subclass sets ``_closed`` and implements ``close()`` (safe to call more than once)."""
+
+    _closed: bool
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` ran."""
+        return self._closed
+
+    def close(self) -> None:
+        raise NotImplementedError
 
 
 @dataclass(eq=False)
@@ -231,7 +252,7 @@ def _call(entry: _Entry, *args: Any) -> None:
         log.exception("%s handler for %s failed", entry.kind, entry.key_expr)
 
 
-class MemoryBus:
+class MemoryBus(Session):
     """A :class:`Bus` session in memory (see the module docstring). ``MemoryBus()`` starts a
     network of its own; :meth:`peer` opens another session on the same network."""
 
@@ -244,17 +265,6 @@ class MemoryBus:
         return MemoryBus(self.network)
 
     # -- lifecycle ------------------------------------------------------------------------------
-
-    def __enter__(self) -> MemoryBus:
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
-    @property
-    def closed(self) -> bool:
-        """True once :meth:`close` ran."""
-        return self._closed
 
     def close(self) -> None:
         """Withdraw this session's tokens and subscriptions. Safe to call more than once."""

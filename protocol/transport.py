@@ -21,6 +21,7 @@ from typing import Any
 
 import zenoh
 from stlfleet.protocol import codec
+from stlfleet.protocol.bus import Session
 from stlfleet.protocol.inbox import Inbox  # re-exported: the queue handlers feed
 
 __all__ = [
@@ -194,7 +195,7 @@ class Declaration:
         return f"Declaration({self.key_expr!r}, {state})"
 
 
-class ZenohBus:
+class ZenohBus(Session):
     """One Zenoh session of an stlfleet process: publish messages, subscribe to key expressions,
     declare and watch liveliness tokens (a :class:`protocol.bus.Bus`; ``protocol.bus.MemoryBus``
     is the same without a network). Use as a context manager; closing is idempotent.
@@ -218,17 +219,6 @@ class ZenohBus:
         self._declarations: set[Declaration] = set()
 
     # -- lifecycle ------------------------------------------------------------------------------
-
-    def __enter__(self) -> ZenohBus:
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
-    @property
-    def closed(self) -> bool:
-        """True once :meth:`close` ran."""
-        return self._closed
 
     def close(self) -> None:
         """Undeclare everything, then close the session. Safe to call more than once."""
