@@ -115,10 +115,6 @@ def parse_key_expr(expr: str) -> zenoh.KeyExpr:
         raise ValueError(f"bad key expression {expr!r}: {exc}") from exc
 
 
-# --------------------------------------------------------------------------------------------
-# in memory
-
-
 class Session:
     """What every bus session shares: a context manager that closes it, and :attr:`closed`.
     A subclass sets ``_closed`` and implements ``close()`` (safe to call more than once)."""
@@ -138,6 +134,10 @@ class Session:
 
     def close(self) -> None:
         raise NotImplementedError
+
+
+# --------------------------------------------------------------------------------------------
+# in memory
 
 
 @dataclass(eq=False)
