@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
+
 from stlfleet.planner.agent import AgentPlanner, MeasuredBody
 from stlfleet.planner.allocation import TaskSets, allocate, apply_command, bid
 from stlfleet.planner.commands import CommandError, command_tasks, parse_command

@@ -25,7 +25,6 @@ from stlfleet.agents.driver import AgentDriver, AgentTiming
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
-
 from stlfleet.runtime import stop_on_signals
 
 __all__ = ["AgentTiming", "agent_main"]

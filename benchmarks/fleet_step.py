@@ -21,6 +21,7 @@ from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
+
 from stlfleet.launcher.run import run_fleet
 from stlfleet.planner.evaluation import percentiles
 from stlfleet.planner.scenario import load_scenario

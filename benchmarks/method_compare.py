@@ -22,6 +22,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
+
 from stlfleet.planner.evaluation import percentiles, task_from_record
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.planner.stl import Trace

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 from rich.table import Table
+
 from stlfleet.planner.evaluation import percentiles
 from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver
 from stlfleet.planner.scenario import load_scenario

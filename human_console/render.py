@@ -14,6 +14,7 @@ from rich import box
 from rich.console import Group, RenderableType
 from rich.table import Table
 from rich.text import Text
+
 from stlfleet.human_console.state import (
     CommandTracker,
     FleetState,

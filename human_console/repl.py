@@ -41,6 +41,7 @@ from typing import Any, ClassVar, TextIO
 
 from rich.console import Console, RenderableType
 from rich.text import Text
+
 from stlfleet.human_console import render
 from stlfleet.human_console.state import (
     AckNotice,
@@ -59,7 +60,6 @@ from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Ack, HumanCommand
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
-
 from stlfleet.runtime import STOP_SIGNALS, stop_on_signals
 
 __all__ = [

@@ -29,7 +29,6 @@ from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
 from stlfleet.runlog.write import RunRecorder
-
 from stlfleet.runtime import PARENT_ENV
 
 log = logging.getLogger("stlfleet.run")

@@ -47,7 +47,6 @@ from stlfleet.mocap_gateway.sources import MissionClock, MocapSample, Source, So
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Pose, RawPose
-
 from stlfleet.runtime import stop_on_signals
 
 if TYPE_CHECKING:

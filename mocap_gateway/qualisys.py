@@ -28,6 +28,7 @@ from typing import Any
 
 import qtm_rt
 from qtm_rt import QRTCommandException
+
 from stlfleet.mocap_gateway.sources import (
     MissionClock,
     MocapSample,

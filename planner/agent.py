@@ -25,6 +25,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from stlfleet.planner.allocation import TaskSets
 from stlfleet.planner.cbf import INACTIVE, CbfParams, CbfSchedule, design_gamma
 from stlfleet.planner.cbf_qp import CbfTerm, solve_cbf_qp

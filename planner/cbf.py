@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
+
 from stlfleet.planner.stl import Task
 
 INACTIVE = -1e3

@@ -34,6 +34,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+
 from stlfleet.planner.agent import AgentPlanner
 from stlfleet.planner.cbf import CbfParams, design_gamma
 from stlfleet.planner.nmpc import (

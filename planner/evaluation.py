@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from stlfleet.planner.stl import Predicate, Task, Trace
 
 

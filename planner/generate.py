@@ -32,6 +32,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from stlfleet.planner.guidance import Disc, RoadMap
 
 __all__ = [

@@ -34,6 +34,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+
 from stlfleet.planner.cbf import INACTIVE, smooth_min_sym
 from stlfleet.planner.codegen import CodegenCache, Pending
 from stlfleet.planner.dynamics import Dynamics

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from stlfleet.planner.tunnel import PredictedPath
 
 PREDICTORS = ("constant_position", "constant_velocity")

@@ -12,6 +12,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from stlfleet.planner.cbf import next_switch
 from stlfleet.planner.stl import Task
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from stlfleet.planner.cbf import CbfParams
 from stlfleet.planner.commands import CommandDefaults
 from stlfleet.planner.nmpc import NmpcConfig

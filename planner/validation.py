@@ -24,6 +24,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+
 from stlfleet.planner.guidance import Disc, roadmap_for
 from stlfleet.planner.scenario import Obstacle, Scenario, ScenarioError
 from stlfleet.planner.stl import Task

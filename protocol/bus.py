@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, Self, runtime_checkable
 
 import zenoh
+
 from stlfleet.protocol import codec
 
 __all__ = [

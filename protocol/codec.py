@@ -20,6 +20,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, TypeVar, overload
 
 import msgpack
+
 from stlfleet.protocol.messages import MESSAGE_TYPES, SCHEMA_VERSION
 
 __all__ = [

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import zenoh
+
 from stlfleet.protocol import codec
 from stlfleet.protocol.bus import Session
 from stlfleet.protocol.inbox import Inbox  # re-exported: the queue handlers feed

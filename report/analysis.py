@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
+
 from stlfleet.planner.cbf import agent_separation
 from stlfleet.planner.stl import (
     FIG4_GROUPS,

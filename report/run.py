@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import fig4_group
 from stlfleet.protocol.events import RunEvent

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+
 from stlfleet.planner.scenario import Scenario, ScenarioError, load_scenario
 from stlfleet.protocol.events import RecordError, RunEvent, from_record
 from stlfleet.protocol.messages import Telemetry

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+
 from stlfleet.planner.evaluation import (
     min_distance,
     min_obstacle_distance,

@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from stlfleet.planner.dynamics import Dynamics, make_dynamics
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.messages import Pose

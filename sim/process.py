@@ -44,15 +44,15 @@ from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
+
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.codec import DropCounter, encode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, CmdVel, RawPose
 from stlfleet.protocol.routing import Refusal, check
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
-from stlfleet.sim.plant import Plant
-
 from stlfleet.runtime import stop_on_signals
+from stlfleet.sim.plant import Plant
 
 __all__ = [
     "MARKER_ARM",

@@ -20,6 +20,7 @@ agent explicitly (``/cbf/<id>/soft_original/**`` …).
 from __future__ import annotations
 
 import rerun.blueprint as rrb
+
 from stlfleet.planner.scenario import Scenario
 
 __all__ = [

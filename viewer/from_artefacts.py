@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import rerun as rr
+
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.protocol.events import RunEvent
 from stlfleet.protocol.messages import Clock, Pose, TaskList, Telemetry

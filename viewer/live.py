@@ -75,6 +75,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import rerun as rr
+
 from stlfleet.planner.cbf import agent_separation
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import fig4_group
@@ -100,6 +101,7 @@ from stlfleet.protocol.messages import (
 from stlfleet.protocol.records import TaskRecord
 from stlfleet.protocol.routing import accept
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
+from stlfleet.runtime import stop_on_signals
 from stlfleet.viewer.blueprint import (
     ARENA_COLOUR,
     CLEARANCE_COLOUR,
@@ -113,8 +115,6 @@ from stlfleet.viewer.blueprint import (
     agent_colour,
     fleet_blueprint,
 )
-
-from stlfleet.runtime import stop_on_signals
 
 __all__ = [
     "APPLICATION_ID",

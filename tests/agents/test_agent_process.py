@@ -10,11 +10,11 @@ import time
 from pathlib import Path
 
 import pytest
+
 from stlfleet.protocol.codec import DecodeError, decode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, CmdVel, MValue, Plan, Pose, Telemetry
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
-
 from tests.support import free_port
 
 ROOT = Path(__file__).resolve().parents[2]

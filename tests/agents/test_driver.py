@@ -8,6 +8,7 @@ import threading
 import time
 
 import pytest
+
 from stlfleet.agents.driver import AgentDriver, AgentTiming
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.bus import MemoryBus
@@ -16,7 +17,6 @@ from stlfleet.protocol.events import NeighbourJoined, RunEvent
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, CmdVel, MValue, Plan, Pose, TaskList, Telemetry
 from stlfleet.protocol.transport import Inbox
-
 from tests.agents.paths import VINEYARD
 
 KEYS = Keys("test")

@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 import pytest
+
 from stlfleet.agents.node import AgentNode, command_time
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.codec import decode, encode
 from stlfleet.protocol.events import Allocation, RunEvent, Stopped, TasksUpdated
 from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose
-
 from tests.agents.paths import VINEYARD
 
 

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import pytest
 from rich.console import Console
+
 from stlfleet.human_console.render import (
     HELP_TOPICS,
     PAPER_EXAMPLES,
@@ -22,7 +23,6 @@ from stlfleet.human_console.state import CommandTracker, FleetState
 from stlfleet.planner.commands import CommandError, parse_command
 from stlfleet.protocol.events import Allocation
 from stlfleet.protocol.messages import Ack, HumanCommand
-
 from tests.human_console.test_state import KEYS, SC, FakeClock, make_state, telemetry
 
 

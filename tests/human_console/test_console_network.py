@@ -16,8 +16,8 @@ from typing import IO
 
 import pexpect
 import pytest
-from stlfleet.planner.scenario import load_scenario
 
+from stlfleet.planner.scenario import load_scenario
 from tests.support import free_port
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -10,6 +10,7 @@ from pathlib import Path
 import msgpack
 import pytest
 from rich.console import Console
+
 from stlfleet.human_console.render import render_safety, render_status, render_tasks, toolbar_text
 from stlfleet.human_console.state import (
     AckNotice,

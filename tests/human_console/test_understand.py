@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import pytest
+
 from stlfleet.human_console.render import render_error, render_understood
 from stlfleet.human_console.state import understand
 from stlfleet.planner.commands import CommandError
@@ -13,7 +14,6 @@ from stlfleet.planner.scenario import Obstacle, Place, Scenario
 from stlfleet.planner.stl import Predicate, Task
 from stlfleet.protocol.messages import Pose, TaskList
 from stlfleet.runlog.tasks import records_of
-
 from tests.human_console.test_state import KEYS, SC, make_state
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from stlfleet.launcher.run import Child, run_fleet
 from stlfleet.planner.scenario import load_scenario
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
+
 from stlfleet.launcher.recorder import FleetRecorder
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.events import (
@@ -25,7 +26,6 @@ from stlfleet.protocol.events import (
 from stlfleet.protocol.messages import SCHEMA_VERSION, Ack, Clock, HumanCommand, Pose
 from stlfleet.protocol.transport import ZenohBus
 from stlfleet.runlog.write import RunRecorder
-
 from tests.protocol.test_transport import free_endpoint, fresh_keys, loopback
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -20,11 +20,11 @@ from typing import Any
 
 import msgpack
 import pytest
+
 from stlfleet.protocol.codec import decode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import SCHEMA_VERSION, Pose, RawPose
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
-
 from tests.mocap_gateway.qtm_server import FakeBody, FakeQTMServer
 from tests.support import PythonChild
 

@@ -11,12 +11,12 @@ import time
 from collections.abc import Callable
 
 import pytest
+
 from stlfleet.mocap_gateway.gateway import PoseFilter
 from stlfleet.mocap_gateway.qualisys import QualisysSource, parse_body_names
 from stlfleet.mocap_gateway.sources import MocapSample, SourceDrop, SourceItem
 from stlfleet.planner.scenario import Arena
 from stlfleet.protocol.messages import Pose
-
 from tests.mocap_gateway.qtm_server import FakeBody, FakeQTMServer, parameters_xml
 
 BODIES = [

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+
 from stlfleet.mocap_gateway.gateway import PoseFilter
 from stlfleet.mocap_gateway.replay import ReplaySource, read_trajectories
 from stlfleet.mocap_gateway.sources import MocapSample, SourceDrop, SourceItem

@@ -8,6 +8,7 @@ import threading
 import time
 
 import pytest
+
 from stlfleet.mocap_gateway.sources import (
     MissionClock,
     MocapSample,

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.agent import AgentPlanner
 from stlfleet.planner.allocation import TaskSets
 from stlfleet.planner.dynamics import SingleIntegrator, Unicycle

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.cbf_qp import CbfTerm, combine, solve_cbf_qp
 
 LIM = (0.5, 0.5)

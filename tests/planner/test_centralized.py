@@ -7,6 +7,7 @@ import itertools
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.allocation import TaskSets
 from stlfleet.planner.cbf import CbfParams
 from stlfleet.planner.centralized import JointMember, JointNmpc, pair_gamma

@@ -9,11 +9,11 @@ import os
 
 import numpy as np
 import pytest
+
 from stlfleet.planner import codegen
 from stlfleet.planner.codegen import CodegenCache
 from stlfleet.planner.dynamics import SingleIntegrator
 from stlfleet.planner.nmpc import NmpcConfig, NmpcSolver
-
 from tests.planner.test_nmpc import GOAL, POLE, N, assert_finite, make_input
 
 needs_cc = pytest.mark.skipif(codegen.default_compiler() is None, reason="no C compiler")

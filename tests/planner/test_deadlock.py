@@ -4,6 +4,7 @@ priorities from oscillating (planner.priority.rank_with_hysteresis)."""
 from __future__ import annotations
 
 import pytest
+
 from stlfleet.planner.deadlock import DeadlockParams, ProgressMonitor, should_yield
 from stlfleet.planner.priority import rank, rank_with_hysteresis
 

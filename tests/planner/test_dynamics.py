@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.dynamics import SingleIntegrator, Unicycle, make_dynamics
 
 

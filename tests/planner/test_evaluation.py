@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.evaluation import (
     min_distance,
     min_obstacle_distance,

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.cbf import agent_separation
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.planner.stl import (

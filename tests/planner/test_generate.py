@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.generate import COMMAND_TIME, GenerateError, generate, travel_time
 from stlfleet.planner.guidance import roadmap_for
 from stlfleet.planner.scenario import Scenario, parse_scenario
 from stlfleet.planner.validation import obstacle_discs, scenario_problems
-
 from tests.support import read_paths, run_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -173,9 +173,9 @@ def test_cli_generate_refuses_bad_arguments(tmp_path: Path) -> None:
 
 def test_cli_generate_never_writes_an_invalid_scenario(tmp_path: Path, monkeypatch) -> None:
     """A generator bug (here: a robot started on a pole) is caught before the file is written."""
-    import stlfleet.planner.generate as gen
     from typer.testing import CliRunner
 
+    import stlfleet.planner.generate as gen
     from stlfleet.cli import app
 
     good = gen.generate

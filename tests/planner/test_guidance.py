@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from stlfleet.planner.guidance import Disc, RoadMap, Waypoint, roadmap_cache_clear, roadmap_for
 
 BOUNDS = (0.1, 0.1, 3.7, 4.5)

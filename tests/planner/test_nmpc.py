@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.cbf import INACTIVE
 from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
 from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolution, NmpcSolver, Slots

@@ -7,9 +7,9 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+
 from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
 from stlfleet.planner.nmpc import NmpcConfig, NmpcSolver
-
 from tests.planner.test_nmpc import GOAL, POLE, N, assert_finite, make_input
 
 RTI = NmpcConfig(horizon=N, n_hard=2, n_soft=2, rti=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.prediction import PredictorParams, predict_person, track_velocity
 
 T = np.arange(0.0, 1.01, 0.1)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
 from stlfleet.planner.safety import Hazard, MethodConfig, arena_walls, safety_filter
 

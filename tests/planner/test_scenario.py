@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 import pytest
+
 from stlfleet.planner.scenario import ScenarioError, load_scenario, parse_scenario
 
 VINEYARD = Path(__file__).resolve().parents[2] / "scenarios" / "vineyard.toml"

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.tunnel import PredictedPath, tunnel_stage_centres, tunnel_tasks
 
 # a neighbour's plan made at t0 = 10 s with Δt = 0.1 s: (0,0), (1,0), (2,0), (3,0) at 10.0..10.3

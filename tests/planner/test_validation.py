@@ -10,6 +10,7 @@ from pathlib import Path
 from unittest import mock
 
 import pytest
+
 from stlfleet.planner import validation
 from stlfleet.planner.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 from stlfleet.planner.validation import place_problem, scenario_problems

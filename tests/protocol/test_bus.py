@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 
 import pytest
+
 from stlfleet.protocol.bus import Bus, MemoryBus, Subscription
 from stlfleet.protocol.codec import decode
 from stlfleet.protocol.keys import Keys

@@ -14,6 +14,7 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
 from stlfleet.protocol import codec
 from stlfleet.protocol.codec import (
     MAX_MESSAGE_BYTES,

@@ -10,6 +10,7 @@ from typing import Any
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from stlfleet.protocol.codec import EncodeError, decode, encode
 from stlfleet.protocol.events import (
     AGENT_EVENTS,
@@ -38,7 +39,6 @@ from stlfleet.protocol.events import (
     to_record,
 )
 from stlfleet.protocol.messages import MESSAGE_TYPES, Ack, HumanCommand
-
 from tests.protocol.test_codec import CODEC, message_strategy
 
 FOLLOW = "one agent follow me later"

@@ -7,6 +7,7 @@ import dataclasses
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+
 from stlfleet.protocol.keys import AGENT_TOPICS, Keys
 
 K = Keys()

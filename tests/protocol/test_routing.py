@@ -4,13 +4,13 @@ import logging
 
 import msgpack
 import pytest
+
 from stlfleet.protocol import messages
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.events import AGENT_EVENTS, Fallback, HardViolation, Stopped
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, HumanCommand, MValue, Plan, Pose, RawPose
 from stlfleet.protocol.routing import accept, misrouted
-
 from tests.protocol.test_events import SAMPLES
 
 K = Keys("fleetA")

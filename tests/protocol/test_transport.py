@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+
 from stlfleet.protocol.codec import decode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, Pose
@@ -30,7 +31,6 @@ from stlfleet.protocol.transport import (
     validate_endpoint,
     zenoh_config,
 )
-
 from tests.support import PythonChild
 
 REPO = Path(__file__).resolve().parents[2]

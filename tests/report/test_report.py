@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib.image import imread
+
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.planner.stl import HARD_AGENT, HARD_HUMAN, HARD_OBSTACLE, SOFT_HUMAN, SOFT_ORIGINAL
 from stlfleet.report import ReportError, ReportResult, build_report, load_run, report_main

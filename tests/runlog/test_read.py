@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.protocol.events import PriorityChanged, to_record
 from stlfleet.protocol.messages import Telemetry

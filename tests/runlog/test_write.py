@@ -8,11 +8,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.protocol.events import Stopped, from_record, to_record
 from stlfleet.protocol.messages import Telemetry
 from stlfleet.runlog.write import RunRecorder
-
 from tests.protocol.test_events import SAMPLES
 
 ROOT = Path(__file__).resolve().parents[2]

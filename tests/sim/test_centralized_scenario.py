@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.sim.inprocess import simulate
-
 from tests.support import read_paths, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]

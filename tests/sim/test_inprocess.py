@@ -8,6 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.messages import MValue, Pose

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from stlfleet.planner.scenario import load_scenario
 
+from stlfleet.planner.scenario import load_scenario
 from tests.support import read_paths, run_scenario, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -23,13 +23,13 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.codec import decode, encode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, CmdVel, RawPose
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
 from stlfleet.sim.process import MISSION_OVER, SimProcess, raw_pose
-
 from tests.support import PythonChild
 
 REPO = Path(__file__).resolve().parents[2]

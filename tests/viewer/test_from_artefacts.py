@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
+
 from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import ScenarioError, load_scenario
 from stlfleet.planner.stl import Predicate, Task

@@ -14,6 +14,7 @@ import pytest
 import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
+
 from stlfleet.planner.evaluation import task_record
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.planner.stl import Predicate, Task

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
+
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.events import Allocation, PriorityChanged
 from stlfleet.protocol.keys import Keys
