@@ -15,7 +15,7 @@ the shipped setup. Prints a table and writes JSON.
         [--instances FILE.pkl]   # reuse (or save) the recorded instances
 
 Variants (``--solver`` is an alias of ``--variants``): shipped (the scenario's [nmpc]), ipopt,
-fatrop, fatrop-mu2 / fatrop-mu3 (mu_init 1e-2, the setting before, / 1e-3), rti (one QP per
+fatrop, fatrop-mu2 / fatrop-mu3 (mu_init 1e-2, the default, / 1e-3), rti (one QP per
 step, no guard), rti-guard (fatrop refines when the violation exceeds 1e-4),
 rti-guard-x1 (one more SQP step before fatrop), and ``<name>+c`` for any of them with the
 functions compiled to C (``planner.codegen``, -O1; the first build per problem shape compiles,

@@ -19,7 +19,7 @@ off), radius and predicate sign — is a parameter, so the solver is built once 
 from the shifted previous solution.
 
 Solver setups (``NmpcConfig``; ``benchmarks/nmpc_solve.py`` compares them on recorded instances):
-fatrop (default, ``mu_init`` 1e-3) or IPOPT, then ``retry_solver`` on failure; ``rti``: one SQP
+fatrop (default, ``mu_init`` 1e-2) or IPOPT, then ``retry_solver`` on failure; ``rti``: one SQP
 step with hpipm per control step, accepted only if its constraint violation is within
 ``rti_guard`` and it needs no hard slack, else refined by ``solver`` (it missed tasks in the
 tight vineyard, so it stays off); ``codegen``: the functions as C compiled once per problem
@@ -57,7 +57,7 @@ class NmpcConfig:
     solver: str = "fatrop"
     max_iter: int = 100
     tol: float = 1e-4
-    fatrop_mu_init: float = 1e-3  # 1e-2 before: warm starts are near the solution
+    fatrop_mu_init: float = 1e-2  # 1e-3 cuts iterations 10 → 3 (p50) but misses a lane-swap task
     retry_solver: str = "ipopt"  # a second try on the same problem when the first fails ("": none)
     # real-time iteration: one SQP step (exact Hessian, eigenvalues clipped, one hpipm QP) from
     # the shifted plan; when its largest constraint violation exceeds ``rti_guard``, its hard
