@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from stlfleet.planner.scenario import Scenario
-from stlfleet.planner.stl import fig4_group
 from stlfleet.protocol.events import RunEvent
 from stlfleet.protocol.records import TaskRecord
 from stlfleet.runlog.read import (
@@ -35,6 +34,7 @@ from stlfleet.runlog.read import (
 )
 from stlfleet.runlog.summary import RunSummary
 from stlfleet.runlog.table import Limits
+from stlfleet.runlog.tasks import record_group
 
 __all__ = ["ReportError", "RunData", "TaskRow", "load_run"]
 
@@ -163,7 +163,8 @@ def load_run(run_dir: str | Path, scenario_path: str | Path | None = None) -> Ru
     summary = summary.with_counts({aid: telemetry_counts(telemetry.get(aid)) for aid in known})
     human = scenario.human.body if scenario.human else "human"
     tasks = {
-        aid: [TaskRow(aid, r, _group(r, human)) for r in recs] for aid, recs in records.items()
+        aid: [TaskRow(aid, r, record_group(r, human)) for r in recs]
+        for aid, recs in records.items()
     }
     return RunData(
         run_dir=run,
@@ -175,12 +176,6 @@ def load_run(run_dir: str | Path, scenario_path: str | Path | None = None) -> Ru
         telemetry=telemetry,
         trajectories=trajectories,
         warnings=_warnings(scenario, spath, summary, trajectories, telemetry),
-    )
-
-
-def _group(r: TaskRecord, human_body: str) -> str:
-    return fig4_group(
-        hard=r.hard, origin=r.origin, body=r.predicate.body, uid=r.uid, human_body=human_body
     )
 
 

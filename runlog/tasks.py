@@ -7,10 +7,10 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from stlfleet.planner.evaluation import task_from_record, task_record
-from stlfleet.planner.stl import Task
+from stlfleet.planner.stl import Task, fig4_group
 from stlfleet.protocol.records import TaskRecord
 
-__all__ = ["record_of", "records_of", "task_of", "tasks_of"]
+__all__ = ["record_group", "record_of", "records_of", "task_of", "tasks_of"]
 
 
 def record_of(
@@ -33,3 +33,10 @@ def task_of(record: TaskRecord) -> Task:
 
 def tasks_of(records: Iterable[TaskRecord]) -> tuple[Task, ...]:
     return tuple(task_of(r) for r in records)
+
+
+def record_group(record: TaskRecord, human_body: str = "human") -> str:
+    """The Fig. 4 group of a task record (:func:`planner.stl.fig4_group` of its fields)."""
+    return fig4_group(
+        hard=record.hard, origin=record.origin, body=record.predicate.body, human_body=human_body
+    )

@@ -101,6 +101,7 @@ from stlfleet.protocol.messages import (
 from stlfleet.protocol.records import TaskRecord
 from stlfleet.protocol.routing import accept
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
+from stlfleet.runlog.tasks import record_group
 from stlfleet.runtime import stop_on_signals
 from stlfleet.viewer.blueprint import (
     ARENA_COLOUR,
@@ -148,11 +149,8 @@ _B_HARD_SENTINEL = 1e3  # telemetry b_hard when no hard CBF is engaged
 # -- task classification ------------------------------------------------------------------------
 
 
-def classify_task(record: TaskRecord, human_body: str = "human") -> str:
-    """The Fig. 4 group of one TaskList record (:func:`planner.stl.fig4_group`)."""
-    return fig4_group(
-        hard=record.hard, origin=record.origin, body=record.predicate.body, human_body=human_body
-    )
+classify_task = record_group
+"""The Fig. 4 group of one TaskList record (:func:`runlog.tasks.record_group`)."""
 
 
 def classify_uid(uid: str) -> str:
