@@ -24,6 +24,7 @@ import zenoh
 from stlfleet.protocol import codec
 from stlfleet.protocol.bus import Session
 from stlfleet.protocol.inbox import Inbox  # re-exported: the queue handlers feed
+from stlfleet.protocol.security import SECURE_PROTOCOLS, SecureProfile
 
 __all__ = [
     "DEFAULT_LEASE_MS",
@@ -100,16 +101,22 @@ def zenoh_config(
     multicast_scouting: bool = True,
     lease_ms: int = DEFAULT_LEASE_MS,
     mode: str = "peer",
+    secure: SecureProfile | None = None,
 ) -> zenoh.Config:
     """A Zenoh config for one stlfleet process.
 
     Loads ``config_file`` (JSON5) first if given, then applies the arguments on top: ``mode``,
     multicast scouting, link lease and keep-alive always; ``connect`` / ``listen`` endpoints only
-    when non-empty (so a file's endpoints survive). Raises ValueError for a bad endpoint, mode or
-    lease.
+    when non-empty (so a file's endpoints survive). With ``secure`` (the secure profile, see
+    :mod:`protocol.security`) every endpoint must be ``tls/`` or ``quic/``, the process listens
+    on ``tls/[::]:0`` when given no listen endpoint, and the profile's TLS and access-control
+    sections are inserted last. Raises ValueError for a bad endpoint, mode or lease.
     """
     connect_eps = _endpoints("connect", connect)
     listen_eps = _endpoints("listen", listen)
+    if secure is not None:
+        _check_secure_endpoints(connect_eps + listen_eps)
+        listen_eps = listen_eps or ["tls/[::]:0"]
     _check_lease(lease_ms)
     if mode not in _MODES:
         raise ValueError(f"mode must be one of {', '.join(_MODES)}, got {mode!r}")
@@ -123,7 +130,19 @@ def zenoh_config(
     config.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
     config.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
     config.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES_PER_LEASE))
+    if secure is not None:
+        for path, value in secure.zenoh_settings().items():
+            config.insert_json5(path, json.dumps(value))
     return config
+
+
+def _check_secure_endpoints(endpoints: Sequence[str]) -> None:
+    for e in endpoints:
+        if e.split("/", 1)[0] not in SECURE_PROTOCOLS:
+            raise ValueError(
+                f"secure profile: endpoint {e!r} is not {' or '.join(SECURE_PROTOCOLS)}; "
+                f"use tls/HOST:PORT (a plain link carries no certificate, so no role)"
+            )
 
 
 @dataclass(frozen=True)
@@ -135,7 +154,8 @@ class TransportOptions:
     - ``config_file``: a Zenoh JSON5 config applied first;
     - ``multicast_scouting``: discover peers by UDP multicast (often blocked on Wi-Fi/containers);
     - ``lease_ms``: link lease in milliseconds (silent-peer detection time);
-    - ``mode``: ``peer`` (default), ``client`` or ``router``.
+    - ``mode``: ``peer`` (default), ``client`` or ``router``;
+    - ``secure``: the secure profile (TLS, mutual authentication, access control) or None.
     """
 
     connect: tuple[str, ...] = ()
@@ -144,10 +164,13 @@ class TransportOptions:
     multicast_scouting: bool = True
     lease_ms: int = DEFAULT_LEASE_MS
     mode: str = "peer"
+    secure: SecureProfile | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "connect", tuple(_endpoints("connect", self.connect)))
         object.__setattr__(self, "listen", tuple(_endpoints("listen", self.listen)))
+        if self.secure is not None:
+            _check_secure_endpoints(self.connect + self.listen)
         _check_lease(self.lease_ms)
         if self.mode not in _MODES:
             raise ValueError(f"mode must be one of {', '.join(_MODES)}, got {self.mode!r}")
@@ -161,6 +184,7 @@ class TransportOptions:
             multicast_scouting=self.multicast_scouting,
             lease_ms=self.lease_ms,
             mode=self.mode,
+            secure=self.secure,
         )
 
 
