@@ -27,6 +27,7 @@ from typing import IO, Any
 from stlfleet.launcher.recorder import FleetRecorder
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.security import SecureProfile
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
 from stlfleet.runlog.write import RunRecorder
 from stlfleet.runtime import PARENT_ENV
@@ -92,12 +93,17 @@ def plan_children(
     placements: dict[str, Placement] | None = None,
     record: bool = True,
     live_view: bool = False,
+    secure: Path | None = None,
 ) -> list[Child]:
-    """The processes of a run; each listens on its own port and dials the launcher (``hub``)."""
+    """The processes of a run; each listens on its own port and dials the launcher (``hub``).
+    With ``secure`` (a certificate directory) the endpoints are TLS and every process gets
+    ``--secure``."""
     placements = placements or {}
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     hub_ip = hub[0]
+    proto = "tls" if secure is not None else "tcp"
+    secure_args = ["--secure", str(secure)] if secure is not None else []
 
     def child(name: str, args: list[str]) -> Child:
         where = placements.get(name, Placement(ip=hub_ip))
@@ -109,10 +115,11 @@ def plan_children(
             "--fleet",
             fleet,
             "--listen",
-            f"tcp/{where.ip}:{free_port()}",
+            f"{proto}/{where.ip}:{free_port()}",
             "--connect",
-            f"tcp/{hub_ip}:{hub[1]}",
+            f"{proto}/{hub_ip}:{hub[1]}",
             "--no-multicast",
+            *secure_args,
         ]
         if where.netns:
             argv = ["ip", "netns", "exec", where.netns, *argv]
@@ -227,6 +234,7 @@ def run_fleet(
     on_start: Callable[[list[Child]], None] | None = None,
     record: bool = True,
     live_view: bool = False,
+    secure: Path | None = None,
 ) -> dict[str, Any]:
     """Run the scenario as a distributed fleet; returns the summary (also in ``out``).
 
@@ -236,14 +244,19 @@ def run_fleet(
     the hooks fault-injection runs use. An agent process that dies does not end the run (the
     others must carry on), nor does the viewer; the simulator, gateway or console dying does.
     With ``record`` the launcher writes ``out/run.rrd`` for Rerun; ``live_view`` also starts a
-    viewer process that opens Rerun live.
+    viewer process that opens Rerun live. With ``secure`` (a directory of ``stlfleet certs``)
+    the launcher and every process use the secure profile, the launcher as role ``launcher``.
     """
     out.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
     hub = free_port()
     stop = stop or threading.Event()
     n_steps = scenario.steps if steps is None else steps
-    opts = TransportOptions(listen=(f"tcp/{hub_ip}:{hub}",), multicast_scouting=False)
+    profile = SecureProfile.load(secure, "launcher", fleet) if secure is not None else None
+    proto = "tls" if profile is not None else "tcp"
+    opts = TransportOptions(
+        listen=(f"{proto}/{hub_ip}:{hub}",), multicast_scouting=False, secure=profile
+    )
     # children stop when the launcher dies, even by SIGKILL (stlfleet.runtime.stop_with_parent)
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
     kids = plan_children(
@@ -257,6 +270,7 @@ def run_fleet(
         placements,
         record,
         live_view,
+        secure,
     )
     for kid in kids:
         kid.argv += (extra_args or {}).get(kid.name, [])

@@ -116,7 +116,9 @@ def access_control(keys: Keys, roles: Sequence[str]) -> dict[str, Any]:
     roles = list(dict.fromkeys(roles))
     for role in roles:
         if not isinstance(role, str) or _ROLE_RE.fullmatch(role) is None:
-            raise SecurityError(f"unknown role {role!r} (expected one of {FIXED_ROLES} or agent<id>)")
+            raise SecurityError(
+                f"unknown role {role!r} (expected one of {FIXED_ROLES} or agent<id>)"
+            )
     everything = keys.everything()
     rules: list[dict[str, Any]] = [
         {

@@ -283,6 +283,15 @@ LeaseOpt = Annotated[
     int,
     typer.Option("--lease-ms", help="Link lease in ms: a silent peer is dropped after this long."),
 ]
+SecureOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--secure",
+        help="Secure profile: TLS with mutual authentication and access control by role, "
+        "with the certificates in DIR (from `stlfleet certs`). Endpoints must be tls/.",
+        metavar="DIR",
+    ),
+]
 
 
 def _transport(
@@ -291,8 +300,13 @@ def _transport(
     no_multicast: bool,
     zenoh_config: Path | None,
     lease_ms: int,
+    secure: Path | None = None,
+    role: str = "",
+    fleet: str = "stlfleet",
 ) -> TransportOptions:
-    """The shared transport flags as the options every process takes; exit 2 on a bad one."""
+    """The shared transport flags as the options every process takes; exit 2 on a bad one.
+    With ``secure`` the process joins as ``role`` (its certificate's common name)."""
+    from stlfleet.protocol.security import SecureProfile
     from stlfleet.protocol.transport import TransportOptions
 
     try:
@@ -302,6 +316,7 @@ def _transport(
             config_file=str(zenoh_config) if zenoh_config else None,
             multicast_scouting=not no_multicast,
             lease_ms=lease_ms,
+            secure=SecureProfile.load(secure, role, fleet) if secure else None,
         )
     except ValueError as exc:
         console.print(f"[red]network option error[/red] {exc}")
@@ -324,6 +339,7 @@ def agent(
     no_multicast: NoMulticastOpt = False,
     zenoh_config: ZenohConfigOpt = None,
     lease_ms: LeaseOpt = 2000,
+    secure: SecureOpt = None,
 ) -> None:
     """Run one robot: presence token, M-value and plan exchange with its neighbours, NMPC, cmd_vel.
 
@@ -337,7 +353,9 @@ def agent(
         agent_main(
             sc,
             id,
-            _transport(connect, listen, no_multicast, zenoh_config, lease_ms),
+            _transport(
+                connect, listen, no_multicast, zenoh_config, lease_ms, secure, f"agent{id}", fleet
+            ),
             fleet=fleet,
         )
     )
@@ -382,6 +400,7 @@ def sim(
     no_multicast: NoMulticastOpt = False,
     zenoh_config: ZenohConfigOpt = None,
     lease_ms: LeaseOpt = 2000,
+    secure: SecureOpt = None,
 ) -> None:
     """Emulate the robots (eq. 37) and the human: integrate cmd_vel, publish mocap poses, clock."""
     from stlfleet.sim.process import sim_main
@@ -394,7 +413,9 @@ def sim(
         sim_main(
             sc,
             fleet=fleet,
-            transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
+            transport=_transport(
+                connect, listen, no_multicast, zenoh_config, lease_ms, secure, "sim", fleet
+            ),
             mode=mode,
             steps=steps,
             mocap_rate=mocap_rate,
@@ -440,6 +461,7 @@ def gateway(
     no_multicast: NoMulticastOpt = False,
     zenoh_config: ZenohConfigOpt = None,
     lease_ms: LeaseOpt = 2000,
+    secure: SecureOpt = None,
 ) -> None:
     """Feed validated poses to the fleet: the only way poses reach agents.
 
@@ -450,7 +472,9 @@ def gateway(
     from stlfleet.mocap_gateway.gateway import FeedOptions, gateway_main
 
     sc = _load(scenario)
-    transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
+    transport = _transport(
+        connect, listen, no_multicast, zenoh_config, lease_ms, secure, "gateway", fleet
+    )
     try:
         code = gateway_main(
             sc,
@@ -494,6 +518,7 @@ def view(
     no_multicast: NoMulticastOpt = False,
     zenoh_config: ZenohConfigOpt = None,
     lease_ms: LeaseOpt = 2000,
+    secure: SecureOpt = None,
 ) -> None:
     """Watch the fleet in Rerun: map, robots, plans, tunnels, CBFs (Fig. 4), M-values, slacks,
     solve times, commands and allocations, on mission and wall-clock timelines."""
@@ -504,7 +529,9 @@ def view(
         view_main(
             sc,
             fleet=fleet,
-            transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
+            transport=_transport(
+                connect, listen, no_multicast, zenoh_config, lease_ms, secure, "viewer", fleet
+            ),
             spawn=spawn,
             serve=serve,
             save=str(save) if save else None,
@@ -537,6 +564,7 @@ def console_cmd(
     no_multicast: NoMulticastOpt = False,
     zenoh_config: ZenohConfigOpt = None,
     lease_ms: LeaseOpt = 2000,
+    secure: SecureOpt = None,
 ) -> None:
     """Steer the fleet with text commands ("agent 1 and 2 go to my position now").
 
@@ -552,7 +580,9 @@ def console_cmd(
     from stlfleet.runtime import stop_on_signals
 
     sc = _load(scenario)
-    transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
+    transport = _transport(
+        connect, listen, no_multicast, zenoh_config, lease_ms, secure, "console", fleet
+    )
     if script is not None and from_scenario:
         console.print("[red]give at most one of --script FILE or --from-scenario[/red]")
         raise typer.Exit(2)
@@ -614,11 +644,13 @@ def run(
             "agent1=host-a:10.0.0.11 (repeatable; NAME is agentN, sim, gateway or console)."
         ),
     ] = None,
+    secure: SecureOpt = None,
 ) -> None:
     """Run the whole fleet as separate processes over Zenoh on this machine.
 
     Starts sim, gateway, one process per agent and the scripted commands, and records the same
-    artefacts as `simulate` plus every process's log.
+    artefacts as `simulate` plus every process's log. With --secure DIR every process (and the
+    launcher's recorder) joins with its own certificate over TLS, under the access rules.
 
     Exits 1 if the run did not pass (as for `simulate`, or a process that failed).
     """
@@ -629,6 +661,8 @@ def run(
 
     sc = _load(scenario)
     placements = _placements(place or [])
+    if secure is not None:
+        _check_secure_dir(secure, sc)
     n = sc.steps if steps is None else steps
     stop = threading.Event()
     with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
@@ -645,6 +679,7 @@ def run(
             steps=steps,
             stop=stop,
             progress=lambda k, _n: bar.update(task, completed=k),
+            secure=secure,
         )
     _print_summary(summary)
     if summary.get("failure"):
@@ -652,6 +687,72 @@ def run(
     console.print(f"artefacts and logs in {out}/")
     if not summary["pass"]:
         raise typer.Exit(1)
+
+
+def _check_secure_dir(directory: Path, sc: Scenario) -> None:
+    """Exit 2 unless ``directory`` has a certificate for every process of a run of ``sc``."""
+    from stlfleet.protocol.security import FIXED_ROLES, SecureProfile, SecurityError, agent_role
+
+    try:
+        for role in (*FIXED_ROLES, *(agent_role(a.id) for a in sc.agents)):
+            SecureProfile.load(directory, role)
+    except SecurityError as exc:
+        console.print(f"[red]network option error[/red] {exc}")
+        raise typer.Exit(2) from exc
+
+
+@app.command()
+def certs(
+    directory: Annotated[
+        Path, typer.Argument(help="Directory to write the certificates to (new or empty).")
+    ],
+    fleet: Annotated[
+        str, typer.Option("--fleet", help="Name of the fleet (the CA's and certificates' O=).")
+    ],
+    agents: Annotated[
+        int | None, typer.Option("--agents", "-n", help="Certificates for agents 1..N.")
+    ] = None,
+    scenario: Annotated[
+        Path | None,
+        typer.Option(
+            "--scenario",
+            "-s",
+            help="Certificates for this scenario's agent ids. " + SCENARIO_HELP,
+            parser=_scenario_path,
+            metavar="SCENARIO",
+        ),
+    ] = None,
+    days: Annotated[int, typer.Option(help="Validity of every certificate (days).")] = 365,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace the certificates DIR already holds.")
+    ] = False,
+) -> None:
+    """Generate a fleet CA and one certificate per process for the secure profile (--secure).
+
+    Writes ca.pem, ca.key, ROLE.pem and ROLE.key for console, gateway, sim, driver, viewer,
+    launcher and agent<id> (the common name is the role the access rules check), and fleet.json.
+    Keys are readable by their owner only. Copy DIR (without ca.key) to every machine."""
+    from stlfleet.protocol.certs import write_fleet_certs
+    from stlfleet.protocol.security import SecurityError
+
+    if (agents is None) == (scenario is None):
+        console.print("[red]give exactly one of --agents N or --scenario SCENARIO[/red]")
+        raise typer.Exit(2)
+    if agents is not None and agents < 1:
+        console.print(f"[red]--agents must be at least 1, got {agents}[/red]")
+        raise typer.Exit(2)
+    ids = (
+        list(range(1, agents + 1)) if agents is not None else [a.id for a in _load(scenario).agents]
+    )
+    try:
+        written = write_fleet_certs(directory, fleet, ids, days=days, force=force)
+    except (SecurityError, OSError) as exc:
+        console.print(f"[red]certs error[/red] {exc}")
+        raise typer.Exit(2) from exc
+    console.print(
+        f"wrote {len(written)} files to {directory}/: CA and certificates of fleet {fleet!r} "
+        f"for agents {', '.join(map(str, ids))}; use them with --secure {directory}"
+    )
 
 
 def _placements(specs: list[str]) -> dict[str, Placement]:
