@@ -1,0 +1,142 @@
+"""Access control of the secure profile on real Zenoh sessions over loopback: strangers cannot
+join, and a member cannot publish on keys its role does not own (its puts never arrive)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from stlfleet.protocol.certs import write_fleet_certs
+from stlfleet.protocol.security import SecureProfile
+from stlfleet.protocol.transport import TransportOptions, ZenohBus
+from tests.support import PythonChild, free_port
+
+pytestmark = pytest.mark.network
+
+FLEET = "fl"
+
+# A fleet member in its own process: prints every sample and liveliness change it receives.
+RECEIVER = """
+import sys, threading, time
+from stlfleet.protocol.security import SecureProfile
+from stlfleet.protocol.transport import TransportOptions, ZenohBus
+certs, role, port = sys.argv[1], sys.argv[2], sys.argv[3]
+opts = TransportOptions(listen=(f"tls/127.0.0.1:{port}",), multicast_scouting=False,
+                        secure=SecureProfile.load(certs, role, "fl"))
+lock = threading.Lock()
+def say(*words):
+    with lock:  # callbacks run on several Zenoh threads
+        print(*words, flush=True)
+with ZenohBus(opts) as bus:
+    bus.subscribe("fl/**", lambda k, b: say("GOT", k, b.decode(errors="replace")))
+    bus.watch_liveliness("fl/alive/**", lambda k, a: say("TOKEN", k, a))
+    print("READY", flush=True)
+    time.sleep(60)
+"""
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    base = tmp_path_factory.mktemp("acl")
+    write_fleet_certs(base / "fleet", "vineyard", [1, 2])
+    write_fleet_certs(base / "other", "stranger", [1, 2])  # same roles, another CA
+    return base
+
+
+def _receivers(
+    spawn: Callable[..., PythonChild], certs: Path
+) -> dict[str, tuple[PythonChild, str]]:
+    """An agent (receives human commands) and the sim (receives cmd_vel), each listening."""
+    out = {}
+    ports: set[int] = set()
+    while len(ports) < 2:  # two free ports; bind(0) may hand out the same one twice
+        ports.add(free_port())
+    for role, port in zip(("agent1", "sim"), sorted(ports), strict=True):
+        child = spawn(RECEIVER, str(certs / "fleet"), role, str(port))
+        out[role] = (child, f"tls/127.0.0.1:{port}")
+    for child, _ in out.values():
+        child.expect("READY", timeout=30)
+    return out
+
+
+def _member(certs: Path, role: str, endpoints: list[str]) -> ZenohBus:
+    prof = SecureProfile.load(certs, role, FLEET)
+    return ZenohBus(
+        TransportOptions(connect=tuple(endpoints), multicast_scouting=False, secure=prof)
+    )
+
+
+def _inject(bus: ZenohBus, tag: str) -> None:
+    """Everything a hostile peer would try: a human command, agent 1's cmd_vel and plan, the
+    clock, a pose, and agent 1's liveliness token."""
+    for _ in range(5):
+        for key in ("human/command", "agent/1/cmd_vel", "agent/1/plan", "clock", "pose/agent1"):
+            bus.publish_bytes(f"{FLEET}/{key}", tag.encode())
+        time.sleep(0.02)
+    bus.declare_token(f"{FLEET}/alive/agent/1")
+
+
+def test_peers_without_fleet_credentials_cannot_join_or_inject(
+    spawn: Callable[..., PythonChild], certs: Path, tmp_path: Path
+) -> None:
+    rx = _receivers(spawn, certs)
+    eps = [ep for _, ep in rx.values()]
+    plain = TransportOptions(connect=tuple(e.replace("tls/", "tcp/") for e in eps),
+                             multicast_scouting=False)  # fmt: skip
+    no_cert = tmp_path / "no-cert.json5"  # trusts the fleet CA but shows no certificate
+    no_cert.write_text(json.dumps({"transport": {"link": {"tls": {
+        "root_ca_certificate": str(certs / "fleet" / "ca.pem"),
+        "verify_name_on_connect": False}}}}))  # fmt: skip
+    anonymous = TransportOptions(connect=tuple(eps), multicast_scouting=False,
+                                 config_file=str(no_cert))  # fmt: skip
+    strangers = [
+        ZenohBus(plain),
+        ZenohBus(anonymous),
+        _member(certs / "other", "console", eps),  # a certificate, but of another CA
+    ]
+    try:
+        for i, bus in enumerate(strangers):
+            _inject(bus, f"stranger{i}")
+        with _member(certs / "fleet", "console", eps) as console:  # the control: it arrives
+            assert console.wait_for_peers(2, timeout=10)
+            time.sleep(0.3)
+            console.publish_bytes(f"{FLEET}/human/command", b"legit")
+            for child, _ in rx.values():
+                child.expect("GOT fl/human/command legit", timeout=10)
+        time.sleep(0.5)
+        assert [bus.peers() for bus in strangers] == [[], [], []]  # no link ever opened
+    finally:
+        for bus in strangers:
+            bus.close()
+    for child, _ in rx.values():
+        child.close()
+        assert "stranger" not in child.output(), child.output()
+        assert "TOKEN fl/alive/agent/1" not in child.output()
+
+
+def test_members_publish_only_their_own_keys(
+    spawn: Callable[..., PythonChild], certs: Path
+) -> None:
+    rx = _receivers(spawn, certs)
+    eps = [ep for _, ep in rx.values()]
+    with _member(certs / "fleet", "agent2", eps) as agent2:
+        assert agent2.wait_for_peers(2, timeout=10), agent2.peers()  # a member: links open
+        time.sleep(0.3)
+        _inject(agent2, "agent2")  # not agent 2's keys: a command, agent 1's cmd_vel, …
+        agent2.declare_token(f"{FLEET}/alive/agent/2")
+        agent2.publish_bytes(f"{FLEET}/agent/2/cmd_vel", b"own")  # its own: arrives
+        agent1, _ = rx["agent1"]
+        sim, _ = rx["sim"]
+        sim.expect("GOT fl/agent/2/cmd_vel own", timeout=10)
+        agent1.expect("GOT fl/agent/2/cmd_vel own", timeout=10)
+        sim.expect("TOKEN fl/alive/agent/2 True", timeout=10)
+        time.sleep(0.5)  # the forbidden puts went first on the same link: they had every chance
+    for child, _ in rx.values():
+        child.close()
+        out = child.output()
+        got = [line for line in out.splitlines() if line.startswith(("GOT", "TOKEN"))]
+        assert got and all("agent/2/" in line or "agent/2 " in line for line in got), out
