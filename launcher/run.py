@@ -215,6 +215,14 @@ class _Supervisor:
         return None
 
 
+def _hub_options(ip: str, port: int, fleet: str, secure: Path | None) -> TransportOptions:
+    """The launcher's endpoint, which every process dials; TLS as role ``launcher`` if secure."""
+    if secure is None:
+        return TransportOptions(listen=(f"tcp/{ip}:{port}",), multicast_scouting=False)
+    profile = SecureProfile.load(secure, "launcher", fleet)
+    return TransportOptions(listen=(f"tls/{ip}:{port}",), multicast_scouting=False, secure=profile)
+
+
 def run_fleet(
     scenario_path: Path,
     scenario: Scenario,
@@ -252,11 +260,7 @@ def run_fleet(
     hub = free_port()
     stop = stop or threading.Event()
     n_steps = scenario.steps if steps is None else steps
-    profile = SecureProfile.load(secure, "launcher", fleet) if secure is not None else None
-    proto = "tls" if profile is not None else "tcp"
-    opts = TransportOptions(
-        listen=(f"{proto}/{hub_ip}:{hub}",), multicast_scouting=False, secure=profile
-    )
+    opts = _hub_options(hub_ip, hub, fleet, secure)
     # children stop when the launcher dies, even by SIGKILL (stlfleet.runtime.stop_with_parent)
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
     kids = plan_children(
