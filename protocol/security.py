@@ -20,7 +20,8 @@ publish in the fleet ``<fleet>`` (:func:`access_control`):
 - every role: subscriptions and liveliness queries on ``<fleet>/**``.
 
 Anything else is denied (``default_permission: deny``). A peer without a certificate of the
-fleet CA never gets a link: every endpoint is ``tls/`` with ``enable_mtls``.
+fleet CA never gets a link: every endpoint is ``tls/`` with ``enable_mtls``, and Zenoh opens
+and accepts TLS links only (``transport/link/protocols``), even to peers found by scouting.
 
 Pure apart from reading ``fleet.json`` and checking that files exist; no zenoh import.
 """
@@ -53,7 +54,7 @@ MANIFEST = "fleet.json"
 MANIFEST_FORMAT = "stlfleet-certs/1"
 FIXED_ROLES: tuple[str, ...] = ("console", "gateway", "sim", "driver", "viewer", "launcher")
 """Roles with one certificate per fleet; agents add ``agent<i>``."""
-SECURE_PROTOCOLS: tuple[str, ...] = ("tls", "quic")
+SECURE_PROTOCOLS: tuple[str, ...] = ("tls",)
 """Endpoint protocols that carry the fleet certificates (and so the common names)."""
 
 _ROLE_RE = re.compile(r"agent(0|[1-9][0-9]{0,8})|" + "|".join(FIXED_ROLES))
@@ -273,8 +274,11 @@ class SecureProfile:
         return fleet_roles(self.agents)
 
     def zenoh_settings(self) -> dict[str, Any]:
-        """Zenoh config sections (``/``-separated key → value): TLS and access control."""
+        """Zenoh config sections (``/``-separated key → value): links of TLS only (Zenoh then
+        neither accepts nor opens any other, not even to a peer found by scouting), the TLS
+        settings and access control."""
         return {
+            "transport/link/protocols": list(SECURE_PROTOCOLS),
             "transport/link/tls": tls_settings(self.ca, self.certificate, self.key),
             "access_control": access_control(Keys(self.prefix), self.roles()),
         }

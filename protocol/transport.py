@@ -108,15 +108,14 @@ def zenoh_config(
     Loads ``config_file`` (JSON5) first if given, then applies the arguments on top: ``mode``,
     multicast scouting, link lease and keep-alive always; ``connect`` / ``listen`` endpoints only
     when non-empty (so a file's endpoints survive). With ``secure`` (the secure profile, see
-    :mod:`protocol.security`) every endpoint must be ``tls/`` or ``quic/``, the process listens
-    on ``tls/[::]:0`` when given no listen endpoint, and the profile's TLS and access-control
-    sections are inserted last. Raises ValueError for a bad endpoint, mode or lease.
+    :mod:`protocol.security`) every endpoint, a config file's too, must be ``tls/``; the process
+    listens on ``tls/[::]:0`` when no listen endpoint is configured, and the profile's TLS and
+    access-control sections are inserted last. Raises ValueError for a bad endpoint, mode or lease.
     """
     connect_eps = _endpoints("connect", connect)
     listen_eps = _endpoints("listen", listen)
     if secure is not None:
         _check_secure_endpoints(connect_eps + listen_eps)
-        listen_eps = listen_eps or ["tls/[::]:0"]
     _check_lease(lease_ms)
     if mode not in _MODES:
         raise ValueError(f"mode must be one of {', '.join(_MODES)}, got {mode!r}")
@@ -131,9 +130,30 @@ def zenoh_config(
     config.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
     config.insert_json5("transport/link/tx/keep_alive", json.dumps(KEEP_ALIVES_PER_LEASE))
     if secure is not None:
-        for path, value in secure.zenoh_settings().items():
-            config.insert_json5(path, json.dumps(value))
+        _secure(config, secure, mode)
     return config
+
+
+def _configured_endpoints(config: zenoh.Config, key: str, mode: str) -> list[str]:
+    """The endpoints at ``key`` of ``config`` that a ``mode`` session uses (a plain list, or
+    the ``mode`` entry of a per-mode one)."""
+    value = json.loads(config.get_json(key) or "[]")
+    if isinstance(value, dict):
+        value = value.get(mode)
+    return list(value or [])
+
+
+def _secure(config: zenoh.Config, secure: SecureProfile, mode: str) -> None:
+    """Apply the secure profile last: Zenoh's default listener (plain TCP) becomes
+    ``tls/[::]:0``; any other non-TLS endpoint, a config file's too, is refused; then the TLS
+    and access-control settings."""
+    listen = _configured_endpoints(config, "listen/endpoints", mode)
+    if not listen or listen == _configured_endpoints(zenoh.Config(), "listen/endpoints", mode):
+        listen = ["tls/[::]:0"]
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+    _check_secure_endpoints(_configured_endpoints(config, "connect/endpoints", mode) + listen)
+    for path, value in secure.zenoh_settings().items():
+        config.insert_json5(path, json.dumps(value))
 
 
 def _check_secure_endpoints(endpoints: Sequence[str]) -> None:

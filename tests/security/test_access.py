@@ -140,3 +140,29 @@ def test_members_publish_only_their_own_keys(
         out = child.output()
         got = [line for line in out.splitlines() if line.startswith(("GOT", "TOKEN"))]
         assert got and all("agent/2/" in line or "agent/2 " in line for line in got), out
+
+
+def test_a_member_never_links_to_a_plain_peer_it_scouts(certs: Path, tmp_path: Path) -> None:
+    """Multicast scouting finds peers of any kind; a member opens and accepts TLS links only."""
+    scouting = tmp_path / "scouting.json5"  # a group of this test's own: nobody else scouts it
+    group = f"224.0.0.224:{free_port()}"
+    scouting.write_text(json.dumps({"scouting": {"multicast": {"address": group}}}))
+    with (
+        ZenohBus(TransportOptions(config_file=str(scouting))) as plain,
+        ZenohBus(
+            TransportOptions(
+                config_file=str(scouting),
+                secure=SecureProfile.load(certs / "fleet", "sim", FLEET),
+            )
+        ) as sim,
+        ZenohBus(
+            TransportOptions(
+                config_file=str(scouting),
+                secure=SecureProfile.load(certs / "fleet", "agent1", FLEET),
+            )
+        ) as agent1,
+    ):
+        assert agent1.wait_for_peers(1, timeout=10)  # the members found each other
+        time.sleep(1.0)  # scouting runs on: plenty of chances to dial the plain peer
+        assert plain.zid() not in sim.peers() + agent1.peers()
+        assert plain.peers() == []

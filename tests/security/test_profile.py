@@ -102,11 +102,15 @@ def test_profile_load_names_what_is_missing(tmp_path: Path, certs: Path) -> None
         SecureProfile.load(tmp_path / "nope", "sim")
 
 
-def test_secure_options_refuse_plain_endpoints(certs: Path) -> None:
+def test_secure_options_refuse_plain_endpoints(certs: Path, tmp_path: Path) -> None:
     prof = SecureProfile.load(certs, "sim")
-    with pytest.raises(ValueError, match=r"endpoint 'tcp/127\.0\.0\.1:7447' is not tls or quic"):
+    with pytest.raises(ValueError, match=r"endpoint 'tcp/127\.0\.0\.1:7447' is not tls"):
         TransportOptions(connect=("tcp/127.0.0.1:7447",), secure=prof)
     TransportOptions(listen=("tls/127.0.0.1:7447",), secure=prof).config()
+    file = tmp_path / "z.json5"  # a config file cannot add a plain listener behind the profile
+    file.write_text('{listen: {endpoints: {peer: ["tcp/0.0.0.0:7447"]}}}')
+    with pytest.raises(ValueError, match=r"endpoint 'tcp/0\.0\.0\.0:7447' is not tls"):
+        TransportOptions(config_file=str(file), secure=prof).config()
 
 
 def test_a_secure_run_gives_every_child_tls_endpoints_and_its_certificates(
@@ -147,4 +151,4 @@ def test_cli_certs_and_secure_errors(tmp_path: Path, certs: Path) -> None:
         "console", "-s", "vineyard", "--from-scenario", "--secure", str(out),
         "--connect", "tcp/127.0.0.1:9",
     )  # fmt: skip
-    assert r.returncode == 2 and "is not tls or quic" in r.stderr, r.stderr
+    assert r.returncode == 2 and "is not tls" in r.stderr, r.stderr
