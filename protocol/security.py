@@ -17,7 +17,9 @@ publish in the fleet ``<fleet>`` (:func:`access_control`):
   liveliness token;
 - ``gateway``: validated poses (``<fleet>/pose/*``) and its liveliness token;
 - ``sim``: the clock and raw mocap samples; ``driver``: the clock;
-- every role: subscriptions and liveliness queries on ``<fleet>/**``.
+- every role: subscriptions, queries and liveliness queries on ``<fleet>/**``.
+
+A role may also delete, and serve queries on, the keys it may put.
 
 Anything else is denied (``default_permission: deny``). A peer without a certificate of the
 fleet CA never gets a link: every endpoint is ``tls/`` with ``enable_mtls``, and Zenoh opens
@@ -58,7 +60,9 @@ SECURE_PROTOCOLS: tuple[str, ...] = ("tls",)
 """Endpoint protocols that carry the fleet certificates (and so the common names)."""
 
 _ROLE_RE = re.compile(r"agent(0|[1-9][0-9]{0,8})|" + "|".join(FIXED_ROLES))
-_READ = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query")
+_READ = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query")
+_OWN = ("put", "delete", "declare_queryable", "reply")
+"""What a role may do on the keys it owns: publish them, and answer queries on them."""
 _ALL_MESSAGES = (
     "put",
     "delete",
@@ -110,9 +114,9 @@ def access_control(keys: Keys, roles: Sequence[str]) -> dict[str, Any]:
     """The Zenoh ``access_control`` section of the fleet of ``keys`` whose members are ``roles``.
 
     Default deny. Every member may send anything to every member (egress) and subscribe /
-    query liveliness on ``<fleet>/**``; on ingress each member may put (and declare liveliness
-    tokens) only on its role's keys (see the module docstring). Subjects are certificate
-    common names, so the links must be TLS with mutual authentication.
+    query on ``<fleet>/**``; on ingress each member may put, delete, reply and declare
+    queryables (and liveliness tokens) only on its role's keys (see the module docstring).
+    Subjects are certificate common names, so the links must be TLS with mutual authentication.
     """
     roles = list(dict.fromkeys(roles))
     for role in roles:
@@ -149,7 +153,7 @@ def access_control(keys: Keys, roles: Sequence[str]) -> dict[str, Any]:
             rules.append(
                 {
                     "id": f"put-{role}",
-                    "messages": ["put"],
+                    "messages": list(_OWN),
                     "flows": ["ingress"],
                     "permission": "allow",
                     "key_exprs": puts,

@@ -731,7 +731,8 @@ def certs(
 
     Writes ca.pem, ca.key, ROLE.pem and ROLE.key for console, gateway, sim, driver, viewer,
     launcher and agent<id> (the common name is the role the access rules check), and fleet.json.
-    Keys are readable by their owner only. Copy DIR (without ca.key) to every machine."""
+    Keys are readable by their owner only. Give each machine fleet.json, ca.pem and the
+    ROLE.pem/ROLE.key of the processes it runs; keep ca.key off the robots."""
     from stlfleet.protocol.certs import write_fleet_certs
     from stlfleet.protocol.security import SecurityError
 
