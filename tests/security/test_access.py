@@ -123,9 +123,14 @@ def test_members_publish_only_their_own_keys(
 ) -> None:
     rx = _receivers(spawn, certs)
     eps = [ep for _, ep in rx.values()]
-    with _member(certs / "fleet", "agent2", eps) as agent2:
-        assert agent2.wait_for_peers(2, timeout=10), agent2.peers()  # a member: links open
+    with (
+        _member(certs / "fleet", "agent2", eps) as agent2,
+        _member(certs / "fleet", "viewer", eps) as viewer,
+    ):
+        for bus in (agent2, viewer):  # members: their links open
+            assert bus.wait_for_peers(2, timeout=10), bus.peers()
         time.sleep(0.3)
+        _inject(viewer, "viewer")  # a viewer publishes nothing
         _inject(agent2, "agent2")  # not agent 2's keys: a command, agent 1's cmd_vel, …
         agent2.declare_token(f"{FLEET}/alive/agent/2")
         agent2.publish_bytes(f"{FLEET}/agent/2/cmd_vel", b"own")  # its own: arrives
