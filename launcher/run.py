@@ -92,8 +92,11 @@ def plan_children(
     placements: dict[str, Placement] | None = None,
     record: bool = True,
     live_view: bool = False,
+    deployment: Path | None = None,
 ) -> list[Child]:
-    """The processes of a run; each listens on its own port and dials the launcher (``hub``)."""
+    """The processes of a run; each listens on its own port and dials the launcher (``hub``).
+    With a ``deployment`` file, every robot on the ros2 driver gets a ``driver`` process and the
+    simulator takes that robot's Twist from the driver's key."""
     placements = placements or {}
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -120,11 +123,19 @@ def plan_children(
 
     sc = ["--scenario", str(scenario_path)]
     kids = [child(f"agent{a.id}", ["agent", "--id", str(a.id), *sc]) for a in scenario.agents]
+    dep: list[str] = []
+    if deployment is not None:
+        from stlfleet.robot_driver.deployment import load_deployment
+
+        dep = ["--deployment", str(deployment)]
+        for r in load_deployment(deployment, scenario).by_driver("ros2"):
+            kids.append(child(f"driver{r.agent}", ["driver", "--id", str(r.agent), *sc, *dep]))
     kids.append(child("gateway", ["gateway", *sc, "--source", "sim"]))
     kids.append(child("console", ["console", *sc, "--from-scenario"]))
     if live_view:  # the recording itself is written by the launcher, from the first step
         kids.append(child("viewer", ["view", *sc, "--spawn"]))
     sim = ["sim", *sc, "--mode", "realtime" if realtime else "lockstep", "--wait-gateway", "30"]
+    sim += dep
     if steps is not None:
         sim += ["--steps", str(steps)]
     kids.append(child("sim", sim))
@@ -227,6 +238,7 @@ def run_fleet(
     on_start: Callable[[list[Child]], None] | None = None,
     record: bool = True,
     live_view: bool = False,
+    deployment: Path | None = None,
 ) -> dict[str, Any]:
     """Run the scenario as a distributed fleet; returns the summary (also in ``out``).
 
@@ -236,7 +248,8 @@ def run_fleet(
     the hooks fault-injection runs use. An agent process that dies does not end the run (the
     others must carry on), nor does the viewer; the simulator, gateway or console dying does.
     With ``record`` the launcher writes ``out/run.rrd`` for Rerun; ``live_view`` also starts a
-    viewer process that opens Rerun live.
+    viewer process that opens Rerun live. ``deployment`` (a deployment TOML) puts a driver
+    process between each ros2 robot's agent and the simulator (needs ``realtime``).
     """
     out.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
@@ -257,6 +270,7 @@ def run_fleet(
         placements,
         record,
         live_view,
+        deployment,
     )
     for kid in kids:
         kid.argv += (extra_args or {}).get(kid.name, [])

@@ -21,6 +21,12 @@ missing); mission time t = 0 starts then.
   and a robot without a fresh command for ``command_timeout`` s stops. A tick more than one
   period late is skipped (counted as an overrun), never published in a burst.
 
+ROS 2 robots (``twist_keys``): the robots of the agents it names take ``geometry_msgs/msg/Twist``
+CDR from those keys, as a ROS 2 robot behind zenoh-bridge-ros2dds does from its ``cmd_vel``
+(``stlfleet driver --kind ros2`` publishes them), and their agents' CmdVel is ignored. A Twist
+carries no step number, so this needs ``realtime``; bytes that are not a Twist are dropped and
+counted (``bad_cdr``).
+
 End of mission: after ``steps`` steps (default ``scenario.steps``), or when stopped, the sim
 publishes the poses at t_end and then ``Clock(t_end, step=-1, Δt)`` — step
 :data:`MISSION_OVER` (-1) means "mission over": agents finish and exit.
@@ -40,7 +46,7 @@ import math
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Literal
 
 import numpy as np
@@ -148,9 +154,17 @@ class SimProcess:
         step_timeout: float = 10.0,
         command_timeout: float = 0.5,
         clock: Callable[[], float] = time.monotonic,
+        twist_keys: Mapping[int, str] | None = None,
     ) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
+        self.twist_keys = dict(twist_keys or {})
+        """Agent → Zenoh key its robot takes Twist CDR from (the rest take CmdVel)."""
+        if self.twist_keys and mode != "realtime":
+            raise ValueError("robots driven by Twist (twist_keys) need mode 'realtime'")
+        unknown = sorted(set(self.twist_keys) - set(scenario.agent_ids))
+        if unknown:
+            raise ValueError(f"twist_keys: agents {unknown} are not in the scenario")
         if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int)):
             raise ValueError(f"steps must be an int, got {steps!r}")
         if steps is not None and steps < 0:
@@ -199,6 +213,7 @@ class SimProcess:
 
         self._cmd_inbox: Inbox[tuple[str, bytes]] = Inbox()
         self._live_inbox: Inbox[tuple[str, bool]] = Inbox()
+        self._twist_agent = {key: agent for agent, key in self.twist_keys.items()}
         self._current_step: int | None = None
         self._step_cmds: dict[int, tuple[float, ...]] = {}
         self._delayed: deque[tuple[float, str, bytes]] = deque()
@@ -212,6 +227,10 @@ class SimProcess:
 
     def on_cmd_vel(self, key: str, payload: bytes) -> None:
         """Subscriber handler for ``<fleet>/agent/*/cmd_vel``."""
+        self._cmd_inbox.handler(key, payload)
+
+    def on_twist(self, key: str, payload: bytes) -> None:
+        """Subscriber handler for each key of ``twist_keys`` (Twist CDR)."""
         self._cmd_inbox.handler(key, payload)
 
     def on_gateway(self, key: str, alive: bool) -> None:
@@ -234,6 +253,10 @@ class SimProcess:
         for key, alive in self._live_inbox.drain():
             self._liveliness(key, alive)
         for key, payload in self._cmd_inbox.drain():
+            twisted = self._twist_agent.get(key)
+            if twisted is not None:
+                self._apply_twist(twisted, key, payload)
+                continue
             cmd = self._accept(key, payload)
             if cmd is None:
                 continue
@@ -245,6 +268,18 @@ class SimProcess:
                 now = self._current_step
                 kind = "stale_step" if now is not None and cmd.step < now else "future_step"
                 self._drop(kind, key, f"CmdVel for step {cmd.step} during step {now}")
+
+    def _apply_twist(self, agent: int, key: str, payload: bytes) -> None:
+        from stlfleet.robot_driver.cdr import CdrError, decode_twist
+        from stlfleet.robot_driver.driver import twist_to_u
+
+        try:
+            linear, angular = decode_twist(payload)
+        except CdrError as exc:
+            self._drop("bad_cdr", key, str(exc))
+            return
+        dynamics = self.plant.robots[agent].dynamics.name
+        self.plant.command(agent, twist_to_u(linear, angular, dynamics), self.t)
 
     def _drop(self, kind: str, key: str, detail: str) -> None:
         if self.drops.drop(kind, key, detail):
@@ -258,6 +293,8 @@ class SimProcess:
             self._drop(cmd.kind, key, cmd.detail)
             return None
         robot = self.plant.robots.get(cmd.agent)
+        if cmd.agent in self.twist_keys:  # its robot listens to its driver's Twist instead
+            return None
         if robot is None:
             self._drop("unknown_agent", key, f"agent {cmd.agent} is not in the scenario")
             return None
@@ -535,6 +572,7 @@ def sim_main(
     command_timeout: float = 0.5,
     stop: threading.Event | None = None,
     heading_noise_std: float | None = None,
+    twist_keys: Mapping[int, str] | None = None,
 ) -> int:
     """Run the stlfleet simulator of ``scenario`` on Zenoh (``transport``) until the mission ends
     (``steps`` steps, default the scenario's), SIGINT/SIGTERM/SIGHUP, or ``stop`` is set; returns
@@ -545,6 +583,7 @@ def sim_main(
     ``heading_noise_std`` rad (default ``noise_std / MARKER_ARM``), ``dropout`` probability,
     ``latency`` s of mission time; ``seed`` seeds the noise and dropouts. ``wait_agents``,
     ``step_timeout``: wall seconds; ``command_timeout``: mission seconds a command is held.
+    ``twist_keys``: agent → key whose Twist CDR drives that robot (realtime only).
     """
     keys = Keys(fleet)
     stop = threading.Event() if stop is None else stop
@@ -568,11 +607,15 @@ def sim_main(
         wait_gateway=wait_gateway,
         step_timeout=step_timeout,
         command_timeout=command_timeout,
+        twist_keys=twist_keys,
     )
     with stop_on_signals(stop, name="sim"), ZenohBus(transport) as bus:
         sim.publish = bus.publish_bytes
         bus.watch_liveliness(keys.alive_agents(), sim.on_liveliness)
         bus.watch_liveliness(keys.alive_gateway(), sim.on_gateway)
         bus.subscribe(keys.cmd_vels(), sim.on_cmd_vel)
+        for agent, key in sorted(sim.twist_keys.items()):
+            bus.subscribe(key, sim.on_twist)
+            log.info("sim: robot %d takes geometry_msgs/msg/Twist CDR on %r", agent, key)
         log.info("sim: fleet %s on Zenoh %s", keys.fleet, bus.zid())
         return sim.run(stop)

@@ -17,6 +17,7 @@ if TYPE_CHECKING:
     from stlfleet.launcher.run import Placement
     from stlfleet.planner.scenario import Scenario
     from stlfleet.protocol.transport import TransportOptions
+    from stlfleet.robot_driver.deployment import Deployment
 
 app = typer.Typer(
     help="stlfleet: coordinate a robot fleet under Signal Temporal Logic tasks, "
@@ -308,6 +309,24 @@ def _transport(
         raise typer.Exit(2) from exc
 
 
+DeploymentOpt = Annotated[
+    Path | None,
+    typer.Option(help="Deployment TOML: each robot's driver, Zenoh keys and limits."),
+]
+
+
+def _deployment(path: Path, sc: Scenario) -> Deployment:
+    """The deployment file at ``path`` for ``sc``; exit 2 naming the bad field."""
+    from stlfleet.planner.scenario import ScenarioError
+    from stlfleet.robot_driver.deployment import load_deployment
+
+    try:
+        return load_deployment(path, sc)
+    except ScenarioError as exc:
+        console.print(f"[red]deployment error[/red] {exc}")
+        raise typer.Exit(2) from exc
+
+
 ScenarioOpt = Annotated[
     Path,
     typer.Option("--scenario", "-s", help=SCENARIO_HELP, parser=_scenario_path, metavar="SCENARIO"),
@@ -376,6 +395,7 @@ def sim(
     command_timeout: Annotated[
         float, typer.Option(help="Stop a robot whose last command is older than this (s).")
     ] = 0.5,
+    deployment: DeploymentOpt = None,
     fleet: FleetOpt = "stlfleet",
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
@@ -389,6 +409,10 @@ def sim(
     sc = _load(scenario)
     if mode not in ("lockstep", "realtime"):
         console.print(f"[red]--mode must be lockstep or realtime, not {mode!r}[/red]")
+        raise typer.Exit(2)
+    robots = _deployment(deployment, sc).by_driver("ros2") if deployment else ()
+    if robots and mode != "realtime":
+        console.print("[red]robots on the ros2 driver (--deployment) need --mode realtime[/red]")
         raise typer.Exit(2)
     raise typer.Exit(
         sim_main(
@@ -406,8 +430,42 @@ def sim(
             wait_gateway=wait_gateway,
             step_timeout=step_timeout,
             command_timeout=command_timeout,
+            twist_keys={r.agent: r.cmd_vel_key for r in robots},
         )
     )
+
+
+@app.command()
+def driver(
+    id: Annotated[int, typer.Option("--id", help="Agent id of the robot in the scenario.")],
+    scenario: ScenarioOpt,
+    kind: Annotated[
+        str, typer.Option(help="ros2: geometry_msgs/msg/Twist CDR on the robot's Zenoh key.")
+    ] = "ros2",
+    deployment: DeploymentOpt = None,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+) -> None:
+    """Drive one robot from its agent's commands: at the control rate, send the agent's cmd_vel
+    (clipped to the robot's limits) or zero when it is stale, the pose is stale or the agent is
+    gone; zero on shutdown. Keys and limits come from --deployment (default: robot<ID>/cmd_vel
+    and the scenario's limits)."""
+    from stlfleet.robot_driver.deployment import all_ros2
+    from stlfleet.robot_driver.process import driver_main
+
+    sc = _load(scenario)
+    dep = _deployment(deployment, sc) if deployment else all_ros2(sc)
+    transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
+    try:
+        code = driver_main(sc, id, dep, kind=kind, fleet=fleet, transport=transport)
+    except (ValueError, KeyError) as exc:
+        console.print(f"[red]driver error[/red] {exc}")
+        raise typer.Exit(2) from exc
+    raise typer.Exit(code)
 
 
 @app.command()
@@ -614,6 +672,7 @@ def run(
             "agent1=host-a:10.0.0.11 (repeatable; NAME is agentN, sim, gateway or console)."
         ),
     ] = None,
+    deployment: DeploymentOpt = None,
 ) -> None:
     """Run the whole fleet as separate processes over Zenoh on this machine.
 
@@ -629,6 +688,9 @@ def run(
 
     sc = _load(scenario)
     placements = _placements(place or [])
+    if deployment is not None and _deployment(deployment, sc).by_driver("ros2") and not realtime:
+        console.print("[red]robots on the ros2 driver (--deployment) need --realtime[/red]")
+        raise typer.Exit(2)
     n = sc.steps if steps is None else steps
     stop = threading.Event()
     with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
@@ -645,6 +707,7 @@ def run(
             steps=steps,
             stop=stop,
             progress=lambda k, _n: bar.update(task, completed=k),
+            deployment=deployment,
         )
     _print_summary(summary)
     if summary.get("failure"):
