@@ -1,0 +1,128 @@
+"""The robot driver's logic (robot_driver.driver.CommandGate, pure) and the deployment file."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from stlfleet.planner.scenario import ScenarioError, load_scenario
+from stlfleet.robot_driver.cdr import decode_twist
+from stlfleet.robot_driver.deployment import load_deployment, parse_deployment
+from stlfleet.robot_driver.driver import CommandGate, Ros2TwistOutput, clip_command, twist_to_u
+
+REPO = Path(__file__).resolve().parents[2]
+VINEYARD = load_scenario(REPO / "scenarios" / "vineyard.toml")
+
+
+def gate(**kw: float) -> CommandGate:
+    g = CommandGate(max_linear=0.3, max_angular=0.5, command_timeout=0.5, pose_timeout=0.4, **kw)
+    g.agent(True)
+    return g
+
+
+def test_commands_go_out_clipped_to_the_robots_limits() -> None:
+    g = gate()
+    g.pose(0.0)
+    g.command((0.45, -0.9), 0.0)
+    d = g.decide(0.1)
+    assert d.reason == "ok" and d.u == (0.3, -0.5)
+    g.command((0.1, math.nan), 0.2)
+    assert g.decide(0.2).u == (0.1, 0.0)  # never a NaN to the wheels
+    assert clip_command((0.9, -0.9), "single_integrator", 0.5, 0.1) == (0.5, -0.5)
+
+
+def test_zero_until_the_first_command_and_when_it_goes_stale() -> None:
+    g = gate()
+    g.pose(0.0)
+    assert g.decide(0.0).reason == "no_command"
+    g.command((0.2, 0.1), 1.0)
+    g.pose(1.3)
+    assert g.decide(1.5).reason == "ok"
+    stale = g.decide(1.51)  # 0.51 s old
+    assert stale.reason == "stale_command" and stale.u == (0.0, 0.0)
+
+
+def test_zero_when_the_pose_goes_stale_and_again_once_it_is_back() -> None:
+    g = gate()
+    g.pose(0.0)
+    g.command((0.2, 0.1), 0.0)
+    g.command((0.2, 0.1), 0.45)
+    assert g.decide(0.45) == g.decide(0.45)
+    assert g.decide(0.45).reason == "stale_pose"
+    g.pose(0.46)
+    assert g.decide(0.46).reason == "ok"
+
+
+def test_a_dead_agents_last_command_is_forgotten() -> None:
+    g = gate()
+    g.pose(0.0)
+    g.command((0.2, 0.1), 0.0)
+    g.agent(False)
+    assert g.decide(0.1).reason == "agent_gone"
+    g.agent(True)  # a restarted agent starts from zero, not from its predecessor's command
+    assert g.decide(0.1).reason == "no_command"
+
+
+def test_the_twist_a_unicycle_sends_is_the_command_the_sim_takes_back() -> None:
+    sent: list[tuple[str, bytes]] = []
+    Ros2TwistOutput(lambda k, b: sent.append((k, b)), "robot1/cmd_vel", "unicycle").send(
+        (0.2, -0.3)
+    )
+    key, data = sent[0]
+    assert key == "robot1/cmd_vel"
+    lin, ang = decode_twist(data)
+    assert (lin, ang) == ((0.2, 0.0, 0.0), (0.0, 0.0, -0.3))
+    assert twist_to_u(lin, ang, "unicycle") == (0.2, -0.3)
+    out = Ros2TwistOutput(lambda k, b: sent.append((k, b)), "k", "single_integrator")
+    assert twist_to_u(*decode_twist(out.twist((0.1, 0.2))), "single_integrator") == (0.1, 0.2)
+
+
+def test_the_shipped_deployment_drives_every_vineyard_robot_on_ros2() -> None:
+    dep = load_deployment(REPO / "deployments" / "vineyard-ros2.toml", VINEYARD)
+    assert [(r.agent, r.driver, r.cmd_vel_key) for r in dep.robots] == [
+        (1, "ros2", "robot1/cmd_vel"),
+        (2, "ros2", "robot2/cmd_vel"),
+        (3, "ros2", "robot3/cmd_vel"),
+    ]
+    assert dep.rate == 10.0 and dep.robot(2).max_linear == 0.5  # the scenario's u_max
+
+
+def test_robots_left_out_of_a_deployment_stay_on_the_simulator() -> None:
+    dep = parse_deployment({"robots": [{"agent": 2, "max_linear": 0.2}]}, VINEYARD)
+    assert [r.driver for r in dep.robots] == ["sim", "ros2", "sim"]
+    assert dep.by_driver("ros2")[0].max_linear == 0.2
+    assert dep.rate == pytest.approx(1 / VINEYARD.dt)
+
+
+@pytest.mark.parametrize(
+    ("data", "where"),
+    [
+        ({"robots": [{"agent": 7}]}, "robots[0].agent: agent 7 is not in scenario"),
+        ({"robots": [{"agent": 1}, {"agent": 1}]}, "robots[1].agent: agent 1 is listed twice"),
+        ({"robots": [{"agent": 1, "driver": "ros1"}]}, "robots[0].driver: must be one of"),
+        ({"robots": [{"agent": 1, "cmd_vel_key": "r/**"}]}, "robots[0].cmd_vel_key: must be"),
+        ({"robots": [{"agent": 1, "cmd_vel_key": "a//b"}]}, "robots[0].cmd_vel_key: bad key"),
+        ({"robots": [{"agent": 1, "max_linear": 0}]}, "robots[0].max_linear: must be > 0"),
+        ({"robots": [{"agent": 1, "pose_type": "x"}]}, "robots[0].pose_type: must be one of"),
+        ({"robots": [{"agent": 1, "speed": 1}]}, "robots[0].speed: unknown field"),
+        ({"rate": "fast"}, "rate: expected a number"),
+        (
+            {"robots": [{"agent": 1, "pose_key": "p"}, {"agent": 2, "pose_key": "p"}]},
+            "robots[1].pose_key: key 'p' is already robots[0].pose_key",
+        ),
+    ],
+)
+def test_a_bad_deployment_names_the_field(data: dict, where: str) -> None:
+    with pytest.raises(ScenarioError, match=r"^site\.toml: " + where.replace("[", r"\[")):
+        parse_deployment(data, VINEYARD, "site.toml")
+
+
+def test_a_missing_or_broken_file_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="cannot read"):
+        load_deployment(tmp_path / "nope.toml", VINEYARD)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("rate = = 3")
+    with pytest.raises(ScenarioError, match=r"bad\.toml: <file>: not TOML"):
+        load_deployment(bad, VINEYARD)
