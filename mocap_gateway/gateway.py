@@ -50,6 +50,7 @@ from stlfleet.protocol.messages import Pose, RawPose
 from stlfleet.runtime import stop_on_signals
 
 if TYPE_CHECKING:
+    from stlfleet.mocap_gateway.ros2 import PoseTopic
     from stlfleet.planner.scenario import Scenario
     from stlfleet.protocol.transport import TransportOptions, ZenohBus
 
@@ -495,8 +496,10 @@ def parse_body_map(spec: Mapping[str, str] | Sequence[str] | None) -> dict[str, 
 @dataclass(frozen=True)
 class FeedOptions:
     """How to reach a feed: ``qtm_*`` for Qualisys (host, port, RT protocol version, 6D stream
-    rate in Hz), ``replay_file`` / ``speed`` / ``loop`` for a replay, and ``mission_start`` (Unix
-    time, default: now) that is mission time t = 0 for a live feed."""
+    rate in Hz), ``replay_file`` / ``speed`` / ``loop`` for a replay, ``ros2_poses`` (the keys of
+    ROS 2 pose messages and the body each carries), ``natnet_*`` for OptiTrack Motive (server
+    host, its command port, the local address to receive on), and ``mission_start`` (Unix time,
+    default: now) that is mission time t = 0 for a live feed."""
 
     qtm_host: str = "127.0.0.1"
     qtm_port: int = 22223
@@ -506,6 +509,10 @@ class FeedOptions:
     speed: float = 1.0
     loop: bool = False
     mission_start: float | None = None
+    ros2_poses: tuple[PoseTopic, ...] = ()
+    natnet_host: str = "127.0.0.1"
+    natnet_command_port: int = 1510
+    natnet_local: str = "127.0.0.1"
 
 
 FeedFactory = Callable[["ZenohBus"], Source]
@@ -540,9 +547,32 @@ def _replay_feed(opts: FeedOptions, keys: Keys) -> FeedFactory:
     return lambda _bus: feed
 
 
+def _ros2_feed(opts: FeedOptions, keys: Keys) -> FeedFactory:
+    from stlfleet.mocap_gateway.ros2 import Ros2PoseSource
+
+    if not opts.ros2_poses:
+        raise ValueError("the ros2 source needs pose keys (pose_key of robots in --deployment)")
+    clock = MissionClock(opts.mission_start)
+    return lambda bus: Ros2PoseSource(bus, list(opts.ros2_poses), mission_clock=clock)
+
+
+def _natnet_feed(opts: FeedOptions, keys: Keys) -> FeedFactory:
+    from stlfleet.mocap_gateway.natnet import NatNetSource
+
+    feed = NatNetSource(
+        opts.natnet_host,
+        opts.natnet_command_port,
+        local_ip=opts.natnet_local,
+        mission_clock=MissionClock(opts.mission_start),
+    )
+    return lambda _bus: feed
+
+
 FEEDS: dict[str, Callable[[FeedOptions, Keys], FeedFactory]] = {
     "sim": _sim_feed,
     "qualisys": _qualisys_feed,
+    "natnet": _natnet_feed,
+    "ros2": _ros2_feed,
     "replay": _replay_feed,
 }
 """How each ``--source`` is built (checked and opened before the Zenoh session is)."""
@@ -579,6 +609,8 @@ def gateway_main(
 
     ``source``: ``sim`` (RawPose on ``<fleet>/mocap/raw/*``), ``qualisys`` (QTM at
     ``qtm_host:qtm_port`` streaming 6D at ``qtm_frequency`` Hz; reconnects with backoff) or
+    ``natnet`` (OptiTrack Motive's rigid bodies at ``natnet_host``, unicast), ``ros2``
+    (PoseStamped / Odometry CDR on ``ros2_poses`` keys) or
     ``replay`` (``replay_file``, a ``trajectories.csv``, at ``speed`` × real time), set up from
     ``feed_options``. Poses are validated against ``scenario``'s arena and bodies
     (``scenario_bodies_only``) and published on ``<fleet>/pose/<body>``. Raises ValueError for

@@ -6,7 +6,8 @@ source itself could not read, e.g. malformed bytes). The gateway validates every
 :class:`mocap_gateway.gateway.PoseFilter` and publishes the survivors as ``Pose``.
 
 Sources here: :class:`SimSource` (``RawPose`` from the simulator over Zenoh). Qualisys QTM lives
-in :mod:`mocap_gateway.qualisys`, recorded trajectories in :mod:`mocap_gateway.replay`.
+in :mod:`mocap_gateway.qualisys`, OptiTrack NatNet in :mod:`mocap_gateway.natnet`, ROS 2 pose
+messages in :mod:`mocap_gateway.ros2`; recorded trajectories in :mod:`mocap_gateway.replay`.
 """
 
 from __future__ import annotations

@@ -472,13 +472,21 @@ def driver(
 def gateway(
     scenario: ScenarioOpt,
     source: Annotated[
-        str, typer.Option(help="Where poses come from: sim, qualisys or replay.")
+        str, typer.Option(help="Where poses come from: sim, qualisys, natnet, ros2 or replay.")
     ] = "sim",
     qtm_host: Annotated[
         str, typer.Option(help="Qualisys QTM host (source qualisys).")
     ] = "127.0.0.1",
     qtm_port: Annotated[int, typer.Option(help="QTM real-time port.")] = 22223,
     qtm_frequency: Annotated[float, typer.Option(help="6D stream rate asked of QTM (Hz).")] = 100.0,
+    natnet_host: Annotated[
+        str, typer.Option(help="OptiTrack Motive host (source natnet, unicast).")
+    ] = "127.0.0.1",
+    natnet_port: Annotated[int, typer.Option(help="Motive's NatNet command port.")] = 1510,
+    natnet_local: Annotated[
+        str, typer.Option(help="Local address NatNet frames are received on.")
+    ] = "127.0.0.1",
+    deployment: DeploymentOpt = None,
     replay_file: Annotated[
         Path | None, typer.Option(help="trajectories.csv to play (source replay).")
     ] = None,
@@ -503,12 +511,17 @@ def gateway(
 
     Maps mocap bodies to fleet bodies, drops untracked, non-finite, out-of-arena, stale and
     jumping samples (counted by reason), converts rotations to headings and publishes
-    <fleet>/pose/<body>.
+    <fleet>/pose/<body>. The ros2 source reads each robot's pose_key of --deployment.
     """
     from stlfleet.mocap_gateway.gateway import FeedOptions, gateway_main
+    from stlfleet.mocap_gateway.ros2 import PoseTopic
 
     sc = _load(scenario)
     transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
+    robots = _deployment(deployment, sc).robots if deployment else ()
+    poses = tuple(
+        PoseTopic(r.pose_key, f"agent{r.agent}", r.pose_type) for r in robots if r.pose_key
+    )
     try:
         code = gateway_main(
             sc,
@@ -522,6 +535,10 @@ def gateway(
                 replay_file=replay_file,
                 speed=speed,
                 loop=loop,
+                ros2_poses=poses,
+                natnet_host=natnet_host,
+                natnet_command_port=natnet_port,
+                natnet_local=natnet_local,
             ),
             body_map=body_map,
             max_age=max_age,
