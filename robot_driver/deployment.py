@@ -16,6 +16,7 @@ what the robot understands, on which keys, and with which limits::
     pose_type = "geometry_msgs/msg/PoseStamped"   # or "nav_msgs/msg/Odometry"
     max_linear = 0.3             # m/s (default: the scenario's u_max)
     max_angular = 0.5            # rad/s (default: the scenario's u_max)
+    connect = ["tcp/10.0.0.21:7447"]  # Zenoh endpoints the driver dials: the robot's bridge
 
 Robots the file does not list use the ``sim`` driver. A bad file is rejected with the dotted path
 of the field (``robots[1].cmd_vel_key: ...``), as scenarios are.
@@ -62,6 +63,7 @@ class RobotConfig:
     pose_type: str = POSE_STAMPED
     max_linear: float = 0.5
     max_angular: float = 0.5
+    connect: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,20 @@ def _key(t: _Table, name: str, default: str | None) -> str | None:
     return value
 
 
+def _endpoints(t: _Table, name: str) -> tuple[str, ...]:
+    from stlfleet.protocol.transport import validate_endpoint
+
+    value = t.raw(name, [])
+    if not isinstance(value, list):
+        raise t.err(name, f"expected a list of endpoints, got {value!r}")
+    for i, endpoint in enumerate(value):
+        try:
+            validate_endpoint(endpoint)
+        except ValueError as exc:
+            raise ScenarioError(f"{t.sub(name)}[{i}]", str(exc), t.source) from None
+    return tuple(value)
+
+
 def parse_deployment(data: dict, scenario: Scenario, source: str = "") -> Deployment:
     """A deployment from parsed TOML for ``scenario``; :class:`ScenarioError` naming the field."""
     root = _Table(data, "", source)
@@ -125,6 +141,7 @@ def parse_deployment(data: dict, scenario: Scenario, source: str = "") -> Deploy
         u_max = specs[agent].u_max
         max_linear = t.number("max_linear", u_max[0], positive=True)
         max_angular = t.number("max_angular", u_max[-1], positive=True)
+        connect = _endpoints(t, "connect")
         t.finish()
         for name, key in (("cmd_vel_key", cmd_key), ("pose_key", pose_key)):
             if key is None or (name == "cmd_vel_key" and driver != "ros2"):
@@ -133,7 +150,7 @@ def parse_deployment(data: dict, scenario: Scenario, source: str = "") -> Deploy
                 raise t.err(name, f"key {key!r} is already {keys[key]}")
             keys[key] = f"{t.path}.{name}"
         listed[agent] = RobotConfig(
-            agent, driver, str(cmd_key), pose_key, pose_type, max_linear, max_angular
+            agent, driver, str(cmd_key), pose_key, pose_type, max_linear, max_angular, connect
         )
     root.finish()
     robots = tuple(

@@ -16,6 +16,7 @@ Malformed or misrouted messages are dropped, counted and logged once per (reason
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -199,6 +200,8 @@ def driver_main(
     if kind != "ros2":
         raise ValueError(f"--kind must be ros2 (the sim needs no driver process), got {kind!r}")
     robot = deployment.robot(agent_id)
+    if robot.connect:  # the robot's own bridge, besides the fleet's endpoints
+        transport = dataclasses.replace(transport, connect=(*transport.connect, *robot.connect))
     keys = Keys(fleet)
     stop = stop or threading.Event()
     with stop_on_signals(stop, name=f"driver {agent_id}"), ZenohBus(transport) as bus:

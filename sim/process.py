@@ -125,6 +125,16 @@ def _positive(name: str, value: float) -> float:
     return float(value)
 
 
+def _twist_keys(scenario: Scenario, mode: str, keys: Mapping[int, str] | None) -> dict[int, str]:
+    out = dict(keys or {})
+    if out and mode != "realtime":
+        raise ValueError("robots driven by Twist (twist_keys) need mode 'realtime'")
+    unknown = sorted(set(out) - set(scenario.agent_ids))
+    if unknown:
+        raise ValueError(f"twist_keys: agents {unknown} are not in the scenario")
+    return out
+
+
 class SimProcess:
     """The simulator's logic, transport-free: feed it Zenoh samples through :meth:`on_cmd_vel`
     and :meth:`on_liveliness` (Zenoh threads; they only enqueue), and it publishes through
@@ -158,13 +168,7 @@ class SimProcess:
     ) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
-        self.twist_keys = dict(twist_keys or {})
-        """Agent → Zenoh key its robot takes Twist CDR from (the rest take CmdVel)."""
-        if self.twist_keys and mode != "realtime":
-            raise ValueError("robots driven by Twist (twist_keys) need mode 'realtime'")
-        unknown = sorted(set(self.twist_keys) - set(scenario.agent_ids))
-        if unknown:
-            raise ValueError(f"twist_keys: agents {unknown} are not in the scenario")
+        self.twist_keys = _twist_keys(scenario, mode, twist_keys)  # agent → key of its Twist
         if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int)):
             raise ValueError(f"steps must be an int, got {steps!r}")
         if steps is not None and steps < 0:
@@ -213,7 +217,6 @@ class SimProcess:
 
         self._cmd_inbox: Inbox[tuple[str, bytes]] = Inbox()
         self._live_inbox: Inbox[tuple[str, bool]] = Inbox()
-        self._twist_agent = {key: agent for agent, key in self.twist_keys.items()}
         self._current_step: int | None = None
         self._step_cmds: dict[int, tuple[float, ...]] = {}
         self._delayed: deque[tuple[float, str, bytes]] = deque()
@@ -253,7 +256,7 @@ class SimProcess:
         for key, alive in self._live_inbox.drain():
             self._liveliness(key, alive)
         for key, payload in self._cmd_inbox.drain():
-            twisted = self._twist_agent.get(key)
+            twisted = next((a for a, k in self.twist_keys.items() if k == key), None)
             if twisted is not None:
                 self._apply_twist(twisted, key, payload)
                 continue

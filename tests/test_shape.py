@@ -12,6 +12,7 @@ SHELLS = (
     "protocol",
     "sim",
     "mocap_gateway",
+    "robot_driver",
     "human_console",
     "viewer",
     "launcher",

@@ -90,7 +90,10 @@ def test_the_shipped_deployment_drives_every_vineyard_robot_on_ros2() -> None:
 
 
 def test_robots_left_out_of_a_deployment_stay_on_the_simulator() -> None:
-    dep = parse_deployment({"robots": [{"agent": 2, "max_linear": 0.2}]}, VINEYARD)
+    dep = parse_deployment(
+        {"robots": [{"agent": 2, "max_linear": 0.2, "connect": ["tcp/10.0.0.22:7447"]}]}, VINEYARD
+    )
+    assert dep.robot(2).connect == ("tcp/10.0.0.22:7447",)
     assert [r.driver for r in dep.robots] == ["sim", "ros2", "sim"]
     assert dep.by_driver("ros2")[0].max_linear == 0.2
     assert dep.rate == pytest.approx(1 / VINEYARD.dt)
@@ -108,6 +111,8 @@ def test_robots_left_out_of_a_deployment_stay_on_the_simulator() -> None:
         ({"robots": [{"agent": 1, "pose_type": "x"}]}, "robots[0].pose_type: must be one of"),
         ({"robots": [{"agent": 1, "speed": 1}]}, "robots[0].speed: unknown field"),
         ({"rate": "fast"}, "rate: expected a number"),
+        ({"robots": [{"agent": 1, "connect": ["x"]}]}, "robots[0].connect[0]: bad endpoint"),
+        ({"robots": [{"agent": 1, "connect": "tcp/a:1"}]}, "robots[0].connect: expected a list"),
         (
             {"robots": [{"agent": 1, "pose_key": "p"}, {"agent": 2, "pose_key": "p"}]},
             "robots[1].pose_key: key 'p' is already robots[0].pose_key",
