@@ -5,9 +5,13 @@ descriptions, frames to samples, untracked bodies, malformed packets, and a serv
 from __future__ import annotations
 
 import math
+import queue
 import struct
+import subprocess
+import sys
 import threading
 import time
+import uuid
 from collections.abc import Callable
 
 import pytest
@@ -20,8 +24,12 @@ from stlfleet.mocap_gateway import natnet as nn
 from stlfleet.mocap_gateway.gateway import PoseFilter
 from stlfleet.mocap_gateway.sources import MocapSample, SourceDrop, SourceItem
 from stlfleet.planner.scenario import Arena
+from stlfleet.protocol.codec import decode
+from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Pose
+from stlfleet.protocol.transport import TransportOptions, ZenohBus
 from tests.mocap_gateway.natnet_server import FakeNatNetServer, NatBody
+from tests.support import REPO, free_port
 
 VERSIONS = [(3, 1), (4, 0), (4, 1)]
 
@@ -148,3 +156,36 @@ def test_natnet_source_survives_a_server_restart(caplog: pytest.LogCaptureFixtur
     assert source.connections >= 2 and source.disconnects >= 1
     assert source.version == (3, 1)  # the new server speaks another NatNet: read as such
     assert "reconnecting" in caplog.text
+
+
+@pytest.mark.network
+@pytest.mark.timeout(40)
+def test_gateway_process_publishes_poses_from_natnet() -> None:
+    server = FakeNatNetServer(bodies(), version=(4, 1))
+    keys = Keys(f"test-{uuid.uuid4().hex[:12]}")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    got: queue.Queue[bytes] = queue.Queue()
+    poses: dict[str, Pose] = {}
+    with ZenohBus(TransportOptions(listen=(endpoint,), multicast_scouting=False)) as bus:
+        bus.subscribe(keys.poses(), lambda _k, p: got.put(p))
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "stlfleet", "gateway", "-s", "vineyard", "--source", "natnet",
+             "--natnet-port", str(server.port), "--fleet", keys.fleet, "--connect", endpoint,
+             "--no-multicast"],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 30
+            while len(poses) < 2 and time.monotonic() < deadline and proc.poll() is None:
+                try:
+                    pose = decode(got.get(timeout=0.2), Pose)
+                except queue.Empty:
+                    continue
+                poses[pose.body] = pose
+        finally:
+            proc.terminate()
+            out = proc.communicate(timeout=10)[0]
+            server.close()
+    assert set(poses) == {"agent1", "agent2"}, out  # the untracked human is dropped
+    assert poses["agent2"].theta == pytest.approx(math.pi / 2, abs=1e-5)
+    assert "untracked" in out
