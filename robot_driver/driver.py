@@ -12,7 +12,8 @@ what the robot understands. Two kinds exist (``deployment.DRIVER_KINDS``):
 command and decides, at every control period, what goes out. Zero goes out — the robot never
 keeps its last speed — when no command came yet, the command is older than ``command_timeout``
 (an agent that hangs), the robot's pose is older than ``pose_timeout`` (the agent plans blind;
-motion capture lost it), or the agent's liveliness token is gone (the process died). A command
+motion capture lost it), the agent's liveliness token is gone (the process died), or the fleet is
+held by a stop (:meth:`CommandGate.hold`, until released). A command
 that goes out is clipped to the robot's own limits, whatever the agent sent.
 """
 
@@ -34,7 +35,7 @@ __all__ = [
     "clip_command",
 ]
 
-REASONS = ("ok", "no_command", "stale_command", "stale_pose", "agent_gone", "shutdown")
+REASONS = ("ok", "no_command", "stale_command", "stale_pose", "agent_gone", "stopped", "shutdown")
 """Why a driver sends what it sends: ``ok`` (the agent's command, clipped) or why it sends zero."""
 
 
@@ -90,6 +91,7 @@ class CommandGate:
         self._u_time = -math.inf
         self._pose_time = -math.inf
         self._alive = False
+        self._held = False
 
     def command(self, u: tuple[float, ...], now: float) -> None:
         """The agent's latest command, received at ``now``."""
@@ -107,8 +109,14 @@ class CommandGate:
         if not alive:
             self._u, self._u_time = None, -math.inf
 
+    def hold(self, held: bool) -> None:
+        """Hold the robot at zero (a fleet-wide stop) or release it."""
+        self._held = held
+
     def decide(self, now: float) -> Decision:
         """What to send at ``now``."""
+        if self._held:
+            return Decision(self.zero, "stopped")
         if not self._alive:
             return Decision(self.zero, "agent_gone")
         if self._u is None:

@@ -176,6 +176,7 @@ def _say(reason: str) -> str:
         "stale_command": "the agent's command is stale: sending zero",
         "stale_pose": "the robot's pose is stale: sending zero",
         "agent_gone": "the agent is not live: sending zero",
+        "stopped": "the fleet is stopped: sending zero",
         "shutdown": "shutting down: sending zero",
     }.get(reason, reason)
 

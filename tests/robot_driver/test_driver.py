@@ -55,6 +55,16 @@ def test_zero_when_the_pose_goes_stale_and_again_once_it_is_back() -> None:
     assert g.decide(0.46).reason == "ok"
 
 
+def test_a_held_robot_sends_zero_until_released() -> None:
+    g = gate()
+    g.pose(0.0)
+    g.command((0.2, 0.1), 0.0)
+    g.hold(True)
+    assert g.decide(0.1).reason == "stopped" and g.decide(0.1).u == (0.0, 0.0)
+    g.hold(False)
+    assert g.decide(0.1).u == (0.2, 0.1)
+
+
 def test_a_dead_agents_last_command_is_forgotten() -> None:
     g = gate()
     g.pose(0.0)
