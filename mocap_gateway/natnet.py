@@ -1,12 +1,13 @@
 """OptiTrack source of the stlfleet mocap gateway: rigid bodies from Motive over NatNet 3.x/4.x.
 
 A small client of the NatNet protocol as NaturalPoint documents it (the NatNet SDK's packet
-layout), in unicast: one UDP socket sends ``NAT_CONNECT`` to Motive's command port (1510), gets
-``NAT_SERVERINFO`` (server and NatNet version) and, after ``NAT_REQUEST_MODELDEF``, the data
+layout), in unicast (set Motive's streaming "Transmission Type" to Unicast): one UDP socket
+sends ``NAT_CONNECT`` to Motive's command port (1510), gets ``NAT_SERVERINFO`` (server and NatNet version) and, after ``NAT_REQUEST_MODELDEF``, the data
 descriptions (``NAT_MODELDEF``) that name each rigid body id; Motive then streams
 ``NAT_FRAMEOFDATA`` to that socket. A ``NAT_KEEPALIVE`` goes out every ``keepalive`` seconds.
-The ``natnet`` package (0.3) was not used: a malformed packet ends its receiving thread, it does
-not reconnect, and its version comparison ignores trailing components.
+The ``natnet`` package (0.3) is not used here (the tests read our server's packets with it): a
+malformed packet ends its receiving thread, it does not reconnect, and its version comparison
+ignores trailing components.
 
 Every packet is little-endian: ``uint16 message id, uint16 payload bytes``, then the payload.
 A frame (``NAT_FRAMEOFDATA``) starts with ``int32 frame number``, the marker sets (``int32``
@@ -143,10 +144,10 @@ def split_packet(data: bytes) -> tuple[int, bytes]:
     return message_id, bytes(data[4 : 4 + size])
 
 
-def connect_packet(name: str = "stlfleet", natnet: tuple[int, ...] = (4, 1, 0, 0)) -> bytes:
-    """``NAT_CONNECT`` carrying the client's sender block (name[256], version[4], NatNet[4])."""
-    block = name.encode()[:255].ljust(256, b"\0") + bytes((0, 1, 0, 0)) + bytes(natnet)
-    return packet(NAT_CONNECT, block)
+def connect_packet(natnet: tuple[int, int, int, int] = (4, 1, 0, 0)) -> bytes:
+    """``NAT_CONNECT`` as the NatNet SDK's Python client sends it: "Ping", zeros to byte 264, the
+    NatNet version asked for, a NUL. The server's answer says which version it streams."""
+    return packet(NAT_CONNECT, b"Ping" + bytes(260) + bytes(natnet) + b"\0")
 
 
 def parse_server_info(payload: bytes) -> tuple[str, tuple[int, ...], Version]:
