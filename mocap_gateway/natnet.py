@@ -2,12 +2,12 @@
 
 A small client of the NatNet protocol as NaturalPoint documents it (the NatNet SDK's packet
 layout), in unicast (set Motive's streaming "Transmission Type" to Unicast): one UDP socket
-sends ``NAT_CONNECT`` to Motive's command port (1510), gets ``NAT_SERVERINFO`` (server and NatNet version) and, after ``NAT_REQUEST_MODELDEF``, the data
-descriptions (``NAT_MODELDEF``) that name each rigid body id; Motive then streams
-``NAT_FRAMEOFDATA`` to that socket. A ``NAT_KEEPALIVE`` goes out every ``keepalive`` seconds.
-The ``natnet`` package (0.3) is not used here (the tests read our server's packets with it): a
-malformed packet ends its receiving thread, it does not reconnect, and its version comparison
-ignores trailing components.
+sends ``NAT_CONNECT`` to Motive's command port (1510), gets ``NAT_SERVERINFO`` (server and
+NatNet version) and, after ``NAT_REQUEST_MODELDEF``, the data descriptions (``NAT_MODELDEF``)
+that name each rigid body id; Motive then streams ``NAT_FRAMEOFDATA`` to that socket. A
+``NAT_KEEPALIVE`` goes out every ``keepalive`` seconds. The ``natnet`` package (0.3) is not used
+here (the tests read our server's packets with it): a malformed packet ends its receiving
+thread, it does not reconnect, and its version comparison ignores trailing components.
 
 Every packet is little-endian: ``uint16 message id, uint16 payload bytes``, then the payload.
 A frame (``NAT_FRAMEOFDATA``) starts with ``int32 frame number``, the marker sets (``int32``
