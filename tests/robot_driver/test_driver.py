@@ -141,3 +141,23 @@ def test_a_missing_or_broken_file_is_named(tmp_path: Path) -> None:
     bad.write_text("rate = = 3")
     with pytest.raises(ScenarioError, match=r"bad\.toml: <file>: not TOML"):
         load_deployment(bad, VINEYARD)
+
+
+def test_commands_refuse_a_bad_deployment_before_starting(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    def stlfleet(*args: str) -> tuple[int, str]:
+        argv = [sys.executable, "-m", "stlfleet", *args]
+        r = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
+        return r.returncode, " ".join(r.stderr.split())  # the console wraps long lines
+
+    bad = tmp_path / "site.toml"
+    bad.write_text('[[robots]]\nagent = 1\ncmd_vel_key = "robot1/*"\n')
+    code, err = stlfleet("driver", "--id", "1", "-s", "vineyard", "--deployment", str(bad))
+    assert code == 2 and "robots[0].cmd_vel_key: must be a concrete" in err
+    shipped = str(REPO / "deployments" / "vineyard-ros2.toml")
+    code, err = stlfleet("sim", "-s", "vineyard", "--deployment", shipped)  # lockstep: no Twist
+    assert code == 2 and "need --mode realtime" in err
+    code, err = stlfleet("driver", "--id", "1", "-s", "vineyard", "--kind", "sim")
+    assert code == 2 and "--kind must be ros2" in err
