@@ -450,10 +450,12 @@ def driver(
     zenoh_config: ZenohConfigOpt = None,
     lease_ms: LeaseOpt = 2000,
 ) -> None:
-    """Drive one robot from its agent's commands: at the control rate, send the agent's cmd_vel
-    (clipped to the robot's limits) or zero when it is stale, the pose is stale or the agent is
-    gone; zero on shutdown. Keys and limits come from --deployment (default: robot<ID>/cmd_vel
-    and the scenario's limits)."""
+    """Drive one ROS 2 robot from its agent's commands (geometry_msgs/msg/Twist CDR).
+
+    At the control rate it sends the agent's cmd_vel, clipped to the robot's limits, or zero when
+    the command or the robot's pose is stale or the agent is gone; zero on shutdown. Keys and
+    limits come from --deployment (default: robot<ID>/cmd_vel and the scenario's limits).
+    """
     from stlfleet.robot_driver.deployment import all_ros2
     from stlfleet.robot_driver.process import driver_main
 
