@@ -608,7 +608,7 @@ def gateway_main(
     shutdown.
 
     ``source``: ``sim`` (RawPose on ``<fleet>/mocap/raw/*``), ``qualisys`` (QTM at
-    ``qtm_host:qtm_port`` streaming 6D at ``qtm_frequency`` Hz; reconnects with backoff) or
+    ``qtm_host:qtm_port`` streaming 6D at ``qtm_frequency`` Hz; reconnects with backoff),
     ``natnet`` (OptiTrack Motive's rigid bodies at ``natnet_host``, unicast), ``ros2``
     (PoseStamped / Odometry CDR on ``ros2_poses`` keys) or
     ``replay`` (``replay_file``, a ``trajectories.csv``, at ``speed`` × real time), set up from
