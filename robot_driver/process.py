@@ -3,13 +3,15 @@
 In: the agent's ``<fleet>/agent/<id>/cmd_vel`` (:class:`~protocol.messages.CmdVel`), the robot's
 validated pose ``<fleet>/pose/<body>`` (only its arrival time matters: a robot whose pose went
 stale must not move on a plan made blind) and the agent's liveliness token
-``<fleet>/alive/agent/<id>``. Out, every 1/``rate`` s on a monotonic schedule: the command the
-:class:`~robot_driver.driver.CommandGate` lets through (clipped to the robot's limits) or zero,
-through a :class:`~robot_driver.driver.RobotOutput` — for ``--kind ros2`` a
-``geometry_msgs/msg/Twist`` in CDR on the robot's key. Publishing at a fixed rate, rather than
-once per command, is the watchdog: whatever goes silent upstream, the robot is told zero within
-one period after the timeout. On shutdown (SIGINT/SIGTERM/SIGHUP, or ``stop``) it sends zero
-:data:`ZERO_REPEATS` times before it closes.
+``<fleet>/alive/agent/<id>``. Out, through a :class:`~robot_driver.driver.RobotOutput` (for
+``--kind ros2`` a ``geometry_msgs/msg/Twist`` in CDR on the robot's key): what the
+:class:`~robot_driver.driver.CommandGate` lets through — the agent's command clipped to the
+robot's limits, or zero. A new command goes out as soon as it arrives (no wait for a tick); when
+nothing new comes, the gate's decision is sent again 1/``rate`` s after the last message
+(1.5/``rate`` s after a new command, so that an agent commanding at the control rate gives the
+robot exactly one message per step). That timer is the watchdog: whatever goes silent upstream,
+the robot is told zero within about a period after the timeout. On shutdown (SIGINT/SIGTERM/
+SIGHUP, or ``stop``) it sends zero :data:`ZERO_REPEATS` times before it closes.
 
 Malformed or misrouted messages are dropped, counted and logged once per (reason, key).
 """
@@ -76,9 +78,10 @@ class DriverProcess:
         self.sent: dict[str, int] = {}
         """Commands sent per reason (``ok`` or why zero)."""
         self.last: Decision | None = None
+        self.fresh = False
+        """Whether the last :meth:`tick` took in a new command or presence change."""
         self._clock = clock
-        self._inbox: Inbox[tuple[str, bytes]] = Inbox(1000)
-        self._alive: Inbox[bool] = Inbox(1000)
+        self._inbox: Inbox[tuple[str, bytes | bool]] = Inbox(1000)  # bool: liveliness
 
     # -- Zenoh side -------------------------------------------------------------------------
 
@@ -88,7 +91,7 @@ class DriverProcess:
 
     def on_liveliness(self, _key: str, alive: bool) -> None:
         """Handler of the agent's liveliness token."""
-        self._alive.put(alive)
+        self._inbox.put((_key, alive))
 
     # -- main loop ----------------------------------------------------------------------------
 
@@ -98,12 +101,16 @@ class DriverProcess:
                 "driver: dropping %s on %s: %s (logged once per reason, key)", kind, key, detail
             )
 
-    def pump(self, now: float) -> None:
-        """Take in what arrived: liveliness, then commands and poses (bad ones dropped)."""
-        for alive in self._alive.drain():
-            self.gate.agent(alive)
-            log.info("driver: agent %d %s", self.robot.agent, "is live" if alive else "is gone")
+    def pump(self, now: float) -> bool:
+        """Take in what arrived, in order: liveliness changes, commands and poses (bad ones
+        dropped). True if a command or the agent's presence changed."""
+        changed = False
         for key, payload in self._inbox.drain():
+            if isinstance(payload, bool):
+                self.gate.agent(payload)
+                changed = True
+                log.info("driver: agent %d is %s", self.robot.agent, "live" if payload else "gone")
+                continue
             expected = CmdVel if key == self.keys.cmd_vel(self.robot.agent) else Pose
             msg = check(self.keys, key, payload, expected)
             if isinstance(msg, Refusal):
@@ -113,13 +120,18 @@ class DriverProcess:
                     self._drop("wrong_size", key, f"u has {len(msg.u)} values")
                 else:
                     self.gate.command(msg.u, now)
+                    changed = True
             else:
                 self.gate.pose(now)
+        return changed
 
-    def tick(self) -> Decision:
-        """One period: take in what arrived, decide, send."""
+    def tick(self, due: bool = True) -> Decision | None:
+        """Take in what arrived; decide and send if a command or the agent's presence changed, or
+        ``due`` (the period passed). The decision sent, or None."""
         now = self._clock()
-        self.pump(now)
+        self.fresh = self.pump(now)
+        if not self.fresh and not due:
+            return None
         decision = self.gate.decide(now)
         self._send(decision)
         return decision
@@ -141,22 +153,19 @@ class DriverProcess:
             self._send(Decision(self.gate.zero, "shutdown"))
 
     def run(self, stop: threading.Event) -> int:
-        """Tick at ``rate`` Hz until ``stop`` is set; zero at the end. Returns 0."""
+        """Send until ``stop`` is set (see the module docstring); zero at the end. Returns 0."""
         period = 1.0 / self.rate
-        start = self._clock()
-        k = 0
-        next_log = start + LOG_INTERVAL
+        due_at = self._clock()
+        next_log = due_at + LOG_INTERVAL
         try:
             while not stop.is_set():
-                self.tick()
-                k += 1
                 now = self._clock()
-                if now - (start + k * period) > period:  # fell behind: skip, don't burst
-                    k = int((now - start) / period) + 1
+                if self.tick(due=now >= due_at) is not None:
+                    due_at = now + (1.5 * period if self.fresh else period)
                 if now >= next_log:
                     next_log = now + LOG_INTERVAL
                     log.info("driver: %s", self.summary())
-                stop.wait(max(start + k * period - self._clock(), 0.0))
+                self._inbox.wait(max(due_at - self._clock(), 0.0))  # wakes on a sample
         finally:
             self.shutdown()
             log.info("driver: stopped; %s", self.summary())

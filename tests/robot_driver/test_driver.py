@@ -3,14 +3,26 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from stlfleet.planner.scenario import ScenarioError, load_scenario
+from stlfleet.protocol.codec import encode
+from stlfleet.protocol.keys import Keys
+from stlfleet.protocol.messages import CmdVel, Pose
 from stlfleet.robot_driver.cdr import decode_twist
-from stlfleet.robot_driver.deployment import load_deployment, parse_deployment
-from stlfleet.robot_driver.driver import CommandGate, Ros2TwistOutput, clip_command, twist_to_u
+from stlfleet.robot_driver.deployment import all_ros2, load_deployment, parse_deployment
+from stlfleet.robot_driver.driver import (
+    CommandGate,
+    RobotOutput,
+    Ros2TwistOutput,
+    clip_command,
+    twist_to_u,
+)
+from stlfleet.robot_driver.process import DriverProcess
 
 REPO = Path(__file__).resolve().parents[2]
 VINEYARD = load_scenario(REPO / "scenarios" / "vineyard.toml")
@@ -144,9 +156,6 @@ def test_a_missing_or_broken_file_is_named(tmp_path: Path) -> None:
 
 
 def test_commands_refuse_a_bad_deployment_before_starting(tmp_path: Path) -> None:
-    import subprocess
-    import sys
-
     def stlfleet(*args: str) -> tuple[int, str]:
         argv = [sys.executable, "-m", "stlfleet", *args]
         r = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
@@ -161,3 +170,34 @@ def test_commands_refuse_a_bad_deployment_before_starting(tmp_path: Path) -> Non
     assert code == 2 and "need --mode realtime" in err
     code, err = stlfleet("driver", "--id", "1", "-s", "vineyard", "--kind", "sim")
     assert code == 2 and "--kind must be ros2" in err
+
+
+def test_the_driver_sends_a_new_command_at_once_and_repeats_only_when_due() -> None:
+    class Recorder(RobotOutput):
+        def __init__(self) -> None:
+            self.sent: list[tuple[float, ...]] = []
+
+        def send(self, u: tuple[float, ...]) -> None:
+            self.sent.append(u)
+
+    now = [0.0]
+    keys = Keys("drv")
+    out = Recorder()
+    proc = DriverProcess(
+        VINEYARD, all_ros2(VINEYARD).robot(1), all_ros2(VINEYARD), keys, out, clock=lambda: now[0]
+    )
+    proc.on_liveliness(keys.alive_agent(1), True)
+    proc.on_sample(keys.pose("agent1"), encode(Pose("agent1", 0.0, 1.0, 1.0, 0.0)))
+    assert proc.tick(due=False).reason == "no_command"  # the agent appeared: sent at once
+    proc.on_sample(keys.cmd_vel(1), encode(CmdVel(1, 0.0, 0, (0.9, 0.1))))
+    proc.on_sample(keys.cmd_vel(2), b"garbage")  # another agent's key: dropped, counted
+    d = proc.tick(due=False)
+    assert d.reason == "ok" and out.sent[-1] == (0.5, 0.1)  # clipped to the scenario's 0.5
+    assert proc.tick(due=False) is None  # nothing new, not due: nothing sent
+    now[0] = 0.6  # the command is stale now
+    assert proc.tick(due=True).reason == "stale_command" and out.sent[-1] == (0.0, 0.0)
+    proc.on_liveliness(keys.alive_agent(1), False)
+    assert proc.tick(due=False).reason == "agent_gone"
+    proc.shutdown()
+    assert out.sent[-3:] == [(0.0, 0.0)] * 3
+    assert sum(proc.drops.counts().values()) == 1
