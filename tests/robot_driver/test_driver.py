@@ -201,3 +201,19 @@ def test_the_driver_sends_a_new_command_at_once_and_repeats_only_when_due() -> N
     proc.shutdown()
     assert out.sent[-3:] == [(0.0, 0.0)] * 3
     assert sum(proc.drops.counts().values()) == 1
+
+
+def test_the_documented_deployments_parse() -> None:
+    import re
+    import textwrap
+    import tomllib
+
+    from stlfleet.robot_driver import deployment
+
+    readme = (REPO / "README.md").read_text()
+    block = re.search(r"```toml\n(.*?)```", readme, re.S)
+    assert block is not None
+    example = deployment.__doc__.split("::")[1].split("Robots the file")[0]  # type: ignore[union-attr]
+    for text in (block[1], textwrap.dedent(example)):
+        robot = parse_deployment(tomllib.loads(text), VINEYARD).robot(1)
+        assert (robot.driver, robot.cmd_vel_key, robot.max_linear) == ("ros2", "robot1/cmd_vel", 0.3)
