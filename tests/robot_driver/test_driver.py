@@ -213,7 +213,9 @@ def test_the_documented_deployments_parse() -> None:
     readme = (REPO / "README.md").read_text()
     block = re.search(r"```toml\n(.*?)```", readme, re.S)
     assert block is not None
-    example = deployment.__doc__.split("::")[1].split("Robots the file")[0]  # type: ignore[union-attr]
+    assert deployment.__doc__ is not None
+    example = deployment.__doc__.split("::")[1].split("Robots the file")[0]
     for text in (block[1], textwrap.dedent(example)):
         robot = parse_deployment(tomllib.loads(text), VINEYARD).robot(1)
-        assert (robot.driver, robot.cmd_vel_key, robot.max_linear) == ("ros2", "robot1/cmd_vel", 0.3)
+        assert (robot.driver, robot.cmd_vel_key) == ("ros2", "robot1/cmd_vel")
+        assert robot.max_linear == 0.3 and robot.connect == ("tcp/10.0.0.21:7447",)
