@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
+import textwrap
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -13,6 +16,7 @@ from stlfleet.planner.scenario import ScenarioError, load_scenario
 from stlfleet.protocol.codec import encode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import CmdVel, Pose
+from stlfleet.robot_driver import deployment
 from stlfleet.robot_driver.cdr import decode_twist
 from stlfleet.robot_driver.deployment import all_ros2, load_deployment, parse_deployment
 from stlfleet.robot_driver.driver import (
@@ -204,12 +208,6 @@ def test_the_driver_sends_a_new_command_at_once_and_repeats_only_when_due() -> N
 
 
 def test_the_documented_deployments_parse() -> None:
-    import re
-    import textwrap
-    import tomllib
-
-    from stlfleet.robot_driver import deployment
-
     readme = (REPO / "README.md").read_text()
     block = re.search(r"```toml\n(.*?)```", readme, re.S)
     assert block is not None
