@@ -89,9 +89,9 @@ class DriverProcess:
         """Handler of the cmd_vel and pose subscriptions."""
         self._inbox.handler(key, payload)
 
-    def on_liveliness(self, _key: str, alive: bool) -> None:
-        """Handler of the agent's liveliness token."""
-        self._inbox.put((_key, alive))
+    def on_liveliness(self, key: str, alive: bool) -> None:
+        """Handler of the agent's liveliness token (queued with the samples, in order)."""
+        self._inbox.put((key, alive))
 
     # -- main loop ----------------------------------------------------------------------------
 
