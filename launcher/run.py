@@ -94,10 +94,12 @@ def plan_children(
     record: bool = True,
     live_view: bool = False,
     secure: Path | None = None,
+    deployment: Path | None = None,
 ) -> list[Child]:
     """The processes of a run; each listens on its own port and dials the launcher (``hub``).
     With ``secure`` (a certificate directory) the endpoints are TLS and every process gets
-    ``--secure``."""
+    ``--secure``. With a ``deployment`` file, every robot on the ros2 driver gets a ``driver``
+    process and the simulator takes that robot's Twist from the driver's key."""
     placements = placements or {}
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -127,11 +129,19 @@ def plan_children(
 
     sc = ["--scenario", str(scenario_path)]
     kids = [child(f"agent{a.id}", ["agent", "--id", str(a.id), *sc]) for a in scenario.agents]
+    dep: list[str] = []
+    if deployment is not None:
+        from stlfleet.robot_driver.deployment import load_deployment
+
+        dep = ["--deployment", str(deployment)]
+        for r in load_deployment(deployment, scenario).by_driver("ros2"):
+            kids.append(child(f"driver{r.agent}", ["driver", "--id", str(r.agent), *sc, *dep]))
     kids.append(child("gateway", ["gateway", *sc, "--source", "sim"]))
     kids.append(child("console", ["console", *sc, "--from-scenario"]))
     if live_view:  # the recording itself is written by the launcher, from the first step
         kids.append(child("viewer", ["view", *sc, "--spawn"]))
     sim = ["sim", *sc, "--mode", "realtime" if realtime else "lockstep", "--wait-gateway", "30"]
+    sim += dep
     if steps is not None:
         sim += ["--steps", str(steps)]
     kids.append(child("sim", sim))
@@ -243,6 +253,7 @@ def run_fleet(
     record: bool = True,
     live_view: bool = False,
     secure: Path | None = None,
+    deployment: Path | None = None,
 ) -> dict[str, Any]:
     """Run the scenario as a distributed fleet; returns the summary (also in ``out``).
 
@@ -254,6 +265,8 @@ def run_fleet(
     With ``record`` the launcher writes ``out/run.rrd`` for Rerun; ``live_view`` also starts a
     viewer process that opens Rerun live. With ``secure`` (a directory of ``stlfleet certs``)
     the launcher and every process use the secure profile, the launcher as role ``launcher``.
+    ``deployment`` (a deployment TOML) puts a driver process between each ros2 robot's agent
+    and the simulator (needs ``realtime``).
     """
     out.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
@@ -275,6 +288,7 @@ def run_fleet(
         record,
         live_view,
         secure,
+        deployment,
     )
     for kid in kids:
         kid.argv += (extra_args or {}).get(kid.name, [])

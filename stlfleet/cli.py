@@ -17,6 +17,7 @@ if TYPE_CHECKING:
     from stlfleet.launcher.run import Placement
     from stlfleet.planner.scenario import Scenario
     from stlfleet.protocol.transport import TransportOptions
+    from stlfleet.robot_driver.deployment import Deployment
 
 app = typer.Typer(
     help="stlfleet: coordinate a robot fleet under Signal Temporal Logic tasks, "
@@ -323,6 +324,24 @@ def _transport(
         raise typer.Exit(2) from exc
 
 
+DeploymentOpt = Annotated[
+    Path | None,
+    typer.Option(help="Deployment TOML: each robot's driver, Zenoh keys and limits."),
+]
+
+
+def _deployment(path: Path, sc: Scenario) -> Deployment:
+    """The deployment file at ``path`` for ``sc``; exit 2 naming the bad field."""
+    from stlfleet.planner.scenario import ScenarioError
+    from stlfleet.robot_driver.deployment import load_deployment
+
+    try:
+        return load_deployment(path, sc)
+    except ScenarioError as exc:
+        console.print(f"[red]deployment error[/red] {exc}")
+        raise typer.Exit(2) from exc
+
+
 ScenarioOpt = Annotated[
     Path,
     typer.Option("--scenario", "-s", help=SCENARIO_HELP, parser=_scenario_path, metavar="SCENARIO"),
@@ -394,6 +413,7 @@ def sim(
     command_timeout: Annotated[
         float, typer.Option(help="Stop a robot whose last command is older than this (s).")
     ] = 0.5,
+    deployment: DeploymentOpt = None,
     fleet: FleetOpt = "stlfleet",
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
@@ -408,6 +428,10 @@ def sim(
     sc = _load(scenario)
     if mode not in ("lockstep", "realtime"):
         console.print(f"[red]--mode must be lockstep or realtime, not {mode!r}[/red]")
+        raise typer.Exit(2)
+    robots = _deployment(deployment, sc).by_driver("ros2") if deployment else ()
+    if robots and mode != "realtime":
+        console.print("[red]robots on the ros2 driver (--deployment) need --mode realtime[/red]")
         raise typer.Exit(2)
     raise typer.Exit(
         sim_main(
@@ -427,21 +451,65 @@ def sim(
             wait_gateway=wait_gateway,
             step_timeout=step_timeout,
             command_timeout=command_timeout,
+            twist_keys={r.agent: r.cmd_vel_key for r in robots},
         )
     )
+
+
+@app.command()
+def driver(
+    id: Annotated[int, typer.Option("--id", help="Agent id of the robot in the scenario.")],
+    scenario: ScenarioOpt,
+    kind: Annotated[
+        str, typer.Option(help="ros2: geometry_msgs/msg/Twist CDR on the robot's Zenoh key.")
+    ] = "ros2",
+    deployment: DeploymentOpt = None,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+) -> None:
+    """Drive one ROS 2 robot from its agent's commands (geometry_msgs/msg/Twist CDR).
+
+    At the control rate it sends the agent's cmd_vel, clipped to the robot's limits, or zero when
+    the command or the robot's pose is stale or the agent is gone; zero on shutdown. Keys and
+    limits come from --deployment (default: robot<ID>/cmd_vel and the scenario's limits).
+    """
+    from stlfleet.robot_driver.deployment import all_ros2
+    from stlfleet.robot_driver.process import driver_main
+
+    sc = _load(scenario)
+    dep = _deployment(deployment, sc) if deployment else all_ros2(sc)
+    transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
+    try:
+        code = driver_main(sc, id, dep, kind=kind, fleet=fleet, transport=transport)
+    except (ValueError, KeyError) as exc:
+        console.print(f"[red]driver error[/red] {exc}")
+        raise typer.Exit(2) from exc
+    raise typer.Exit(code)
 
 
 @app.command()
 def gateway(
     scenario: ScenarioOpt,
     source: Annotated[
-        str, typer.Option(help="Where poses come from: sim, qualisys or replay.")
+        str, typer.Option(help="Where poses come from: sim, qualisys, natnet, ros2 or replay.")
     ] = "sim",
     qtm_host: Annotated[
         str, typer.Option(help="Qualisys QTM host (source qualisys).")
     ] = "127.0.0.1",
     qtm_port: Annotated[int, typer.Option(help="QTM real-time port.")] = 22223,
     qtm_frequency: Annotated[float, typer.Option(help="6D stream rate asked of QTM (Hz).")] = 100.0,
+    natnet_host: Annotated[
+        str, typer.Option(help="OptiTrack Motive host (source natnet, unicast).")
+    ] = "127.0.0.1",
+    natnet_port: Annotated[int, typer.Option(help="Motive's NatNet command port.")] = 1510,
+    natnet_local: Annotated[
+        str, typer.Option(help="Local address NatNet frames are received on.")
+    ] = "127.0.0.1",
+    deployment: DeploymentOpt = None,
     replay_file: Annotated[
         Path | None, typer.Option(help="trajectories.csv to play (source replay).")
     ] = None,
@@ -467,13 +535,18 @@ def gateway(
 
     Maps mocap bodies to fleet bodies, drops untracked, non-finite, out-of-arena, stale and
     jumping samples (counted by reason), converts rotations to headings and publishes
-    <fleet>/pose/<body>.
+    <fleet>/pose/<body>. The ros2 source reads each robot's pose_key of --deployment.
     """
     from stlfleet.mocap_gateway.gateway import FeedOptions, gateway_main
+    from stlfleet.mocap_gateway.ros2 import PoseTopic
 
     sc = _load(scenario)
     transport = _transport(
         connect, listen, no_multicast, zenoh_config, lease_ms, secure, "gateway", fleet
+    )
+    robots = _deployment(deployment, sc).robots if deployment else ()
+    poses = tuple(
+        PoseTopic(r.pose_key, f"agent{r.agent}", r.pose_type) for r in robots if r.pose_key
     )
     try:
         code = gateway_main(
@@ -488,6 +561,10 @@ def gateway(
                 replay_file=replay_file,
                 speed=speed,
                 loop=loop,
+                ros2_poses=poses,
+                natnet_host=natnet_host,
+                natnet_command_port=natnet_port,
+                natnet_local=natnet_local,
             ),
             body_map=body_map,
             max_age=max_age,
@@ -645,6 +722,7 @@ def run(
         ),
     ] = None,
     secure: SecureOpt = None,
+    deployment: DeploymentOpt = None,
 ) -> None:
     """Run the whole fleet as separate processes over Zenoh on this machine.
 
@@ -662,7 +740,15 @@ def run(
     sc = _load(scenario)
     placements = _placements(place or [])
     if secure is not None:
+        if deployment is not None:
+            # a ROS 2 bridge is a peer outside the fleet's CA, and robot keys lie outside the
+            # fleet's access rules: the two do not combine yet
+            console.print("[red]--secure and --deployment cannot be combined yet[/red]")
+            raise typer.Exit(2)
         _check_secure_dir(secure, sc)
+    if deployment is not None and _deployment(deployment, sc).by_driver("ros2") and not realtime:
+        console.print("[red]robots on the ros2 driver (--deployment) need --realtime[/red]")
+        raise typer.Exit(2)
     n = sc.steps if steps is None else steps
     stop = threading.Event()
     with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
@@ -680,6 +766,7 @@ def run(
             stop=stop,
             progress=lambda k, _n: bar.update(task, completed=k),
             secure=secure,
+            deployment=deployment,
         )
     _print_summary(summary)
     if summary.get("failure"):
