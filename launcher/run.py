@@ -264,10 +264,8 @@ def run_fleet(
     others must carry on), nor does the viewer; the simulator, gateway or console dying does.
     With ``record`` the launcher writes ``out/run.rrd`` for Rerun; ``live_view`` also starts a
     viewer process that opens Rerun live. With ``secure`` (a directory of ``stlfleet certs``)
-    the launcher and every process use the secure profile, the launcher as role ``launcher``.
-    ``deployment`` (a deployment TOML) puts a driver process between each ros2 robot's agent
-    and the simulator (needs ``realtime``).
-    """
+    every process, the launcher too, uses the secure profile; ``deployment`` (TOML) puts a
+    driver process between each ros2 robot's agent and the simulator (needs ``realtime``)."""
     out.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
     hub = free_port()

@@ -537,6 +537,7 @@ def gateway(
     jumping samples (counted by reason), converts rotations to headings and publishes
     <fleet>/pose/<body>. The ros2 source reads each robot's pose_key of --deployment.
     """
+    # long: typer declares every option in the signature
     from stlfleet.mocap_gateway.gateway import FeedOptions, gateway_main
     from stlfleet.mocap_gateway.ros2 import PoseTopic
 
@@ -732,6 +733,7 @@ def run(
 
     Exits 1 if the run did not pass (as for `simulate`, or a process that failed).
     """
+    # long: typer declares every option in the signature
     import threading
 
     from stlfleet.launcher.run import run_fleet
