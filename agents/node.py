@@ -29,6 +29,10 @@ Late and lost messages:
 * a robot that mocap still sees but whose agent is not a live neighbour (it died, is cut off, or
   was never started) is avoided as a robot standing at its tracked position.
 
+A fleet stop (:class:`~protocol.messages.FleetStop`) bypasses everything else: from the first
+step that starts after it arrived until a resume, the agent commands zero, shares a plan of
+standing where it is and keeps its tasks (events ``halted`` / ``resumed``).
+
 Safety and deadlocks (``docs/method.md``): every robot motion capture sees goes to the planner's
 last safety layer (a live neighbour as one that shares the avoidance, any other extrapolated
 from its track); the tracked person is predicted from their pose track; the order L^i keeps
@@ -63,7 +67,17 @@ from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Predicate, Task
 from stlfleet.planner.tunnel import PredictedPath
 from stlfleet.protocol import events as ev
-from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose, Telemetry
+from stlfleet.protocol.messages import (
+    Ack,
+    Bid,
+    CmdVel,
+    FleetStop,
+    HumanCommand,
+    MValue,
+    Plan,
+    Pose,
+    Telemetry,
+)
 
 Message = Any
 NodeEvent = ev.RunEvent
@@ -178,6 +192,8 @@ class AgentNode:
         self.my_m = math.nan
         self.my_terms: dict[str, float] = {}
         self.outbox: list[NodeEvent] = []
+        self.halt: FleetStop | None = None  # the fleet stop in force (None: running)
+        self._halted_at = 0.0
 
     # -- events ------------------------------------------------------------------------------
     def emit(self, event: NodeEvent) -> None:
@@ -234,7 +250,17 @@ class AgentNode:
             self.seen_commands.add(msg.command_id)
             self.commands.append(msg)
 
+    def _on_stop(self, msg: FleetStop) -> None:
+        t = self.poses[self.body].t if self.body in self.poses else msg.t
+        if msg.stop and self.halt is None:
+            self.halt, self._halted_at = msg, t
+            self.emit(ev.Halted(t, self.agent_id, msg.command_id, msg.issuer))
+        elif not msg.stop and self.halt is not None:
+            self.halt = None
+            self.emit(ev.Resumed(t, self.agent_id, msg.command_id, max(0.0, t - self._halted_at)))
+
     _RECEIVE: ClassVar[dict[type, Callable[[AgentNode, Any], None]]] = {
+        FleetStop: _on_stop,
         Pose: _on_pose,
         MValue: _on_mvalue,
         Plan: _on_plan,
@@ -613,6 +639,8 @@ class AgentNode:
             m = {str(r.agent): r.m for r in ranking}
             self.emit(ev.PriorityChanged(t, self.agent_id, tuple(order), m))
         self.ranking = ranking
+        if self.halt is not None:
+            return out + self._halted_step(step, t)
         x, why = self.state(t)
         if x is None:
             self.emit(ev.Stopped(t, self.agent_id, why))
@@ -662,6 +690,24 @@ class AgentNode:
             )
         )
         return out
+
+    def _halted_step(self, step: int, t: float) -> list[Message]:
+        """A step under a fleet stop: zero command, a plan of standing at the last pose (so the
+        neighbours' tunnels keep avoiding it), telemetry ``halted``; the tasks stay as they are
+        and standing still is not taken for a deadlock."""
+        self.progress.reset()
+        self.blocked = False
+        zero = CmdVel(self.agent_id, t, step, tuple(0.0 for _ in range(self.planner.dynamics.nu)))
+        pose = self.poses.get(self.body)
+        if pose is None or not (math.isfinite(pose.x) and math.isfinite(pose.y)):
+            return [zero]
+        n = self.scenario.nmpc.horizon + 1
+        dt = self.scenario.nmpc.dt
+        plan = Plan(self.agent_id, step, t, dt, (float(pose.x),) * n, (float(pose.y),) * n)
+        m = float(self.my_m) if math.isfinite(self.my_m) else 1e12
+        delta = next((r.delta for r in self.ranking if r.agent == self.agent_id), 0)
+        tel = Telemetry(self.agent_id, step, t, "halted", 0.0, 0, 0.0, 0.0, delta, m)
+        return [zero, plan, tel]
 
     def _plan(self, t: float, x: np.ndarray, ranking: tuple[Rank, ...]) -> Any:
         """The planner's step with what this agent knows at ``t``: the plans of higher-priority

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:  # messages imports this module (AGENT_EVENTS are wire messages)
-    from stlfleet.protocol.messages import Ack, HumanCommand
+    from stlfleet.protocol.messages import Ack, FleetStop, HumanCommand
 
 
 class RecordError(ValueError):
@@ -350,6 +350,58 @@ class DroppedSlots(RunEvent):
         return f"{self.who} dropped CBF slots: {self.hard} hard, {self.soft} soft"
 
 
+@dataclass(frozen=True)
+class StopSent(RunEvent):
+    """A fleet stop (``stop`` True) or resume as a recorder saw it on the bus (``agent`` is
+    None): the one command that bypasses allocation."""
+
+    KIND: ClassVar[str] = "stop_sent"
+    CHANNEL: ClassVar[str] = "commands"
+    command_id: str
+    stop: bool
+    issuer: str = ""
+
+    @classmethod
+    def of(cls, msg: FleetStop) -> StopSent:
+        return cls(msg.t, None, msg.command_id, msg.stop, msg.issuer)
+
+    @property
+    def level(self) -> str:
+        return "WARN" if self.stop else "INFO"
+
+    def describe(self) -> str:
+        what = "STOP every robot" if self.stop else "resume"
+        return f"[{self.command_id}] {self.issuer or 'human'}: {what}"
+
+
+@dataclass(frozen=True)
+class Halted(RunEvent):
+    """The agent obeyed a fleet stop: it commands zero and holds its plan until resumed."""
+
+    KIND: ClassVar[str] = "halted"
+    CHANNEL: ClassVar[str] = "commands"
+    LEVEL: ClassVar[str] = "WARN"
+    command_id: str
+    issuer: str = ""
+
+    def describe(self) -> str:
+        by = f" by {self.issuer}" if self.issuer else ""
+        return f"[{self.command_id}] {self.who} halted{by}: zero command until resumed"
+
+
+@dataclass(frozen=True)
+class Resumed(RunEvent):
+    """The agent resumed after a fleet stop that held it for ``held`` s of mission time."""
+
+    KIND: ClassVar[str] = "resumed"
+    CHANNEL: ClassVar[str] = "commands"
+    command_id: str
+    held: float = 0.0
+
+    def describe(self) -> str:
+        return f"[{self.command_id}] {self.who} resumed after {self.held:.1f} s halted"
+
+
 AGENT_EVENTS: tuple[type[RunEvent], ...] = (
     NeighbourJoined,
     NeighbourLost,
@@ -365,11 +417,13 @@ AGENT_EVENTS: tuple[type[RunEvent], ...] = (
     Deadlock,
     DeadlockResolved,
     DroppedSlots,
+    Halted,
+    Resumed,
 )
 """The events an agent publishes on its ``event`` key (wire message types)."""
 
 EVENT_TYPES: dict[str, type[RunEvent]] = {
-    cls.KIND: cls for cls in (*AGENT_EVENTS, CommandSent, AckSeen)
+    cls.KIND: cls for cls in (*AGENT_EVENTS, CommandSent, AckSeen, StopSent)
 }
 """Every event kind → its class."""
 

@@ -13,6 +13,7 @@ Layout (``<fleet>`` defaults to ``stlfleet``, so several fleets can share one ne
     <fleet>/mocap/raw/<body>          raw mocap sample (sim / mocap system → gateway)
     <fleet>/pose/<body>               validated pose (gateway → agents)
     <fleet>/human/command             human text command (console → agents)
+    <fleet>/human/stop                fleet stop / resume (console, ``stlfleet stop`` → agents)
     <fleet>/clock                     lockstep mission clock (sim → all)
 
 Pure: no zenoh import; strings only.
@@ -172,6 +173,10 @@ class Keys:
     def human_command(self) -> str:
         """Human commands (console → agents)."""
         return f"{self.fleet}/human/command"
+
+    def stop(self) -> str:
+        """Fleet stop / resume (console or ``stlfleet stop`` → every agent)."""
+        return f"{self.fleet}/human/stop"
 
     def clock(self) -> str:
         """Lockstep mission clock (sim → all)."""

@@ -112,6 +112,20 @@ class HumanCommand:
 
 
 @dataclass(frozen=True)
+class FleetStop:
+    """Stop (``stop`` True) or resume (False) every robot of the fleet (console → agents).
+
+    The one command that bypasses allocation: every agent that hears it commands zero from its
+    next step on and holds its plan (it keeps its tasks and shares where it stands) until a
+    resume. ``t`` is the mission time the issuer stamped; ``command_id`` names it in the logs."""
+
+    command_id: str
+    t: float
+    stop: bool
+    issuer: str = "console"
+
+
+@dataclass(frozen=True)
 class Ack:
     """An agent's answer to a human command: accepted or not, why, and what it took on."""
 
@@ -188,6 +202,7 @@ MESSAGE_TYPES: dict[str, type] = {
         Plan,
         Bid,
         HumanCommand,
+        FleetStop,
         Ack,
         Telemetry,
         TaskList,

@@ -3,8 +3,8 @@ a message published on the wrong key, or claiming another sender than its key, i
 
 The reasons, as every process counts them: the codec's kinds (``malformed``, ``oversize``,
 ``unknown_version``, ...) for a payload that does not decode; ``wrong_key`` for a clock, pose,
-raw pose or human command on a key not its own; ``wrong_type`` for a message on a per-agent topic
-of another type; ``wrong_sender`` for a message of one agent on another agent's key;
+raw pose, human command or fleet stop on a key not its own; ``wrong_type`` for a message on a
+per-agent topic of another type; ``wrong_sender`` for a message of one agent on another agent's key;
 ``unknown_agent`` (counted by the sim and the console) for an agent the scenario does not have.
 :func:`check` names the reason, :func:`accept` also counts and logs it.
 """
@@ -22,6 +22,7 @@ from stlfleet.protocol.messages import (
     Bid,
     Clock,
     CmdVel,
+    FleetStop,
     HumanCommand,
     MValue,
     Plan,
@@ -68,6 +69,8 @@ def misrouted(keys: Keys, key: str, msg: Any) -> Refusal | None:
         if key == keys.human_command():
             return None
         return Refusal("wrong_key", "human command on another key")
+    if isinstance(msg, FleetStop):
+        return None if key == keys.stop() else Refusal("wrong_key", "fleet stop on another key")
     topic = keys.topic(key)
     expected = AGENT_TOPIC_TYPES.get(topic or "")
     if expected is None or not isinstance(msg, expected):

@@ -10,8 +10,18 @@ import pytest
 from stlfleet.agents.node import AgentNode, command_time
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.codec import decode, encode
-from stlfleet.protocol.events import Allocation, RunEvent, Stopped, TasksUpdated
-from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose
+from stlfleet.protocol.events import Allocation, Halted, Resumed, RunEvent, Stopped, TasksUpdated
+from stlfleet.protocol.messages import (
+    Ack,
+    Bid,
+    CmdVel,
+    FleetStop,
+    HumanCommand,
+    MValue,
+    Plan,
+    Pose,
+    Telemetry,
+)
 from tests.agents.paths import VINEYARD
 
 
@@ -209,3 +219,39 @@ def test_readiness_waits_for_bids_until_their_deadline(scenario) -> None:
     for j in (1, 3):
         node.receive(Bid(j, "hc2", 45.0, 1000.0 + j))
     assert node.readiness(450, 45.0).exchanged
+
+
+def test_fleet_stop_commands_zero_within_the_step_and_resume_plans_again(scenario) -> None:
+    node = node_at(scenario, 1)
+    tasks_before = node.planner.tasks.all()
+
+    def step(k: int, stop: FleetStop | None = None) -> list:
+        t = k * 0.1
+        feed_poses(node, t, START)
+        node.begin_step(k, t)
+        if stop is not None:  # arrives between the two halves of the step: obeyed in this one
+            node.receive(stop)
+        return node.finish_step(k, t)
+
+    moving = next(m for m in step(0) if isinstance(m, CmdVel))
+    assert any(abs(u) > 1e-3 for u in moving.u)  # it had somewhere to go
+    out = step(1, FleetStop("s1", 0.1, True, "test"))
+    cmd = next(m for m in out if isinstance(m, CmdVel))
+    plan = next(m for m in out if isinstance(m, Plan))
+    tel = next(m for m in out if isinstance(m, Telemetry))
+    assert cmd.u == (0.0, 0.0)
+    assert set(plan.xs) == {START["agent1"][0]} and set(plan.ys) == {START["agent1"][1]}
+    assert tel.status == "halted"
+    halted = [e for e in node.take_events() if isinstance(e, Halted)]
+    assert [(e.agent, e.command_id) for e in halted] == [(1, "s1")]
+    for k in range(2, 5):  # a repeated stop changes nothing; zero every step until resumed
+        out = step(k, FleetStop("s2", k * 0.1, True) if k == 3 else None)
+        assert next(m for m in out if isinstance(m, CmdVel)).u == (0.0, 0.0)
+    assert not [e for e in node.take_events() if isinstance(e, Halted)]
+    assert node.planner.tasks.all() == tasks_before  # plans held: no task dropped or moved
+    out = step(5, FleetStop("r1", 0.5, False))
+    resumed = [e for e in node.take_events() if isinstance(e, Resumed)]
+    assert len(resumed) == 1 and resumed[0].held == pytest.approx(0.4)
+    cmd = next(m for m in out if isinstance(m, CmdVel))
+    assert any(abs(u) > 1e-3 for u in cmd.u)
+    assert next(m for m in out if isinstance(m, Telemetry)).status != "halted"
