@@ -118,7 +118,8 @@ class AgentDriver:
     def start(self) -> None:
         """Subscribe to the agent's inputs, watch presence, declare its token, publish its tasks."""
         k = self.keys
-        for expr in (k.poses(), k.mvalues(), k.plans(), k.bids(), k.human_command(), k.clock()):
+        inputs = (k.poses(), k.mvalues(), k.plans(), k.bids(), k.human_command(), k.stop())
+        for expr in (*inputs, k.clock()):
             self.bus.subscribe(expr, self.inbox.handler)
         self.bus.watch_liveliness(k.alive_agents(), self._on_presence)
         self.bus.declare_token(k.alive_agent(self.agent_id))

@@ -55,7 +55,7 @@ __all__ = [
     "toolbar_text",
 ]
 
-INSPECTION_COMMANDS: tuple[str, ...] = ("status", "tasks", "help", "quit", "exit")
+INSPECTION_COMMANDS: tuple[str, ...] = ("status", "tasks", "stop", "resume", "help", "quit", "exit")
 """Words of the console itself (not sent to the fleet)."""
 
 
@@ -558,7 +558,7 @@ A command is: SUBJECT TASK [within N s | for N s] [now | later | at T s]   (sect
 """
 
 _GRAMMAR_TAIL = """
-Console commands: status · tasks AGENT · help [topic] · quit / exit / Ctrl-D
+Console commands: status · tasks AGENT · stop · resume · help [topic] · quit / exit / Ctrl-D
 Tab completes words; up/down walk the history. Topics: """
 
 
@@ -603,6 +603,9 @@ HELP_TOPICS: dict[str, str] = {
     "brake, yielding in a deadlock, solve time, fallbacks, hard-constraint violations with the "
     "last reason), each agent's tasks with CBF values; met = CBF ≥ 0 for an engaged task.",
     "tasks": "tasks AGENT: every task of the agent (standing hard ones too), windows, CBF, met.",
+    "stop": "stop: every robot commands zero from its next step and holds its plan (tasks kept) "
+    "until 'resume'; the one command that bypasses allocation. Also: stlfleet stop [--resume].",
+    "resume": "resume: the robots plan and move again after a 'stop'.",
     "help": "help [topic]: this text, or one topic.",
     "quit": "quit / exit / Ctrl-D: leave the console (the fleet goes on).",
 }
@@ -643,6 +646,8 @@ def toolbar_text(state: FleetState, tracker: CommandTracker | None = None) -> st
     broken = [a for a, tel in latest if tel.status == "hard_violation"]
     if broken:
         parts.append(f"HARD VIOLATION: agent{'s' if len(broken) > 1 else ''} {_ids(broken)}")
+    if state.halted:
+        parts.append(f"STOPPED: {_ids(state.halted)} (type 'resume')")
     braking = [a for a, tel in latest if tel.safety == "brake"]
     if braking:
         parts.append(f"braking: {_ids(braking)}")

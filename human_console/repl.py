@@ -48,6 +48,7 @@ from stlfleet.human_console.state import (
     AllocationNotice,
     CommandTracker,
     FleetState,
+    HaltNotice,
     LiveNotice,
     MissionOverNotice,
     Notice,
@@ -58,7 +59,7 @@ from stlfleet.human_console.state import (
 from stlfleet.planner.commands import CommandError, completions
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import Ack, HumanCommand
+from stlfleet.protocol.messages import Ack, FleetStop, HumanCommand
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 from stlfleet.runtime import STOP_SIGNALS, stop_on_signals
 
@@ -105,8 +106,10 @@ class ConsoleApp:
         *,
         issuer: str = "console",
         echo_input: bool = False,
+        publish_stop: Callable[[FleetStop], None] | None = None,
     ) -> None:
         self.scenario = scenario
+        self.publish_stop = publish_stop
         self.state = state
         self.tracker = tracker
         self.publish = publish
@@ -178,7 +181,15 @@ class ConsoleApp:
         self.print(render.render_tasks(self.state, int(m.group(1))))
         return True
 
+    def _stop(self, rest: str) -> bool | None:
+        return None if rest else self.send_stop(True)
+
+    def _resume(self, rest: str) -> bool | None:
+        return None if rest else self.send_stop(False)
+
     _COMMANDS: ClassVar[dict[str, Callable[[ConsoleApp, str], bool | None]]] = {
+        "stop": _stop,
+        "resume": _resume,
         "quit": _quit,
         "exit": _quit,
         "help": _help,
@@ -201,6 +212,26 @@ class ConsoleApp:
         self.print(render.render_understood(understood, command_id), soft_wrap=True)
         self.publish(msg)
         return sent
+
+    def send_stop(self, stop: bool) -> bool:
+        """Publish a fleet stop (``stop``) or resume to every agent, past allocation."""
+        what = "stop" if stop else "resume"
+        if self.publish_stop is None:
+            self.print(f"{what}: this console cannot send fleet stops (no stop key)")
+            return True
+        self._count += 1
+        command_id = f"{self.issuer}-{self._session}-{what}{self._count}"
+        t = self.state.mission_time() or 0.0
+        self.publish_stop(FleetStop(command_id, t, stop, self.issuer))
+        live = ", ".join(map(str, self.state.live)) or "none"
+        if stop:
+            self.print(
+                f"[{command_id}] STOP sent at t={t:.1f} s: every robot commands zero and holds "
+                f"its plan until 'resume' (live agents: {live})"
+            )
+        else:
+            self.print(f"[{command_id}] resume sent at t={t:.1f} s (live agents: {live})")
+        return True
 
     # -- answers -----------------------------------------------------------------------------
 
@@ -241,6 +272,9 @@ class ConsoleApp:
     def _on_safety(self, notice: SafetyNotice) -> None:
         self.print(render.render_safety(notice), soft_wrap=True)
 
+    def _on_halt(self, notice: HaltNotice) -> None:
+        self.print(notice.event.describe(), soft_wrap=True)
+
     def _on_mission_over(self, notice: MissionOverNotice) -> None:
         self.print(f"mission over at t={notice.t:.1f} s (the fleet clock stopped)")
 
@@ -250,6 +284,7 @@ class ConsoleApp:
         LiveNotice: _on_live,
         SafetyNotice: _on_safety,
         MissionOverNotice: _on_mission_over,
+        HaltNotice: _on_halt,
     }
 
     def _flush(self, sent: SentCommand) -> None:
@@ -554,6 +589,7 @@ def console_main(
             lambda msg: bus.publish(keys.human_command(), msg),
             out,
             echo_input=stdin_mode,
+            publish_stop=lambda msg: bus.publish(keys.stop(), msg),
         )
         link = FleetLink(bus, keys, state, app)
         app.quiet_live = True

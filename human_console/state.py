@@ -51,7 +51,9 @@ from stlfleet.protocol.events import (
     Allocation,
     Deadlock,
     DeadlockResolved,
+    Halted,
     HardViolation,
+    Resumed,
     RunEvent,
     SafetyBrake,
 )
@@ -67,6 +69,7 @@ __all__ = [
     "AllocationNotice",
     "CommandTracker",
     "FleetState",
+    "HaltNotice",
     "LiveNotice",
     "MissionOverNotice",
     "Notice",
@@ -156,6 +159,13 @@ class MissionOverNotice:
 
 
 @dataclass(frozen=True)
+class HaltNotice:
+    """An agent obeyed a fleet stop (:class:`~protocol.events.Halted`) or resumed."""
+
+    event: Halted | Resumed
+
+
+@dataclass(frozen=True)
 class SafetyNotice:
     """A safety event of one agent (a type in :data:`SAFETY_EVENTS`); ``suppressed`` counts the
     events of the same agent and kind not told since the last one."""
@@ -176,7 +186,9 @@ class SafetyNotice:
         return self.event.kind
 
 
-Notice = AckNotice | AllocationNotice | LiveNotice | MissionOverNotice | SafetyNotice
+Notice = (
+    AckNotice | AllocationNotice | LiveNotice | MissionOverNotice | SafetyNotice | HaltNotice
+)
 
 
 def _scenario_tasks(scenario: Scenario, agent_id: int) -> tuple[Task, ...]:
@@ -230,6 +242,7 @@ class FleetState:
         self._allocations: dict[str, dict[int, Allocation]] = {}
         self._safety_told: dict[tuple[int, str], float] = {}
         self._safety_suppressed: dict[tuple[int, str], int] = {}
+        self._halted: set[int] = set()
         self.drops = DropCounter()
 
     # -- feeding -----------------------------------------------------------------------------
@@ -336,6 +349,10 @@ class FleetState:
     def _on_event(self, msg: RunEvent) -> list[Notice]:
         if isinstance(msg, SAFETY_EVENTS):
             return self._on_safety_event(msg)
+        if isinstance(msg, Halted | Resumed) and msg.agent is not None:
+            with self._lock:
+                (self._halted.add if isinstance(msg, Halted) else self._halted.discard)(msg.agent)
+            return [HaltNotice(msg)]
         if not isinstance(msg, Allocation) or msg.agent is None:
             return []
         with self._lock:
@@ -360,6 +377,12 @@ class FleetState:
         """Agents whose liveliness token is present, by id."""
         with self._lock:
             return tuple(sorted(self._live))
+
+    @property
+    def halted(self) -> tuple[int, ...]:
+        """Agents that said they are halted by a fleet stop (and have not resumed), by id."""
+        with self._lock:
+            return tuple(sorted(self._halted))
 
     def is_live(self, agent: int) -> bool:
         with self._lock:

@@ -12,11 +12,12 @@ from typing import Any, ClassVar
 
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.codec import DropCounter
-from stlfleet.protocol.events import AGENT_EVENTS, AckSeen, CommandSent, RunEvent
+from stlfleet.protocol.events import AGENT_EVENTS, AckSeen, CommandSent, RunEvent, StopSent
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import (
     Ack,
     Clock,
+    FleetStop,
     HumanCommand,
     Pose,
     TaskList,
@@ -57,6 +58,7 @@ class FleetRecorder:
             keys.acks(),
             keys.all_tasks(),
             keys.human_command(),
+            keys.stop(),
             keys.clock(),
             *((keys.plans(), keys.bids()) if rrd is not None else ()),
         ):
@@ -106,6 +108,9 @@ class FleetRecorder:
     def _on_command(self, msg: HumanCommand) -> None:
         self.rec.event(CommandSent.of(msg))
 
+    def _on_stop(self, msg: FleetStop) -> None:
+        self.rec.event(replace(StopSent.of(msg), wall=time.time()))
+
     def _on_clock(self, msg: Clock) -> None:
         self.clock = msg
 
@@ -115,6 +120,7 @@ class FleetRecorder:
         Ack: _on_ack,
         TaskList: _on_tasks,
         HumanCommand: _on_command,
+        FleetStop: _on_stop,
         Clock: _on_clock,
         **dict.fromkeys(AGENT_EVENTS, _on_event),
     }

@@ -24,14 +24,17 @@ from stlfleet.protocol.events import (
     DeadlockResolved,
     DroppedSlots,
     Fallback,
+    Halted,
     HardViolation,
     NeighbourJoined,
     NeighbourLost,
     PriorityChanged,
     RecordError,
+    Resumed,
     RunEvent,
     SafetyBrake,
     Stopped,
+    StopSent,
     TasksUpdated,
     format_bids,
     from_record,
@@ -105,6 +108,12 @@ SAMPLES: dict[type[RunEvent], tuple[RunEvent, str]] = {
     ),
     DeadlockResolved: (DeadlockResolved(53.0, 1, 1), "agent 1 deadlock resolved (agent 1 yielded)"),
     DroppedSlots: (DroppedSlots(6.0, 3, 2, 5), "agent 3 dropped CBF slots: 2 hard, 5 soft"),
+    StopSent: (StopSent(60.0, None, "s1", True, "console"), "[s1] console: STOP every robot"),
+    Halted: (
+        Halted(60.1, 2, "s1", "console"),
+        "[s1] agent 2 halted by console: zero command until resumed",
+    ),
+    Resumed: (Resumed(70.1, 2, "r1", 10.0), "[r1] agent 2 resumed after 10.0 s halted"),
 }
 
 LEVELS = {
@@ -117,12 +126,14 @@ LEVELS = {
     SafetyBrake: "WARN",
     Deadlock: "WARN",
     DroppedSlots: "WARN",
+    StopSent: "WARN",
+    Halted: "WARN",
 }
 
 
 def test_the_samples_cover_every_kind() -> None:
     assert set(SAMPLES) == set(EVENT_TYPES.values())
-    assert set(AGENT_EVENTS) == set(EVENT_TYPES.values()) - {CommandSent, AckSeen}
+    assert set(AGENT_EVENTS) == set(EVENT_TYPES.values()) - {CommandSent, AckSeen, StopSent}
     assert all(EVENT_TYPES[cls.KIND] is cls for cls in SAMPLES)
 
 
@@ -133,6 +144,7 @@ def test_describe_level_and_channel_of_each_kind(cls: type[RunEvent]) -> None:
     assert event.level == LEVELS.get(cls, "INFO")
     assert event.kind == cls.KIND
     commands = {CommandSent, CommandUnderstood, CommandRejected, Allocation, TasksUpdated, AckSeen}
+    commands |= {StopSent, Halted, Resumed}
     assert event.channel == ("commands" if cls in commands else "events")
 
 

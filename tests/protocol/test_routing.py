@@ -93,3 +93,21 @@ def test_a_malformed_event_body_is_dropped_with_its_reason(
     assert "'detail'" in details[("unknown_field", key)]
     assert "HardViolation.t" in details[("non_finite", key)]
     assert len(caplog.records) == 4 and all(key in r.getMessage() for r in caplog.records)
+
+
+def test_a_fleet_stop_round_trips_and_is_only_taken_from_the_stop_key() -> None:
+    from stlfleet.protocol.codec import decode, encode
+
+    keys = Keys("f")
+    stop = messages.FleetStop("console-ab-stop1", 61.5, True, "console")
+    wire = encode(stop)
+    assert msgpack.unpackb(wire)["type"] == "FleetStop"
+    assert decode(wire) == stop and decode(encode(messages.FleetStop("r", 0, False))).stop is False
+    drops = DropCounter()
+    assert accept(keys, "f/human/stop", wire, drops) == stop
+    assert accept(keys, "f/human/command", wire, drops) is None
+    assert drops.counts() == {("wrong_key", "f/human/command"): 1}
+    body = msgpack.unpackb(wire)
+    body["body"]["stop"] = "yes"  # not a bool: dropped with the field named, never raised
+    assert accept(keys, "f/human/stop", msgpack.packb(body), drops) is None
+    assert drops.counts()[("wrong_type", "f/human/stop")] == 1
