@@ -586,6 +586,77 @@ def console_cmd(
 
 
 @app.command()
+def stop(
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Let the robots go on after a stop.")
+    ] = False,
+    wait: Annotated[
+        float, typer.Option(help="Wait this long (s) for the agents, and for them to obey.")
+    ] = 5.0,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+) -> None:
+    """Stop every robot of a running fleet now (zero command, plans held), or --resume.
+
+    The one command that bypasses allocation, the same as the console's `stop` / `resume`.
+    Exits 0 once every live agent's steps show it obeys, 1 if one did not within --wait s or
+    no agent is live (then nothing is sent).
+    """
+    from stlfleet.human_console.stop import stop_main
+
+    transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
+    raise typer.Exit(
+        stop_main(fleet=fleet, transport=transport, resume=resume, wait=wait, out=typer.echo)
+    )
+
+
+@app.command()
+def clock(
+    scenario: ScenarioOpt,
+    steps: Annotated[
+        int | None, typer.Option(help="Ticks to publish (default: the scenario's duration).")
+    ] = None,
+    open_ended: Annotated[
+        bool, typer.Option("--open-ended", help="Run until stopped (Ctrl-C), not for --steps.")
+    ] = False,
+    wait_agents: Annotated[
+        float, typer.Option(help="Wait this long (s) for every scenario agent before step 0.")
+    ] = 30.0,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+) -> None:
+    """Publish the fleet clock in real time (<fleet>/clock) when no simulator runs: real robots.
+
+    Ticks every Δt of the scenario from a fixed start (no drift; late ticks are skipped, not
+    bunched), then announces the end of the mission (also on Ctrl-C or SIGTERM).
+    """
+    from stlfleet.sim.clock import clock_main
+
+    sc = _load(scenario)
+    if steps is not None and open_ended:
+        console.print("[red]give at most one of --steps N or --open-ended[/red]")
+        raise typer.Exit(2)
+    raise typer.Exit(
+        clock_main(
+            sc,
+            fleet=fleet,
+            transport=_transport(connect, listen, no_multicast, zenoh_config, lease_ms),
+            steps=steps,
+            open_ended=open_ended,
+            wait_agents=wait_agents,
+        )
+    )
+
+
+@app.command()
 def run(
     scenario: Annotated[
         Path, typer.Argument(help=SCENARIO_HELP, parser=_scenario_path, metavar="SCENARIO")
