@@ -54,9 +54,13 @@ def stop_main(
             msg = accept(keys, key, payload, drops)
             if isinstance(msg, Clock):
                 clock = msg
-            elif isinstance(msg, Telemetry) and sent_at is not None:
-                if (msg.status == "halted") != resume and msg.agent not in obeyed:
-                    obeyed[msg.agent] = msg.t
+            elif (
+                isinstance(msg, Telemetry)
+                and sent_at is not None
+                and (msg.status == "halted") != resume
+                and msg.agent not in obeyed
+            ):
+                obeyed[msg.agent] = msg.t
 
     with ZenohBus(transport) as bus:
         bus.subscribe(keys.telemetries(), inbox.handler)

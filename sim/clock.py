@@ -108,7 +108,8 @@ def run_clock(
         if due > k:  # late by a whole step or more: send the newest, not a burst
             skipped += due - k
             if skipped == due - k:
-                log.warning("clock: %.3f s behind real time; skipping ticks", now() - schedule.wall(k))
+                behind = now() - schedule.wall(k)
+                log.warning("clock: %.3f s behind real time; skipping ticks", behind)
             k = due
         publish(Clock(k * schedule.dt, k, schedule.dt, lockstep=False))
         sent += 1
