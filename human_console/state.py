@@ -186,9 +186,7 @@ class SafetyNotice:
         return self.event.kind
 
 
-Notice = (
-    AckNotice | AllocationNotice | LiveNotice | MissionOverNotice | SafetyNotice | HaltNotice
-)
+Notice = AckNotice | AllocationNotice | LiveNotice | MissionOverNotice | SafetyNotice | HaltNotice
 
 
 def _scenario_tasks(scenario: Scenario, agent_id: int) -> tuple[Task, ...]:
