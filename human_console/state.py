@@ -14,7 +14,9 @@ filtered and braked commands), and the acknowledgements and allocation events
 planner's parser and Table II mapping (:mod:`planner.commands`), then the live fleet (the
 addressed agents must be live, "my position" needs a fresh human pose, a goal must be clear
 of the obstacles and reachable), then the windows in *mission* time by the priority rules of
-section IV (:func:`planner.allocation.shift_for`).
+section IV (:func:`planner.allocation.shift_for`), and last the mission: a soft task whose
+window ends after the mission ends is refused (it cannot be met), and a goal no taker can reach
+by its deadline at top speed, straight-line, is warned about.
 :class:`CommandTracker` follows a sent command until every live agent answered or the
 acknowledgement timeout passed.
 """
@@ -42,6 +44,7 @@ from stlfleet.planner.commands import (
     command_tasks,
     parse_command,
 )
+from stlfleet.planner.dynamics import make_dynamics
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Task
 from stlfleet.planner.validation import place_problem, unreachable_reason
@@ -213,8 +216,11 @@ class FleetState:
         keys: Keys | None = None,
         human_max_age: float = HUMAN_MAX_AGE,
         now: Callable[[], float] = time.monotonic,
+        mission_end: float | None = None,
     ) -> None:
         self.scenario = scenario
+        self.mission_end = scenario.duration if mission_end is None else mission_end
+        """Mission time (s) the mission ends at (∞: open-ended): no soft task may end later."""
         self.keys = keys or Keys()
         self.human_max_age = human_max_age
         self.human_body = scenario.human.body if scenario.human is not None else "human"
@@ -652,6 +658,9 @@ def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
         shift = shift_for(prio.kind, prio.time, t_h, state.tasks(a).soft, ht.duration)
         starts[a] = shift.start
     placed = _place(ht.soft, takers, starts) + _place(ht.hard, live, starts)
+    _check_mission_end(text, parsed, placed, state.mission_end)
+    notes = _notes(parsed, scenario, state, ht, live, takers, human, t_now)
+    notes += _speed_warnings(placed, scenario, state, t_h)
     return Understood(
         text=text,
         parsed=parsed,
@@ -662,9 +671,66 @@ def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
         receivers=live,
         starts=starts,
         placed=tuple(placed),
-        notes=_notes(parsed, scenario, state, ht, live, takers, human, t_now),
+        notes=notes,
         clock_known=t_now is not None,
     )
+
+
+_WHEN_WORDS = re.compile(r"\b(within|for|later|at|now)\b", re.I)
+
+
+def _check_mission_end(
+    text: str, parsed: ParsedCommand, placed: Sequence[PlacedTask], end: float
+) -> None:
+    """CommandError when a soft task of the command would end after the mission does: it could
+    not be met, and the run would fail on it. The caret goes under the words that set the
+    window (``within``, ``later``, ``at``), or the task."""
+    if not math.isfinite(end):
+        return
+    late = [p for p in placed if not p.task.hard and p.task.b > end + 1e-9]
+    if not late:
+        return
+    first = late[0]
+    who = ", ".join(map(str, first.agents))
+    words = list(_WHEN_WORDS.finditer(text))
+    atoms = parsed.atoms()
+    pos = words[0].start() if words else (atoms[0].start if atoms else 0)
+    raise CommandError(
+        f"{first.describe()} for agent{'s' if len(first.agents) > 1 else ''} {who} ends at "
+        f"t={first.task.b:g} s, after the mission ends at t={end:g} s: it cannot be met",
+        text,
+        pos,
+        "give it a shorter window ('within N s'), 'now' instead of 'later', an earlier 'at T s', "
+        "or run a longer mission; nothing was sent",
+    )
+
+
+def _speed_warnings(
+    placed: Sequence[PlacedTask], scenario: Scenario, state: FleetState, t_h: float
+) -> tuple[str, ...]:
+    """Warnings for reach tasks whose goal no receiving agent can get to by the deadline even
+    driving straight at top speed (the deadline is b for F, a for G: in the disc all window)."""
+    out: list[str] = []
+    for p in placed:
+        task = p.task
+        if task.hard or task.predicate.kind != "reach":
+            continue
+        deadline = task.b if task.op == "F" else task.a
+        need = {}
+        for a in p.agents:
+            spec = scenario.agent(a)
+            speed = make_dynamics(spec.dynamics, spec.u_max).max_speed
+            x, y = _position(scenario, state, a)
+            gap = max(0.0, math.dist((x, y), task.predicate.center) - task.predicate.radius)
+            need[a] = (gap / speed if speed > 0 else math.inf, gap, speed)
+        if need and all(t_h + n[0] > deadline + 1e-9 for n in need.values()):
+            a, (secs, gap, speed) = min(need.items(), key=lambda kv: kv[1][0])
+            out.append(
+                f"warning: {task.describe()} cannot be reached in time: agent {a} is {gap:.2f} m "
+                f"from it, {secs:.1f} s at top speed {speed:g} m/s, but it must be there by "
+                f"t={deadline:g} s ({max(0.0, deadline - t_h):.1f} s from now)"
+            )
+    return tuple(out)
 
 
 def _check_live(text: str, parsed: ParsedCommand, live: tuple[int, ...]) -> None:

@@ -73,6 +73,28 @@ class Child:
 
 
 @dataclass(frozen=True)
+class JoinInfo:
+    """How another process joins a running fleet: its prefix and the launcher's endpoint."""
+
+    fleet: str
+    endpoint: str
+    scenario: Path
+
+    def args(self) -> str:
+        """The network options of a process that joins (``--fleet … --connect …``)."""
+        return f"--fleet {self.fleet} --connect {self.endpoint} --no-multicast"
+
+    def commands(self) -> dict[str, str]:
+        """Ready command lines: the console, the live viewer and the fleet stop."""
+        sc = f"-s {self.scenario}"
+        return {
+            "console": f"stlfleet console {sc} {self.args()}",
+            "view": f"stlfleet view {sc} --spawn {self.args()}",
+            "stop": f"stlfleet stop {self.args()}",
+        }
+
+
+@dataclass(frozen=True)
 class Placement:
     """Where a process runs: a Linux network namespace (None: the launcher's) and the address
     it listens on there. Namespaces let one machine stand in for several hosts."""
@@ -92,8 +114,10 @@ def plan_children(
     placements: dict[str, Placement] | None = None,
     record: bool = True,
     live_view: bool = False,
+    scripted: bool = True,
 ) -> list[Child]:
-    """The processes of a run; each listens on its own port and dials the launcher (``hub``)."""
+    """The processes of a run; each listens on its own port and dials the launcher (``hub``).
+    ``scripted``: a console process sends the scenario's scripted commands."""
     placements = placements or {}
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -121,7 +145,8 @@ def plan_children(
     sc = ["--scenario", str(scenario_path)]
     kids = [child(f"agent{a.id}", ["agent", "--id", str(a.id), *sc]) for a in scenario.agents]
     kids.append(child("gateway", ["gateway", *sc, "--source", "sim"]))
-    kids.append(child("console", ["console", *sc, "--from-scenario"]))
+    if scripted:
+        kids.append(child("console", ["console", *sc, "--from-scenario"]))
     if live_view:  # the recording itself is written by the launcher, from the first step
         kids.append(child("viewer", ["view", *sc, "--spawn"]))
     sim = ["sim", *sc, "--mode", "realtime" if realtime else "lockstep", "--wait-gateway", "30"]
@@ -227,6 +252,9 @@ def run_fleet(
     on_start: Callable[[list[Child]], None] | None = None,
     record: bool = True,
     live_view: bool = False,
+    hub_port: int | None = None,
+    scripted: bool = True,
+    on_ready: Callable[[JoinInfo], None] | None = None,
 ) -> dict[str, Any]:
     """Run the scenario as a distributed fleet; returns the summary (also in ``out``).
 
@@ -236,11 +264,14 @@ def run_fleet(
     the hooks fault-injection runs use. An agent process that dies does not end the run (the
     others must carry on), nor does the viewer; the simulator, gateway or console dying does.
     With ``record`` the launcher writes ``out/run.rrd`` for Rerun; ``live_view`` also starts a
-    viewer process that opens Rerun live.
+    viewer process that opens Rerun live. ``hub_port`` is the launcher's port (default: a free
+    one); ``scripted`` sends the scenario's scripted commands; ``on_ready`` gets the
+    :class:`JoinInfo` (fleet prefix, endpoint) once the launcher listens, before any process
+    starts, so a person can join.
     """
     out.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
-    hub = free_port()
+    hub = hub_port or free_port()
     stop = stop or threading.Event()
     n_steps = scenario.steps if steps is None else steps
     opts = TransportOptions(listen=(f"tcp/{hub_ip}:{hub}",), multicast_scouting=False)
@@ -257,6 +288,7 @@ def run_fleet(
         placements,
         record,
         live_view,
+        scripted,
     )
     for kid in kids:
         kid.argv += (extra_args or {}).get(kid.name, [])
@@ -265,6 +297,8 @@ def run_fleet(
             scenario, bus, Keys(fleet), RunRecorder(out), rrd=out / "run.rrd" if record else None
         )
         watch = _Supervisor(kids, env, delays or {}, on_start, out / "logs")
+        if on_ready is not None:
+            on_ready(JoinInfo(fleet, f"tcp/{hub_ip}:{hub}", scenario_path))
         try:
             failed = watch.run(rec, stop, n_steps, progress, startup_timeout)
             time.sleep(0.3)  # let the last telemetry and task lists arrive

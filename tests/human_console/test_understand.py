@@ -294,3 +294,41 @@ def test_the_human_position_is_the_latest_fresh_pose() -> None:
     u = understand("agent 2 follow me now", SC, state)
     assert u.human == (3.2, 4.0)
     assert u.human_tasks.soft[0].predicate.center == (3.2, 4.0)
+
+
+# --- the mission's end and top speed ---------------------------------------------------------
+
+
+def test_a_soft_window_ending_after_the_mission_is_refused_with_where_and_why() -> None:
+    err = reject("agent 3 go to shelf 4 at 160 s")
+    assert "ends at t=175 s, after the mission ends at t=170 s" in err.message
+    assert "cannot be met" in err.message and "nothing was sent" in err.hint
+    assert err.position == len("agent 3 go to shelf 4 ") == caret_column(err)
+    # the same at a time that fits, or in an open-ended mission, goes through
+    state, _ = make_state()
+    assert understand("agent 3 go to shelf 4 at 150 s", SC, state).placed
+    state.mission_end = float("inf")
+    assert understand("agent 3 go to shelf 4 at 160 s", SC, state).placed
+
+
+def test_later_windows_are_checked_against_the_mission_end_per_taker() -> None:
+    state, _ = make_state(t=160.0)
+    err = reject("one agent follow me later", t=160.0)
+    assert "after the mission ends at t=170 s" in err.message
+    assert err.position == len("one agent follow me ") == caret_column(err)
+    state.mission_end = 200.0
+    assert understand("one agent follow me later", SC, state).placed
+
+
+def test_a_goal_out_of_reach_at_top_speed_is_warned_about_but_sent() -> None:
+    state, _ = make_state()
+    u = understand("agent 1 go to shelf 4 within 2 s", SC, state)
+    warn = [n for n in u.notes if n.startswith("warning:")]
+    assert len(warn) == 1 and "cannot be reached in time: agent 1 is 3." in warn[0]
+    assert "at top speed 0.5 m/s" in warn[0] and "by t=47 s" in warn[0]
+    u = understand("agent 1 go to shelf 4 within 20 s", SC, state)
+    assert not [n for n in u.notes if n.startswith("warning:")]
+    assert (
+        "warning: F[45,47]"
+        in render_understood(understand("agent 1 go to shelf 4 within 2 s", SC, state), "c1").plain
+    )
