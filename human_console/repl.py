@@ -563,6 +563,8 @@ def console_main(
     history_path: str | Path | None = None,
     input_stream: TextIO | None = None,
     output: TextIO | None = None,
+    mission_end: float | None = None,
+    settle: float | None = None,
 ) -> int:
     """Run the interactive console of ``scenario`` (or, with ``stdin_mode``, read commands from
     standard input) against fleet ``fleet`` on Zenoh (``transport``) until quit / Ctrl-D / end of
@@ -571,13 +573,15 @@ def console_main(
     ``ack_timeout``: seconds to wait for each live addressed agent's Ack before warning.
     ``history_path``: the REPL's history file (default :func:`default_history_path`).
     ``input_stream`` / ``output``: for ``stdin_mode``, what to read and where to print (default
-    sys.stdin / sys.stdout). Returns 0, or in ``stdin_mode`` 1 if a line was rejected or an
+    sys.stdin / sys.stdout). ``mission_end``: mission time (s) the mission ends at (default the
+    scenario's duration, ∞ for an open-ended one): a soft task ending later is refused.
+    ``settle``: how long (s) to wait for the fleet's picture at start. Returns 0, or in ``stdin_mode`` 1 if a line was rejected or an
     addressed agent rejected a command or did not answer. Raises ValueError for a bad
     ``ack_timeout``.
     """
     keys = Keys(fleet)
     stop = stop if stop is not None else threading.Event()
-    state = FleetState(scenario, keys=keys)
+    state = FleetState(scenario, keys=keys, mission_end=mission_end)
     tracker = CommandTracker(ack_timeout)
     out = _make_console(output)
     signals = _stop_signals(stdin_mode)
@@ -595,7 +599,8 @@ def console_main(
         app.quiet_live = True
         link.start()
         try:
-            _settle(state, bus, SETTLE_STDIN if stdin_mode else SETTLE_REPL, stop)
+            wait = settle if settle is not None else SETTLE_STDIN if stdin_mode else SETTLE_REPL
+            _settle(state, bus, wait, stop)
             app.print(app.connected_summary(), soft_wrap=True)
             if not bus.peers():
                 app.print(

@@ -79,6 +79,8 @@ class JoinInfo:
     fleet: str
     endpoint: str
     scenario: Path
+    mission_end: float | None = None
+    """Mission time (s) the run ends at; None: open-ended."""
 
     def args(self) -> str:
         """The network options of a process that joins (``--fleet … --connect …``)."""
@@ -87,8 +89,9 @@ class JoinInfo:
     def commands(self) -> dict[str, str]:
         """Ready command lines: the console, the live viewer and the fleet stop."""
         sc = f"-s {self.scenario}"
+        end = f" --mission-end {self.mission_end:g}" if self.mission_end is not None else ""
         return {
-            "console": f"stlfleet console {sc} {self.args()}",
+            "console": f"stlfleet console {sc} {self.args()}{end}",
             "view": f"stlfleet view {sc} --spawn {self.args()}",
             "stop": f"stlfleet stop {self.args()}",
         }
@@ -298,7 +301,8 @@ def run_fleet(
         )
         watch = _Supervisor(kids, env, delays or {}, on_start, out / "logs")
         if on_ready is not None:
-            on_ready(JoinInfo(fleet, f"tcp/{hub_ip}:{hub}", scenario_path))
+            end = n_steps * scenario.nmpc.dt
+            on_ready(JoinInfo(fleet, f"tcp/{hub_ip}:{hub}", scenario_path, end))
         try:
             failed = watch.run(rec, stop, n_steps, progress, startup_timeout)
             time.sleep(0.3)  # let the last telemetry and task lists arrive

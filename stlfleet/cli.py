@@ -14,7 +14,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 if TYPE_CHECKING:
-    from stlfleet.launcher.run import Placement
+    from stlfleet.launcher.run import JoinInfo, Placement
     from stlfleet.planner.scenario import Scenario
     from stlfleet.protocol.transport import TransportOptions
 
@@ -531,6 +531,13 @@ def console_cmd(
     history: Annotated[
         Path | None, typer.Option(help="History file of the interactive console.")
     ] = None,
+    mission_end: Annotated[
+        float | None,
+        typer.Option(
+            help="Mission time (s) the mission ends at: a task ending later is refused "
+            "(default: the scenario's duration; inf: open-ended)."
+        ),
+    ] = None,
     fleet: FleetOpt = "stlfleet",
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
@@ -567,6 +574,7 @@ def console_cmd(
                 stdin_mode=stdin,
                 ack_timeout=ack_timeout,
                 history_path=history,
+                mission_end=mission_end,
             )
         except ValueError as exc:  # a bad --ack-timeout, refused before anything is opened
             console.print(f"[red]console error[/red] {exc}")
@@ -685,11 +693,33 @@ def run(
             "agent1=host-a:10.0.0.11 (repeatable; NAME is agentN, sim, gateway or console)."
         ),
     ] = None,
+    fleet: Annotated[
+        str | None, typer.Option(help="Fleet prefix (default: a new one per run, printed).")
+    ] = None,
+    port: Annotated[
+        int | None, typer.Option(help="Port the launcher listens on (default: a free one).")
+    ] = None,
+    with_console: Annotated[
+        bool,
+        typer.Option(
+            "--console",
+            help="The interactive console in the foreground; progress goes to OUT/logs/run.log.",
+        ),
+    ] = False,
+    scripted: Annotated[
+        bool | None,
+        typer.Option(
+            "--scripted/--no-scripted",
+            help="Send the scenario's scripted commands (default: yes, but not with --console).",
+        ),
+    ] = None,
 ) -> None:
     """Run the whole fleet as separate processes over Zenoh on this machine.
 
     Starts sim, gateway, one process per agent and the scripted commands, and records the same
-    artefacts as `simulate` plus every process's log.
+    artefacts as `simulate` plus every process's log. Prints how to join the running fleet: the
+    `stlfleet console` / `view` / `stop` command lines with its prefix and endpoint. With
+    --console the interactive console takes the terminal (quit ends the mission).
 
     Exits 1 if the run did not pass (as for `simulate`, or a process that failed).
     """
@@ -699,30 +729,48 @@ def run(
     from stlfleet.runtime import stop_on_signals
 
     sc = _load(scenario)
-    placements = _placements(place or [])
     n = sc.steps if steps is None else steps
     stop = threading.Event()
-    with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
-        task = bar.add_task(sc.name, total=n)
-        summary = run_fleet(
-            scenario,
-            sc,
-            out,
-            hub_ip=hub_ip,
-            placements=placements,
-            realtime=realtime,
-            record=record,
-            live_view=live_view,
-            steps=steps,
-            stop=stop,
-            progress=lambda k, _n: bar.update(task, completed=k),
-        )
+    kwargs = dict(
+        hub_ip=hub_ip,
+        placements=_placements(place or []),
+        realtime=realtime,
+        record=record,
+        live_view=live_view,
+        steps=steps,
+        fleet=fleet,
+        hub_port=port,
+        scripted=(not with_console) if scripted is None else scripted,
+    )
+    if with_console:
+        from stlfleet.launcher.live import run_with_console
+
+        with stop_on_signals(stop, name="run"):
+            summary = run_with_console(scenario, sc, out, on_ready=_print_join, stop=stop, **kwargs)
+    else:
+        with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
+            task = bar.add_task(sc.name, total=n)
+            summary = run_fleet(
+                scenario,
+                sc,
+                out,
+                stop=stop,
+                on_ready=_print_join,
+                progress=lambda k, _n: bar.update(task, completed=k),
+                **kwargs,  # type: ignore[arg-type]
+            )
     _print_summary(summary)
     if summary.get("failure"):
         console.print(f"[red]{summary['failure']}[/red]")
     console.print(f"artefacts and logs in {out}/")
     if not summary["pass"]:
         raise typer.Exit(1)
+
+
+def _print_join(info: JoinInfo) -> None:
+    """How to join the running fleet, as ready command lines."""
+    lines = "\n".join(f"  {cmd}" for cmd in info.commands().values())
+    console.print(f"fleet [bold]{info.fleet}[/bold] at {info.endpoint}; join it with:\n{lines}")
 
 
 def _placements(specs: list[str]) -> dict[str, Placement]:

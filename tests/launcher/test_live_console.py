@@ -1,0 +1,113 @@
+"""``stlfleet run --console`` in a pseudo-terminal: a person joins the live mission, sends a
+command, stops every robot and lets them go on — judged from the recorded trajectories."""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pexpect
+import pytest
+
+from tests.support import REPO, read_paths
+
+ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]|\x1b[()][0-9A-Za-z]|\r")
+
+
+class Terminal:
+    """A child on a pseudo-terminal whose output is searched with escape sequences removed."""
+
+    def __init__(self, argv: list[str], env: dict[str, str]) -> None:
+        self.child = pexpect.spawn(
+            argv[0], argv[1:], cwd=REPO, env=env, encoding="utf-8", dimensions=(50, 220)
+        )
+        self.text = ""
+        self.pos = 0
+
+    def expect(self, pattern: str, timeout: float = 60.0) -> re.Match[str]:
+        """The first match of ``pattern`` in the output after the previous match."""
+        deadline = time.monotonic() + timeout
+        rx = re.compile(pattern)
+        while True:
+            m = rx.search(self.text, self.pos)
+            if m is not None:
+                self.pos = m.end()
+                return m
+            if time.monotonic() > deadline or not self._read(0.2):
+                if time.monotonic() > deadline or not self.child.isalive():
+                    pytest.fail(f"no {pattern!r} in the terminal; it shows:\n{self.text[-4000:]}")
+
+    def _read(self, timeout: float) -> bool:
+        try:
+            self.text += ANSI.sub("", self.child.read_nonblocking(65536, timeout))
+        except pexpect.TIMEOUT:
+            return True
+        except pexpect.EOF:
+            return False
+        return True
+
+    def send(self, line: str) -> None:
+        self.child.sendline(line)
+
+    def wait_end(self, timeout: float) -> int:
+        deadline = time.monotonic() + timeout
+        while self.child.isalive() and time.monotonic() < deadline:
+            self._read(0.2)
+        if self.child.isalive():
+            self.child.terminate(force=True)
+            pytest.fail(f"run --console did not end; it shows:\n{self.text[-4000:]}")
+        self.child.close()
+        return int(self.child.exitstatus or 0)
+
+
+def moved(path: np.ndarray, t0: float, t1: float) -> float:
+    """Path length (m) of a body's samples with t0 ≤ t ≤ t1."""
+    seg = path[(path[:, 0] >= t0) & (path[:, 0] <= t1), 1:]
+    return float(np.linalg.norm(np.diff(seg, axis=0), axis=1).sum()) if len(seg) > 1 else 0.0
+
+
+@pytest.mark.scenario
+def test_run_console_joins_commands_stops_and_resumes_the_robots(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(REPO), XDG_STATE_HOME=str(tmp_path), PYTHONUNBUFFERED="1")
+    argv = [sys.executable, "-m", "stlfleet", "run", "vineyard", "--console", "--realtime"]
+    term = Terminal([*argv, "--steps", "300", "--out", str(out), "--no-record"], env)
+    try:
+        join = term.expect(r"stlfleet console -s \S+ --fleet (\S+) --connect (tcp/\S+)")
+        assert join.group(2).startswith("tcp/127.0.0.1:")
+        term.expect(r"stlfleet stop --fleet \S+ --connect tcp/\S+ --no-multicast")
+        term.expect(r"connected: fleet '([^']+)'.*live agents: 1, 2, 3", timeout=90)
+        term.send("agent 2 go to shelf 4 now")
+        term.expect(r"ack agent 2: accepted, took it")
+        term.send("stop")
+        t_stop = float(term.expect(r"STOP sent at t=([\d.]+) s").group(1))
+        for _ in range(3):
+            term.expect(r"agent \d halted by console")
+        time.sleep(4.0)
+        term.send("resume")
+        t_resume = float(term.expect(r"resume sent at t=([\d.]+) s").group(1))
+        for _ in range(3):
+            term.expect(r"agent \d resumed after")
+        time.sleep(3.0)
+        term.send("quit")
+        term.expect("bye")
+        term.expect(r"vineyard — (PASS|FAIL)")  # the final table, below the prompt
+        term.wait_end(60)
+    finally:
+        if term.child.isalive():
+            term.child.terminate(force=True)
+    assert "progress: step" in (out / "logs" / "run.log").read_text()
+    paths = read_paths(out)
+    for body in ("agent1", "agent2", "agent3"):
+        p = paths[body]
+        assert moved(p, t_stop - 2.0, t_stop) > 0.02, body  # it was driving
+        # still within one step (Δt = 0.1 s) of the stop reaching it, the margin for the clock
+        # the console saw; not a millimetre until the resume
+        assert moved(p, t_stop + 0.5, t_resume) < 1e-3, (body, t_stop, t_resume)
+        assert moved(p, t_resume + 0.5, t_resume + 2.5) > 0.02, body  # and it went on
+    events = (out / "events.jsonl").read_text()
+    assert '"kind": "stop_sent"' in events and '"kind": "halted"' in events
