@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -92,7 +93,17 @@ def test_run_console_joins_commands_stops_and_resumes_the_robots(tmp_path: Path)
         t_resume = float(term.expect(r"resume sent at t=([\d.]+) s").group(1))
         for _ in range(3):
             term.expect(r"agent \d resumed after")
-        time.sleep(3.0)
+        time.sleep(2.0)
+        fleet, endpoint = join.group(1), join.group(2)
+        net = ["--fleet", fleet, "--connect", endpoint, "--no-multicast"]
+        cli = [sys.executable, "-m", "stlfleet", "stop", *net]
+        halt = subprocess.run(cli, cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+        assert halt.returncode == 0, halt.stdout + halt.stderr[-2000:]
+        assert len(re.findall(r"agent \d: halted from its step at t=", halt.stdout)) == 3
+        go = subprocess.run(
+            [*cli, "--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60
+        )
+        assert go.returncode == 0 and "agent 3: moving again" in go.stdout, go.stdout
         term.send("quit")
         term.expect("bye")
         term.expect(r"vineyard — (PASS|FAIL)")  # the final table, below the prompt
