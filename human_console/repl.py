@@ -575,9 +575,9 @@ def console_main(
     ``input_stream`` / ``output``: for ``stdin_mode``, what to read and where to print (default
     sys.stdin / sys.stdout). ``mission_end``: mission time (s) the mission ends at (default the
     scenario's duration, ∞ for an open-ended one): a soft task ending later is refused.
-    ``settle``: how long (s) to wait for the fleet's picture at start. Returns 0, or in ``stdin_mode`` 1 if a line was rejected or an
-    addressed agent rejected a command or did not answer. Raises ValueError for a bad
-    ``ack_timeout``.
+    ``settle``: how long (s) to wait for the fleet's picture at start. Returns 0, or in
+    ``stdin_mode`` 1 if a line was rejected or an addressed agent rejected a command or did not
+    answer. Raises ValueError for a bad ``ack_timeout``.
     """
     keys = Keys(fleet)
     stop = stop if stop is not None else threading.Event()

@@ -38,9 +38,9 @@ class Terminal:
             if m is not None:
                 self.pos = m.end()
                 return m
-            if time.monotonic() > deadline or not self._read(0.2):
-                if time.monotonic() > deadline or not self.child.isalive():
-                    pytest.fail(f"no {pattern!r} in the terminal; it shows:\n{self.text[-4000:]}")
+            ended = not self._read(0.2) and not self.child.isalive()
+            if ended or time.monotonic() > deadline:
+                pytest.fail(f"no {pattern!r} in the terminal; it shows:\n{self.text[-4000:]}")
 
     def _read(self, timeout: float) -> bool:
         try:
