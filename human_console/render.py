@@ -20,6 +20,7 @@ from stlfleet.human_console.state import (
     FleetState,
     SafetyNotice,
     SentCommand,
+    TaskOutcome,
     Timeout,
     Understood,
 )
@@ -409,16 +410,22 @@ def _task_rows(
                 summary.append(value)
             continue
         origin = "scenario" if task.origin == "scenario" else f"{task.origin!r}"
-        rows.append(
-            (
-                task.describe(),
-                _window_state(task, t),
-                "-" if value is None else f"{value:+.3f}",
-                _met(value) if value is not None else "not engaged",
-                origin,
-            )
-        )
+        done = state.outcome(agent, task) if t is not None and t > task.b else None
+        if done is not None:
+            cbf_cell, met_cell = f"ρ {done.robustness:+.3f}", _outcome(done)
+        else:
+            cbf_cell = "-" if value is None else f"{value:+.3f}"
+            met_cell = _met(value) if value is not None else "not engaged"
+        rows.append((task.describe(), _window_state(task, t), cbf_cell, met_cell, origin))
     return rows, summary
+
+
+def _outcome(done: TaskOutcome) -> str:
+    """A closed task's verdict from the poses seen: when it was met, or NOT met."""
+    seen = f" (seen from t={done.seen_from:.1f} s)" if done.partial else ""
+    if done.met_at is not None:
+        return f"met at t={done.met_at:.1f} s{seen}"
+    return "NOT met" + seen
 
 
 def _tasks_table(rows: list[tuple[str, str, str, str, str]]) -> Table:
@@ -429,7 +436,7 @@ def _tasks_table(rows: list[tuple[str, str, str, str, str]]) -> Table:
     table.add_column("met", no_wrap=True)
     table.add_column("from", overflow="fold")
     for row in rows:
-        style = "red" if row[3] == "NOT met" else None
+        style = "red" if row[3].startswith("NOT met") else None
         table.add_row(*(Text(cell) for cell in row), style=style)
     return table
 

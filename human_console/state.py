@@ -27,9 +27,12 @@ import math
 import re
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
+
+import numpy as np
 
 from stlfleet.planner.allocation import shift_for, work_end
 from stlfleet.planner.commands import (
@@ -45,8 +48,9 @@ from stlfleet.planner.commands import (
     parse_command,
 )
 from stlfleet.planner.dynamics import make_dynamics
+from stlfleet.planner.evaluation import met_time, resampled
 from stlfleet.planner.scenario import Scenario
-from stlfleet.planner.stl import Task
+from stlfleet.planner.stl import Task, Trace
 from stlfleet.planner.validation import place_problem, unreachable_reason
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.events import (
@@ -79,6 +83,7 @@ __all__ = [
     "PlacedTask",
     "SafetyNotice",
     "SentCommand",
+    "TaskOutcome",
     "Understood",
     "human_words",
     "understand",
@@ -138,6 +143,27 @@ class AgentHealth:
     hard_slack: int = 0
     filtered: int = 0
     brakes: int = 0
+
+
+@dataclass(frozen=True)
+class TaskOutcome:
+    """How a task whose window has closed went, on the poses this console received: its
+    robustness ρ (Table I, over the samples seen), when it was met (None: not met), and from when
+    the console saw the robot (``seen_from`` > the window start: judged on part of the window)."""
+
+    robustness: float
+    met_at: float | None
+    seen_from: float
+
+    @property
+    def partial(self) -> bool:
+        return self.seen_from > 0.0
+
+
+TRAIL_GAP = 0.05
+"""s of mission time between the pose samples a console keeps per body."""
+TRAIL_LEN = 100_000
+"""Samples kept per body (over 80 minutes at 20 Hz)."""
 
 
 @dataclass(frozen=True)
@@ -247,6 +273,8 @@ class FleetState:
         self._safety_told: dict[tuple[int, str], float] = {}
         self._safety_suppressed: dict[tuple[int, str], int] = {}
         self._halted: set[int] = set()
+        self._trails: dict[str, deque[tuple[float, float, float]]] = {}
+        self._outcomes: dict[tuple[int, Task], TaskOutcome] = {}
         self.drops = DropCounter()
 
     # -- feeding -----------------------------------------------------------------------------
@@ -284,6 +312,7 @@ class FleetState:
         if isinstance(msg, Clock):
             return self._on_clock(msg)
         if isinstance(msg, Pose):
+            self._trail(msg)
             if msg.body == self.human_body:
                 with self._lock:
                     self._human, self._human_at = msg, self._now()
@@ -305,6 +334,12 @@ class FleetState:
                 self._acks.setdefault(msg.command_id, {})[msg.agent] = msg
             return [AckNotice(msg)]
         return self._on_event(msg) if isinstance(msg, RunEvent) else []
+
+    def _trail(self, msg: Pose) -> None:
+        with self._lock:
+            trail = self._trails.setdefault(msg.body, deque(maxlen=TRAIL_LEN))
+            if not trail or msg.t >= trail[-1][0] + TRAIL_GAP:
+                trail.append((msg.t, msg.x, msg.y))
 
     def _on_clock(self, msg: Clock) -> list[Notice]:
         with self._lock:
@@ -460,6 +495,37 @@ class FleetState:
         """The agent's task sets (the scenario's until the agent published its own)."""
         with self._lock:
             return self._tasks[agent]
+
+    def outcome(self, agent: int, task: Task) -> TaskOutcome | None:
+        """How ``task`` of ``agent`` went once its window has closed (by the fleet clock), from
+        the poses received (:class:`TaskOutcome`); None while it is open, or when no pose of
+        the robot in the window came. Kept once computed."""
+        key = (agent, task)
+        with self._lock:
+            if key in self._outcomes:
+                return self._outcomes[key]
+            t_now = self._clock.t if self._clock is not None else None
+            own = self._trails.get(self.scenario.agent(agent).body)
+            if t_now is None or t_now <= task.b or not own:
+                return None
+            arr = np.asarray(own, dtype=float)
+            others = {b: np.asarray(tr, dtype=float) for b, tr in self._trails.items() if tr}
+        arr = arr[arr[:, 0] <= task.b + 1e-9]
+        if arr.size == 0 or arr[-1, 0] < task.a - 1e-9:
+            return None
+        times = arr[:, 0]
+        bodies = {b: resampled(o[:, 0], o[:, 1:], times) for b, o in others.items()}
+        trace = Trace(times, arr[:, 1:], bodies)
+        try:
+            rho = float(task.robustness(trace))
+            when = met_time(task, trace, until=t_now)
+        except KeyError:  # a body-tracking task whose body this console never saw
+            return None
+        seen_from = float(times[0]) if times[0] > task.a + TRAIL_GAP + 1e-9 else 0.0
+        result = TaskOutcome(rho, when, seen_from)
+        with self._lock:
+            self._outcomes[key] = result
+        return result
 
     def work_end(self, agent: int, t_h: float) -> float:
         """Δt_φ^i: the end of the agent's own soft work (max b of Φ_S^i), at least ``t_h``."""

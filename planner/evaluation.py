@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from stlfleet.planner.stl import Predicate, Task, Trace
+from stlfleet.planner.stl import Atom, Predicate, Task, Trace
 
 
 @dataclass(frozen=True)
@@ -34,6 +34,30 @@ def score_tasks(
         rho = task.robustness(trace)
         out.append(TaskScore(task, float(rho), bool(rho >= 0.0)))
     return out
+
+
+def met_time(task: Task, trace: Trace, until: float | None = None) -> float | None:
+    """When the sampled run met ``task`` (mission time, s), None if it did not (ρ < 0, Table I):
+    for F_[a,b] μ the first sample in [a, b] with h(x) ≥ 0; for G_[a,b] μ the end of the window
+    (μ held at every sample of it), once the run went on to b — ``until`` (s, default the last
+    sample) is how far it did."""
+    if not task.robustness(trace) >= 0.0:
+        return None
+    if task.op == "G":
+        reached = float(trace.times[-1]) if until is None else until
+        return task.b if reached >= task.b - 1e-6 else None
+    t = np.asarray(trace.times, dtype=float)
+    h = Atom(task.predicate).signal(trace)
+    inside = (t >= task.a - 1e-9) & (t <= task.b + 1e-9) & (h >= 0.0)
+    return float(t[np.argmax(inside)]) if inside.any() else None
+
+
+def resampled(times: np.ndarray, xy: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """A body's positions ``xy`` (n, 2) sampled at ``times`` (n,), linearly interpolated at the
+    times ``at`` (held at the ends), so bodies tracked at other instants share one trace."""
+    t = np.asarray(times, dtype=float)
+    p = np.asarray(xy, dtype=float)
+    return np.c_[np.interp(at, t, p[:, 0]), np.interp(at, t, p[:, 1])]
 
 
 def min_distance(a: np.ndarray, b: np.ndarray) -> float:

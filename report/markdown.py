@@ -111,6 +111,7 @@ def render_markdown(run: RunData, plots: Mapping[str, str]) -> str:
 def _tasks_md(run: RunData) -> list[str]:
     out = ["", "## Tasks", ""]
     head = ["#", "kind", "target", "window (s)", "hard/soft", "origin", "robustness ρ", "met"]
+    head.append("met at (s)")
     for aid in run.agent_ids:
         rows = sorted_tasks(run.tasks.get(aid, []))
         a = run.summary.agents.get(aid)
@@ -129,10 +130,11 @@ def _tasks_md(run: RunData) -> list[str]:
                 origin_text(r.origin),
                 fmt(r.robustness),
                 met_mark(r),
+                "–" if (at := run.met_at(r)) is None else f"{at:.1f}",
             )
             for k, r in enumerate(rows)
         ]
-        out += [md_table(head, table, "rllllllc"), ""]
+        out += [md_table(head, table, "rllllllcr"), ""]
         late = [r for r in rows if r.window[0] > run.duration and not r.satisfied]
         if late:
             out += [

@@ -16,7 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from stlfleet.planner.evaluation import met_time, resampled
 from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.stl import Trace
 from stlfleet.protocol.events import RunEvent
 from stlfleet.protocol.records import TaskRecord
 from stlfleet.runlog.read import (
@@ -34,7 +36,7 @@ from stlfleet.runlog.read import (
 )
 from stlfleet.runlog.summary import RunSummary
 from stlfleet.runlog.table import Limits
-from stlfleet.runlog.tasks import record_group
+from stlfleet.runlog.tasks import record_group, task_of
 
 __all__ = ["ReportError", "RunData", "TaskRow", "load_run"]
 
@@ -117,6 +119,21 @@ class RunData:
     @property
     def duration(self) -> float:
         return self.summary.duration
+
+    def met_at(self, row: TaskRow) -> float | None:
+        """When the run met the task of ``row`` (mission time, s, :func:`planner.evaluation.
+        met_time` on ``trajectories.csv``); None if it did not, or the robot has no samples."""
+        body = self.scenario.agent(row.agent).body
+        own = self.trajectories.get(body)
+        if own is None or len(own) == 0:
+            return None
+        times = own[:, 0]
+        bodies = {b: resampled(p[:, 0], p[:, 1:3], times) for b, p in self.trajectories.items()}
+        try:
+            trace = Trace(times, own[:, 1:3], bodies)
+            return met_time(task_of(row.record), trace, until=self.duration)
+        except (KeyError, ValueError):  # a body never tracked, a window the planner refuses
+            return None
 
     @property
     def limits(self) -> Limits:

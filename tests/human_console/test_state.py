@@ -414,3 +414,22 @@ def test_state_and_render_load_no_transport() -> None:
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ""
+
+
+def test_a_closed_task_shows_when_it_was_met_and_its_robustness_from_the_poses() -> None:
+    state, _ = make_state(t=0.0)
+    shelf2 = SC.places["shelf 2"].center  # agent 2's F[15,30] goal
+    for k in range(0, 351):  # 35 s at 10 Hz: agent 2 arrives at t = 20 s and stays
+        t = k * 0.1
+        x, y = (0.5, 0.9) if t < 20.0 else shelf2
+        state.on_message(KEYS.pose("agent2"), Pose("agent2", t, x, y, 0.0))
+        state.on_message(KEYS.pose("agent3"), Pose("agent3", t, 0.9, 1.25, 0.0))  # never goes
+    state.on_message(KEYS.clock(), Clock(35.0, 350, 0.1, lockstep=False))
+    tasks = shown(render_tasks(state, 2))
+    row = next(line for line in tasks.splitlines() if "F[15,30]" in line)
+    assert "closed" in row and "met at t=20.0 s" in row and "ρ +0.200" in row
+    assert "not engaged" not in row
+    missed = next(line for line in shown(render_tasks(state, 3)).splitlines() if "F[15,30]" in line)
+    assert "NOT met" in missed and "ρ -" in missed
+    # still open: no verdict yet
+    assert "F[45,60]" in tasks and state.outcome(2, SC.agent(2).tasks[1]) is None

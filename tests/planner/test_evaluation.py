@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from stlfleet.planner.evaluation import (
+    met_time,
     min_distance,
     min_obstacle_distance,
     percentiles,
     score_tasks,
 )
-from stlfleet.planner.stl import Predicate, Task
+from stlfleet.planner.stl import Predicate, Task, Trace
 
 TIMES = np.array([0.0, 1.0, 2.0])
 OWN = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])  # along x at 1 m/s
@@ -96,3 +97,16 @@ def test_percentiles_single_and_empty():
         p = percentiles(empty)
         assert set(p) == {"p50", "p90", "p99", "max"}
         assert all(math.isnan(v) for v in p.values())
+
+
+def test_met_time_is_the_first_sample_inside_for_f_and_the_window_end_for_g():
+    trace = Trace(TIMES, OWN)
+    assert met_time(Task("F", Predicate("reach", (1.0, 0.0), 0.2), 0.0, 2.0), trace) == 1.0
+    # inside at t = 1 already, but the window opens at 2: met then
+    assert met_time(Task("F", Predicate("reach", (1.5, 0.0), 0.6), 2.0, 2.0), trace) == 2.0
+    assert met_time(Task("F", Predicate("reach", (2.0, 0.0), 0.5), 0.0, 1.0), trace) is None
+    assert met_time(Task("G", Predicate("reach", (1.0, 0.0), 1.2), 0.0, 2.0), trace) == 2.0
+    assert met_time(Task("G", Predicate("reach", (1.0, 0.0), 0.5), 0.0, 2.0), trace) is None
+    # a G task is met at the end of its window, not before the run got there
+    stay = Task("G", Predicate("reach", (1.0, 0.0), 1.2), 0.0, 2.5)
+    assert met_time(stay, trace) is None and met_time(stay, trace, until=2.6) == 2.5

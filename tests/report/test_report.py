@@ -51,7 +51,8 @@ def test_report_md_has_the_tables(built: ReportResult, run_dir: Path) -> None:
         assert f"### Agent {aid} — " in md
         assert f"/{n_tasks} met" in md
     # task rows: kind, target label, window, hard/soft, origin, robustness, met
-    assert "| 1 | F reach | shelf 11 (r = 0.2 m) | [15, 30] | soft | scenario | −∞ | ✘ |" in md
+    assert "| 1 | F reach | shelf 11 (r = 0.2 m) | [15, 30] | soft | scenario | −∞ | ✘ | – |" in md
+    assert "| robustness ρ | met | met at (s) |" in md
     assert "| F reach | shelf 12 (r = 0.2 m) | [90, 120] | soft | scenario |" in md
     assert "| G avoid | pole 5 (r = 0.4 m) | [0, 170] | hard | scenario |" in md
     assert "| G avoid | human (r = 0.35 m) | [0, 170] | hard | scenario |" in md
@@ -404,3 +405,16 @@ def test_wrong_scenario_is_refused(run_dir: Path, tmp_path: Path) -> None:
     other.write_text(text[:cut] + text[text.index("# the person") :])
     with pytest.raises(ReportError, match="agent 3 is not in scenario"):
         load_run(run_dir, other)
+
+
+def test_met_at_is_read_from_the_trajectories(run_dir: Path) -> None:
+    from stlfleet.planner.stl import Predicate, Task
+    from stlfleet.report.run import TaskRow
+    from stlfleet.runlog.tasks import record_of
+
+    run = load_run(run_dir, scenario_path=SCENARIO)
+    x, y = run.trajectories["agent1"][50, 1:3]  # where agent 1 was at t = 5 s
+    near = Task("F", Predicate("reach", (float(x), float(y)), 0.01), 3.0, 8.0)
+    assert run.met_at(TaskRow(1, record_of(near), SOFT_ORIGINAL)) == pytest.approx(5.0, abs=0.25)
+    never = Task("F", Predicate("reach", (3.5, 4.4), 0.01), 0.0, 8.0)
+    assert run.met_at(TaskRow(1, record_of(never), SOFT_ORIGINAL)) is None
