@@ -222,15 +222,15 @@ class ConsoleApp:
         self._count += 1
         command_id = f"{self.issuer}-{self._session}-{what}{self._count}"
         t = self.state.mission_time() or 0.0
-        self.publish_stop(FleetStop(command_id, t, stop, self.issuer))
         live = ", ".join(map(str, self.state.live)) or "none"
-        if stop:
+        if stop:  # told before it goes out, so the agents' answers come after it
             self.print(
                 f"[{command_id}] STOP sent at t={t:.1f} s: every robot commands zero and holds "
                 f"its plan until 'resume' (live agents: {live})"
             )
         else:
             self.print(f"[{command_id}] resume sent at t={t:.1f} s (live agents: {live})")
+        self.publish_stop(FleetStop(command_id, t, stop, self.issuer))
         return True
 
     # -- answers -----------------------------------------------------------------------------

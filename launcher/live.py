@@ -11,6 +11,7 @@ Ctrl-C); the mission ending closes the console.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -116,7 +117,7 @@ def run_with_console(
                     transport=TransportOptions(connect=(info.endpoint,), multicast_scouting=False),
                     stop=console_stop,
                     history_path=history_path,
-                    mission_end=info.mission_end,
+                    mission_end=math.inf if info.mission_end is None else info.mission_end,
                     settle=settle,
                 )
         finally:

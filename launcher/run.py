@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -32,6 +33,32 @@ from stlfleet.runlog.write import RunRecorder
 from stlfleet.runtime import PARENT_ENV
 
 log = logging.getLogger("stlfleet.run")
+
+
+OPEN_ENDED_DURATION = 86_400.0
+"""s: the duration an open-ended mission's scenario gets (a day): the scenario's standing hard
+tasks (obstacles, the person) cover it, and the mission ends when the person ends it."""
+
+
+def open_ended_scenario(path: Path, out: Path) -> Path:
+    """A copy of the scenario at ``path`` in ``out`` whose ``[scenario] duration`` is
+    :data:`OPEN_ENDED_DURATION`, for a real-time mission that runs until it is ended. Raises
+    ValueError naming the file when it has no ``[scenario]`` table."""
+    text = path.read_text(encoding="utf-8")
+    head = re.search(r"(?m)^\[scenario\][^\n]*\n", text)
+    if head is None:
+        raise ValueError(f"{path}: no [scenario] table to make open-ended")
+    nxt = re.search(r"(?m)^\[", text[head.end() :])
+    end = head.end() + (nxt.start() if nxt else len(text) - head.end())
+    section = text[head.end() : end]
+    line = f"duration = {OPEN_ENDED_DURATION:.1f}  # open-ended: runs until it is ended\n"
+    section, n = re.subn(r"(?m)^\s*duration\s*=[^\n]*\n", line, section, count=1)
+    if n == 0:
+        section = line + section
+    out.mkdir(parents=True, exist_ok=True)
+    dst = out / f"{path.stem}.open-ended.toml"
+    dst.write_text(text[: head.end()] + section + text[end:], encoding="utf-8")
+    return dst
 
 
 def free_port() -> int:
@@ -80,7 +107,7 @@ class JoinInfo:
     endpoint: str
     scenario: Path
     mission_end: float | None = None
-    """Mission time (s) the run ends at; None: open-ended."""
+    """Mission time (s) the run ends at; None: open-ended (it runs until it is ended)."""
 
     def args(self) -> str:
         """The network options of a process that joins (``--fleet … --connect …``)."""
@@ -90,6 +117,7 @@ class JoinInfo:
         """Ready command lines: the console, the live viewer and the fleet stop."""
         sc = f"-s {self.scenario}"
         end = f" --mission-end {self.mission_end:g}" if self.mission_end is not None else ""
+        end = end or " --mission-end inf"
         return {
             "console": f"stlfleet console {sc} {self.args()}{end}",
             "view": f"stlfleet view {sc} --spawn {self.args()}",
@@ -258,6 +286,7 @@ def run_fleet(
     hub_port: int | None = None,
     scripted: bool = True,
     on_ready: Callable[[JoinInfo], None] | None = None,
+    open_ended: bool = False,
 ) -> dict[str, Any]:
     """Run the scenario as a distributed fleet; returns the summary (also in ``out``).
 
@@ -267,10 +296,9 @@ def run_fleet(
     the hooks fault-injection runs use. An agent process that dies does not end the run (the
     others must carry on), nor does the viewer; the simulator, gateway or console dying does.
     With ``record`` the launcher writes ``out/run.rrd`` for Rerun; ``live_view`` also starts a
-    viewer process that opens Rerun live. ``hub_port`` is the launcher's port (default: a free
-    one); ``scripted`` sends the scenario's scripted commands; ``on_ready`` gets the
-    :class:`JoinInfo` (fleet prefix, endpoint) once the launcher listens, before any process
-    starts, so a person can join.
+    viewer process that opens Rerun live. ``hub_port``: the launcher's port (default a free
+    one); ``scripted``: send the scripted commands; ``on_ready`` gets the :class:`JoinInfo` before
+    any process starts; ``open_ended``: until ``stop`` (scenario of :func:`open_ended_scenario`).
     """
     out.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
@@ -280,19 +308,9 @@ def run_fleet(
     opts = TransportOptions(listen=(f"tcp/{hub_ip}:{hub}",), multicast_scouting=False)
     # children stop when the launcher dies, even by SIGKILL (stlfleet.runtime.stop_with_parent)
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
-    kids = plan_children(
-        scenario_path,
-        scenario,
-        out,
-        fleet,
-        (hub_ip, hub),
-        realtime,
-        steps,
-        placements,
-        record,
-        live_view,
-        scripted,
-    )
+    where = (fleet, (hub_ip, hub))
+    what = (realtime, steps, placements, record, live_view, scripted)
+    kids = plan_children(scenario_path, scenario, out, *where, *what)
     for kid in kids:
         kid.argv += (extra_args or {}).get(kid.name, [])
     with ZenohBus(opts) as bus:
@@ -300,8 +318,8 @@ def run_fleet(
             scenario, bus, Keys(fleet), RunRecorder(out), rrd=out / "run.rrd" if record else None
         )
         watch = _Supervisor(kids, env, delays or {}, on_start, out / "logs")
+        end = None if open_ended else n_steps * scenario.nmpc.dt
         if on_ready is not None:
-            end = n_steps * scenario.nmpc.dt
             on_ready(JoinInfo(fleet, f"tcp/{hub_ip}:{hub}", scenario_path, end))
         try:
             failed = watch.run(rec, stop, n_steps, progress, startup_timeout)

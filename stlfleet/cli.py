@@ -713,6 +713,14 @@ def run(
             help="Send the scenario's scripted commands (default: yes, but not with --console).",
         ),
     ] = None,
+    open_ended: Annotated[
+        bool,
+        typer.Option(
+            "--open-ended",
+            help="With --realtime: run until ended (Ctrl-C, or quit in --console), not for the "
+            "scenario's duration.",
+        ),
+    ] = False,
 ) -> None:
     """Run the whole fleet as separate processes over Zenoh on this machine.
 
@@ -723,15 +731,19 @@ def run(
 
     Exits 1 if the run did not pass (as for `simulate`, or a process that failed).
     """
+    # long: typer declares each of the run's options in the signature, one per flag
     import threading
 
     from stlfleet.launcher.run import run_fleet
     from stlfleet.runtime import stop_on_signals
 
+    if open_ended:
+        scenario = _open_ended(scenario, out, realtime, steps)
     sc = _load(scenario)
     n = sc.steps if steps is None else steps
     stop = threading.Event()
     kwargs = dict(
+        open_ended=open_ended,
         hub_ip=hub_ip,
         placements=_placements(place or []),
         realtime=realtime,
@@ -749,7 +761,7 @@ def run(
             summary = run_with_console(scenario, sc, out, on_ready=_print_join, stop=stop, **kwargs)
     else:
         with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
-            task = bar.add_task(sc.name, total=n)
+            task = bar.add_task(sc.name, total=None if open_ended else n)
             summary = run_fleet(
                 scenario,
                 sc,
@@ -765,6 +777,20 @@ def run(
     console.print(f"artefacts and logs in {out}/")
     if not summary["pass"]:
         raise typer.Exit(1)
+
+
+def _open_ended(scenario: Path, out: Path, realtime: bool, steps: int | None) -> Path:
+    """The open-ended copy of the scenario for `run --open-ended`; exit 2 on a bad combination."""
+    from stlfleet.launcher.run import open_ended_scenario
+
+    if not realtime or steps is not None:
+        console.print("[red]--open-ended needs --realtime and no --steps[/red]")
+        raise typer.Exit(2)
+    try:
+        return open_ended_scenario(scenario, out)
+    except (OSError, ValueError) as exc:
+        console.print(f"[red]scenario error[/red] {exc}")
+        raise typer.Exit(2) from exc
 
 
 def _print_join(info: JoinInfo) -> None:

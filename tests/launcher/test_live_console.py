@@ -1,5 +1,6 @@
-"""``stlfleet run --console`` in a pseudo-terminal: a person joins the live mission, sends a
-command, stops every robot and lets them go on — judged from the recorded trajectories."""
+"""``stlfleet run --console`` in a pseudo-terminal: a person joins an open-ended live mission,
+sends a command, stops every robot and lets them go on (from the console and with
+``stlfleet stop``), then ends it — judged from the recorded trajectories."""
 
 from __future__ import annotations
 
@@ -76,10 +77,12 @@ def test_run_console_joins_commands_stops_and_resumes_the_robots(tmp_path: Path)
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(REPO), XDG_STATE_HOME=str(tmp_path), PYTHONUNBUFFERED="1")
     argv = [sys.executable, "-m", "stlfleet", "run", "vineyard", "--console", "--realtime"]
-    term = Terminal([*argv, "--steps", "300", "--out", str(out), "--no-record"], env)
+    # open-ended: the mission runs until the person quits the console
+    term = Terminal([*argv, "--open-ended", "--out", str(out), "--no-record"], env)
     try:
         join = term.expect(r"stlfleet console -s \S+ --fleet (\S+) --connect (tcp/\S+)")
         assert join.group(2).startswith("tcp/127.0.0.1:")
+        term.expect(r"--no-multicast --mission-end inf")
         term.expect(r"stlfleet stop --fleet \S+ --connect tcp/\S+ --no-multicast")
         term.expect(r"connected: fleet '([^']+)'.*live agents: 1, 2, 3", timeout=90)
         term.send("agent 2 go to shelf 4 now")
@@ -112,6 +115,7 @@ def test_run_console_joins_commands_stops_and_resumes_the_robots(tmp_path: Path)
         if term.child.isalive():
             term.child.terminate(force=True)
     assert "progress: step" in (out / "logs" / "run.log").read_text()
+    assert "duration = 86400.0" in (out / "scenario.toml").read_text()
     paths = read_paths(out)
     for body in ("agent1", "agent2", "agent3"):
         p = paths[body]
@@ -122,3 +126,19 @@ def test_run_console_joins_commands_stops_and_resumes_the_robots(tmp_path: Path)
         assert moved(p, t_resume + 0.5, t_resume + 2.5) > 0.02, body  # and it went on
     events = (out / "events.jsonl").read_text()
     assert '"kind": "stop_sent"' in events and '"kind": "halted"' in events
+
+
+def test_an_open_ended_copy_of_a_scenario_only_changes_its_duration(tmp_path: Path) -> None:
+    from stlfleet.launcher.run import OPEN_ENDED_DURATION, open_ended_scenario
+    from stlfleet.planner.scenario import load_scenario
+    from stlfleet.scenarios import resolve
+
+    src = resolve("vineyard")
+    copy = load_scenario(open_ended_scenario(src, tmp_path))
+    orig = load_scenario(src)
+    assert copy.duration == OPEN_ENDED_DURATION and orig.duration == 170.0
+    assert copy.agents == orig.agents and copy.obstacles == orig.obstacles
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[arena]\nsize = [1, 1]\n")
+    with pytest.raises(ValueError, match="no \\[scenario\\] table"):
+        open_ended_scenario(bad, tmp_path)
