@@ -287,3 +287,25 @@ def test_the_entry_point_rejects_bad_options_before_opening_anything(
     assert "bad endpoint 'not-an-endpoint'" in capsys.readouterr().err
     assert main(["--scenario", str(tmp_path / "missing.toml"), "--stdin"]) == 2
     assert "cannot read" in capsys.readouterr().err
+
+
+def test_stop_and_resume_go_out_past_allocation_and_the_agents_answers_are_shown() -> None:
+    from stlfleet.protocol.events import Halted, Resumed
+    from stlfleet.protocol.messages import FleetStop
+
+    h = Harness()
+    stops: list[FleetStop] = []
+    h.app.publish_stop = stops.append
+    assert h.app.handle_line("stop")
+    assert [(s.stop, s.t, s.issuer) for s in stops] == [(True, 45.0, "console")]
+    assert not h.sent  # not a human command: nothing to parse, allocate or acknowledge
+    assert "STOP sent at t=45.0 s" in h.output()
+    told = h.feed(KEYS.event(2), Halted(45.1, 2, stops[0].command_id, "console"))
+    assert "agent 2 halted by console" in told
+    assert h.state.halted == (2,) and "STOPPED: 2" in toolbar_text(h.state)
+    assert h.app.handle_line("resume") and stops[-1].stop is False
+    h.feed(KEYS.event(2), Resumed(50.0, 2, stops[-1].command_id, 4.9))
+    assert h.state.halted == () and "STOPPED" not in toolbar_text(h.state)
+    # "stop" followed by more words is not the console command: it goes to the grammar
+    h.app.handle_line("stop shelf 4")
+    assert len(stops) == 2 and "not sent" in h.output()
