@@ -120,10 +120,12 @@ class RunRecorder:
     ) -> None:
         """Count one agent step (the fields of its :class:`Telemetry`): an NMPC failure when
         ``status`` (or ``fallback``) starts with ``"fallback:"``, a hard violation, a hard slack,
-        a filtered or braked command (``safety``), a step yielding to another agent."""
-        self.solve_ms[agent].append(solve_ms)
-        self.step_ms[agent].append(step_ms)
-        self.iterations[agent].append(iterations)
+        a filtered or braked command (``safety``), a step yielding to another agent. A step
+        ``halted`` by a fleet stop solved nothing: it is left out of the solve-time figures."""
+        if status != "halted":
+            self.solve_ms[agent].append(solve_ms)
+            self.step_ms[agent].append(step_ms)
+            self.iterations[agent].append(iterations)
         if status.startswith("fallback:") or fallback.startswith("fallback:"):
             self.failures[agent] += 1
         if status == "hard_violation":
