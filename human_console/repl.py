@@ -226,10 +226,13 @@ class ConsoleApp:
         if stop:  # told before it goes out, so the agents' answers come after it
             self.print(
                 f"[{command_id}] STOP sent at t={t:.1f} s: every robot commands zero and holds "
-                f"its plan until 'resume' (live agents: {live})"
+                f"its plan until 'resume' (live agents: {live})",
+                soft_wrap=True,
             )
         else:
-            self.print(f"[{command_id}] resume sent at t={t:.1f} s (live agents: {live})")
+            self.print(
+                f"[{command_id}] resume sent at t={t:.1f} s (live agents: {live})", soft_wrap=True
+            )
         self.publish_stop(FleetStop(command_id, t, stop, self.issuer))
         return True
 

@@ -796,7 +796,9 @@ def _open_ended(scenario: Path, out: Path, realtime: bool, steps: int | None) ->
 def _print_join(info: JoinInfo) -> None:
     """How to join the running fleet, as ready command lines."""
     lines = "\n".join(f"  {cmd}" for cmd in info.commands().values())
-    console.print(f"fleet [bold]{info.fleet}[/bold] at {info.endpoint}; join it with:\n{lines}")
+    # one line per command, never folded, so each can be copied as it stands
+    text = f"fleet {info.fleet} at {info.endpoint}; join it with:\n{lines}"
+    console.print(text, soft_wrap=True, markup=False, highlight=False)
 
 
 def _placements(specs: list[str]) -> dict[str, Placement]:
