@@ -697,7 +697,9 @@ class AgentNode:
         and standing still is not taken for a deadlock."""
         self.progress.reset()
         self.blocked = False
-        zero = CmdVel(self.agent_id, t, step, tuple(0.0 for _ in range(self.planner.dynamics.nu)))
+        nu = self.planner.dynamics.nu
+        self.planner.u_prev = np.zeros(nu)  # what the robot was told: the resume starts from rest
+        zero = CmdVel(self.agent_id, t, step, tuple(0.0 for _ in range(nu)))
         pose = self.poses.get(self.body)
         if pose is None or not (math.isfinite(pose.x) and math.isfinite(pose.y)):
             return [zero]

@@ -10,6 +10,7 @@ Ctrl-C); the mission ending closes the console.
 
 from __future__ import annotations
 
+import io
 import logging
 import math
 import threading
@@ -58,6 +59,22 @@ def _progress_logger(dt: float) -> Callable[[int, int], None]:
     return progress
 
 
+def _log_summary(summary: dict[str, Any]) -> None:
+    """The final table of the run as text in the log."""
+    from rich.console import Console
+
+    from stlfleet.runlog.summary import RunSummary
+    from stlfleet.runlog.table import summary_table
+
+    run = RunSummary.from_json(summary, "summary")
+    buf = io.StringIO()
+    verdict = "PASS" if run.passed else "FAIL"
+    Console(file=buf, width=160, color_system=None).print(
+        summary_table(run).rich(f"{run.scenario} — {verdict}")
+    )
+    log.info("run over: %s\n%s", verdict, buf.getvalue().rstrip())
+
+
 def run_with_console(
     scenario_path: Path,
     scenario: Scenario,
@@ -95,6 +112,7 @@ def run_with_console(
                 progress=_progress_logger(scenario.nmpc.dt),
                 **run_kwargs,
             )
+            _log_summary(result["summary"])
         except BaseException as exc:  # handed to the main thread below
             log.exception("the run failed")
             result["error"] = exc

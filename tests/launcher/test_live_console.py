@@ -114,7 +114,8 @@ def test_run_console_joins_commands_stops_and_resumes_the_robots(tmp_path: Path)
     finally:
         if term.child.isalive():
             term.child.terminate(force=True)
-    assert "progress: step" in (out / "logs" / "run.log").read_text()
+    run_log = (out / "logs" / "run.log").read_text()
+    assert "progress: step" in run_log and "run over: " in run_log  # progress, final table
     assert "duration = 86400.0" in (out / "scenario.toml").read_text()
     paths = read_paths(out)
     for body in ("agent1", "agent2", "agent3"):
