@@ -737,6 +737,8 @@ def run(
     from stlfleet.launcher.run import run_fleet
     from stlfleet.runtime import stop_on_signals
 
+    if fleet is not None:
+        _check_fleet(fleet)
     if open_ended:
         scenario = _open_ended(scenario, out, realtime, steps)
     sc = _load(scenario)
@@ -777,6 +779,17 @@ def run(
     console.print(f"artefacts and logs in {out}/")
     if not summary["pass"]:
         raise typer.Exit(1)
+
+
+def _check_fleet(fleet: str) -> None:
+    """Exit 2 naming the problem when ``fleet`` is not a valid key prefix."""
+    from stlfleet.protocol.keys import Keys
+
+    try:
+        Keys(fleet)
+    except ValueError as exc:
+        console.print(f"[red]--fleet[/red] {exc}", markup=True, highlight=False)
+        raise typer.Exit(2) from exc
 
 
 def _open_ended(scenario: Path, out: Path, realtime: bool, steps: int | None) -> Path:

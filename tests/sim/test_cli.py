@@ -119,3 +119,13 @@ def test_simulate_centralized_a_few_steps(tmp_path: Path) -> None:
         assert len({t["solve_ms"] for t in tele if t["step"] == k}) == 1
     bad = stlfleet("simulate", "scenarios/vineyard.toml", "--planner", "nope", "-q")
     assert bad.returncode != 0 and "--planner" in bad.stderr + bad.stdout
+
+
+def test_live_mission_flags_are_refused_before_anything_starts(tmp_path: Path) -> None:
+    r = stlfleet("run", "vineyard", "--open-ended", "--out", str(tmp_path))  # not --realtime
+    assert r.returncode == 2 and "--open-ended needs --realtime" in r.stderr
+    r = stlfleet("run", "vineyard", "--fleet", "a/*", "--out", str(tmp_path))
+    assert r.returncode == 2 and "no wildcards" in r.stderr
+    r = stlfleet("clock", "-s", "vineyard", "--steps", "3", "--open-ended")
+    assert r.returncode == 2 and "at most one of --steps" in r.stderr
+    assert not (tmp_path / "logs").exists()
