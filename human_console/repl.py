@@ -4,12 +4,15 @@ A prompt_toolkit REPL (history file, line editing, tab completion of the Table I
 the console's own commands, a bottom toolbar with mission time, live agents and the tracked
 human) over a :class:`~human_console.state.FleetState` that a pump thread feeds from Zenoh.
 
-Every line is either a console command (``status``, ``tasks AGENT``, ``help [topic]``,
-``quit``/``exit``/Ctrl-D) or a human command. A human command is checked first
-(:func:`human_console.state.understand`: the agents' own parser, the live fleet, the tracked
-human) and either rejected — nothing sent, the caret under the problem and a hint — or echoed as
-understood (subject, each STL formula with its window in mission time, hard/soft) and published
-as a :class:`~protocol.messages.HumanCommand`. The agents' answers are shown as they arrive: each
+Every line is either a console command (``status``, ``tasks AGENT``, ``stop``, ``resume``,
+``help [topic]``, ``quit``/``exit``/Ctrl-D) or a human command. ``stop`` / ``resume`` publish a
+:class:`~protocol.messages.FleetStop` past the grammar and allocation; the agents' ``halted`` /
+``resumed`` events are shown as they come and the toolbar says who is stopped. A human command
+is checked first (:func:`human_console.state.understand`: the agents' own parser, the live
+fleet, the tracked human, the mission's end) and either rejected — nothing sent, the caret
+under the problem and a hint — or echoed as understood (subject, each STL formula with its
+window in mission time, hard/soft, warnings) and published as a
+:class:`~protocol.messages.HumanCommand`. The agents' answers are shown as they arrive: each
 Ack (accepted or not and why, whether it took the command and its tasks), for "n agents" the
 allocation and the eq. 35 bids that decided it, and a warning for every addressed live agent
 silent after ``ack_timeout`` seconds.

@@ -8,7 +8,9 @@ steps (NMPC fallbacks, steps that broke a hard constraint with the last reason, 
 filtered and braked commands), and the acknowledgements and allocation events
 (:class:`protocol.events.Allocation`) of every command id. Safety events of the agents
 (:data:`SAFETY_EVENTS`: hard violations, brakes, deadlocks and their ends) become
-:class:`SafetyNotice` items for the person.
+:class:`SafetyNotice` items for the person, fleet stops (``halted`` / ``resumed``)
+:class:`HaltNotice` items. It keeps a trail of every body's poses, so a task whose window has
+closed is judged when it was met and with what robustness (:meth:`FleetState.outcome`).
 
 :func:`understand` is the console's check of a typed command before anything is sent: the
 planner's parser and Table II mapping (:mod:`planner.commands`), then the live fleet (the
