@@ -61,6 +61,7 @@ from stlfleet.human_console.state import (
 )
 from stlfleet.planner.commands import CommandError, completions
 from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.events import Resumed
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Ack, FleetStop, HumanCommand
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
@@ -80,6 +81,8 @@ SETTLE_REPL = 3.0
 """s: at start, how long the REPL waits for the fleet's picture (agents, clock, human)."""
 SETTLE_STDIN = 8.0
 """s: the same for ``--stdin`` mode, which sends its first line right after."""
+STOP_REPEAT = 1.0
+"""s between repeats of a fleet stop this console sent, until it is resumed."""
 
 
 def default_history_path() -> Path:
@@ -110,9 +113,14 @@ class ConsoleApp:
         issuer: str = "console",
         echo_input: bool = False,
         publish_stop: Callable[[FleetStop], None] | None = None,
+        now: Callable[[], float] = time.monotonic,
     ) -> None:
         self.scenario = scenario
         self.publish_stop = publish_stop
+        self._now = now
+        self._stop_in_force: FleetStop | None = None  # repeated until resumed
+        self._stop_sent_at = 0.0
+        self._stop_lock = threading.Lock()
         self.state = state
         self.tracker = tracker
         self.publish = publish
@@ -236,7 +244,10 @@ class ConsoleApp:
             self.print(
                 f"[{command_id}] resume sent at t={t:.1f} s (live agents: {live})", soft_wrap=True
             )
-        self.publish_stop(FleetStop(command_id, t, stop, self.issuer))
+        msg = FleetStop(command_id, t, stop, self.issuer)
+        with self._stop_lock:  # a repeat of the stop never goes out after this resume
+            self._stop_in_force, self._stop_sent_at = (msg if stop else None), self._now()
+            self.publish_stop(msg)
         return True
 
     # -- answers -----------------------------------------------------------------------------
@@ -279,6 +290,9 @@ class ConsoleApp:
         self.print(render.render_safety(notice), soft_wrap=True)
 
     def _on_halt(self, notice: HaltNotice) -> None:
+        if isinstance(notice.event, Resumed):  # resumed, from here or elsewhere: stop repeating
+            with self._stop_lock:
+                self._stop_in_force = None
         self.print(notice.event.describe(), soft_wrap=True)
 
     def _on_mission_over(self, notice: MissionOverNotice) -> None:
@@ -303,7 +317,14 @@ class ConsoleApp:
             self.print(render.render_settled(sent))
 
     def tick(self) -> None:
-        """Warn about commands whose acknowledgement time is up."""
+        """Warn about commands whose acknowledgement time is up; repeat a stop in force every
+        :data:`STOP_REPEAT` s, so an agent that starts (or restarts) while it holds obeys it."""
+        with self._stop_lock:
+            held = self._stop_in_force
+            due = self._now() - self._stop_sent_at >= STOP_REPEAT
+            if held is not None and self.publish_stop is not None and due:
+                self._stop_sent_at = self._now()
+                self.publish_stop(held)
         for timeout in self.tracker.due():
             self._flush(timeout.command)
             self.print(render.render_timeout(timeout, self.tracker.ack_timeout))

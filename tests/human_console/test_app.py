@@ -296,6 +296,7 @@ def test_stop_and_resume_go_out_past_allocation_and_the_agents_answers_are_shown
     h = Harness()
     stops: list[FleetStop] = []
     h.app.publish_stop = stops.append
+    h.app._now = h.clock
     assert h.app.handle_line("stop")
     assert [(s.stop, s.t, s.issuer) for s in stops] == [(True, 45.0, "console")]
     assert not h.sent  # not a human command: nothing to parse, allocate or acknowledge
@@ -303,9 +304,18 @@ def test_stop_and_resume_go_out_past_allocation_and_the_agents_answers_are_shown
     told = h.feed(KEYS.event(2), Halted(45.1, 2, stops[0].command_id, "console"))
     assert "agent 2 halted by console" in told
     assert h.state.halted == (2,) and "STOPPED: 2" in toolbar_text(h.state)
+    # repeated while in force, for agents that start (or restart) during the stop
+    h.app.tick()
+    assert len(stops) == 1
+    h.clock.t += 1.5
+    h.app.tick()
+    assert len(stops) == 2 and stops[1] == stops[0]
     assert h.app.handle_line("resume") and stops[-1].stop is False
     h.feed(KEYS.event(2), Resumed(50.0, 2, stops[-1].command_id, 4.9))
     assert h.state.halted == () and "STOPPED" not in toolbar_text(h.state)
+    h.clock.t += 9.0
+    h.app.tick()
+    assert len(stops) == 3  # resumed: no more repeats
     # "stop" followed by more words is not the console command: it goes to the grammar
     h.app.handle_line("stop shelf 4")
-    assert len(stops) == 2 and "not sent" in h.output()
+    assert len(stops) == 3 and "not sent" in h.output()
