@@ -737,6 +737,12 @@ def run(
     from stlfleet.launcher.run import run_fleet
     from stlfleet.runtime import stop_on_signals
 
+    if with_console and not sys.stdin.isatty():
+        console.print(
+            "[red]--console needs a terminal[/red]; to pipe commands join the run with "
+            "`stlfleet console --stdin` (its command line is printed at start)"
+        )
+        raise typer.Exit(2)
     if fleet is not None:
         _check_fleet(fleet)
     if open_ended:

@@ -126,6 +126,15 @@ def test_live_mission_flags_are_refused_before_anything_starts(tmp_path: Path) -
     assert r.returncode == 2 and "--open-ended needs --realtime" in r.stderr
     r = stlfleet("run", "vineyard", "--fleet", "a/*", "--out", str(tmp_path))
     assert r.returncode == 2 and "no wildcards" in r.stderr
+    r = subprocess.run(  # stdin is no terminal
+        [sys.executable, "-m", "stlfleet", "run", "vineyard", "--console", "--out", str(tmp_path)],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "--console needs a terminal" in r.stderr
     r = stlfleet("clock", "-s", "vineyard", "--steps", "3", "--open-ended")
     assert r.returncode == 2 and "at most one of --steps" in r.stderr
     assert not (tmp_path / "logs").exists()
