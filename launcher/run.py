@@ -26,18 +26,13 @@ from pathlib import Path
 from typing import IO, Any
 
 from stlfleet.launcher.recorder import FleetRecorder
-from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.scenario import OPEN_ENDED_DURATION, Scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
 from stlfleet.runlog.write import RunRecorder
 from stlfleet.runtime import PARENT_ENV
 
 log = logging.getLogger("stlfleet.run")
-
-
-OPEN_ENDED_DURATION = 86_400.0
-"""s: the duration an open-ended mission's scenario gets (a day): the scenario's standing hard
-tasks (obstacles, the person) cover it, and the mission ends when the person ends it."""
 
 
 def open_ended_scenario(path: Path, out: Path) -> Path:

@@ -133,6 +133,11 @@ class Communication:
         return math.dist(pi[:2], pj[:2]) <= self.radius
 
 
+OPEN_ENDED_DURATION = 86_400.0
+"""s: the duration of a scenario that gives none, an open-ended mission (a day): it runs in real
+time until it is ended, and its standing hard tasks (obstacles, the person) cover it."""
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -163,6 +168,11 @@ class Scenario:
     @property
     def steps(self) -> int:
         return round(self.duration / self.nmpc.dt)
+
+    @property
+    def open_ended(self) -> bool:
+        """True when the mission has no end of its own (:data:`OPEN_ENDED_DURATION`)."""
+        return self.duration >= OPEN_ENDED_DURATION
 
     def agent(self, agent_id: int) -> AgentSpec:
         for a in self.agents:
@@ -369,7 +379,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
     root = _Table(dict(data), "", source)
     meta = root.table("scenario")
     name = meta.string("name", Path(source).stem if source else "scenario")
-    duration = meta.number("duration", positive=True)
+    duration = meta.number("duration", OPEN_ENDED_DURATION, positive=True)
     agent_safe = meta.number("agent_safe_distance", 0.4, positive=True)
     meta.finish()
 
@@ -562,6 +572,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 __all__ = [
+    "OPEN_ENDED_DURATION",
     "AgentSpec",
     "Arena",
     "Communication",

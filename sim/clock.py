@@ -140,7 +140,7 @@ def clock_main(
     with stop_on_signals(stop, name="clock"), ZenohBus(transport) as bus:
         _wait_for_agents(bus, keys, scenario, wait_agents, stop)
         length = "until stopped" if n is None else f"{n} steps"
-        if n is None or n * scenario.nmpc.dt > scenario.duration:
+        if not scenario.open_ended and (n is None or n * scenario.nmpc.dt > scenario.duration):
             log.warning(
                 "clock: the mission may outlast the scenario's duration (%.1f s): the agents' "
                 "standing obstacle tasks end there; give them a scenario that covers the mission",

@@ -118,6 +118,9 @@ def simulate(
     if planner not in PLANNERS:
         raise typer.BadParameter(f"use one of {', '.join(PLANNERS)}", param_hint="--planner")
     sc = _load(scenario)
+    if sc.open_ended and steps is None:
+        console.print("[red]the scenario has no duration[/red]: give --steps to simulate it")
+        raise typer.Exit(2)
     n = sc.steps if steps is None else steps
     with _progress("simulate", quiet) as bar:
         task = bar.add_task(sc.name, total=n)
@@ -745,9 +748,10 @@ def run(
         raise typer.Exit(2)
     if fleet is not None:
         _check_fleet(fleet)
-    if open_ended:
-        scenario = _open_ended(scenario, out, realtime, steps)
     sc = _load(scenario)
+    if open_ended or sc.open_ended:  # asked for, or a scenario without a duration
+        scenario = _open_ended(scenario, sc, out, realtime, steps)
+        sc, open_ended = _load(scenario), True
     n = sc.steps if steps is None else steps
     stop = threading.Event()
     kwargs = dict(
@@ -798,13 +802,17 @@ def _check_fleet(fleet: str) -> None:
         raise typer.Exit(2) from exc
 
 
-def _open_ended(scenario: Path, out: Path, realtime: bool, steps: int | None) -> Path:
-    """The open-ended copy of the scenario for `run --open-ended`; exit 2 on a bad combination."""
+def _open_ended(scenario: Path, sc: Scenario, out: Path, realtime: bool, steps: int | None) -> Path:
+    """The scenario of an open-ended run (a copy with a day's duration unless it has none);
+    exit 2 unless it runs in real time without --steps."""
     from stlfleet.launcher.run import open_ended_scenario
 
     if not realtime or steps is not None:
-        console.print("[red]--open-ended needs --realtime and no --steps[/red]")
+        why = "has no duration" if sc.open_ended else "is asked for (--open-ended)"
+        console.print(f"[red]an open-ended mission needs --realtime and no --steps[/red]: {why}")
         raise typer.Exit(2)
+    if sc.open_ended:
+        return scenario
     try:
         return open_ended_scenario(scenario, out)
     except (OSError, ValueError) as exc:

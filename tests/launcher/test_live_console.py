@@ -130,14 +130,14 @@ def test_run_console_joins_commands_stops_and_resumes_the_robots(tmp_path: Path)
 
 
 def test_an_open_ended_copy_of_a_scenario_only_changes_its_duration(tmp_path: Path) -> None:
-    from stlfleet.launcher.run import OPEN_ENDED_DURATION, open_ended_scenario
-    from stlfleet.planner.scenario import load_scenario
+    from stlfleet.launcher.run import open_ended_scenario
+    from stlfleet.planner.scenario import OPEN_ENDED_DURATION, load_scenario
     from stlfleet.scenarios import resolve
 
     src = resolve("vineyard")
     copy = load_scenario(open_ended_scenario(src, tmp_path))
     orig = load_scenario(src)
-    assert copy.duration == OPEN_ENDED_DURATION and orig.duration == 170.0
+    assert copy.duration == OPEN_ENDED_DURATION and orig.duration == 170.0 and copy.open_ended
     assert copy.agents == orig.agents and copy.obstacles == orig.obstacles
     bad = tmp_path / "bad.toml"
     bad.write_text("[arena]\nsize = [1, 1]\n")

@@ -9,7 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from stlfleet.planner.scenario import ScenarioError, load_scenario, parse_scenario
+from stlfleet.planner.scenario import (
+    OPEN_ENDED_DURATION,
+    ScenarioError,
+    load_scenario,
+    parse_scenario,
+)
 
 VINEYARD = Path(__file__).resolve().parents[2] / "scenarios" / "vineyard.toml"
 
@@ -188,11 +193,12 @@ def mutate(path_fn):
     return error_of(doc)
 
 
-def test_missing_duration():
-    e = mutate(lambda d: d["scenario"].pop("duration"))
-    assert e.field == "scenario.duration"
-    assert "is required" in e.message
-    assert str(e).startswith("mini.toml: scenario.duration:")
+def test_a_scenario_without_duration_is_open_ended():
+    doc = copy.deepcopy(minimal())
+    doc["scenario"].pop("duration")
+    sc = parse_scenario(doc, "mini.toml")
+    assert sc.open_ended and sc.duration == OPEN_ENDED_DURATION
+    assert not parse_scenario(minimal(), "mini.toml").open_ended
 
 
 def test_negative_size():
@@ -351,8 +357,8 @@ def test_load_names_the_file_in_errors(tmp_path):
     f.write_text("[scenario]\nname = 'x'\n[arena]\nsize = [1.0, 1.0]\n", encoding="utf-8")
     with pytest.raises(ScenarioError) as info:
         load_scenario(f)
-    assert info.value.field == "scenario.duration"
-    assert str(info.value).startswith(f"{f}: scenario.duration")
+    assert info.value.field == "agents"  # no duration is fine (open-ended); no agent is not
+    assert str(info.value).startswith(f"{f}: agents")
 
 
 def test_scenario_error_is_a_value_error():

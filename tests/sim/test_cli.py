@@ -123,7 +123,7 @@ def test_simulate_centralized_a_few_steps(tmp_path: Path) -> None:
 
 def test_live_mission_flags_are_refused_before_anything_starts(tmp_path: Path) -> None:
     r = stlfleet("run", "vineyard", "--open-ended", "--out", str(tmp_path))  # not --realtime
-    assert r.returncode == 2 and "--open-ended needs --realtime" in r.stderr
+    assert r.returncode == 2 and "open-ended mission needs --realtime" in r.stderr
     r = stlfleet("run", "vineyard", "--fleet", "a/*", "--out", str(tmp_path))
     assert r.returncode == 2 and "no wildcards" in r.stderr
     r = subprocess.run(  # stdin is no terminal
@@ -138,3 +138,15 @@ def test_live_mission_flags_are_refused_before_anything_starts(tmp_path: Path) -
     r = stlfleet("clock", "-s", "vineyard", "--steps", "3", "--open-ended")
     assert r.returncode == 2 and "at most one of --steps" in r.stderr
     assert not (tmp_path / "logs").exists()
+
+
+def test_a_scenario_without_duration_runs_only_open_ended_in_real_time(tmp_path: Path) -> None:
+    text = (ROOT / "scenarios" / "vineyard.toml").read_text()
+    src = tmp_path / "site.toml"
+    src.write_text("\n".join(ln for ln in text.splitlines() if not ln.startswith("duration")))
+    r = stlfleet("check", str(src))
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = stlfleet("simulate", str(src), "--out", str(tmp_path / "s"))
+    assert r.returncode == 2 and "has no duration" in r.stderr and "--steps" in r.stderr
+    r = stlfleet("run", str(src), "--out", str(tmp_path / "r"))
+    assert r.returncode == 2 and "needs --realtime" in r.stderr and "has no duration" in r.stderr
