@@ -143,7 +143,8 @@ def clock_main(
         if not scenario.open_ended and (n is None or n * scenario.nmpc.dt > scenario.duration):
             log.warning(
                 "clock: the mission may outlast the scenario's duration (%.1f s): the agents' "
-                "standing obstacle tasks end there; give them a scenario that covers the mission",
+                "standing obstacle tasks end there; give every process a scenario without a "
+                "duration (open-ended) or one that covers the mission",
                 scenario.duration,
             )
         log.info("clock: fleet %r, Δt=%.3f s, %s", fleet, scenario.nmpc.dt, length)
