@@ -25,7 +25,7 @@ from stlfleet.human_console.state import (
     Understood,
 )
 from stlfleet.planner.commands import CommandError
-from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.scenario import OPEN_ENDED_DURATION, Scenario
 from stlfleet.planner.stl import Task
 from stlfleet.protocol.events import (
     Allocation,
@@ -448,7 +448,10 @@ def _header(state: FleetState) -> Text:
         head.append("mission time unknown (no fleet clock yet)")
     else:
         mode = "lockstep" if clock.lockstep else "realtime"
-        head.append(f"mission t={clock.t:.1f} s ({mode}, step {clock.step})", style="bold")
+        end = state.mission_end
+        open_ended = not math.isfinite(end) or end >= OPEN_ENDED_DURATION
+        ends = "open-ended" if open_ended else f"ends t={end:g} s"
+        head.append(f"mission t={clock.t:.1f} s ({mode}, step {clock.step}, {ends})", style="bold")
         if state.mission_over:
             head.append(" — mission over", style="yellow")
     pos = state.human_position()

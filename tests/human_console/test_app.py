@@ -171,7 +171,9 @@ def test_status_shows_priority_solver_health_and_cbf() -> None:
     )
     h.app.handle_line("status")
     out = h.output()
-    assert out.startswith("mission t=45.0 s (realtime, step 450) · human at (3.20, 4.00)")
+    assert out.startswith(
+        "mission t=45.0 s (realtime, step 450, ends t=170 s) · human at (3.20, 4.00)"
+    )
     assert "live agents: 1, 2, 3" in out
     header = next(line for line in out.splitlines() if "solve ms" in line)
     assert "δ" in header and "fallbacks" in header

@@ -271,7 +271,7 @@ def test_a_person_steers_the_fleet_from_the_console(fleet: Fleet, tmp_path: Path
         start = len(term.text)
         term.type("stat\t")
         term.type("\r")
-        term.expect(r"mission t=[\d.]+ s \(realtime, step \d+\) · human at \(")
+        term.expect(r"mission t=[\d.]+ s \(realtime, step \d+, ends t=\d+ s\) · human at \(")
         term.expect(r"agent +live +δ +M +solver +solve ms +iters +fallbacks")
         term.expect(r"agent 1 tasks:")
         shelf4 = r"F\[[\d.]+,[\d.]+\] reach shelf 4 r=0\.2 \(soft\)"
