@@ -20,11 +20,12 @@ from stlfleet.human_console.state import (
     FleetState,
     SafetyNotice,
     SentCommand,
+    TaskOutcome,
     Timeout,
     Understood,
 )
 from stlfleet.planner.commands import CommandError
-from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.scenario import OPEN_ENDED_DURATION, Scenario
 from stlfleet.planner.stl import Task
 from stlfleet.protocol.events import (
     Allocation,
@@ -55,7 +56,7 @@ __all__ = [
     "toolbar_text",
 ]
 
-INSPECTION_COMMANDS: tuple[str, ...] = ("status", "tasks", "help", "quit", "exit")
+INSPECTION_COMMANDS: tuple[str, ...] = ("status", "tasks", "stop", "resume", "help", "quit", "exit")
 """Words of the console itself (not sent to the fleet)."""
 
 
@@ -409,16 +410,22 @@ def _task_rows(
                 summary.append(value)
             continue
         origin = "scenario" if task.origin == "scenario" else f"{task.origin!r}"
-        rows.append(
-            (
-                task.describe(),
-                _window_state(task, t),
-                "-" if value is None else f"{value:+.3f}",
-                _met(value) if value is not None else "not engaged",
-                origin,
-            )
-        )
+        done = state.outcome(agent, task) if t is not None and t > task.b else None
+        if done is not None:
+            cbf_cell, met_cell = f"ρ {done.robustness:+.3f}", _outcome(done)
+        else:
+            cbf_cell = "-" if value is None else f"{value:+.3f}"
+            met_cell = _met(value) if value is not None else "not engaged"
+        rows.append((task.describe(), _window_state(task, t), cbf_cell, met_cell, origin))
     return rows, summary
+
+
+def _outcome(done: TaskOutcome) -> str:
+    """A closed task's verdict from the poses seen: when it was met, or NOT met."""
+    seen = f" (seen from t={done.seen_from:.1f} s)" if done.partial else ""
+    if done.met_at is not None:
+        return f"met at t={done.met_at:.1f} s{seen}"
+    return "NOT met" + seen
 
 
 def _tasks_table(rows: list[tuple[str, str, str, str, str]]) -> Table:
@@ -429,7 +436,7 @@ def _tasks_table(rows: list[tuple[str, str, str, str, str]]) -> Table:
     table.add_column("met", no_wrap=True)
     table.add_column("from", overflow="fold")
     for row in rows:
-        style = "red" if row[3] == "NOT met" else None
+        style = "red" if row[3].startswith("NOT met") else None
         table.add_row(*(Text(cell) for cell in row), style=style)
     return table
 
@@ -441,7 +448,10 @@ def _header(state: FleetState) -> Text:
         head.append("mission time unknown (no fleet clock yet)")
     else:
         mode = "lockstep" if clock.lockstep else "realtime"
-        head.append(f"mission t={clock.t:.1f} s ({mode}, step {clock.step})", style="bold")
+        end = state.mission_end
+        open_ended = not math.isfinite(end) or end >= OPEN_ENDED_DURATION
+        ends = "open-ended" if open_ended else f"ends t={end:g} s"
+        head.append(f"mission t={clock.t:.1f} s ({mode}, step {clock.step}, {ends})", style="bold")
         if state.mission_over:
             head.append(" — mission over", style="yellow")
     pos = state.human_position()
@@ -558,7 +568,7 @@ A command is: SUBJECT TASK [within N s | for N s] [now | later | at T s]   (sect
 """
 
 _GRAMMAR_TAIL = """
-Console commands: status · tasks AGENT · help [topic] · quit / exit / Ctrl-D
+Console commands: status · tasks AGENT · stop · resume · help [topic] · quit / exit / Ctrl-D
 Tab completes words; up/down walk the history. Topics: """
 
 
@@ -603,6 +613,9 @@ HELP_TOPICS: dict[str, str] = {
     "brake, yielding in a deadlock, solve time, fallbacks, hard-constraint violations with the "
     "last reason), each agent's tasks with CBF values; met = CBF ≥ 0 for an engaged task.",
     "tasks": "tasks AGENT: every task of the agent (standing hard ones too), windows, CBF, met.",
+    "stop": "stop: every robot commands zero from its next step and holds its plan (tasks kept) "
+    "until 'resume'; the one command that bypasses allocation. Also: stlfleet stop [--resume].",
+    "resume": "resume: the robots plan and move again after a 'stop'.",
     "help": "help [topic]: this text, or one topic.",
     "quit": "quit / exit / Ctrl-D: leave the console (the fleet goes on).",
 }
@@ -643,6 +656,8 @@ def toolbar_text(state: FleetState, tracker: CommandTracker | None = None) -> st
     broken = [a for a, tel in latest if tel.status == "hard_violation"]
     if broken:
         parts.append(f"HARD VIOLATION: agent{'s' if len(broken) > 1 else ''} {_ids(broken)}")
+    if state.halted:
+        parts.append(f"STOPPED: {_ids(state.halted)} (type 'resume')")
     braking = [a for a, tel in latest if tel.safety == "brake"]
     if braking:
         parts.append(f"braking: {_ids(braking)}")

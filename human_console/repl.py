@@ -4,12 +4,15 @@ A prompt_toolkit REPL (history file, line editing, tab completion of the Table I
 the console's own commands, a bottom toolbar with mission time, live agents and the tracked
 human) over a :class:`~human_console.state.FleetState` that a pump thread feeds from Zenoh.
 
-Every line is either a console command (``status``, ``tasks AGENT``, ``help [topic]``,
-``quit``/``exit``/Ctrl-D) or a human command. A human command is checked first
-(:func:`human_console.state.understand`: the agents' own parser, the live fleet, the tracked
-human) and either rejected — nothing sent, the caret under the problem and a hint — or echoed as
-understood (subject, each STL formula with its window in mission time, hard/soft) and published
-as a :class:`~protocol.messages.HumanCommand`. The agents' answers are shown as they arrive: each
+Every line is either a console command (``status``, ``tasks AGENT``, ``stop``, ``resume``,
+``help [topic]``, ``quit``/``exit``/Ctrl-D) or a human command. ``stop`` / ``resume`` publish a
+:class:`~protocol.messages.FleetStop` past the grammar and allocation; the agents' ``halted`` /
+``resumed`` events are shown as they come and the toolbar says who is stopped. A human command
+is checked first (:func:`human_console.state.understand`: the agents' own parser, the live
+fleet, the tracked human, the mission's end) and either rejected — nothing sent, the caret
+under the problem and a hint — or echoed as understood (subject, each STL formula with its
+window in mission time, hard/soft, warnings) and published as a
+:class:`~protocol.messages.HumanCommand`. The agents' answers are shown as they arrive: each
 Ack (accepted or not and why, whether it took the command and its tasks), for "n agents" the
 allocation and the eq. 35 bids that decided it, and a warning for every addressed live agent
 silent after ``ack_timeout`` seconds.
@@ -48,6 +51,7 @@ from stlfleet.human_console.state import (
     AllocationNotice,
     CommandTracker,
     FleetState,
+    HaltNotice,
     LiveNotice,
     MissionOverNotice,
     Notice,
@@ -57,8 +61,9 @@ from stlfleet.human_console.state import (
 )
 from stlfleet.planner.commands import CommandError, completions
 from stlfleet.planner.scenario import Scenario
+from stlfleet.protocol.events import Resumed
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import Ack, HumanCommand
+from stlfleet.protocol.messages import Ack, FleetStop, HumanCommand
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 from stlfleet.runtime import STOP_SIGNALS, stop_on_signals
 
@@ -76,6 +81,8 @@ SETTLE_REPL = 3.0
 """s: at start, how long the REPL waits for the fleet's picture (agents, clock, human)."""
 SETTLE_STDIN = 8.0
 """s: the same for ``--stdin`` mode, which sends its first line right after."""
+STOP_REPEAT = 1.0
+"""s between repeats of a fleet stop this console sent, until it is resumed."""
 
 
 def default_history_path() -> Path:
@@ -105,8 +112,15 @@ class ConsoleApp:
         *,
         issuer: str = "console",
         echo_input: bool = False,
+        publish_stop: Callable[[FleetStop], None] | None = None,
+        now: Callable[[], float] = time.monotonic,
     ) -> None:
         self.scenario = scenario
+        self.publish_stop = publish_stop
+        self._now = now
+        self._stop_in_force: FleetStop | None = None  # repeated until resumed
+        self._stop_sent_at = 0.0
+        self._stop_lock = threading.Lock()
         self.state = state
         self.tracker = tracker
         self.publish = publish
@@ -178,7 +192,15 @@ class ConsoleApp:
         self.print(render.render_tasks(self.state, int(m.group(1))))
         return True
 
+    def _stop(self, rest: str) -> bool | None:
+        return None if rest else self.send_stop(True)
+
+    def _resume(self, rest: str) -> bool | None:
+        return None if rest else self.send_stop(False)
+
     _COMMANDS: ClassVar[dict[str, Callable[[ConsoleApp, str], bool | None]]] = {
+        "stop": _stop,
+        "resume": _resume,
         "quit": _quit,
         "exit": _quit,
         "help": _help,
@@ -201,6 +223,32 @@ class ConsoleApp:
         self.print(render.render_understood(understood, command_id), soft_wrap=True)
         self.publish(msg)
         return sent
+
+    def send_stop(self, stop: bool) -> bool:
+        """Publish a fleet stop (``stop``) or resume to every agent, past allocation."""
+        what = "stop" if stop else "resume"
+        if self.publish_stop is None:
+            self.print(f"{what}: this console cannot send fleet stops (no stop key)")
+            return True
+        self._count += 1
+        command_id = f"{self.issuer}-{self._session}-{what}{self._count}"
+        t = self.state.mission_time() or 0.0
+        live = ", ".join(map(str, self.state.live)) or "none"
+        if stop:  # told before it goes out, so the agents' answers come after it
+            self.print(
+                f"[{command_id}] STOP sent at t={t:.1f} s: every robot commands zero and holds "
+                f"its plan until 'resume' (live agents: {live})",
+                soft_wrap=True,
+            )
+        else:
+            self.print(
+                f"[{command_id}] resume sent at t={t:.1f} s (live agents: {live})", soft_wrap=True
+            )
+        msg = FleetStop(command_id, t, stop, self.issuer)
+        with self._stop_lock:  # a repeat of the stop never goes out after this resume
+            self._stop_in_force, self._stop_sent_at = (msg if stop else None), self._now()
+            self.publish_stop(msg)
+        return True
 
     # -- answers -----------------------------------------------------------------------------
 
@@ -241,6 +289,12 @@ class ConsoleApp:
     def _on_safety(self, notice: SafetyNotice) -> None:
         self.print(render.render_safety(notice), soft_wrap=True)
 
+    def _on_halt(self, notice: HaltNotice) -> None:
+        if isinstance(notice.event, Resumed):  # resumed, from here or elsewhere: stop repeating
+            with self._stop_lock:
+                self._stop_in_force = None
+        self.print(notice.event.describe(), soft_wrap=True)
+
     def _on_mission_over(self, notice: MissionOverNotice) -> None:
         self.print(f"mission over at t={notice.t:.1f} s (the fleet clock stopped)")
 
@@ -250,6 +304,7 @@ class ConsoleApp:
         LiveNotice: _on_live,
         SafetyNotice: _on_safety,
         MissionOverNotice: _on_mission_over,
+        HaltNotice: _on_halt,
     }
 
     def _flush(self, sent: SentCommand) -> None:
@@ -262,7 +317,14 @@ class ConsoleApp:
             self.print(render.render_settled(sent))
 
     def tick(self) -> None:
-        """Warn about commands whose acknowledgement time is up."""
+        """Warn about commands whose acknowledgement time is up; repeat a stop in force every
+        :data:`STOP_REPEAT` s, so an agent that starts (or restarts) while it holds obeys it."""
+        with self._stop_lock:
+            held = self._stop_in_force
+            due = self._now() - self._stop_sent_at >= STOP_REPEAT
+            if held is not None and self.publish_stop is not None and due:
+                self._stop_sent_at = self._now()
+                self.publish_stop(held)
         for timeout in self.tracker.due():
             self._flush(timeout.command)
             self.print(render.render_timeout(timeout, self.tracker.ack_timeout))
@@ -528,6 +590,8 @@ def console_main(
     history_path: str | Path | None = None,
     input_stream: TextIO | None = None,
     output: TextIO | None = None,
+    mission_end: float | None = None,
+    settle: float | None = None,
 ) -> int:
     """Run the interactive console of ``scenario`` (or, with ``stdin_mode``, read commands from
     standard input) against fleet ``fleet`` on Zenoh (``transport``) until quit / Ctrl-D / end of
@@ -536,13 +600,15 @@ def console_main(
     ``ack_timeout``: seconds to wait for each live addressed agent's Ack before warning.
     ``history_path``: the REPL's history file (default :func:`default_history_path`).
     ``input_stream`` / ``output``: for ``stdin_mode``, what to read and where to print (default
-    sys.stdin / sys.stdout). Returns 0, or in ``stdin_mode`` 1 if a line was rejected or an
-    addressed agent rejected a command or did not answer. Raises ValueError for a bad
-    ``ack_timeout``.
+    sys.stdin / sys.stdout). ``mission_end``: mission time (s) the mission ends at (default the
+    scenario's duration, ∞ for an open-ended one): a soft task ending later is refused.
+    ``settle``: how long (s) to wait for the fleet's picture at start. Returns 0, or in
+    ``stdin_mode`` 1 if a line was rejected or an addressed agent rejected a command or did not
+    answer. Raises ValueError for a bad ``ack_timeout``.
     """
     keys = Keys(fleet)
     stop = stop if stop is not None else threading.Event()
-    state = FleetState(scenario, keys=keys)
+    state = FleetState(scenario, keys=keys, mission_end=mission_end)
     tracker = CommandTracker(ack_timeout)
     out = _make_console(output)
     signals = _stop_signals(stdin_mode)
@@ -554,12 +620,14 @@ def console_main(
             lambda msg: bus.publish(keys.human_command(), msg),
             out,
             echo_input=stdin_mode,
+            publish_stop=lambda msg: bus.publish(keys.stop(), msg),
         )
         link = FleetLink(bus, keys, state, app)
         app.quiet_live = True
         link.start()
         try:
-            _settle(state, bus, SETTLE_STDIN if stdin_mode else SETTLE_REPL, stop)
+            wait = settle if settle is not None else SETTLE_STDIN if stdin_mode else SETTLE_REPL
+            _settle(state, bus, wait, stop)
             app.print(app.connected_summary(), soft_wrap=True)
             if not bus.peers():
                 app.print(

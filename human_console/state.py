@@ -8,13 +8,17 @@ steps (NMPC fallbacks, steps that broke a hard constraint with the last reason, 
 filtered and braked commands), and the acknowledgements and allocation events
 (:class:`protocol.events.Allocation`) of every command id. Safety events of the agents
 (:data:`SAFETY_EVENTS`: hard violations, brakes, deadlocks and their ends) become
-:class:`SafetyNotice` items for the person.
+:class:`SafetyNotice` items for the person, fleet stops (``halted`` / ``resumed``)
+:class:`HaltNotice` items. It keeps a trail of every body's poses, so a task whose window has
+closed is judged when it was met and with what robustness (:meth:`FleetState.outcome`).
 
 :func:`understand` is the console's check of a typed command before anything is sent: the
 planner's parser and Table II mapping (:mod:`planner.commands`), then the live fleet (the
 addressed agents must be live, "my position" needs a fresh human pose, a goal must be clear
 of the obstacles and reachable), then the windows in *mission* time by the priority rules of
-section IV (:func:`planner.allocation.shift_for`).
+section IV (:func:`planner.allocation.shift_for`), and last the mission: a soft task whose
+window ends after the mission ends is refused (it cannot be met), and a goal no taker can reach
+by its deadline at top speed, straight-line, is warned about.
 :class:`CommandTracker` follows a sent command until every live agent answered or the
 acknowledgement timeout passed.
 """
@@ -25,9 +29,12 @@ import math
 import re
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
+
+import numpy as np
 
 from stlfleet.planner.allocation import shift_for, work_end
 from stlfleet.planner.commands import (
@@ -42,8 +49,10 @@ from stlfleet.planner.commands import (
     command_tasks,
     parse_command,
 )
+from stlfleet.planner.dynamics import make_dynamics
+from stlfleet.planner.evaluation import met_time, resampled
 from stlfleet.planner.scenario import Scenario
-from stlfleet.planner.stl import Task
+from stlfleet.planner.stl import Task, Trace
 from stlfleet.planner.validation import place_problem, unreachable_reason
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.events import (
@@ -51,7 +60,9 @@ from stlfleet.protocol.events import (
     Allocation,
     Deadlock,
     DeadlockResolved,
+    Halted,
     HardViolation,
+    Resumed,
     RunEvent,
     SafetyBrake,
 )
@@ -67,12 +78,14 @@ __all__ = [
     "AllocationNotice",
     "CommandTracker",
     "FleetState",
+    "HaltNotice",
     "LiveNotice",
     "MissionOverNotice",
     "Notice",
     "PlacedTask",
     "SafetyNotice",
     "SentCommand",
+    "TaskOutcome",
     "Understood",
     "human_words",
     "understand",
@@ -135,6 +148,27 @@ class AgentHealth:
 
 
 @dataclass(frozen=True)
+class TaskOutcome:
+    """How a task whose window has closed went, on the poses this console received: its
+    robustness ρ (Table I, over the samples seen), when it was met (None: not met), and from when
+    the console saw the robot (``seen_from`` > the window start: judged on part of the window)."""
+
+    robustness: float
+    met_at: float | None
+    seen_from: float
+
+    @property
+    def partial(self) -> bool:
+        return self.seen_from > 0.0
+
+
+TRAIL_GAP = 0.05
+"""s of mission time between the pose samples a console keeps per body."""
+TRAIL_LEN = 100_000
+"""Samples kept per body (over 80 minutes at 20 Hz)."""
+
+
+@dataclass(frozen=True)
 class AckNotice:
     ack: Ack
 
@@ -153,6 +187,13 @@ class LiveNotice:
 @dataclass(frozen=True)
 class MissionOverNotice:
     t: float
+
+
+@dataclass(frozen=True)
+class HaltNotice:
+    """An agent obeyed a fleet stop (:class:`~protocol.events.Halted`) or resumed."""
+
+    event: Halted | Resumed
 
 
 @dataclass(frozen=True)
@@ -176,7 +217,7 @@ class SafetyNotice:
         return self.event.kind
 
 
-Notice = AckNotice | AllocationNotice | LiveNotice | MissionOverNotice | SafetyNotice
+Notice = AckNotice | AllocationNotice | LiveNotice | MissionOverNotice | SafetyNotice | HaltNotice
 
 
 def _scenario_tasks(scenario: Scenario, agent_id: int) -> tuple[Task, ...]:
@@ -203,8 +244,11 @@ class FleetState:
         keys: Keys | None = None,
         human_max_age: float = HUMAN_MAX_AGE,
         now: Callable[[], float] = time.monotonic,
+        mission_end: float | None = None,
     ) -> None:
         self.scenario = scenario
+        self.mission_end = scenario.duration if mission_end is None else mission_end
+        """Mission time (s) the mission ends at (∞: open-ended): no soft task may end later."""
         self.keys = keys or Keys()
         self.human_max_age = human_max_age
         self.human_body = scenario.human.body if scenario.human is not None else "human"
@@ -230,6 +274,9 @@ class FleetState:
         self._allocations: dict[str, dict[int, Allocation]] = {}
         self._safety_told: dict[tuple[int, str], float] = {}
         self._safety_suppressed: dict[tuple[int, str], int] = {}
+        self._halted: set[int] = set()
+        self._trails: dict[str, deque[tuple[float, float, float]]] = {}
+        self._outcomes: dict[tuple[int, Task], TaskOutcome] = {}
         self.drops = DropCounter()
 
     # -- feeding -----------------------------------------------------------------------------
@@ -267,6 +314,7 @@ class FleetState:
         if isinstance(msg, Clock):
             return self._on_clock(msg)
         if isinstance(msg, Pose):
+            self._trail(msg)
             if msg.body == self.human_body:
                 with self._lock:
                     self._human, self._human_at = msg, self._now()
@@ -288,6 +336,12 @@ class FleetState:
                 self._acks.setdefault(msg.command_id, {})[msg.agent] = msg
             return [AckNotice(msg)]
         return self._on_event(msg) if isinstance(msg, RunEvent) else []
+
+    def _trail(self, msg: Pose) -> None:
+        with self._lock:
+            trail = self._trails.setdefault(msg.body, deque(maxlen=TRAIL_LEN))
+            if not trail or msg.t >= trail[-1][0] + TRAIL_GAP:
+                trail.append((msg.t, msg.x, msg.y))
 
     def _on_clock(self, msg: Clock) -> list[Notice]:
         with self._lock:
@@ -336,6 +390,10 @@ class FleetState:
     def _on_event(self, msg: RunEvent) -> list[Notice]:
         if isinstance(msg, SAFETY_EVENTS):
             return self._on_safety_event(msg)
+        if isinstance(msg, Halted | Resumed) and msg.agent is not None:
+            with self._lock:
+                (self._halted.add if isinstance(msg, Halted) else self._halted.discard)(msg.agent)
+            return [HaltNotice(msg)]
         if not isinstance(msg, Allocation) or msg.agent is None:
             return []
         with self._lock:
@@ -360,6 +418,12 @@ class FleetState:
         """Agents whose liveliness token is present, by id."""
         with self._lock:
             return tuple(sorted(self._live))
+
+    @property
+    def halted(self) -> tuple[int, ...]:
+        """Agents that said they are halted by a fleet stop (and have not resumed), by id."""
+        with self._lock:
+            return tuple(sorted(self._halted))
 
     def is_live(self, agent: int) -> bool:
         with self._lock:
@@ -433,6 +497,37 @@ class FleetState:
         """The agent's task sets (the scenario's until the agent published its own)."""
         with self._lock:
             return self._tasks[agent]
+
+    def outcome(self, agent: int, task: Task) -> TaskOutcome | None:
+        """How ``task`` of ``agent`` went once its window has closed (by the fleet clock), from
+        the poses received (:class:`TaskOutcome`); None while it is open, or when no pose of
+        the robot in the window came. Kept once computed."""
+        key = (agent, task)
+        with self._lock:
+            if key in self._outcomes:
+                return self._outcomes[key]
+            t_now = self._clock.t if self._clock is not None else None
+            own = self._trails.get(self.scenario.agent(agent).body)
+            if t_now is None or t_now <= task.b or not own:
+                return None
+            arr = np.asarray(own, dtype=float)
+            others = {b: np.asarray(tr, dtype=float) for b, tr in self._trails.items() if tr}
+        arr = arr[arr[:, 0] <= task.b + 1e-9]
+        if arr.size == 0 or arr[-1, 0] < task.a - 1e-9:
+            return None
+        times = arr[:, 0]
+        bodies = {b: resampled(o[:, 0], o[:, 1:], times) for b, o in others.items()}
+        trace = Trace(times, arr[:, 1:], bodies)
+        try:
+            rho = float(task.robustness(trace))
+            when = met_time(task, trace, until=t_now)
+        except KeyError:  # a body-tracking task whose body this console never saw
+            return None
+        seen_from = float(times[0]) if times[0] > task.a + TRAIL_GAP + 1e-9 else 0.0
+        result = TaskOutcome(rho, when, seen_from)
+        with self._lock:
+            self._outcomes[key] = result
+        return result
 
     def work_end(self, agent: int, t_h: float) -> float:
         """Δt_φ^i: the end of the agent's own soft work (max b of Φ_S^i), at least ``t_h``."""
@@ -631,6 +726,9 @@ def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
         shift = shift_for(prio.kind, prio.time, t_h, state.tasks(a).soft, ht.duration)
         starts[a] = shift.start
     placed = _place(ht.soft, takers, starts) + _place(ht.hard, live, starts)
+    _check_mission_end(text, parsed, placed, state.mission_end)
+    notes = _notes(parsed, scenario, state, ht, live, takers, human, t_now)
+    notes += _speed_warnings(placed, scenario, state, t_h)
     return Understood(
         text=text,
         parsed=parsed,
@@ -641,9 +739,66 @@ def understand(text: str, scenario: Scenario, state: FleetState) -> Understood:
         receivers=live,
         starts=starts,
         placed=tuple(placed),
-        notes=_notes(parsed, scenario, state, ht, live, takers, human, t_now),
+        notes=notes,
         clock_known=t_now is not None,
     )
+
+
+_WHEN_WORDS = re.compile(r"\b(within|for|later|at|now)\b", re.I)
+
+
+def _check_mission_end(
+    text: str, parsed: ParsedCommand, placed: Sequence[PlacedTask], end: float
+) -> None:
+    """CommandError when a soft task of the command would end after the mission does: it could
+    not be met, and the run would fail on it. The caret goes under the words that set the
+    window (``within``, ``later``, ``at``), or the task."""
+    if not math.isfinite(end):
+        return
+    late = [p for p in placed if not p.task.hard and p.task.b > end + 1e-9]
+    if not late:
+        return
+    first = late[0]
+    who = ", ".join(map(str, first.agents))
+    words = list(_WHEN_WORDS.finditer(text))
+    atoms = parsed.atoms()
+    pos = words[0].start() if words else (atoms[0].start if atoms else 0)
+    raise CommandError(
+        f"{first.describe()} for agent{'s' if len(first.agents) > 1 else ''} {who} ends at "
+        f"t={first.task.b:g} s, after the mission ends at t={end:g} s: it cannot be met",
+        text,
+        pos,
+        "give it a shorter window ('within N s'), 'now' instead of 'later', an earlier 'at T s', "
+        "or run a longer mission; nothing was sent",
+    )
+
+
+def _speed_warnings(
+    placed: Sequence[PlacedTask], scenario: Scenario, state: FleetState, t_h: float
+) -> tuple[str, ...]:
+    """Warnings for reach tasks whose goal no receiving agent can get to by the deadline even
+    driving straight at top speed (the deadline is b for F, a for G: in the disc all window)."""
+    out: list[str] = []
+    for p in placed:
+        task = p.task
+        if task.hard or task.predicate.kind != "reach":
+            continue
+        deadline = task.b if task.op == "F" else task.a
+        need = {}
+        for a in p.agents:
+            spec = scenario.agent(a)
+            speed = make_dynamics(spec.dynamics, spec.u_max).max_speed
+            x, y = _position(scenario, state, a)
+            gap = max(0.0, math.dist((x, y), task.predicate.center) - task.predicate.radius)
+            need[a] = (gap / speed if speed > 0 else math.inf, gap, speed)
+        if need and all(t_h + n[0] > deadline + 1e-9 for n in need.values()):
+            a, (secs, gap, speed) = min(need.items(), key=lambda kv: kv[1][0])
+            out.append(
+                f"warning: {task.describe()} cannot be reached in time: agent {a} is {gap:.2f} m "
+                f"from it, {secs:.1f} s at top speed {speed:g} m/s, but it must be there by "
+                f"t={deadline:g} s ({max(0.0, deadline - t_h):.1f} s from now)"
+            )
+    return tuple(out)
 
 
 def _check_live(text: str, parsed: ParsedCommand, live: tuple[int, ...]) -> None:

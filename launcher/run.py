@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -25,7 +26,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from stlfleet.launcher.recorder import FleetRecorder
-from stlfleet.planner.scenario import Scenario
+from stlfleet.planner.scenario import OPEN_ENDED_DURATION, Scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.security import SecureProfile
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
@@ -33,6 +34,27 @@ from stlfleet.runlog.write import RunRecorder
 from stlfleet.runtime import PARENT_ENV
 
 log = logging.getLogger("stlfleet.run")
+
+
+def open_ended_scenario(path: Path, out: Path) -> Path:
+    """A copy of the scenario at ``path`` in ``out`` whose ``[scenario] duration`` is
+    :data:`OPEN_ENDED_DURATION`, for a real-time mission that runs until it is ended. Raises
+    ValueError naming the file when it has no ``[scenario]`` table."""
+    text = path.read_text(encoding="utf-8")
+    head = re.search(r"(?m)^\[scenario\][^\n]*\n", text)
+    if head is None:
+        raise ValueError(f"{path}: no [scenario] table to make open-ended")
+    nxt = re.search(r"(?m)^\[", text[head.end() :])
+    end = head.end() + (nxt.start() if nxt else len(text) - head.end())
+    section = text[head.end() : end]
+    line = f"duration = {OPEN_ENDED_DURATION:.1f}  # open-ended: runs until it is ended\n"
+    section, n = re.subn(r"(?m)^\s*duration\s*=[^\n]*\n", line, section, count=1)
+    if n == 0:
+        section = line + section
+    out.mkdir(parents=True, exist_ok=True)
+    dst = out / f"{path.stem}.open-ended.toml"
+    dst.write_text(text[: head.end()] + section + text[end:], encoding="utf-8")
+    return dst
 
 
 def free_port() -> int:
@@ -74,6 +96,35 @@ class Child:
 
 
 @dataclass(frozen=True)
+class JoinInfo:
+    """How another process joins a running fleet: its prefix and the launcher's endpoint."""
+
+    fleet: str
+    endpoint: str
+    scenario: Path
+    mission_end: float | None = None
+    """Mission time (s) the run ends at; None: open-ended (it runs until it is ended)."""
+    secure: Path | None = None
+    """The run's certificate directory when it uses the secure profile."""
+
+    def args(self) -> str:
+        """The network options of a process that joins (``--fleet … --connect …``)."""
+        sec = f" --secure {self.secure}" if self.secure is not None else ""
+        return f"--fleet {self.fleet} --connect {self.endpoint} --no-multicast{sec}"
+
+    def commands(self) -> dict[str, str]:
+        """Ready command lines: the console, the live viewer and the fleet stop."""
+        sc = f"-s {self.scenario}"
+        end = f" --mission-end {self.mission_end:g}" if self.mission_end is not None else ""
+        end = end or " --mission-end inf"
+        return {
+            "console": f"stlfleet console {sc} {self.args()}{end}",
+            "view": f"stlfleet view {sc} --spawn {self.args()}",
+            "stop": f"stlfleet stop {self.args()}",
+        }
+
+
+@dataclass(frozen=True)
 class Placement:
     """Where a process runs: a Linux network namespace (None: the launcher's) and the address
     it listens on there. Namespaces let one machine stand in for several hosts."""
@@ -93,13 +144,15 @@ def plan_children(
     placements: dict[str, Placement] | None = None,
     record: bool = True,
     live_view: bool = False,
+    scripted: bool = True,
     secure: Path | None = None,
     deployment: Path | None = None,
 ) -> list[Child]:
     """The processes of a run; each listens on its own port and dials the launcher (``hub``).
-    With ``secure`` (a certificate directory) the endpoints are TLS and every process gets
-    ``--secure``. With a ``deployment`` file, every robot on the ros2 driver gets a ``driver``
-    process and the simulator takes that robot's Twist from the driver's key."""
+    ``scripted``: a console process sends the scenario's scripted commands. With ``secure`` (a
+    certificate directory) the endpoints are TLS and every process gets ``--secure``. With a
+    ``deployment`` file, every robot on the ros2 driver gets a ``driver`` process and the
+    simulator takes that robot's Twist from the driver's key."""
     placements = placements or {}
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -137,7 +190,8 @@ def plan_children(
         for r in load_deployment(deployment, scenario).by_driver("ros2"):
             kids.append(child(f"driver{r.agent}", ["driver", "--id", str(r.agent), *sc, *dep]))
     kids.append(child("gateway", ["gateway", *sc, "--source", "sim"]))
-    kids.append(child("console", ["console", *sc, "--from-scenario"]))
+    if scripted:
+        kids.append(child("console", ["console", *sc, "--from-scenario"]))
     if live_view:  # the recording itself is written by the launcher, from the first step
         kids.append(child("viewer", ["view", *sc, "--spawn"]))
     sim = ["sim", *sc, "--mode", "realtime" if realtime else "lockstep", "--wait-gateway", "30"]
@@ -254,6 +308,10 @@ def run_fleet(
     live_view: bool = False,
     secure: Path | None = None,
     deployment: Path | None = None,
+    hub_port: int | None = None,
+    scripted: bool = True,
+    on_ready: Callable[[JoinInfo], None] | None = None,
+    open_ended: bool = False,
 ) -> dict[str, Any]:
     """Run the scenario as a distributed fleet; returns the summary (also in ``out``).
 
@@ -265,29 +323,22 @@ def run_fleet(
     With ``record`` the launcher writes ``out/run.rrd`` for Rerun; ``live_view`` also starts a
     viewer process that opens Rerun live. With ``secure`` (a directory of ``stlfleet certs``)
     every process, the launcher too, uses the secure profile; ``deployment`` (TOML) puts a
-    driver process between each ros2 robot's agent and the simulator (needs ``realtime``)."""
+    driver process between each ros2 robot's agent and the simulator (needs ``realtime``).
+    ``hub_port``: the launcher's port (default a free one); ``scripted``: send the scripted
+    commands; ``on_ready`` gets the :class:`JoinInfo` before any process starts;
+    ``open_ended``: until ``stop`` (scenario of :func:`open_ended_scenario`).
+    """
     out.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
-    hub = free_port()
+    hub = hub_port or free_port()
     stop = stop or threading.Event()
     n_steps = scenario.steps if steps is None else steps
     opts = _hub_options(hub_ip, hub, fleet, secure)
     # children stop when the launcher dies, even by SIGKILL (stlfleet.runtime.stop_with_parent)
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
-    kids = plan_children(
-        scenario_path,
-        scenario,
-        out,
-        fleet,
-        (hub_ip, hub),
-        realtime,
-        steps,
-        placements,
-        record,
-        live_view,
-        secure,
-        deployment,
-    )
+    where = (fleet, (hub_ip, hub))
+    what = (realtime, steps, placements, record, live_view, scripted, secure, deployment)
+    kids = plan_children(scenario_path, scenario, out, *where, *what)
     for kid in kids:
         kid.argv += (extra_args or {}).get(kid.name, [])
     with ZenohBus(opts) as bus:
@@ -295,6 +346,10 @@ def run_fleet(
             scenario, bus, Keys(fleet), RunRecorder(out), rrd=out / "run.rrd" if record else None
         )
         watch = _Supervisor(kids, env, delays or {}, on_start, out / "logs")
+        end = None if open_ended else n_steps * scenario.nmpc.dt
+        if on_ready is not None:
+            proto = "tls" if secure is not None else "tcp"
+            on_ready(JoinInfo(fleet, f"{proto}/{hub_ip}:{hub}", scenario_path, end, secure))
         try:
             failed = watch.run(rec, stop, n_steps, progress, startup_timeout)
             time.sleep(0.3)  # let the last telemetry and task lists arrive

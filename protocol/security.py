@@ -95,7 +95,7 @@ def _publish_rights(keys: Keys, role: str) -> tuple[list[str], list[str]]:
     """(keys ``role`` may put, liveliness tokens it may declare) in the fleet of ``keys``."""
     f = keys.fleet
     if role == "console":
-        return [keys.human_command()], []
+        return [keys.human_command(), keys.stop()], []
     if role == "gateway":
         return [keys.poses()], [keys.alive_gateway()]
     if role == "sim":

@@ -14,7 +14,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 if TYPE_CHECKING:
-    from stlfleet.launcher.run import Placement
+    from stlfleet.launcher.run import JoinInfo, Placement
     from stlfleet.planner.scenario import Scenario
     from stlfleet.protocol.transport import TransportOptions
     from stlfleet.robot_driver.deployment import Deployment
@@ -119,6 +119,9 @@ def simulate(
     if planner not in PLANNERS:
         raise typer.BadParameter(f"use one of {', '.join(PLANNERS)}", param_hint="--planner")
     sc = _load(scenario)
+    if sc.open_ended and steps is None:
+        console.print("[red]the scenario has no duration[/red]: give --steps to simulate it")
+        raise typer.Exit(2)
     n = sc.steps if steps is None else steps
     with _progress("simulate", quiet) as bar:
         task = bar.add_task(sc.name, total=n)
@@ -636,6 +639,13 @@ def console_cmd(
     history: Annotated[
         Path | None, typer.Option(help="History file of the interactive console.")
     ] = None,
+    mission_end: Annotated[
+        float | None,
+        typer.Option(
+            help="Mission time (s) the mission ends at: a task ending later is refused "
+            "(default: the scenario's duration; inf: open-ended)."
+        ),
+    ] = None,
     fleet: FleetOpt = "stlfleet",
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
@@ -675,6 +685,7 @@ def console_cmd(
                 stdin_mode=stdin,
                 ack_timeout=ack_timeout,
                 history_path=history,
+                mission_end=mission_end,
             )
         except ValueError as exc:  # a bad --ack-timeout, refused before anything is opened
             console.print(f"[red]console error[/red] {exc}")
@@ -691,6 +702,84 @@ def console_cmd(
     with stop_on_signals(stop, name="console"), ZenohBus(transport) as bus:
         code = run_script(cmds, bus, Keys(fleet), stop)
     raise typer.Exit(code)
+
+
+@app.command()
+def stop(
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Let the robots go on after a stop.")
+    ] = False,
+    wait: Annotated[
+        float, typer.Option(help="Wait this long (s) for the agents, and for them to obey.")
+    ] = 5.0,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+    secure: SecureOpt = None,
+) -> None:
+    """Stop every robot of a running fleet now (zero command, plans held), or --resume.
+
+    The one command that bypasses allocation, the same as the console's `stop` / `resume`.
+    Exits 0 once every live agent's steps show it obeys, 1 if one did not within --wait s or
+    no agent is live (then nothing is sent). Secure: joins with the console's certificate.
+    """
+    from stlfleet.human_console.stop import stop_main
+
+    transport = _transport(
+        connect, listen, no_multicast, zenoh_config, lease_ms, secure, "console", fleet
+    )
+    raise typer.Exit(
+        stop_main(fleet=fleet, transport=transport, resume=resume, wait=wait, out=typer.echo)
+    )
+
+
+@app.command()
+def clock(
+    scenario: ScenarioOpt,
+    steps: Annotated[
+        int | None, typer.Option(help="Ticks to publish (default: the scenario's duration).")
+    ] = None,
+    open_ended: Annotated[
+        bool, typer.Option("--open-ended", help="Run until stopped (Ctrl-C), not for --steps.")
+    ] = False,
+    wait_agents: Annotated[
+        float, typer.Option(help="Wait this long (s) for every scenario agent before step 0.")
+    ] = 30.0,
+    fleet: FleetOpt = "stlfleet",
+    connect: ConnectOpt = None,
+    listen: ListenOpt = None,
+    no_multicast: NoMulticastOpt = False,
+    zenoh_config: ZenohConfigOpt = None,
+    lease_ms: LeaseOpt = 2000,
+    secure: SecureOpt = None,
+) -> None:
+    """Publish the fleet clock in real time (<fleet>/clock) when no simulator runs: real robots.
+
+    Ticks every Δt of the scenario from a fixed start (no drift; late ticks are skipped, not
+    bunched), then announces the end of the mission (also on Ctrl-C or SIGTERM). Secure: joins
+    as role driver, which may publish the clock.
+    """
+    from stlfleet.sim.clock import clock_main
+
+    sc = _load(scenario)
+    if steps is not None and open_ended:
+        console.print("[red]give at most one of --steps N or --open-ended[/red]")
+        raise typer.Exit(2)
+    raise typer.Exit(
+        clock_main(
+            sc,
+            fleet=fleet,
+            transport=_transport(
+                connect, listen, no_multicast, zenoh_config, lease_ms, secure, "driver", fleet
+            ),
+            steps=steps,
+            open_ended=open_ended,
+            wait_agents=wait_agents,
+        )
+    )
 
 
 @app.command()
@@ -724,23 +813,61 @@ def run(
     ] = None,
     secure: SecureOpt = None,
     deployment: DeploymentOpt = None,
+    fleet: Annotated[
+        str | None, typer.Option(help="Fleet prefix (default: a new one per run, printed).")
+    ] = None,
+    port: Annotated[
+        int | None, typer.Option(help="Port the launcher listens on (default: a free one).")
+    ] = None,
+    with_console: Annotated[
+        bool,
+        typer.Option(
+            "--console",
+            help="The interactive console in the foreground; progress goes to OUT/logs/run.log.",
+        ),
+    ] = False,
+    scripted: Annotated[
+        bool | None,
+        typer.Option(
+            "--scripted/--no-scripted",
+            help="Send the scenario's scripted commands (default: yes, but not with --console).",
+        ),
+    ] = None,
+    open_ended: Annotated[
+        bool,
+        typer.Option(
+            "--open-ended",
+            help="With --realtime: run until ended (Ctrl-C, or quit in --console), not for the "
+            "scenario's duration.",
+        ),
+    ] = False,
 ) -> None:
     """Run the whole fleet as separate processes over Zenoh on this machine.
 
     Starts sim, gateway, one process per agent and the scripted commands, and records the same
-    artefacts as `simulate` plus every process's log. With --secure DIR every process (and the
-    launcher's recorder) joins with its own certificate over TLS, under the access rules.
+    artefacts as `simulate` plus every process's log. Prints how to join the running fleet: the
+    `stlfleet console` / `view` / `stop` command lines with its prefix and endpoint. With
+    --console the interactive console takes the terminal (quit ends the mission). With --secure
+    DIR every process (and the launcher's recorder) joins with its own certificate over TLS,
+    under the access rules.
 
     Exits 1 if the run did not pass (as for `simulate`, or a process that failed).
     """
-    # long: typer declares every option in the signature
+    # long: typer declares each of the run's options in the signature, one per flag
     import threading
 
     from stlfleet.launcher.run import run_fleet
     from stlfleet.runtime import stop_on_signals
 
+    if with_console and not sys.stdin.isatty():
+        console.print(
+            "[red]--console needs a terminal[/red]; to pipe commands join the run with "
+            "`stlfleet console --stdin` (its command line is printed at start)"
+        )
+        raise typer.Exit(2)
+    if fleet is not None:
+        _check_fleet(fleet)
     sc = _load(scenario)
-    placements = _placements(place or [])
     if secure is not None:
         if deployment is not None:
             # a ROS 2 bridge is a peer outside the fleet's CA, and robot keys lie outside the
@@ -751,25 +878,42 @@ def run(
     if deployment is not None and _deployment(deployment, sc).by_driver("ros2") and not realtime:
         console.print("[red]robots on the ros2 driver (--deployment) need --realtime[/red]")
         raise typer.Exit(2)
+    if open_ended or sc.open_ended:  # asked for, or a scenario without a duration
+        scenario = _open_ended(scenario, sc, out, realtime, steps)
+        sc, open_ended = _load(scenario), True
     n = sc.steps if steps is None else steps
     stop = threading.Event()
-    with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
-        task = bar.add_task(sc.name, total=n)
-        summary = run_fleet(
-            scenario,
-            sc,
-            out,
-            hub_ip=hub_ip,
-            placements=placements,
-            realtime=realtime,
-            record=record,
-            live_view=live_view,
-            steps=steps,
-            stop=stop,
-            progress=lambda k, _n: bar.update(task, completed=k),
-            secure=secure,
-            deployment=deployment,
-        )
+    kwargs = dict(
+        open_ended=open_ended,
+        hub_ip=hub_ip,
+        placements=_placements(place or []),
+        realtime=realtime,
+        record=record,
+        live_view=live_view,
+        steps=steps,
+        fleet=fleet,
+        hub_port=port,
+        scripted=(not with_console) if scripted is None else scripted,
+        secure=secure,
+        deployment=deployment,
+    )
+    if with_console:
+        from stlfleet.launcher.live import run_with_console
+
+        with stop_on_signals(stop, name="run"):
+            summary = run_with_console(scenario, sc, out, on_ready=_print_join, stop=stop, **kwargs)
+    else:
+        with _progress("run", quiet) as bar, stop_on_signals(stop, name="run"):
+            task = bar.add_task(sc.name, total=None if open_ended else n)
+            summary = run_fleet(
+                scenario,
+                sc,
+                out,
+                stop=stop,
+                on_ready=_print_join,
+                progress=lambda k, _n: bar.update(task, completed=k),
+                **kwargs,  # type: ignore[arg-type]
+            )
     _print_summary(summary)
     if summary.get("failure"):
         console.print(f"[red]{summary['failure']}[/red]")
@@ -843,6 +987,43 @@ def certs(
         f"wrote {len(written)} files to {directory}/: CA and certificates of fleet {fleet!r} "
         f"for agents {', '.join(map(str, ids))}; use them with --secure {directory}"
     )
+
+
+def _check_fleet(fleet: str) -> None:
+    """Exit 2 naming the problem when ``fleet`` is not a valid key prefix."""
+    from stlfleet.protocol.keys import Keys
+
+    try:
+        Keys(fleet)
+    except ValueError as exc:
+        console.print(f"[red]--fleet[/red] {exc}", markup=True, highlight=False)
+        raise typer.Exit(2) from exc
+
+
+def _open_ended(scenario: Path, sc: Scenario, out: Path, realtime: bool, steps: int | None) -> Path:
+    """The scenario of an open-ended run (a copy with a day's duration unless it has none);
+    exit 2 unless it runs in real time without --steps."""
+    from stlfleet.launcher.run import open_ended_scenario
+
+    if not realtime or steps is not None:
+        why = "has no duration" if sc.open_ended else "is asked for (--open-ended)"
+        console.print(f"[red]an open-ended mission needs --realtime and no --steps[/red]: {why}")
+        raise typer.Exit(2)
+    if sc.open_ended:
+        return scenario
+    try:
+        return open_ended_scenario(scenario, out)
+    except (OSError, ValueError) as exc:
+        console.print(f"[red]scenario error[/red] {exc}")
+        raise typer.Exit(2) from exc
+
+
+def _print_join(info: JoinInfo) -> None:
+    """How to join the running fleet, as ready command lines."""
+    lines = "\n".join(f"  {cmd}" for cmd in info.commands().values())
+    # one line per command, never folded, so each can be copied as it stands
+    text = f"fleet {info.fleet} at {info.endpoint}; join it with:\n{lines}"
+    console.print(text, soft_wrap=True, markup=False, highlight=False)
 
 
 def _placements(specs: list[str]) -> dict[str, Placement]:

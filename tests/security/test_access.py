@@ -71,10 +71,18 @@ def _member(certs: Path, role: str, endpoints: list[str]) -> ZenohBus:
 
 
 def _inject(bus: ZenohBus, tag: str) -> None:
-    """Everything a hostile peer would try: a human command, agent 1's cmd_vel and plan, the
-    clock, a pose, and agent 1's liveliness token."""
+    """Everything a hostile peer would try: a human command, a fleet stop, agent 1's cmd_vel
+    and plan, the clock, a pose, and agent 1's liveliness token."""
+    keys = (
+        "human/command",
+        "human/stop",
+        "agent/1/cmd_vel",
+        "agent/1/plan",
+        "clock",
+        "pose/agent1",
+    )
     for _ in range(5):
-        for key in ("human/command", "agent/1/cmd_vel", "agent/1/plan", "clock", "pose/agent1"):
+        for key in keys:
             bus.publish_bytes(f"{FLEET}/{key}", tag.encode())
         time.sleep(0.02)
     bus.declare_token(f"{FLEET}/alive/agent/1")

@@ -78,7 +78,7 @@ def test_rules_give_each_role_only_its_keys() -> None:
                     for cn in subjects[s]:
                         granted.setdefault(cn, []).extend(r["key_exprs"])
     assert granted == {
-        "console": ["fl/human/command"],
+        "console": ["fl/human/command", "fl/human/stop"],
         "gateway": ["fl/pose/*"],
         "sim": ["fl/clock", "fl/mocap/raw/*"],
         "driver": ["fl/clock"],

@@ -119,3 +119,34 @@ def test_simulate_centralized_a_few_steps(tmp_path: Path) -> None:
         assert len({t["solve_ms"] for t in tele if t["step"] == k}) == 1
     bad = stlfleet("simulate", "scenarios/vineyard.toml", "--planner", "nope", "-q")
     assert bad.returncode != 0 and "--planner" in bad.stderr + bad.stdout
+
+
+def test_live_mission_flags_are_refused_before_anything_starts(tmp_path: Path) -> None:
+    r = stlfleet("run", "vineyard", "--open-ended", "--out", str(tmp_path))  # not --realtime
+    assert r.returncode == 2 and "open-ended mission needs --realtime" in r.stderr
+    r = stlfleet("run", "vineyard", "--fleet", "a/*", "--out", str(tmp_path))
+    assert r.returncode == 2 and "no wildcards" in r.stderr
+    r = subprocess.run(  # stdin is no terminal
+        [sys.executable, "-m", "stlfleet", "run", "vineyard", "--console", "--out", str(tmp_path)],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "--console needs a terminal" in r.stderr
+    r = stlfleet("clock", "-s", "vineyard", "--steps", "3", "--open-ended")
+    assert r.returncode == 2 and "at most one of --steps" in r.stderr
+    assert not (tmp_path / "logs").exists()
+
+
+def test_a_scenario_without_duration_runs_only_open_ended_in_real_time(tmp_path: Path) -> None:
+    text = (ROOT / "scenarios" / "vineyard.toml").read_text()
+    src = tmp_path / "site.toml"
+    src.write_text("\n".join(ln for ln in text.splitlines() if not ln.startswith("duration")))
+    r = stlfleet("check", str(src))
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = stlfleet("simulate", str(src), "--out", str(tmp_path / "s"))
+    assert r.returncode == 2 and "has no duration" in r.stderr and "--steps" in r.stderr
+    r = stlfleet("run", str(src), "--out", str(tmp_path / "r"))
+    assert r.returncode == 2 and "needs --realtime" in r.stderr and "has no duration" in r.stderr
