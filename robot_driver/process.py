@@ -29,7 +29,7 @@ from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.inbox import Inbox
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import CmdVel, Pose
+from stlfleet.protocol.messages import CmdVel, FleetStop, Pose
 from stlfleet.protocol.routing import Refusal, check
 from stlfleet.robot_driver.deployment import Deployment, RobotConfig
 from stlfleet.robot_driver.driver import CommandGate, Decision, RobotOutput, Ros2TwistOutput
@@ -111,10 +111,17 @@ class DriverProcess:
                 changed = True
                 log.info("driver: agent %d is %s", self.robot.agent, "live" if payload else "gone")
                 continue
-            expected = CmdVel if key == self.keys.cmd_vel(self.robot.agent) else Pose
+            if key == self.keys.cmd_vel(self.robot.agent):
+                expected: type = CmdVel
+            else:
+                expected = FleetStop if key == self.keys.stop() else Pose
             msg = check(self.keys, key, payload, expected)
             if isinstance(msg, Refusal):
                 self._drop(msg.kind, key, msg.detail)
+            elif isinstance(msg, FleetStop):  # the fleet stop holds the robot itself too
+                self.gate.hold(msg.stop)
+                changed = True
+                log.info("driver: fleet %s (%s)", "stop" if msg.stop else "resume", msg.command_id)
             elif isinstance(msg, CmdVel):
                 if len(msg.u) != len(self.gate.zero):
                     self._drop("wrong_size", key, f"u has {len(msg.u)} values")
@@ -221,6 +228,7 @@ def driver_main(
         bus.watch_liveliness(keys.alive_agent(agent_id), proc.on_liveliness)
         bus.subscribe(keys.cmd_vel(agent_id), proc.on_sample)
         bus.subscribe(keys.pose(spec.body), proc.on_sample)
+        bus.subscribe(keys.stop(), proc.on_sample)
         log.info(
             "driver: robot %d (%s) Twist on %r at %.1f Hz, limits %.2f m/s %.2f rad/s, fleet %s",
             agent_id,

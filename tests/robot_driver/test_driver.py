@@ -15,7 +15,7 @@ import pytest
 from stlfleet.planner.scenario import ScenarioError, load_scenario
 from stlfleet.protocol.codec import encode
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import CmdVel, Pose
+from stlfleet.protocol.messages import CmdVel, FleetStop, Pose
 from stlfleet.robot_driver import deployment
 from stlfleet.robot_driver.cdr import decode_twist
 from stlfleet.robot_driver.deployment import all_ros2, load_deployment, parse_deployment
@@ -176,14 +176,17 @@ def test_commands_refuse_a_bad_deployment_before_starting(tmp_path: Path) -> Non
     assert code == 2 and "--kind must be ros2" in err
 
 
+class Recorder(RobotOutput):
+    """A robot output that keeps what the driver sent."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[float, ...]] = []
+
+    def send(self, u: tuple[float, ...]) -> None:
+        self.sent.append(u)
+
+
 def test_the_driver_sends_a_new_command_at_once_and_repeats_only_when_due() -> None:
-    class Recorder(RobotOutput):
-        def __init__(self) -> None:
-            self.sent: list[tuple[float, ...]] = []
-
-        def send(self, u: tuple[float, ...]) -> None:
-            self.sent.append(u)
-
     now = [0.0]
     keys = Keys("drv")
     out = Recorder()
@@ -204,6 +207,27 @@ def test_the_driver_sends_a_new_command_at_once_and_repeats_only_when_due() -> N
     assert proc.tick(due=False).reason == "agent_gone"
     proc.shutdown()
     assert out.sent[-3:] == [(0.0, 0.0)] * 3
+    assert sum(proc.drops.counts().values()) == 1
+
+
+def test_a_fleet_stop_holds_the_robot_at_zero_until_the_resume() -> None:
+    """The driver obeys the console's stop itself (``<fleet>/human/stop``), whatever its agent
+    still sends: zero from the stop on, the agent's commands again after the resume."""
+    keys = Keys("drv")
+    out = Recorder()
+    dep = all_ros2(VINEYARD)
+    proc = DriverProcess(VINEYARD, dep.robot(1), dep, keys, out, clock=lambda: 0.0)
+    proc.on_liveliness(keys.alive_agent(1), True)
+    proc.on_sample(keys.pose("agent1"), encode(Pose("agent1", 0.0, 1.0, 1.0, 0.0)))
+    proc.on_sample(keys.cmd_vel(1), encode(CmdVel(1, 0.0, 0, (0.3, 0.1))))
+    assert proc.tick(due=False).reason == "ok"
+    proc.on_sample(keys.stop(), encode(FleetStop("s1", 1.0, True)))
+    proc.on_sample(keys.cmd_vel(1), encode(CmdVel(1, 0.0, 1, (0.3, 0.1))))
+    assert proc.tick(due=False).reason == "stopped" and out.sent[-1] == (0.0, 0.0)
+    proc.on_sample(keys.stop(), encode(FleetStop("s2", 2.0, False)))
+    assert proc.tick(due=False).reason == "ok" and out.sent[-1] == (0.3, 0.1)
+    proc.on_sample(keys.stop(), encode(Pose("agent1", 0.0, 1.0, 1.0, 0.0)))  # wrong type: dropped
+    proc.tick(due=False)
     assert sum(proc.drops.counts().values()) == 1
 
 
