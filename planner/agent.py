@@ -240,9 +240,15 @@ class AgentPlanner:
         (The robots' CBFs at the current state come from their measured positions instead.)"""
         N, dt = self.nmpc.horizon, self.nmpc.dt
         radius = self.agent_safe + (self.cbf.tunnel_margin if pad else 0.0)
+        # γ ≤ γ∞ for an avoid ramp, so a path that stays this far all horizon cannot bind
+        # (:meth:`_binding`) and is not worth its two slots
+        far = radius + self.cbf.gamma_inf_avoid + self.dynamics.max_speed * N * dt + 0.05
         slots = []
         for path in paths:
             stage = tunnel_stage_centres(path, t, dt, N)  # (N, 2, 2)
+            rel = stage.reshape(-1, 2) - p
+            if float(np.min(np.hypot(rel[:, 0], rel[:, 1]))) > far:
+                continue
             h0 = float(np.linalg.norm(p - path.at(t)[0]) - self.agent_safe)
             probe = Task(
                 "G",
@@ -260,22 +266,30 @@ class AgentPlanner:
             slots.append((stage[:, 1, :], g, radius, -1.0))
         return slots
 
-    @staticmethod
-    def _margin(slot: tuple[np.ndarray, np.ndarray, float, float], p: np.ndarray) -> np.ndarray:
-        """h − γ of a slot at the current position, per stage (inactive stages: +∞)."""
-        centres, g, radius, sign = slot
-        vals = sign * (radius - np.linalg.norm(p - centres, axis=-1)) - g
-        return np.where(g > INACTIVE, vals, np.inf)
-
-    def _may_bind(
-        self, slot: tuple[np.ndarray, np.ndarray, float, float], p: np.ndarray, lead: np.ndarray
-    ) -> bool:
-        """Whether a hard slot can constrain any stage: an avoid slot whose margin exceeds the
-        distance the robot can travel by that stage (v_max · kΔt) cannot, and is left out of P3."""
-        if slot[3] > 0:
-            return True
+    def _binding(
+        self,
+        slots: list[tuple[np.ndarray, np.ndarray, float, float]],
+        p: np.ndarray,
+        lead: np.ndarray,
+    ) -> list[tuple[np.ndarray, np.ndarray, float, float]]:
+        """The hard slots that can constrain some stage, most critical (smallest margin h − γ at
+        the current position) first, for when there are more than the solver has room for. An
+        avoid slot whose margin exceeds, at every stage, the distance the robot can travel by
+        then (v_max · kΔt) cannot bind and is left out of P3; reach slots always stay. All slots
+        are judged at once (one array per quantity), since a fleet brings two per neighbour."""
+        if not slots:
+            return []
+        centres = np.stack([s[0] for s in slots])  # (S, N, 2)
+        g = np.stack([s[1] for s in slots])  # (S, N)
+        radius = np.array([s[2] for s in slots])[:, None]
+        sign = np.array([s[3] for s in slots])[:, None]
+        dist = np.hypot(p[0] - centres[..., 0], p[1] - centres[..., 1])
+        margin = np.where(g > INACTIVE, sign * (radius - dist) - g, np.inf)
         reach = self.dynamics.max_speed * lead + 0.05
-        return bool(np.any(self._margin(slot, p) <= reach))
+        keep = (sign[:, 0] > 0) | np.any(margin <= reach, axis=1)
+        worst = np.min(margin, axis=1)
+        order = sorted(np.flatnonzero(keep), key=lambda k: float(worst[k]))
+        return [slots[k] for k in order]
 
     def _bounds(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x0, y0, x1, y1 = self.arena_inner
@@ -534,9 +548,7 @@ class AgentPlanner:
                 p, t, times, lower, stages=self.method.two_way_stages, pad=False
             )
         static = self._fill(hard_tasks, g_hard, times, bodies, unknown, t=t, persons=persons)
-        hard_slots = [s for s in tunnel + static if self._may_bind(s, p, times - t)]
-        # most critical first when there are more than the solver has room for
-        hard_slots.sort(key=lambda s: float(np.min(self._margin(s, p))))
+        hard_slots = self._binding(tunnel + static, p, times - t)
         dropped_hard = max(0, len(hard_slots) - self.nmpc.n_hard)
         soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown, guided=guided)
         g_away = np.full(N, self.cbf.gamma_inf_avoid)

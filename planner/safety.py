@@ -35,6 +35,7 @@ displacement carries an extra ``person_margin``.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -174,6 +175,38 @@ def _rows(
     )
 
 
+def _margins(
+    p: np.ndarray, hazards: Sequence[Hazard], walls: Sequence[Wall]
+) -> tuple[np.ndarray, list[str]]:
+    """The margin h at the current state of every hazard, then every wall (m), and their
+    names."""
+    if hazards:
+        c = np.array([hz.centre for hz in hazards], float)
+        r = np.array([hz.radius for hz in hazards], float)
+        h_hz = np.hypot(p[0] - c[:, 0], p[1] - c[:, 1]) - r
+    else:
+        h_hz = np.empty(0)
+    h_w = [w.sign * (p[w.axis] - w.bound) for w in walls]
+    return np.concatenate([h_hz, h_w]), [hz.name for hz in hazards] + [w.name for w in walls]
+
+
+def _reachable(
+    hazards: Sequence[Hazard], h: np.ndarray, reach: float, params: SafetyParams
+) -> list[Hazard]:
+    """The hazards that can constrain some input within the limits over the next Δt: a row of
+    (F), n·(D u) ≥ −share·λ·h + n·Δc, and the exact disc of :func:`_exact_speed` alike, can bind
+    only if share·λ·h ≤ ‖D u‖ + ‖Δc‖ for some |u| ≤ u_max. ``reach`` bounds ‖D u‖ (m); the
+    others are far enough to leave out (their margins still count for ``h_min``)."""
+    if params.decay <= 0.0:
+        return list(hazards)
+    out = []
+    for hz, hk in zip(hazards, h, strict=True):
+        move = math.hypot(*hz.displacement)
+        if hz.share * params.decay * hk <= reach + move + 1e-9:
+            out.append(hz)
+    return out
+
+
 def _shares(hazards: Sequence[Hazard], walls: Sequence[Wall]) -> np.ndarray:
     return np.array([hz.share for hz in hazards] + [1.0] * len(walls), float)
 
@@ -296,12 +329,15 @@ def safety_filter(
     u_nom = dynamics.clip_u(np.asarray(u_nom, float))
     p = dynamics.position(np.asarray(x, float))
     D = dynamics.displacement_map(x, u_nom, dt)
-    A, b, names, hs = _rows(p, D, hazards, walls, params.decay)
-    if hs.size == 0:
-        return FilterResult(u_nom, "nominal", (), float("inf"), "")
-    k = int(np.argmin(hs))
-    h_min, h_name = float(hs[k]), names[k]
     lim = np.asarray(dynamics.u_max, float)
+    h_all, names_all = _margins(p, hazards, walls)
+    if h_all.size == 0:
+        return FilterResult(u_nom, "nominal", (), float("inf"), "")
+    k = int(np.argmin(h_all))
+    h_min, h_name = float(h_all[k]), names_all[k]
+    reach = float(np.sum(np.abs(D) @ lim))  # ≥ ‖D u‖ for every |u| ≤ u_max
+    hazards = _reachable(hazards, h_all[: len(hazards)], reach, params)
+    A, b, names, hs = _rows(p, D, hazards, walls, params.decay)
     moving = np.flatnonzero(np.any(np.abs(D) > 1e-12, axis=0))
     if moving.size == 1:
         j = int(moving[0])

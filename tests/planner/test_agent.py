@@ -240,3 +240,23 @@ def test_shifted_plan_is_not_used_after_a_state_jump(monkeypatch):
     assert r.plan.positions[0] == pytest.approx(jumped, abs=1e-6)
     x_next = ap.dynamics.step(jumped, r.u, DT)
     assert np.linalg.norm(x_next - [1.2, 1.0]) >= 0.2
+
+
+def test_only_slots_that_can_bind_reach_p3_most_critical_first():
+    """A hard avoid slot whose margin outruns v_max · kΔt at every stage cannot bind and stays
+    out of P3; reach slots always stay; the rest come most critical first."""
+    ap = planner()
+    p = np.array([1.0, 1.0])
+    lead = DT * np.arange(1, N + 1)
+    g = np.zeros(N)
+
+    def disc(cx, radius=0.4, sign=-1.0):
+        return (np.tile([cx, 1.0], (N, 1)), g, radius, sign)
+
+    far = disc(1.0 + 0.4 + ap.dynamics.max_speed * N * DT + 0.2)  # beyond reach all horizon
+    near, nearer = disc(1.7), disc(1.5)
+    reach_far = disc(9.0, 0.2, 1.0)
+    idle = (np.tile([1.3, 1.0], (N, 1)), np.full(N, -1e3), 0.4, -1.0)  # inactive stages
+    kept = ap._binding([far, near, reach_far, nearer, idle], p, lead)
+    assert [s[0][0, 0] for s in kept] == [9.0, 1.5, 1.7]  # reach (margin < 0) first
+    assert ap._binding([], p, lead) == []

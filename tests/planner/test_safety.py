@@ -130,3 +130,45 @@ def test_paper_mode_turns_every_addition_off():
     assert MethodConfig.for_mode("paper", guidance=True).guidance
     with pytest.raises(ValueError, match="unknown method mode"):
         MethodConfig.for_mode("fast")
+
+
+_coord = st.floats(0.0, 4.0)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.sampled_from([Unicycle(), SingleIntegrator()]),
+    st.tuples(_coord, _coord, st.floats(-math.pi, math.pi)),
+    st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)),
+    st.lists(
+        st.tuples(
+            _coord,
+            _coord,
+            st.floats(0.05, 0.6),
+            st.floats(-0.1, 0.1),
+            st.floats(-0.1, 0.1),
+            st.sampled_from([0.5, 1.0]),
+        ),
+        max_size=12,
+    ),
+)
+def test_far_hazards_left_out_change_nothing(dyn, state, u_nom, specs):
+    """Hazards too far to bind within Δt are left out of (F) for speed: the command is the one
+    the filter gives with every hazard in, and h_min still counts every margin."""
+    import stlfleet.planner.safety as safety
+
+    x = np.array(state if dyn.nx == 3 else state[:2], float)
+    hazards = [
+        Hazard(f"h{i}", (cx, cy), r, (dx, dy), s) for i, (cx, cy, r, dx, dy, s) in enumerate(specs)
+    ]
+    fast = safety_filter(dyn, x, u_nom, DT, hazards, WALLS)
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(safety, "_reachable", lambda hz, *_: list(hz))
+        full = safety_filter(dyn, x, u_nom, DT, hazards, WALLS)
+    assert fast.action == full.action
+    if fast.action == "brake":  # the reasons given: the hazards in the way, not the far ones
+        assert set(fast.binding) <= set(full.binding)
+    else:
+        assert fast.binding == full.binding
+    assert fast.u == pytest.approx(full.u, abs=1e-12)
+    assert (fast.h_min, fast.h_name) == (full.h_min, full.h_name)

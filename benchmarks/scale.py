@@ -1,0 +1,225 @@
+"""How many robots run in real time here: the distributed fleet at N agents against the
+centralized planner.
+
+For every N a scenario is generated (``stlfleet generate --agents N --seed S``) and run as a
+fleet of processes over Zenoh on loopback in real time (``stlfleet run --realtime``: the
+simulator ticks the clock every Δt whether the agents are done or not). Every agent's
+``telemetry.jsonl`` row gives its ``solve_ms`` (the NMPC), ``step_ms`` (its own time from the
+clock to ``cmd_vel``) and ``exchange_ms`` (clock to the NMPC start: pose wait and the two-step
+M-value/plan exchange). A fleet step *misses its deadline* when an agent that had already
+joined produced no command for it (it was still busy with an earlier step, so it skipped this
+one) or took longer than Δt; ``deadline_miss_rate`` is the missed fraction of the fleet steps
+after every agent's first step. The centralized planner (one joint P3, in one process) solves
+``--central-steps`` steps of the same scenario for as long as a step stays under
+``--central-limit`` seconds.
+
+Prints a table, writes JSON with one entry per N and plots time against N (PNG).
+
+    python benchmarks/scale.py [--agents 3,6,10,16,32] [--steps 150] [--seed 0]
+        [--json benchmarks/results/scale.json] [--png benchmarks/results/scale.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from stlfleet.launcher.run import run_fleet
+from stlfleet.planner.evaluation import percentiles
+from stlfleet.planner.generate import generate
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.sim.inprocess import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def read_telemetry(out: Path) -> list[dict[str, Any]]:
+    path = out / "telemetry.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def deadline_misses(rows: list[dict[str, Any]], n_agents: int, dt: float) -> tuple[int, int]:
+    """(missed, counted) fleet steps: a step counts from the first one every agent has run; it
+    is missed when an agent has no row for it (skipped: still busy) or its step took > Δt."""
+    by_step: dict[int, dict[int, float]] = defaultdict(dict)
+    for r in rows:
+        by_step[int(r["step"])][int(r["agent"])] = float(r["step_ms"])
+    first: dict[int, int] = {}
+    for k in sorted(by_step):
+        for a in by_step[k]:
+            first.setdefault(a, k)
+    if len(first) < n_agents:
+        return len(by_step), len(by_step)  # an agent never stepped: every step is short of it
+    start, last = max(first.values()), max(by_step)
+    missed = 0
+    for k in range(start, last + 1):
+        step = by_step.get(k, {})
+        if len(step) < n_agents or max(step.values()) > 1e3 * dt:
+            missed += 1
+    return missed, last - start + 1
+
+
+def run_distributed(path: Path, out: Path, steps: int, n: int) -> dict[str, Any]:
+    sc = load_scenario(path)
+    t0 = time.perf_counter()
+    summary = run_fleet(
+        path, sc, out, realtime=True, steps=steps, record=False, startup_timeout=60.0 + 8.0 * n
+    )
+    wall = time.perf_counter() - t0
+    rows = read_telemetry(out)
+    missed, counted = deadline_misses(rows, n, sc.nmpc.dt)
+
+    def col(key: str) -> list[float]:
+        return [float(r[key]) for r in rows]
+
+    entry: dict[str, Any] = {
+        "agents": n,
+        "dt_s": sc.nmpc.dt,
+        "steps": steps,
+        "rows": len(rows),
+        "wall_s": wall,
+        "solve_ms": percentiles(col("solve_ms")),
+        "step_ms": percentiles(col("step_ms")),
+        "exchange_ms": percentiles(col("exchange_ms")),
+        "fleet_steps": counted,
+        "deadline_misses": missed,
+        "deadline_miss_rate": missed / counted if counted else 1.0,
+        "hard_violations": sum(r["status"] == "hard_violation" for r in rows),
+        "run_failure": summary.get("failure", ""),
+    }
+    return entry
+
+
+def run_centralized(path: Path, out: Path, steps: int, limit_s: float) -> dict[str, Any] | None:
+    """The joint solve per step (ms) over ``steps`` steps, or None when the first step took
+    longer than ``limit_s``."""
+    sc = load_scenario(path)
+    probe = simulate(sc, out / "probe", steps=1, planner="centralized")
+    first = probe.get("centralized", {}).get("solve_ms", {}).get("max", float("inf"))
+    if first > 1e3 * limit_s:
+        return None
+    summary = simulate(sc, out / "run", steps=steps, planner="centralized")
+    return dict(summary["centralized"]["solve_ms"])
+
+
+def plot(entries: list[dict[str, Any]], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ns = [e["agents"] for e in entries]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.0, 4.0))
+    for key, label in (("solve_ms", "NMPC solve"), ("step_ms", "agent step")):
+        ax.plot(ns, [e[key]["p50"] for e in entries], "o-", label=f"distributed {label} p50")
+        ax.plot(ns, [e[key]["p99"] for e in entries], "o--", label=f"distributed {label} p99")
+    cn = [e["agents"] for e in entries if e.get("centralized_solve_ms")]
+    if cn:
+        cv = [e["centralized_solve_ms"]["p50"] for e in entries if e.get("centralized_solve_ms")]
+        ax.plot(cn, cv, "s-", label="centralized joint solve p50")
+    ax.axhline(1e3 * entries[0]["dt_s"], color="grey", lw=0.8, label="Δt")
+    ax.set_yscale("log")
+    ax.set_xlabel("agents N")
+    ax.set_ylabel("ms per planning step")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    bx.plot(ns, [100 * e["deadline_miss_rate"] for e in entries], "o-")
+    bx.axhline(1.0, color="grey", lw=0.8)
+    bx.set_xlabel("agents N")
+    bx.set_ylabel("fleet steps over Δt (%)")
+    bx.grid(True, alpha=0.3)
+    fig.suptitle("distributed fleet in real time (processes over Zenoh) vs centralized")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=150)
+    plt.close(fig)
+
+
+def table(entries: list[dict[str, Any]]) -> Table:
+    t = Table(title="scale: real-time fleet of processes over Zenoh on loopback (ms)")
+    cols = (
+        "N",
+        "solve p50/p99",
+        "step p50/p99",
+        "exchange p99",
+        "fleet steps",
+        "missed",
+        "centralized p50",
+    )
+    for c in cols:
+        t.add_column(c, justify="right")
+    for e in entries:
+        cent = e.get("centralized_solve_ms")
+        t.add_row(
+            str(e["agents"]),
+            f"{e['solve_ms']['p50']:.2f}/{e['solve_ms']['p99']:.2f}",
+            f"{e['step_ms']['p50']:.2f}/{e['step_ms']['p99']:.2f}",
+            f"{e['exchange_ms']['p99']:.2f}",
+            str(e["fleet_steps"]),
+            f"{e['deadline_misses']} ({100 * e['deadline_miss_rate']:.1f} %)",
+            f"{cent['p50']:.1f}" if cent else "> limit",
+        )
+    return t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--agents", default="3,6,10,16,32", help="comma-separated fleet sizes")
+    ap.add_argument("--steps", type=int, default=150, help="real-time steps per fleet size")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--central-steps", type=int, default=30)
+    ap.add_argument("--central-limit", type=float, default=10.0, help="s per joint step")
+    ap.add_argument("--no-centralized", action="store_true")
+    ap.add_argument("--json", type=Path, default=RESULTS / "scale.json")
+    ap.add_argument("--png", type=Path, default=RESULTS / "scale.png")
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.agents.split(",") if s.strip()]
+    entries = []
+    console = Console()
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sizes:
+            path = Path(tmp) / f"gen-{n}.toml"
+            path.write_text(generate(n, args.seed))
+            console.print(f"N = {n}: real-time fleet, {args.steps} steps …")
+            entry = run_distributed(path, Path(tmp) / f"dist-{n}", args.steps, n)
+            if not args.no_centralized:
+                console.print(f"N = {n}: centralized, {args.central_steps} steps …")
+                entry["centralized_solve_ms"] = run_centralized(
+                    path, Path(tmp) / f"cent-{n}", args.central_steps, args.central_limit
+                )
+            entries.append(entry)
+            console.print(table(entries[-1:]))
+    console.print(table(entries))
+    ok = [e["agents"] for e in entries if e["deadline_miss_rate"] < 0.01 and not e["run_failure"]]
+    largest = max(ok) if ok else None
+    console.print(f"largest N in real time with < 1 % missed deadlines: {largest}")
+    plot(entries, args.png)
+    doc = {
+        "machine": platform.platform(),
+        "cores": len(os.sched_getaffinity(0)),
+        "seed": args.seed,
+        "largest_realtime_n": largest,
+        "entries": entries,
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(doc, indent=1))
+    console.print(f"wrote {args.json} and {args.png}")
+
+
+if __name__ == "__main__":
+    main()
