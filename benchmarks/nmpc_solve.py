@@ -15,9 +15,10 @@ the shipped setup. Prints a table and writes JSON.
         [--instances FILE.pkl]   # reuse (or save) the recorded instances
 
 Variants (``--solver`` is an alias of ``--variants``): shipped (the scenario's [nmpc]), ipopt,
-fatrop, fatrop-mu2 / fatrop-mu3 (mu_init 1e-2, the default, / 1e-3), rti (one QP per
-step, no guard), rti-guard (fatrop refines when the violation exceeds 1e-4),
-rti-guard-x1 (one more SQP step before fatrop), and ``<name>+c`` for any of them with the
+fatrop, fatrop-mu2 / fatrop-mu3 (mu_init 1e-2, the default, / 1e-3), nlp (the scenario's settings
+without RTI), rti (one QP per step, no guard), rti-guard (fatrop refines when the violation
+exceeds 1e-4), rti-guard-x1 (one more SQP step before fatrop), rti-soft (rti-guard that also
+refines when the soft slack exceeds 0.05), and ``<name>+c`` for any of them with the
 functions compiled to C (``planner.codegen``, -O1; the first build per problem shape compiles,
 the cache under ~/.cache/stlfleet is reused after that).
 """
@@ -46,6 +47,7 @@ from stlfleet.sim.inprocess import InProcessFleet
 
 ROOT = Path(__file__).resolve().parents[1]
 VIOLATION = 1e-4
+SOFT_GUARD = 0.05
 
 
 def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
@@ -56,9 +58,16 @@ def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
         "fatrop": {"solver": "fatrop"},
         "fatrop-mu2": {"solver": "fatrop", "fatrop_mu_init": 1e-2},
         "fatrop-mu3": {"solver": "fatrop", "fatrop_mu_init": 1e-3},
-        "rti": {"rti": True, "rti_guard": math.inf},
-        "rti-guard": {"rti": True, "rti_guard": VIOLATION},
-        "rti-guard-x1": {"rti": True, "rti_guard": VIOLATION, "rti_extra_steps": 1},
+        "nlp": {"rti": False},
+        "rti": {"rti": True, "rti_guard": math.inf, "rti_soft_guard": math.inf},
+        "rti-guard": {"rti": True, "rti_guard": VIOLATION, "rti_soft_guard": math.inf},
+        "rti-guard-x1": {
+            "rti": True,
+            "rti_guard": VIOLATION,
+            "rti_extra_steps": 1,
+            "rti_soft_guard": math.inf,
+        },
+        "rti-soft": {"rti": True, "rti_guard": VIOLATION, "rti_soft_guard": SOFT_GUARD},
     }
     if base not in table:
         raise SystemExit(f"unknown variant {name!r}; known: {', '.join(table)} (+c compiled)")

@@ -66,6 +66,10 @@ class NmpcConfig:
     rti: bool = False
     rti_guard: float = 1e-4
     rti_extra_steps: int = 0  # further SQP steps, each checked by the guard, before ``solver``
+    # an RTI point that leans on the soft slack ε_S more than this is refined too: one QP from
+    # a plan that no longer fits (a new task, a neighbour in the way) keeps the slack where
+    # the NLP would drive it down, and the robot makes no progress (∞: off)
+    rti_soft_guard: float = float("inf")
     # the solvers' functions as generated C, compiled once per problem shape in the background
     # and cached (planner.codegen); the interpreted solver runs until the library is ready
     codegen: bool = False
@@ -557,13 +561,20 @@ class NmpcSolver:
                 qps += 1
             # an RTI point that leans on the hard slack is refined too: one QP from the last
             # plan need not find the slack-free solution that the NLP finds
-            if step[0] and viol <= c.rti_guard and float(np.max(step[-1].eps_h)) <= c.tol:
+            if (
+                step[0]
+                and viol <= c.rti_guard
+                and float(np.max(step[-1].eps_h)) <= c.tol
+                and float(np.max(step[-1].eps_s)) <= c.rti_soft_guard
+            ):
                 sol = step[-1]
                 step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
                 return self._finish(step, key, spent)
             # the guard: refine with the NLP solver from the RTI point when that point is finite
             slack = float(np.max(step[-1].eps_h)) if step[0] else np.inf
-            spent, before = spent + step[-1].solver_ms, f"rti violation {viol:.1e}, ε_H {slack:.1e}"
+            soft = float(np.max(step[-1].eps_s)) if step[0] else np.inf
+            spent = spent + step[-1].solver_ms
+            before = f"rti violation {viol:.1e}, ε_H {slack:.1e}, ε_S {soft:.2f}"
             if w_rti.size and np.all(np.isfinite(w_rti)):
                 args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
         first = self._run(var, args)

@@ -161,3 +161,20 @@ def test_an_rti_plan_that_needs_hard_slack_is_refined():
     assert "ε_H" in sol.status and "after rti" in sol.status
     assert_finite(sol)
     assert sol.eps_h.max() >= 2.7
+
+
+def test_an_rti_plan_leaning_on_soft_slack_is_refined_when_asked():
+    """``rti_soft_guard``: an RTI point whose soft slack ε_S exceeds it goes to the NLP solver
+    (the goal at (2, 0) is out of reach within the horizon, so the plan needs ε_S > 0); with the
+    guard off the same point is accepted as it is."""
+    x0 = [0.0, 0.0, 0.0]
+    off = NmpcSolver(Unicycle(), RTI)
+    for _ in range(3):
+        sol = off.solve(make_input(x0, soft=[GOAL]))
+    assert sol.status == "rti" and sol.eps_s.max() > 0.05
+    on = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_soft_guard=0.05))
+    for _ in range(3):
+        sol = on.solve(make_input(x0, soft=[GOAL]))
+    assert sol.ok and "after rti violation" in sol.status and "ε_S" in sol.status
+    assert sol.iterations > 1
+    assert_finite(sol)
