@@ -23,6 +23,7 @@ import platform
 import tempfile
 import time
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -96,7 +97,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=RESULTS / "fig5.json")
     ap.add_argument("--keep", type=Path, default=None, help="keep both runs' artefacts here")
     args = ap.parse_args()
+    # both planners solve their P3 as an NLP (fatrop), as in the paper: the joint problem has no
+    # real-time-iteration variant, so the distributed one runs without it too
     sc = load_scenario(args.scenario)
+    sc = replace(sc, nmpc=replace(sc.nmpc, rti=False))
     with tempfile.TemporaryDirectory() as tmp:
         base = args.keep or Path(tmp)
         runs, wall, passed = {}, {}, {}

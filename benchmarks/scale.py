@@ -38,6 +38,8 @@ from stlfleet.launcher.run import run_fleet
 from stlfleet.planner.evaluation import percentiles
 from stlfleet.planner.generate import generate
 from stlfleet.planner.scenario import load_scenario
+from stlfleet.protocol import codec
+from stlfleet.protocol.messages import Clock, CmdVel, MValue, Plan, Pose
 from stlfleet.sim.inprocess import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,6 +117,20 @@ def run_centralized(path: Path, out: Path, steps: int, limit_s: float) -> dict[s
     return dict(summary["centralized"]["solve_ms"])
 
 
+def message_sizes(horizon: int) -> dict[str, int]:
+    """Bytes on the wire of each message an agent sends or takes in every step, as the codec
+    packs them for a horizon of ``horizon`` stages (the M-value with the three terms of eq. 22)."""
+    xs = tuple(0.1 * k + 0.123456789 for k in range(horizon + 1))
+    samples = {
+        "clock": Clock(12.3, 123, 0.1, False),
+        "pose": Pose("agent12", 12.3, 1.23456789, 2.3456789, 0.3456789, 1234),
+        "mvalue": MValue(12, 123, 12.3, 4.56789, 1.2345, 2.3456, {"M1": 1.5, "M2": 2.5, "M3": 0.5}),
+        "plan": Plan(12, 123, 12.3, 0.1, xs, xs),
+        "cmd_vel": CmdVel(12, 12.3, 123, (0.3456789, -0.1234567)),
+    }
+    return {k: len(codec.encode(m)) for k, m in samples.items()}
+
+
 def plot(entries: list[dict[str, Any]], png: Path) -> None:
     import matplotlib
 
@@ -163,6 +179,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
         t.add_column(c, justify="right")
     for e in entries:
         cent = e.get("centralized_solve_ms")
+        cent_cell = "—" if "centralized_solve_ms" not in e else "> limit"
         t.add_row(
             str(e["agents"]),
             f"{e['solve_ms']['p50']:.2f}/{e['solve_ms']['p99']:.2f}",
@@ -170,7 +187,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
             f"{e['exchange_ms']['p99']:.2f}",
             str(e["fleet_steps"]),
             f"{e['deadline_misses']} ({100 * e['deadline_miss_rate']:.1f} %)",
-            f"{cent['p50']:.1f}" if cent else "> limit",
+            f"{cent['p50']:.1f}" if cent else cent_cell,
         )
     return t
 
@@ -209,8 +226,11 @@ def main() -> None:
     largest = max(ok) if ok else None
     console.print(f"largest N in real time with < 1 % missed deadlines: {largest}")
     plot(entries, args.png)
+    sizes_b = message_sizes(load_scenario(ROOT / "scenarios" / "vineyard.toml").nmpc.horizon)
+    console.print("message sizes (bytes): " + ", ".join(f"{k} {v}" for k, v in sizes_b.items()))
     doc = {
         "machine": platform.platform(),
+        "message_bytes": sizes_b,
         "cores": len(os.sched_getaffinity(0)),
         "seed": args.seed,
         "largest_realtime_n": largest,

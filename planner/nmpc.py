@@ -19,10 +19,12 @@ off), radius and predicate sign — is a parameter, so the solver is built once 
 from the shifted previous solution.
 
 Solver setups (``NmpcConfig``; ``benchmarks/nmpc_solve.py`` compares them on recorded instances):
-fatrop (default, ``mu_init`` 1e-2) or IPOPT, then ``retry_solver`` on failure; ``rti``: one SQP
-step with hpipm per control step, accepted only if its constraint violation is within
-``rti_guard`` and it needs no hard slack, else refined by ``solver`` (it missed tasks in the
-tight vineyard, so it stays off); ``codegen``: the functions as C compiled once per problem
+``rti`` (default): one SQP step with hpipm per control step from the shifted plan, accepted
+only if its constraint violation is within ``rti_guard``, it needs no hard slack and its soft
+slack is within ``rti_soft_guard``, else refined by ``solver``: fatrop (``mu_init`` 1e-2) or
+IPOPT, then ``retry_solver`` on failure. Without the soft-slack guard RTI missed tasks in the
+tight vineyard (a robot stalled behind a neighbour on a plan that one QP does not undo); with
+it the four bundled scenarios pass. ``codegen``: the functions as C compiled once per problem
 shape into a disk cache in the background (``planner.codegen``), interpreted until ready.
 """
 
@@ -63,13 +65,13 @@ class NmpcConfig:
     # the shifted plan; when its largest constraint violation exceeds ``rti_guard``, its hard
     # slack exceeds ``tol`` or the QP fails, ``solver`` refines from the RTI point, then
     # ``retry_solver`` as for any failure
-    rti: bool = False
+    rti: bool = True
     rti_guard: float = 1e-4
     rti_extra_steps: int = 0  # further SQP steps, each checked by the guard, before ``solver``
     # an RTI point that leans on the soft slack ε_S more than this is refined too: one QP from
     # a plan that no longer fits (a new task, a neighbour in the way) keeps the slack where
     # the NLP would drive it down, and the robot makes no progress (∞: off)
-    rti_soft_guard: float = float("inf")
+    rti_soft_guard: float = 0.05
     # the solvers' functions as generated C, compiled once per problem shape in the background
     # and cached (planner.codegen); the interpreted solver runs until the library is ready
     codegen: bool = False

@@ -17,7 +17,7 @@ from stlfleet.planner.tunnel import PredictedPath
 
 N = 20
 D_SAFE = 0.4
-CONFIG = NmpcConfig(horizon=N, n_hard=2, n_soft=2)
+CONFIG = NmpcConfig(horizon=N, n_hard=2, n_soft=2, rti=False)  # the joint P3 is an NLP
 
 
 def reach(goal, radius: float = 0.2) -> Slots:
@@ -110,7 +110,7 @@ def test_member_tunnels_leave_out_the_joint_robots() -> None:
     )
     times = 0.1 * np.arange(1, N + 1)
     joint_path = PredictedPath.stationary("agent2", 0.0, (1.0, 1.0))
-    other = PredictedPath.stationary("agent9", 0.0, (2.0, 2.0))
+    other = PredictedPath.stationary("agent9", 0.0, (0.8, 0.8))  # within reach
     slots = member._tunnel_slots(np.zeros(2), 0.0, times, [joint_path, other])
     assert len(slots) == 2  # the two of eq. 24 for the robot outside the joint problem only
-    assert np.allclose(slots[0][0], (2.0, 2.0))
+    assert np.allclose(slots[0][0], (0.8, 0.8))

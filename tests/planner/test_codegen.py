@@ -66,12 +66,13 @@ def test_compiled_solver_gives_the_interpreted_solution(tmp_path, rti):
 @needs_cc
 def test_a_cached_library_is_not_compiled_again(tmp_path, monkeypatch):
     inp = make_input([0.0, 0.0], soft=[GOAL])
-    fast(NmpcSolver(SingleIntegrator(), config(tmp_path))).solve(inp)
+    # one problem shape of the NLP alone (RTI would add its own library per shape)
+    fast(NmpcSolver(SingleIntegrator(), config(tmp_path, rti=False))).solve(inp)
     libs = sorted(tmp_path.glob("*.so"))
     assert len(libs) == 1
     compiled = []
     monkeypatch.setattr(CodegenCache, "_compile", lambda self, *a: compiled.append(a))
-    s = fast(NmpcSolver(SingleIntegrator(), config(tmp_path)))
+    s = fast(NmpcSolver(SingleIntegrator(), config(tmp_path, rti=False)))
     s.solve(inp)  # first use of the shape: the library is already there
     assert compiled == []
     assert s.wait_compiled()

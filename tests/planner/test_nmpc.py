@@ -296,16 +296,17 @@ def test_warm_start_passes_constraint_multipliers(solver, monkeypatch):
         def stats(self):
             return self.f.stats()
 
-    def variant(*args):
-        v = real_variant(*args)
+    def variant(*args, **kw):
+        v = real_variant(*args, **kw)
         return dataclasses.replace(v, solver=Spy(v.solver))
 
     monkeypatch.setattr(solver, "variant", variant)
     inp = make_input([0.0, 0.0], hard=[POLE], soft=[GOAL])
     assert solver.solve(inp).ok
+    first = len(seen)
     assert solver.solve(inp).ok  # same problem size: multipliers of both kinds fit
-    assert "lam_x0" in seen[1]
-    assert "lam_g0" in seen[1]
+    assert seen[first:]  # every solver call of the second step is warm, RTI's and the NLP's
+    assert all({"lam_x0", "lam_g0"} <= kw for kw in seen[first:])
 
 
 def test_warm_start_follows_a_heading_that_wrapped_at_pi(uni_solver):

@@ -12,7 +12,7 @@ from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
 from stlfleet.planner.nmpc import NmpcConfig, NmpcSolver
 from tests.planner.test_nmpc import GOAL, POLE, N, assert_finite, make_input
 
-RTI = NmpcConfig(horizon=N, n_hard=2, n_soft=2, rti=True)
+RTI = NmpcConfig(horizon=N, n_hard=2, n_soft=2, rti=True, rti_soft_guard=np.inf)
 
 
 def closed_loop(solver: NmpcSolver, x0, steps: int, **kw):
