@@ -23,11 +23,14 @@ Late and lost messages:
   is at most ``mvalue_max_age`` old, else ranked *above* this agent (so this agent avoids it);
 * a bid for an "n agents" command is awaited up to ``bid_max_wait`` of mission time; a
   neighbour whose bid is still missing then is left out of that allocation (and logged);
-* a neighbour's plan is used in absolute time; a plan older than ``plan_max_age`` is replaced by
-  the neighbour standing at its last reported position (still avoided, never ignored);
+* a neighbour's plan is used in absolute time; a plan older than ``plan_max_age`` (or none) is
+  replaced by the disc of every point the neighbour can have reached since it was last known
+  (the freshest of its plan, M-value and pose), growing at its top speed with the age of that
+  data and over the horizon (``planner.tunnel``); it is avoided over the whole horizon whatever
+  its rank, and the robot stops while that disc holds it;
 * a pose older than ``pose_max_age`` (or missing) stops the robot: zero command, logged reason;
 * a robot that mocap still sees but whose agent is not a live neighbour (it died, is cut off, or
-  was never started) is avoided as a robot standing at its tracked position.
+  was never started) is avoided as the same growing disc around its tracked position.
 
 Safety and deadlocks (``docs/method.md``): every robot motion capture sees goes to the planner's
 last safety layer (a live neighbour as one that shares the avoidance, any other extrapolated
@@ -61,7 +64,7 @@ from stlfleet.planner.prediction import (
 from stlfleet.planner.priority import Rank, higher_priority, rank_with_hysteresis
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Predicate, Task
-from stlfleet.planner.tunnel import PredictedPath
+from stlfleet.planner.tunnel import PredictedPath, Sighting, last_known
 from stlfleet.protocol import events as ev
 from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose, Telemetry
 
@@ -152,6 +155,7 @@ class AgentNode:
             obstacles=tuple(Disc(o.center, o.clearance, o.name) for o in sc.obstacles),
         )
         self.body = spec.body
+        self.top_speed = {a.id: make_dynamics(a.dynamics, a.u_max).max_speed for a in sc.agents}
         self.tracks: dict[str, deque[tuple[float, float, float]]] = {}
         self._violating = False
         self._braking = False
@@ -301,23 +305,32 @@ class AgentNode:
         return out
 
     def neighbour_path(self, j: int, t: float) -> PredictedPath | None:
+        """Agent j's plan if it is at most ``plan_max_age`` old; else the disc of everything j
+        can have reached since it was last known (``planner.tunnel``: the freshest of its plan,
+        M-value and pose, growing at its top speed); None if nothing is known of it."""
         plan = self.plans.get(j)
         if plan is not None and t - plan.t0 <= self.timing.plan_max_age:
             return PredictedPath(f"agent{j}", plan.t0, plan.dt, np.c_[plan.xs, plan.ys])
-        if plan is not None:
-            return PredictedPath.stationary(f"agent{j}", t, (plan.xs[-1], plan.ys[-1]))
-        m = self.mvalues.get(j)
-        if m is not None:
-            return PredictedPath.stationary(f"agent{j}", t, (m.x, m.y))
-        pose = self.poses.get(f"agent{j}")
-        if pose is not None:
-            return PredictedPath.stationary(f"agent{j}", t, (pose.x, pose.y))
-        return None
+        return self._reachable(j, plan)
+
+    def _reachable(self, j: int, plan: Plan | None = None) -> PredictedPath | None:
+        m, pose = self.mvalues.get(j), self.poses.get(f"agent{j}")
+        seen = last_known(
+            (
+                Sighting(plan.t0, plan.xs[0], plan.ys[0], "plan") if plan else None,
+                Sighting(m.t, m.x, m.y, "mvalue") if m else None,
+                Sighting(pose.t, pose.x, pose.y, "pose") if pose else None,
+            )
+        )
+        if seen is None:
+            return None
+        return PredictedPath.reachable(f"agent{j}", seen.t, (seen.x, seen.y), self.top_speed[j])
 
     def silent_robots(self, t: float) -> list[PredictedPath]:
         """Robots still tracked by motion capture whose agent is not a live neighbour (dead,
-        partitioned, not started): they stand where mocap sees them and are avoided like a
-        higher-priority neighbour standing still."""
+        partitioned, not started): nothing says where they go, so each is the disc of what it
+        can reach from where mocap last saw it (growing at its top speed, ``planner.tunnel``),
+        avoided like a higher-priority neighbour."""
         nb = set(self.neighbours())
         out = []
         for a in self.scenario.agents:
@@ -325,7 +338,9 @@ class AgentNode:
                 continue
             pose = self.poses.get(a.body)
             if pose is not None and t - pose.t <= self.timing.pose_max_age:
-                out.append(PredictedPath.stationary(a.body, t, (pose.x, pose.y)))
+                out.append(
+                    PredictedPath.reachable(a.body, pose.t, (pose.x, pose.y), self.top_speed[a.id])
+                )
         return out
 
     # -- human commands ------------------------------------------------------------------------
@@ -668,11 +683,11 @@ class AgentNode:
         neighbours (and robots that went silent) to avoid (eq. 24), lower ones for the two-way
         tunnels, every body's predicted path, the person's prediction, and the deadlock state."""
         above = higher_priority(self.agent_id, ranking)
-        higher = [p for j in above if (p := self.neighbour_path(j, t))]
+        paths = {j: p for j in self.neighbours() if (p := self.neighbour_path(j, t))}
+        # a neighbour without a fresh plan is avoided over the whole horizon, whatever its rank
+        higher = [p for j, p in paths.items() if j in above or p.growth > 0]
         higher += self.silent_robots(t)
-        lower = [
-            p for j in self.neighbours() if j not in above and (p := self.neighbour_path(j, t))
-        ]
+        lower = [p for j, p in paths.items() if j not in above and p.growth == 0]
         bodies: dict[str, PredictedPath] = {}
         persons: dict[str, PersonPrediction] = {}
         if (pp := self.person_prediction(t)) is not None:

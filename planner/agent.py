@@ -10,6 +10,9 @@ with a second solver (``NmpcConfig.retry_solver``):
 2. the CBF-QP of Lemma 2 (eq. 18) on the hard tasks and the arena walls;
 3. stop (zero input).
 
+A neighbour whose plan is stale or missing is the growing disc of ``planner.tunnel`` (the points
+it can have reached since it was last known); when that disc already holds the robot it stops.
+
 Beyond the paper (``MethodConfig``, docs/method.md): two-way tunnels against lower-priority
 neighbours, reach tasks guided along the shortest path (``planner.guidance``), predicted people
 (``planner.prediction``), yielding and backing off in deadlocks (``planner.deadlock``), and the
@@ -49,7 +52,7 @@ from stlfleet.planner.safety import (
     safety_filter,
 )
 from stlfleet.planner.stl import Predicate, Task
-from stlfleet.planner.tunnel import PredictedPath, tunnel_stage_centres
+from stlfleet.planner.tunnel import PredictedPath, reach_margin, tunnel_stage_centres
 
 _SHIFT_TOLERANCE = 5e-3  # m: a shifted plan may violate a hard CBF by at most this much
 _PLAN_DRIFT = 0.05  # m: a shifted plan is only used if the robot is where it predicted
@@ -237,13 +240,19 @@ class AgentPlanner:
         """Two slots per neighbour path (eq. 24 sampled at both ends of each step): the
         higher-priority neighbours' over the whole horizon, padded by ``tunnel_margin``; the
         lower-priority neighbours' (two-way avoidance) over the first ``stages`` stages, unpadded.
-        (The robots' CBFs at the current state come from their measured positions instead.)"""
+        (The robots' CBFs at the current state come from their measured positions instead.)
+
+        A path that grows (a neighbour known only up to t_j, ``planner.tunnel``) has the grown
+        CBF ‖p − p_j(t_j)‖ − d_safe − v̄_j (t_k − t_j) ≥ γ_k at every stage: its γ is designed
+        from the grown value now and raised by v̄_j (t_k − t_j) (b = h − γ, so a larger γ is a
+        larger disc)."""
         N, dt = self.nmpc.horizon, self.nmpc.dt
         radius = self.agent_safe + (self.cbf.tunnel_margin if pad else 0.0)
         slots = []
         for path in paths:
             stage = tunnel_stage_centres(path, t, dt, N)  # (N, 2, 2)
-            h0 = float(np.linalg.norm(p - path.at(t)[0]) - self.agent_safe)
+            grow_now = float(path.extra_radius(t)[0])
+            h0 = float(np.linalg.norm(p - path.at(t)[0]) - self.agent_safe) - grow_now
             probe = Task(
                 "G",
                 Predicate("avoid", (0.0, 0.0), self.agent_safe),
@@ -254,11 +263,24 @@ class AgentPlanner:
             )
             gamma = design_gamma(probe, h0, t, self.cbf)
             g = gamma(times)
+            if path.growth > 0:
+                g = g + path.extra_radius(times)
             if stages is not None:
                 g = np.where(np.arange(N) < stages, g, INACTIVE)
             slots.append((stage[:, 0, :], g, radius, -1.0))
             slots.append((stage[:, 1, :], g, radius, -1.0))
         return slots
+
+    def _reached_by(
+        self, p: np.ndarray, t: float, paths: Sequence[PredictedPath]
+    ) -> tuple[str, ...]:
+        """The growing paths whose disc already holds the robot (grown eq. 24 CBF below 0 now,
+        ``planner.tunnel.reach_margin``): no input is known to be safe from them."""
+        return tuple(
+            f"{path.body} last known {t - path.t0:.2f} s ago, may be {-m:.2f} m inside d_safe"
+            for path in paths
+            if path.growth > 0 and (m := reach_margin(path, p, t, self.agent_safe)) < 0
+        )
 
     @staticmethod
     def _margin(slot: tuple[np.ndarray, np.ndarray, float, float], p: np.ndarray) -> np.ndarray:
@@ -592,6 +614,10 @@ class AgentPlanner:
                 safety, binding, u = fr.action, fr.binding, fr.u
                 if fr.action == "brake":  # the plan no longer says where the robot goes
                     X = np.repeat(x[None, :], N + 1, axis=0)
+        reached = self._reached_by(p, t, [*higher, *lower])
+        if reached:  # a neighbour known only from old data may already be here: stop
+            safety, binding, u = "brake", reached, np.zeros(self.dynamics.nu)
+            X = np.repeat(x[None, :], N + 1, axis=0)
         violation = worst if b_hard < -HARD_TOLERANCE else self._outside_walls(p)
         if violation:
             status = "hard_violation"

@@ -3,11 +3,20 @@ predicted positions of each higher-priority neighbour, and the predicted paths t
 
 A neighbour's plan p_j(t0 + kΔt), k = 0..N, is used in absolute time: a plan one step old is read
 at the current times (shifted), and times past its end hold its last position.
+
+A neighbour whose plan is stale or missing is not free space and not a robot standing still: it is
+the set of every point it can have reached since it was last known (:meth:`PredictedPath.
+reachable`). Last seen at p_j(t_j) (the freshest of its plan, M-value and pose, :func:`last_known`)
+and moving at most v̄_j, it is within v̄_j (t − t_j) of there at time t, so the collision CBF of
+eq. 24 becomes h(p_i, t) = ‖p_i − p_j(t_j)‖ − d_safe − v̄_j (t − t_j): the disc grows with the age
+of the data and over the horizon, until a fresh plan arrives. When the grown disc already holds
+the robot (h < 0 now, :func:`reach_margin`) no input keeps eq. 24, and the robot stops.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +32,9 @@ class PredictedPath:
     t0: float
     dt: float
     positions: np.ndarray
+    growth: float = 0.0
+    """m/s: the disc around the path grows by this much per second after ``t0`` (0 for a plan or
+    a prediction; a neighbour's top speed for a body known only up to ``t0``)."""
 
     def __post_init__(self) -> None:
         p = np.asarray(self.positions, dtype=float).reshape(-1, 2)
@@ -30,6 +42,8 @@ class PredictedPath:
             raise ValueError(f"predicted path of {self.body} needs ≥ 1 finite position")
         if not self.dt > 0:
             raise ValueError(f"predicted path of {self.body} needs dt > 0, not {self.dt}")
+        if not (math.isfinite(self.growth) and self.growth >= 0):
+            raise ValueError(f"predicted path of {self.body} needs growth ≥ 0, not {self.growth}")
         object.__setattr__(self, "positions", p)
 
     @property
@@ -45,10 +59,51 @@ class PredictedPath:
             axis=-1,
         )
 
+    def extra_radius(self, times: np.ndarray | float) -> np.ndarray:
+        """How far (m) the body may be from the path at absolute ``times``: v̄ (t − t0), 0 before
+        ``t0`` (the v̄_j (t − t_j) term of the grown eq. 24 CBF, module docstring)."""
+        t = np.atleast_1d(np.asarray(times, dtype=float))
+        return self.growth * np.maximum(t - self.t0, 0.0)
+
     @staticmethod
     def stationary(body: str, t0: float, position: Sequence[float]) -> PredictedPath:
         """A body assumed to stay where it was last seen."""
         return PredictedPath(body, t0, 1.0, np.asarray(position, float).reshape(1, 2))
+
+    @staticmethod
+    def reachable(
+        body: str, t_known: float, position: Sequence[float], top_speed: float
+    ) -> PredictedPath:
+        """A body last known at ``position`` at ``t_known`` that moves at up to ``top_speed``
+        (m/s): the disc of everything it can have reached, centred there, growing at that speed."""
+        return PredictedPath(
+            body, t_known, 1.0, np.asarray(position, float).reshape(1, 2), float(top_speed)
+        )
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """Where a body was at mission time ``t`` (s), by one source ("plan", "mvalue", "pose")."""
+
+    t: float
+    x: float
+    y: float
+    source: str
+
+
+def last_known(sightings: Iterable[Sighting | None]) -> Sighting | None:
+    """The freshest finite sighting (None when there is none): the centre p_j(t_j) of the
+    reachable disc of a neighbour whose plan is stale (module docstring)."""
+    ok = [s for s in sightings if s is not None and all(math.isfinite(v) for v in (s.t, s.x, s.y))]
+    return max(ok, key=lambda s: s.t, default=None)
+
+
+def reach_margin(path: PredictedPath, p: Sequence[float], t: float, d_safe: float) -> float:
+    """The grown eq. 24 CBF at the robot's position ``p`` now: ‖p − p_j(t)‖ − d_safe −
+    v̄_j (t − t_j) (m); below 0 the body may already be within d_safe, and nothing is safe."""
+    c = path.at(t)[0]
+    d = float(np.hypot(float(p[0]) - c[0], float(p[1]) - c[1]))
+    return d - d_safe - float(path.extra_radius(t)[0])
 
 
 def tunnel_tasks(

@@ -10,7 +10,7 @@ import pytest
 from stlfleet.agents.node import AgentNode, command_time
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.codec import decode, encode
-from stlfleet.protocol.events import Allocation, RunEvent, Stopped, TasksUpdated
+from stlfleet.protocol.events import Allocation, RunEvent, SafetyBrake, Stopped, TasksUpdated
 from stlfleet.protocol.messages import Ack, Bid, CmdVel, HumanCommand, MValue, Plan, Pose
 from tests.agents.paths import VINEYARD
 
@@ -53,17 +53,58 @@ def test_missing_m_value_ranks_the_neighbour_above_and_it_is_avoided(scenario) -
     assert order.index(2) < order.index(1)  # 442 < 778 (eq. 22)
 
 
-def test_old_plans_are_read_in_absolute_time_and_stale_ones_stand_still(scenario) -> None:
+def test_old_plans_are_read_in_absolute_time_and_stale_ones_grow(scenario) -> None:
     node = node_at(scenario)
     xs = tuple(0.5 + 0.05 * k for k in range(31))
     ys = tuple(2.3 for _ in range(31))
     node.receive(Plan(1, 9, 0.9, 0.1, xs, ys))  # made one step ago
     path = node.neighbour_path(1, 1.0)
-    assert path is not None
+    assert path is not None and path.growth == 0.0
     assert path.at(1.0)[0] == pytest.approx([0.55, 2.3])  # shifted by one step
-    stale = node.neighbour_path(1, 0.9 + node.timing.plan_max_age + 0.2)
+    t = 0.9 + node.timing.plan_max_age + 0.2
+    stale = node.neighbour_path(1, t)
+    # not the plan's end (it may never have got there): where the plan started, at t0 = 0.9,
+    # growing at agent 1's top speed (0.5 m/s) from then on
     assert stale is not None and stale.positions.shape == (1, 2)
-    assert stale.at(5.0)[0] == pytest.approx([xs[-1], ys[-1]])  # standing at its last position
+    assert stale.at(5.0)[0] == pytest.approx([xs[0], ys[0]])
+    assert stale.t0 == pytest.approx(0.9) and stale.growth == pytest.approx(0.5)
+    assert stale.extra_radius(t)[0] == pytest.approx(0.5 * (t - 0.9))
+
+
+def test_stale_neighbour_is_centred_on_its_freshest_sighting(scenario) -> None:
+    node = node_at(scenario)
+    node.receive(Plan(1, 9, 0.9, 0.1, (0.5,) * 31, (2.3,) * 31))
+    node.receive(MValue(1, 20, 2.0, 700.0, 0.8, 2.3))
+    assert node.neighbour_path(1, 4.0).at(4.0)[0] == pytest.approx([0.8, 2.3])  # M-value
+    node.receive(Pose("agent1", 3.0, 1.0, 2.4, 0.0))
+    path = node.neighbour_path(1, 4.0)
+    assert path.at(4.0)[0] == pytest.approx([1.0, 2.4]) and path.t0 == 3.0  # the pose
+    assert node.neighbour_path(3, 4.0) is None  # nothing known of agent 3
+
+
+def test_robot_stops_once_a_stale_neighbour_may_have_reached_it(scenario) -> None:
+    node = node_at(scenario)
+    where = dict(START, agent1=(0.5, 1.6, 0.0))  # 0.7 m from agent 2
+    feed_poses(node, 0.0, where)
+    for t in (0.0, 0.4):  # agent 1's last news is from t = 0; agent 3's plan is fresh
+        node.receive(MValue(1, 0, 0.0, 700.0, 0.5, 1.6))
+        node.receive(Plan(3, 0, t, 0.1, (0.9,) * 31, (1.25,) * 31))
+        feed_poses(node, t, {k: v for k, v in where.items() if k != "agent1"})
+        node.begin_step(round(t / 0.1), t)
+        node.receive(MValue(3, round(t / 0.1), t, 900.0, 0.9, 1.25))
+        out = node.finish_step(round(t / 0.1), t)
+    # at t = 0.4 agent 1 may be 0.2 m closer than it was: not yet within d_safe (0.7 − 0.4 − 0.2)
+    assert not [e for e in node.take_events() if "agent1 last known" in e.describe()]
+    t = 0.8  # now it may be 0.4 m closer: 0.7 − 0.4 − 0.4 < 0, nothing is known safe
+    feed_poses(node, t, {k: v for k, v in where.items() if k != "agent1"})
+    node.receive(Plan(3, 7, t, 0.1, (0.9,) * 31, (1.25,) * 31))
+    node.begin_step(8, t)
+    node.receive(MValue(3, 8, t, 900.0, 0.9, 1.25))
+    out = node.finish_step(8, t)
+    cmd = next(m for m in out if isinstance(m, CmdVel))
+    assert cmd.u == (0.0, 0.0)
+    brakes = [e for e in node.take_events() if isinstance(e, SafetyBrake)]
+    assert brakes and "agent1 last known 0.80 s ago" in brakes[0].reason
 
 
 def test_stale_pose_stops_the_robot_and_says_why(scenario) -> None:
@@ -106,6 +147,7 @@ def test_silent_robots_are_avoided_where_mocap_sees_them(scenario) -> None:
     silent = node.silent_robots(0.0)
     assert [p.body for p in silent] == ["agent3"]
     assert silent[0].at(3.0)[0] == pytest.approx([0.9, 1.25])
+    assert silent[0].growth == pytest.approx(0.5)  # it may drive off at its top speed
 
 
 def test_command_time_uses_the_console_stamp_within_tolerance() -> None:

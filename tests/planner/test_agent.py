@@ -240,3 +240,35 @@ def test_shifted_plan_is_not_used_after_a_state_jump(monkeypatch):
     assert r.plan.positions[0] == pytest.approx(jumped, abs=1e-6)
     x_next = ap.dynamics.step(jumped, r.u, DT)
     assert np.linalg.norm(x_next - [1.2, 1.0]) >= 0.2
+
+
+def test_a_growing_neighbour_raises_every_stage_of_its_tunnel_by_its_reach():
+    """Grown eq. 24: ‖p_k − p_j(t_j)‖ − d_safe ≥ γ_k + v̄ (t_k − t_j) at each stage t_k."""
+    ap = planner()
+    p, t = np.array([0.3, 1.0]), 2.0
+    times = t + DT * np.arange(1, N + 1)
+    fixed = PredictedPath.stationary("agent2", 1.0, (1.6, 1.0))
+    grown = PredictedPath.reachable("agent2", 1.0, (1.6, 1.0), 0.5)
+    (c0, g0, r0, _), _ = ap._tunnel_slots(p, t, times, [fixed])
+    (c1, g1, r1, _), _ = ap._tunnel_slots(p, t, times, [grown])
+    assert np.allclose(c0, c1) and r0 == r1
+    assert g1 - g0 == pytest.approx(0.5 * (times - 1.0))
+
+
+def test_a_growing_neighbour_that_may_be_here_brakes_the_robot():
+    ap = planner(hard=(), soft=(GOAL,))
+    x = np.array([0.3, 1.0])
+    # last known 1.0 m away 1 s ago at 0.5 m/s: 1.0 − 0.4 − 0.5 = 0.1 m left, the robot plans
+    near = PredictedPath.reachable("agent2", 4.0, (1.3, 1.0), 0.5)
+    r = ap.step(5.0, x, [near])
+    assert r.safety != "brake" and np.all(np.isfinite(r.u))
+    assert r.plan.positions[-1, 0] < 1.3 - 0.4  # and keeps out of where agent 2 may be
+    # 2 s ago: it may be within d_safe already — nothing is known to be safe, stop
+    old = PredictedPath.reachable("agent2", 3.0, (1.3, 1.0), 0.5)
+    r = ap.step(5.0, x, [old])
+    assert r.safety == "brake" and np.all(r.u == 0.0)
+    assert r.safety_binding and "agent2 last known 2.00 s ago" in r.safety_binding[0]
+    assert np.allclose(r.plan.positions, x)  # the plan says it stays
+    # a fresh plan of the same neighbour standing there: no brake
+    r = ap.step(5.0, x, [PredictedPath.stationary("agent2", 5.0, (1.3, 1.0))])
+    assert r.safety != "brake"

@@ -8,7 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from stlfleet.planner.tunnel import PredictedPath, tunnel_stage_centres, tunnel_tasks
+from stlfleet.planner.tunnel import (
+    PredictedPath,
+    Sighting,
+    last_known,
+    reach_margin,
+    tunnel_stage_centres,
+    tunnel_tasks,
+)
 
 # a neighbour's plan made at t0 = 10 s with Δt = 0.1 s: (0,0), (1,0), (2,0), (3,0) at 10.0..10.3
 LINE = PredictedPath(
@@ -108,3 +115,36 @@ def test_tunnel_stage_centres_one_step_old_hold_at_end():
 def test_predicted_path_validation(positions, dt):
     with pytest.raises(ValueError, match="predicted path of agent7"):
         PredictedPath("agent7", 0.0, dt, positions)
+
+
+# -- a neighbour known only up to t_j: the disc of what it can reach grows at its top speed -------
+def test_reachable_disc_grows_at_top_speed_from_when_it_was_last_known():
+    r = PredictedPath.reachable("agent2", 4.0, (1.0, 2.0), 0.5)
+    assert r.growth == 0.5 and r.t0 == 4.0
+    assert r.at(np.array([3.0, 4.0, 9.0])) == pytest.approx(np.tile([1.0, 2.0], (3, 1)))
+    # v̄ (t − t_j): nothing before it was seen, 0.5 m one second later, 1.5 m three seconds later
+    assert r.extra_radius(np.array([3.0, 4.0, 5.0, 7.0])) == pytest.approx([0.0, 0.0, 0.5, 1.5])
+    assert LINE.growth == 0.0 and LINE.extra_radius(11.0)[0] == 0.0  # a plan does not grow
+
+
+def test_growth_must_be_finite_and_not_negative():
+    for bad in (-0.1, math.nan, math.inf):
+        with pytest.raises(ValueError, match="growth"):
+            PredictedPath.reachable("agent2", 0.0, (1.0, 2.0), bad)
+
+
+def test_last_known_is_the_freshest_finite_sighting():
+    plan = Sighting(1.0, 0.5, 2.3, "plan")
+    mvalue = Sighting(2.0, 0.8, 2.3, "mvalue")
+    pose = Sighting(1.5, 0.7, 2.3, "pose")
+    assert last_known([plan, mvalue, pose]) is mvalue
+    assert last_known([plan, None, Sighting(9.0, math.nan, 0.0, "pose")]) is plan
+    assert last_known([None, None]) is None
+
+
+def test_reach_margin_is_the_grown_collision_cbf_now():
+    r = PredictedPath.reachable("agent2", 10.0, (0.0, 0.0), 0.5)
+    # ‖p − p_j‖ − d_safe − v̄ (t − t_j): 1.0 − 0.4 − 0.5 · 0.4 = 0.4 at t = 10.4
+    assert reach_margin(r, (1.0, 0.0), 10.4, 0.4) == pytest.approx(0.4)
+    assert reach_margin(r, (1.0, 0.0), 11.2, 0.4) == pytest.approx(0.0)
+    assert reach_margin(r, (1.0, 0.0), 12.0, 0.4) == pytest.approx(-0.4)
