@@ -168,6 +168,7 @@ class AgentNode:
         self.backoff_until = -math.inf
         self.detour: Task | None = None
         self.live: set[int] = set()
+        self.stale_since: dict[int, float] = {}  # neighbour → when its plans went stale
         self.poses: dict[str, Pose] = {}
         self.mvalues: dict[int, MValue] = {}
         self.plans: dict[int, Plan] = {}
@@ -205,6 +206,7 @@ class AgentNode:
             self.live.discard(agent_id)
             self.mvalues.pop(agent_id, None)
             self.plans.pop(agent_id, None)
+            self.stale_since.pop(agent_id, None)
             self.emit(ev.NeighbourLost(t, self.agent_id, agent_id))
 
     def receive(self, msg: Message) -> None:
@@ -311,20 +313,36 @@ class AgentNode:
         plan = self.plans.get(j)
         if plan is not None and t - plan.t0 <= self.timing.plan_max_age:
             return PredictedPath(f"agent{j}", plan.t0, plan.dt, np.c_[plan.xs, plan.ys])
-        return self._reachable(j, plan)
+        return self._reachable(j)
 
-    def _reachable(self, j: int, plan: Plan | None = None) -> PredictedPath | None:
-        m, pose = self.mvalues.get(j), self.poses.get(f"agent{j}")
-        seen = last_known(
+    def _reachable(self, j: int) -> PredictedPath | None:
+        seen = self.last_seen(j)
+        if seen is None:
+            return None
+        return PredictedPath.reachable(f"agent{j}", seen.t, (seen.x, seen.y), self.top_speed[j])
+
+    def _watch_stale(self, t: float, paths: dict[int, PredictedPath]) -> None:
+        """An event when a neighbour that had sent plans goes stale, and when it is fresh again."""
+        for j, path in paths.items():
+            if path.growth > 0 and j in self.plans and j not in self.stale_since:
+                self.stale_since[j] = t
+                seen = self.last_seen(j)
+                source = seen.source if seen else ""
+                self.emit(ev.NeighbourStale(t, self.agent_id, j, t - path.t0, source))
+            elif path.growth == 0 and j in self.stale_since:
+                gap = t - self.stale_since.pop(j)
+                self.emit(ev.NeighbourFresh(t, self.agent_id, j, gap))
+
+    def last_seen(self, j: int) -> Sighting | None:
+        """Agent j's freshest position: its plan's start, its M-value or its pose."""
+        plan, m, pose = self.plans.get(j), self.mvalues.get(j), self.poses.get(f"agent{j}")
+        return last_known(
             (
                 Sighting(plan.t0, plan.xs[0], plan.ys[0], "plan") if plan else None,
                 Sighting(m.t, m.x, m.y, "mvalue") if m else None,
                 Sighting(pose.t, pose.x, pose.y, "pose") if pose else None,
             )
         )
-        if seen is None:
-            return None
-        return PredictedPath.reachable(f"agent{j}", seen.t, (seen.x, seen.y), self.top_speed[j])
 
     def silent_robots(self, t: float) -> list[PredictedPath]:
         """Robots still tracked by motion capture whose agent is not a live neighbour (dead,
@@ -685,6 +703,7 @@ class AgentNode:
         above = higher_priority(self.agent_id, ranking)
         paths = {j: p for j in self.neighbours() if (p := self.neighbour_path(j, t))}
         # a neighbour without a fresh plan is avoided over the whole horizon, whatever its rank
+        self._watch_stale(t, paths)
         higher = [p for j, p in paths.items() if j in above or p.growth > 0]
         higher += self.silent_robots(t)
         lower = [p for j, p in paths.items() if j not in above and p.growth == 0]

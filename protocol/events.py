@@ -94,6 +94,38 @@ class NeighbourLost(RunEvent):
 
 
 @dataclass(frozen=True)
+class NeighbourStale(RunEvent):
+    """A live neighbour's plan went stale: it is now avoided as the disc of what it can reach
+    from where it was last seen (``source``: plan, mvalue or pose, ``age`` s before ``t``)."""
+
+    KIND: ClassVar[str] = "neighbour_stale"
+    LEVEL: ClassVar[str] = "WARN"
+    neighbour: int
+    age: float
+    source: str
+
+    def describe(self) -> str:
+        return (
+            f"{self.who}: no fresh plan from neighbour {self.neighbour}; avoiding everything it "
+            f"can reach from its {self.source} of {self.age:.2f} s ago"
+        )
+
+
+@dataclass(frozen=True)
+class NeighbourFresh(RunEvent):
+    """A stale neighbour's plans are fresh again (``gap``: s since it went stale)."""
+
+    KIND: ClassVar[str] = "neighbour_fresh"
+    neighbour: int
+    gap: float
+
+    def describe(self) -> str:
+        return (
+            f"{self.who}: fresh plans from neighbour {self.neighbour} again after {self.gap:.2f} s"
+        )
+
+
+@dataclass(frozen=True)
 class CommandSent(RunEvent):
     """A human command as the recorder saw it on the bus (``agent`` is None)."""
 
@@ -353,6 +385,8 @@ class DroppedSlots(RunEvent):
 AGENT_EVENTS: tuple[type[RunEvent], ...] = (
     NeighbourJoined,
     NeighbourLost,
+    NeighbourStale,
+    NeighbourFresh,
     CommandUnderstood,
     CommandRejected,
     Allocation,

@@ -251,3 +251,34 @@ def test_readiness_waits_for_bids_until_their_deadline(scenario) -> None:
     for j in (1, 3):
         node.receive(Bid(j, "hc2", 45.0, 1000.0 + j))
     assert node.readiness(450, 45.0).exchanged
+
+
+def test_a_neighbour_going_stale_and_fresh_again_is_an_event(scenario) -> None:
+    node = node_at(scenario)
+
+    def step(k: int, plan_of_1: bool) -> list:
+        t = 0.1 * k
+        feed_poses(node, t, START)
+        for j in (1, 3):
+            if j == 3 or plan_of_1:
+                node.receive(
+                    Plan(
+                        j,
+                        k - 1,
+                        t - 0.1,
+                        0.1,
+                        (START[f"agent{j}"][0],) * 31,
+                        (START[f"agent{j}"][1],) * 31,
+                    )
+                )
+        node.begin_step(k, t)
+        node.finish_step(k, t)
+        return [e for e in node.take_events() if e.kind in ("neighbour_stale", "neighbour_fresh")]
+
+    assert step(1, True) == []
+    assert step(10, False) == []  # agent 1's plan of t = 0 is 1.0 s old: still within the limit
+    stale = step(11, False)  # 1.1 s: stale, avoided from its pose (fresh, from mocap)
+    assert [(e.kind, e.neighbour, e.source) for e in stale] == [("neighbour_stale", 1, "pose")]
+    fresh = step(20, True)
+    assert [(e.kind, e.neighbour) for e in fresh] == [("neighbour_fresh", 1)]
+    assert fresh[0].gap == pytest.approx(0.9)
