@@ -25,8 +25,10 @@ from stlfleet.protocol.events import (
     DroppedSlots,
     Fallback,
     HardViolation,
+    NeighbourFresh,
     NeighbourJoined,
     NeighbourLost,
+    NeighbourStale,
     PriorityChanged,
     RecordError,
     RunEvent,
@@ -47,6 +49,15 @@ BIDS = {"1": 1806.55, "2": 1419.0, "3": 1741.6}
 SAMPLES: dict[type[RunEvent], tuple[RunEvent, str]] = {
     NeighbourJoined: (NeighbourJoined(0.0, 1, 3), "agent 1 joined by neighbour 3"),
     NeighbourLost: (NeighbourLost(12.3, 1, 3), "agent 1 lost neighbour 3"),
+    NeighbourStale: (
+        NeighbourStale(12.3, 2, 1, 1.1, "pose"),
+        "agent 2: no fresh plan from neighbour 1; avoiding everything it can reach from its pose "
+        "of 1.10 s ago",
+    ),
+    NeighbourFresh: (
+        NeighbourFresh(15.0, 2, 1, 2.7),
+        "agent 2: fresh plans from neighbour 1 again after 2.70 s",
+    ),
     CommandSent: (
         CommandSent(45.0, None, "hc2", FOLLOW, (3.2, 4.0)),
         f"[hc2] human at (3.20, 4.00): “{FOLLOW}”",
@@ -109,6 +120,7 @@ SAMPLES: dict[type[RunEvent], tuple[RunEvent, str]] = {
 
 LEVELS = {
     NeighbourLost: "WARN",
+    NeighbourStale: "WARN",
     CommandRejected: "WARN",
     TasksUpdated: "DEBUG",
     Stopped: "WARN",
