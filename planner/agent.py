@@ -243,9 +243,12 @@ class AgentPlanner:
         (The robots' CBFs at the current state come from their measured positions instead.)
 
         A path that grows (a neighbour known only up to t_j, ``planner.tunnel``) has the grown
-        CBF ‖p − p_j(t_j)‖ − d_safe − v̄_j (t_k − t_j) ≥ γ_k at every stage: its γ is designed
-        from the grown value now and raised by v̄_j (t_k − t_j) (b = h − γ, so a larger γ is a
-        larger disc)."""
+        CBF ‖p − p_j(t_j)‖ − d_safe − v̄_j (min(t_k, t + Δt) − t_j) ≥ γ_k as a hard constraint:
+        its γ is designed from the grown value now and raised by the disc's growth up to the next
+        step (b = h − γ, so a larger γ is a larger disc). That much is always feasible while the
+        robot is not braking (:meth:`_reached_by`); the growth over the rest of the horizon is
+        imposed as a soft constraint (:meth:`_reach_soft_slots`), since a disc that grows as fast
+        as the robot can drive cannot be outrun and a hard slack would be shared with the poles."""
         N, dt = self.nmpc.horizon, self.nmpc.dt
         radius = self.agent_safe + (self.cbf.tunnel_margin if pad else 0.0)
         slots = []
@@ -264,22 +267,40 @@ class AgentPlanner:
             gamma = design_gamma(probe, h0, t, self.cbf)
             g = gamma(times)
             if path.growth > 0:
-                g = g + path.extra_radius(times)
+                g = g + path.extra_radius(np.minimum(times, t + dt))
             if stages is not None:
                 g = np.where(np.arange(N) < stages, g, INACTIVE)
             slots.append((stage[:, 0, :], g, radius, -1.0))
             slots.append((stage[:, 1, :], g, radius, -1.0))
         return slots
 
+    def _reach_soft_slots(
+        self, times: np.ndarray, paths: Sequence[PredictedPath]
+    ) -> list[tuple[np.ndarray, np.ndarray, float, float]]:
+        """One soft slot per growing path: the grown eq. 24 CBF over the whole horizon,
+        ‖p_k − p_j(t_j)‖ − d_safe − v̄_j (t_k − t_j) ≥ γ∞, so the robot keeps out of where the
+        neighbour may be later when it can (see :meth:`_tunnel_slots`)."""
+        return [
+            (
+                np.tile(path.at(path.t0)[0], (times.size, 1)),
+                self.cbf.gamma_inf_avoid + path.extra_radius(times),
+                self.agent_safe,
+                -1.0,
+            )
+            for path in paths
+            if path.growth > 0
+        ]
+
     def _reached_by(
         self, p: np.ndarray, t: float, paths: Sequence[PredictedPath]
     ) -> tuple[str, ...]:
-        """The growing paths whose disc already holds the robot (grown eq. 24 CBF below 0 now,
-        ``planner.tunnel.reach_margin``): no input is known to be safe from them."""
+        """The growing paths whose disc may hold the robot by the next step (grown eq. 24 CBF
+        at t + Δt below 0, ``planner.tunnel.reach_margin``): no input is known to be safe."""
+        t_next = t + self.nmpc.dt
         return tuple(
             f"{path.body} last known {t - path.t0:.2f} s ago, may be {-m:.2f} m inside d_safe"
             for path in paths
-            if path.growth > 0 and (m := reach_margin(path, p, t, self.agent_safe)) < 0
+            if path.growth > 0 and (m := reach_margin(path, p, t_next, self.agent_safe)) < 0
         )
 
     @staticmethod
@@ -561,6 +582,7 @@ class AgentPlanner:
         hard_slots.sort(key=lambda s: float(np.min(self._margin(s, p))))
         dropped_hard = max(0, len(hard_slots) - self.nmpc.n_hard)
         soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown, guided=guided)
+        soft_slots += self._reach_soft_slots(times, [*higher, *lower])
         g_away = np.full(N, self.cbf.gamma_inf_avoid)
         if yield_to is not None and yield_to in bodies:
             soft_slots.append((bodies[yield_to].at(times), g_away, yield_clearance, -1.0))

@@ -9,8 +9,9 @@ the set of every point it can have reached since it was last known (:meth:`Predi
 reachable`). Last seen at p_j(t_j) (the freshest of its plan, M-value and pose, :func:`last_known`)
 and moving at most v̄_j, it is within v̄_j (t − t_j) of there at time t, so the collision CBF of
 eq. 24 becomes h(p_i, t) = ‖p_i − p_j(t_j)‖ − d_safe − v̄_j (t − t_j): the disc grows with the age
-of the data and over the horizon, until a fresh plan arrives. When the grown disc already holds
-the robot (h < 0 now, :func:`reach_margin`) no input keeps eq. 24, and the robot stops.
+of the data and over the horizon, until a fresh plan arrives. When the grown disc may hold the
+robot by the next step (:func:`reach_margin` < 0 at t + Δt) no input is known to keep eq. 24, and
+the robot stops (``planner.agent``).
 """
 
 from __future__ import annotations

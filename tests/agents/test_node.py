@@ -93,9 +93,9 @@ def test_robot_stops_once_a_stale_neighbour_may_have_reached_it(scenario) -> Non
         node.begin_step(round(t / 0.1), t)
         node.receive(MValue(3, round(t / 0.1), t, 900.0, 0.9, 1.25))
         out = node.finish_step(round(t / 0.1), t)
-    # at t = 0.4 agent 1 may be 0.2 m closer than it was: not yet within d_safe (0.7 − 0.4 − 0.2)
+    # by t = 0.5 agent 1 may be 0.25 m closer than it was: not yet within d_safe (0.7 − 0.4 − 0.25)
     assert not [e for e in node.take_events() if "agent1 last known" in e.describe()]
-    t = 0.8  # now it may be 0.4 m closer: 0.7 − 0.4 − 0.4 < 0, nothing is known safe
+    t = 0.8  # by 0.9 it may be 0.45 m closer: 0.7 − 0.4 − 0.45 < 0, nothing is known safe
     feed_poses(node, t, {k: v for k, v in where.items() if k != "agent1"})
     node.receive(Plan(3, 7, t, 0.1, (0.9,) * 31, (1.25,) * 31))
     node.begin_step(8, t)

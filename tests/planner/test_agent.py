@@ -252,13 +252,19 @@ def test_a_growing_neighbour_raises_every_stage_of_its_tunnel_by_its_reach():
     (c0, g0, r0, _), _ = ap._tunnel_slots(p, t, times, [fixed])
     (c1, g1, r1, _), _ = ap._tunnel_slots(p, t, times, [grown])
     assert np.allclose(c0, c1) and r0 == r1
-    assert g1 - g0 == pytest.approx(0.5 * (times - 1.0))
+    # hard: the disc as it may be by the next step, t + Δt − t_j = 1.1 s at 0.5 m/s
+    assert g1 - g0 == pytest.approx(np.full(N, 0.5 * 1.1))
+    # soft: its growth over the whole horizon
+    ((c, g, r, sign),) = ap._reach_soft_slots(times, [grown, fixed])
+    assert np.allclose(c, [1.6, 1.0]) and r == ap.agent_safe and sign == -1.0
+    assert g == pytest.approx(ap.cbf.gamma_inf_avoid + 0.5 * (times - 1.0))
 
 
 def test_a_growing_neighbour_that_may_be_here_brakes_the_robot():
     ap = planner(hard=(), soft=(GOAL,))
     x = np.array([0.3, 1.0])
-    # last known 1.0 m away 1 s ago at 0.5 m/s: 1.0 − 0.4 − 0.5 = 0.1 m left, the robot plans
+    # last known 1.0 m away 1 s ago at 0.5 m/s: 1.0 − 0.4 − 0.55 = 0.05 m left by the next
+    # step, the robot plans
     near = PredictedPath.reachable("agent2", 4.0, (1.3, 1.0), 0.5)
     r = ap.step(5.0, x, [near])
     assert r.safety != "brake" and np.all(np.isfinite(r.u))
