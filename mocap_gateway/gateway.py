@@ -23,12 +23,23 @@ Checks, in order (the first that fails names the rejection):
 ``out_of_order``     not newer than the last accepted sample of the same body
 ``jump``             faster than ``max_speed`` m/s (plus ``position_noise`` m) since the last
                      accepted sample of the same body — a glitch, e.g. a swapped marker
+``frozen``           (with ``frozen_after`` set) the same position and heading, bit for bit, for
+                     ``frozen_after`` s: a frozen tracker (a real feed always has some noise;
+                     a noise-free simulator does not, so it is off by default)
 ===================  ======================================================================
 
 Recovery, so one bad sample cannot lock a body out forever: after ``resync_after`` time
 rejections in a row (a restarted simulator counts from zero again) the filter forgets its clock;
 after ``reacquire_after`` jump rejections in a row of one body it accepts the new position.
 Both are logged as notices.
+
+Which body failed and why: :class:`Gateway` keeps a fault episode per body — a
+:class:`BodyFault` when its poses stop reaching the agents (the first rejection after good
+samples, with its reason, or ``missing``: no sample of it for ``max_age`` s while others
+arrive), a :class:`BodyRecovered` when a good pose of it is published again — logs each one,
+counts them per (body, reason) in :attr:`Gateway.fault_counts` and lists them in
+:attr:`Gateway.episodes`. Agents stop a robot whose pose is stale (``agents.node``).
+Faults can be injected on purpose (``mocap_gateway.faults``, ``--fault``).
 """
 
 from __future__ import annotations
@@ -43,6 +54,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
+from stlfleet.mocap_gateway.faults import FaultInjector, FaultySource, parse_fault
 from stlfleet.mocap_gateway.sources import MissionClock, MocapSample, Source, SourceDrop, SourceItem
 from stlfleet.protocol.codec import DropCounter
 from stlfleet.protocol.keys import Keys
@@ -58,6 +70,8 @@ __all__ = [
     "MM_TO_M",
     "REASONS",
     "SOURCES",
+    "BodyFault",
+    "BodyRecovered",
     "FeedOptions",
     "Gateway",
     "PoseFilter",
@@ -85,6 +99,7 @@ REASONS = (
     "future",
     "out_of_order",
     "jump",
+    "frozen",
 )
 """Rejection reasons of :class:`PoseFilter`, in the order they are checked."""
 
@@ -196,6 +211,7 @@ class PoseFilter:
         bodies: Iterable[str] | None = None,
         resync_after: int = 25,
         reacquire_after: int = 10,
+        frozen_after: float | None = None,
     ) -> None:
         if arena_tolerance < 0 or not math.isfinite(arena_tolerance):
             raise ValueError(f"arena_tolerance must be >= 0, got {arena_tolerance!r}")
@@ -211,6 +227,9 @@ class PoseFilter:
         self.bodies = None if bodies is None else frozenset(bodies)
         self.resync_after = _count("resync_after", resync_after)
         self.reacquire_after = _count("reacquire_after", reacquire_after)
+        self.frozen_after = (
+            None if frozen_after is None else _positive("frozen_after", frozen_after)
+        )
         self._notices: list[str] = []
         self.reset()
 
@@ -220,6 +239,8 @@ class PoseFilter:
         self._last: dict[str, tuple[float, float, float]] = {}
         self._time_rejects = 0
         self._jump_rejects: dict[str, int] = {}
+        self._same: dict[str, tuple[tuple[float, float, float], float]] = {}
+        self._jumped: dict[str, tuple[float, float, float]] = {}  # last sample rejected as a jump
 
     def take_notices(self) -> list[str]:
         """Recovery events (resync, reacquire) since the last call, for the log."""
@@ -289,6 +310,9 @@ class PoseFilter:
         rejection = self._check_jump(body, t, x, y)
         if rejection is not None:
             return rejection
+        rejection = self._check_frozen(body, t, (x, y, theta))
+        if rejection is not None:
+            return rejection
 
         self._time_rejects = 0
         self._jump_rejects[body] = 0
@@ -325,6 +349,21 @@ class PoseFilter:
         self.reset()
         return None
 
+    def _check_frozen(
+        self, body: str, t: float, value: tuple[float, float, float]
+    ) -> Rejection | None:
+        if self.frozen_after is None:
+            return None
+        same = self._same.get(body)
+        if same is None or same[0] != value:
+            self._same[body] = (value, t)
+            return None
+        if t - same[1] < self.frozen_after:
+            return None
+        return Rejection(
+            "frozen", body, f"the same pose, bit for bit, for {t - same[1]:.2f} s: tracker frozen"
+        )
+
     def _check_jump(self, body: str, t: float, x: float, y: float) -> Rejection | None:
         last = self._last.get(body)
         if last is None:
@@ -332,8 +371,18 @@ class PoseFilter:
         t0, x0, y0 = last
         dist = math.hypot(x - x0, y - y0)
         allowed = self.max_speed * (t - t0) + self.position_noise
-        if dist <= allowed:
+        # after a jump the track has two branches: a sample that goes on from the jumped one
+        # (rather than from the last accepted) is the jump again, however long ago the last
+        # accepted sample was — only ``reacquire_after`` of them in a row make it the track
+        jumped = self._jumped.get(body)
+        on_jumped = jumped is not None and (
+            math.hypot(x - jumped[1], y - jumped[2])
+            <= min(dist, self.max_speed * (t - jumped[0]) + self.position_noise)
+        )
+        if dist <= allowed and not on_jumped:
+            self._jumped.pop(body, None)
             return None
+        self._jumped[body] = (t, x, y)
         n = self._jump_rejects.get(body, 0) + 1
         self._jump_rejects[body] = n
         if n < self.reacquire_after:
@@ -343,11 +392,44 @@ class PoseFilter:
                 f"moved {dist:.3f} m in {t - t0:.3f} s (limit {self.max_speed} m/s)",
             )
         self._notices.append(f"{body}: {n} jumps in a row; reacquiring at ({x:.3f}, {y:.3f}) m")
+        self._jumped.pop(body, None)
         return None
 
 
 # --------------------------------------------------------------------------------------------
 # the gateway: filter, count, rate-limit, publish
+
+
+@dataclass(frozen=True)
+class BodyFault:
+    """The poses of ``body`` stopped reaching the agents at mission time ``t`` (s): ``reason``
+    is the first rejection's (:data:`REASONS`) or ``missing`` (no sample for ``max_age`` s)."""
+
+    body: str
+    t: float
+    reason: str
+    detail: str = ""
+
+    def describe(self) -> str:
+        return f"pose fault: {self.body} {self.reason} at t={self.t:.2f} s ({self.detail})"
+
+
+@dataclass(frozen=True)
+class BodyRecovered:
+    """Good poses of ``body`` again at ``t`` (s), after the fault that began at ``since``;
+    ``rejected``: samples rejected meanwhile, by reason."""
+
+    body: str
+    t: float
+    since: float
+    rejected: Mapping[str, int]
+
+    def describe(self) -> str:
+        counts = ", ".join(f"{r} {n}" for r, n in sorted(self.rejected.items())) or "none"
+        return (
+            f"poses of {self.body} good again at t={self.t:.2f} s after {self.t - self.since:.2f}"
+            f" s (rejected: {counts})"
+        )
 
 
 class Gateway:
@@ -371,6 +453,36 @@ class Gateway:
         self.published: collections.Counter[str] = collections.Counter()
         self.throttled = 0
         self._last_pub: dict[str, float] = {}
+        self._last_good: dict[str, float] = {}  # body → time of its last accepted sample
+        self._faulty: dict[str, tuple[BodyFault, collections.Counter[str]]] = {}
+        self.episodes: list[BodyFault | BodyRecovered] = []
+        """Every fault episode's start and end, in order."""
+        self.fault_counts: collections.Counter[tuple[str, str]] = collections.Counter()
+        """Fault episodes per (body, reason)."""
+
+    def _fault(self, body: str, t: float, reason: str, detail: str) -> None:
+        if body in self._faulty:
+            self._faulty[body][1][reason] += 1
+            return
+        fault = BodyFault(body, t, reason, detail)
+        self._faulty[body] = (fault, collections.Counter({reason: 1}))
+        self.episodes.append(fault)
+        self.fault_counts[(body, reason)] += 1
+        log.warning("%s: %s; agents get no pose of it", self.name, fault.describe())
+
+    def _good(self, body: str, t: float) -> None:
+        self._last_good[body] = t
+        for other, last in self._last_good.items():
+            if other not in self._faulty and t - last > self.filter.max_age:
+                self._fault(other, t, "missing", f"no sample for {t - last:.2f} s")
+        entry = self._faulty.pop(body, None)
+        if entry is not None:
+            fault, counts = entry
+            if fault.reason == "missing":
+                counts["missing"] -= 1
+            done = BodyRecovered(body, t, fault.t, {r: n for r, n in counts.items() if n > 0})
+            self.episodes.append(done)
+            log.info("%s: %s", self.name, done.describe())
 
     def _drop(self, reason: str, key: str, detail: str, count: int = 1) -> None:
         first = False
@@ -401,7 +513,11 @@ class Gateway:
             log.warning("%s: %s", self.name, notice)
         if isinstance(result, Rejection):
             self._drop(result.reason, result.body, result.detail)
+            if result.body in self._last_good:  # a known body (not an unknown name)
+                t = item.t if math.isfinite(item.t) else self._last_good[result.body]
+                self._fault(result.body, t, result.reason, result.detail)
             return None
+        self._good(result.body, result.t)
         last = self._last_pub.get(result.body)
         if self.period and last is not None and result.t - last < self.period - 1e-9:
             self.throttled += 1
@@ -572,6 +688,8 @@ def gateway_main(
     scenario_bodies_only: bool = True,
     log_interval: float = 10.0,
     stop: threading.Event | None = None,
+    frozen_after: float | None = None,
+    faults: Sequence[str] = (),
 ) -> int:
     """Run the mocap gateway of fleet ``fleet`` on Zenoh (``transport``) until SIGINT/SIGTERM/
     SIGHUP (or ``stop``, or the end of a replay without ``loop``); returns 0 after a clean
@@ -581,8 +699,10 @@ def gateway_main(
     ``qtm_host:qtm_port`` streaming 6D at ``qtm_frequency`` Hz; reconnects with backoff) or
     ``replay`` (``replay_file``, a ``trajectories.csv``, at ``speed`` × real time), set up from
     ``feed_options``. Poses are validated against ``scenario``'s arena and bodies
-    (``scenario_bodies_only``) and published on ``<fleet>/pose/<body>``. Raises ValueError for
-    bad arguments before opening anything.
+    (``scenario_bodies_only``) and published on ``<fleet>/pose/<body>``; ``frozen_after`` (s)
+    turns on the frozen-tracker check, ``faults`` (``BODY:KIND:START:END`` specs,
+    ``mocap_gateway.faults``) spoil the feed on purpose. Raises ValueError for bad arguments
+    before opening anything.
     """
     from stlfleet.protocol.transport import ZenohBus
 
@@ -598,7 +718,9 @@ def gateway_main(
         max_speed=max_speed,
         body_map=mapping,
         bodies=bodies,
+        frozen_after=frozen_after,
     )
+    injected = [parse_fault(spec) for spec in faults]
     if rate_limit is not None:
         _positive("rate_limit", rate_limit)
     _positive("log_interval", log_interval)
@@ -606,6 +728,9 @@ def gateway_main(
     stop = stop or threading.Event()
     with stop_on_signals(stop, name="mocap_gateway"), ZenohBus(transport) as bus:
         feed = open_feed(bus)
+        if injected:
+            feed = FaultySource(feed, FaultInjector(injected))
+            log.warning("mocap_gateway: injecting faults %s", ", ".join(faults))
         gateway = Gateway(
             pose_filter,
             lambda pose: bus.publish(keys.pose(pose.body), pose),

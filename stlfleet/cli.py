@@ -434,6 +434,18 @@ def gateway(
     rate_limit: Annotated[
         float | None, typer.Option(help="Publish at most this rate per body (Hz).")
     ] = None,
+    frozen_after: Annotated[
+        float | None,
+        typer.Option(
+            help="Drop a body's poses after this long bit-identical (s; a frozen tracker)."
+        ),
+    ] = None,
+    fault: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--fault", help="Spoil the feed on purpose: BODY:dropout|nan|jump|frozen:START:END."
+        ),
+    ] = None,
     fleet: FleetOpt = "stlfleet",
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
@@ -469,6 +481,8 @@ def gateway(
             max_age=max_age,
             max_speed=max_speed,
             rate_limit=rate_limit,
+            frozen_after=frozen_after,
+            faults=fault or (),
         )
     except ValueError as exc:
         console.print(f"[red]gateway error[/red] {exc}")

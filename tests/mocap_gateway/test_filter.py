@@ -348,7 +348,12 @@ def test_gateway_counts_drops_by_reason_and_logs_each_once(
         ("malformed", "agent1"): 2,
     }
     warnings = [r.getMessage() for r in caplog.records]
-    assert len(warnings) == 3, warnings
+    assert len([w for w in warnings if "dropping" in w]) == 3, warnings
+    # and one fault episode of agent 1, which had good poses before (agent 2 never had one)
+    assert [w for w in warnings if "pose fault" in w] == [
+        "gw: pose fault: agent1 non_finite at t=1.10 s (NaN, inf or missing value: t=1.1 "
+        "pos=(nan, 2.0, 0.0)); agents get no pose of it"
+    ]
     assert gw.drop_totals() == {"malformed": 2, "non_finite": 3, "untracked": 1}
     line = gw.summary()
     assert line == (
