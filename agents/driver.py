@@ -112,6 +112,9 @@ class AgentDriver:
         self._tasks_of: object = None
         self._tasks_sent: tuple[TaskRecord, ...] | None = None
         self._spent = 0.0  # s of this agent's own waiting and work in the current step
+        self.deadline_misses = 0
+        """Real time: steps whose command went out more than Δt after they began, plus clock
+        steps skipped (each in telemetry as the running count)."""
         self._block_start: float | None = None
 
     # -- wiring ----------------------------------------------------------------------------------
@@ -217,6 +220,8 @@ class AgentDriver:
             log.warning(
                 "skipped %d clock steps (computing too slowly?)", clock.step - last.step - 1
             )
+            if not clock.lockstep:
+                self.deadline_misses += clock.step - last.step - 1
         self.current, self.t = clock, clock.t
         self._spent = 0.0
 
@@ -249,10 +254,18 @@ class AgentDriver:
             out = self.node.finish_step(clock.step, clock.t)
             self._flush_events()
             step_ms = self._elapsed_ms()
+            if not clock.lockstep and step_ms > 1e3 * clock.dt:
+                self.deadline_misses += 1
+                log.warning("step %d overran Δt: %.0f ms", clock.step, step_ms)
             # plans and telemetry first: with every cmd_vel in, the simulator starts the next step
             for msg in sorted(out, key=lambda m: isinstance(m, CmdVel)):
                 if isinstance(msg, Telemetry):
-                    msg = replace(msg, step_ms=step_ms, exchange_ms=exchange_ms)
+                    msg = replace(
+                        msg,
+                        step_ms=step_ms,
+                        exchange_ms=exchange_ms,
+                        deadline_misses=self.deadline_misses,
+                    )
                 self._publish(msg)
             self._publish_tasks(clock.t, force=clock.step % TASKS_EVERY == 0)
         self.steps_done += 1

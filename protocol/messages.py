@@ -134,6 +134,8 @@ class Telemetry:
     filter), ``"fallback:…"`` when P3 failed. ``safety`` is ``"filtered"`` when the last safety
     layer changed the NMPC's command, ``"brake"`` when nothing safe existed and the robot braked,
     empty otherwise. ``yielding`` names the agent this one makes way for in a deadlock (0: none).
+    ``deadline_misses`` counts, in real time, the agent's steps so far whose command went out
+    later than Δt after the step began, plus the clock steps it skipped (0 in lockstep).
     """
 
     agent: int
@@ -154,6 +156,7 @@ class Telemetry:
     violation: str = ""
     safety: str = ""
     yielding: int = 0
+    deadline_misses: int = 0
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ Per agent: tasks met of the total, the closest approaches to a pole, another age
 (centre to centre), the smallest hard CBF value of its telemetry, NMPC solve-time, step-time and
 iteration percentiles, NMPC failures and the fallbacks that answered them, and the steps that
 broke a hard CBF, needed a hard slack, had their command filtered or replaced by a brake, or
-yielded in a deadlock. For the run: the scenario, the mission time reached, the total of hard
+yielded in a deadlock, and (``deadline_misses``) its real-time steps that overran Δt or were
+skipped. For the run: the scenario, the mission time reached, the total of hard
 violations and ``pass``; a centrally planned run (``simulate --planner centralized``) adds
 ``centralized: {solve_ms: {p50, p90, p99, max}}``, the joint P3 solve per step.
 
@@ -94,6 +95,7 @@ class AgentSummary:
     filtered_steps: int | None = None
     brake_steps: int | None = None
     yield_steps: int | None = None
+    deadline_misses: int | None = None  # None: read from a summary written before it existed
 
     def counts(self) -> dict[str, int | None]:
         """The :data:`HARD_COUNTS` by name."""
@@ -119,6 +121,7 @@ class AgentSummary:
             "solver_failures": self.solver_failures,
             "fallbacks": self.fallbacks,
             **{k: v for k, v in self.counts().items() if v is not None},
+            **({} if self.deadline_misses is None else {"deadline_misses": self.deadline_misses}),
         }
 
     @classmethod
@@ -149,6 +152,7 @@ class AgentSummary:
             solver_failures=count("solver_failures", 0) or 0,
             fallbacks=count("fallbacks", None, required=True),
             **{k: count(k, None) for k in HARD_COUNTS},
+            deadline_misses=count("deadline_misses", None),
         )
 
 

@@ -76,6 +76,7 @@ class RunRecorder:
         self.filtered: dict[int, int] = defaultdict(int)
         self.brakes: dict[int, int] = defaultdict(int)
         self.yields: dict[int, int] = defaultdict(int)
+        self.deadline_misses: dict[int, int] = defaultdict(int)
         self.min_b_hard: dict[int, float] = defaultdict(lambda: math.inf)
         self.centralized_ms: list[float] | None = None
         """The joint solve time of every step of a centrally planned run (None otherwise)."""
@@ -103,6 +104,8 @@ class RunRecorder:
             yielding=msg.yielding,
             fallback=msg.fallback,
         )
+        # a running count: the largest seen is the agent's (a lost line loses nothing)
+        self.deadline_misses[msg.agent] = max(self.deadline_misses[msg.agent], msg.deadline_misses)
         self._telemetry.write(json.dumps(_jsonable(asdict(msg)), sort_keys=True) + "\n")
 
     def step_stats(
@@ -234,6 +237,7 @@ class RunRecorder:
             filtered_steps=self.filtered.get(aid, 0),
             brake_steps=self.brakes.get(aid, 0),
             yield_steps=self.yields.get(aid, 0),
+            deadline_misses=self.deadline_misses.get(aid, 0),
         )
 
     @staticmethod
