@@ -142,10 +142,11 @@ class AgentNode:
         sc, spec = self.scenario, self.scenario.agent(self.agent_id)
         end = max(sc.mission_end(), sc.duration)
         hard = sc.obstacle_tasks(end) + sc.human_task(end)
+        hard += tuple(k for k in spec.tasks if k.hard)  # a scenario task marked hard is hard
         self.planner = AgentPlanner(
             agent_id=self.agent_id,
             dynamics=make_dynamics(spec.dynamics, spec.u_max),
-            tasks=TaskSets(hard, spec.tasks),
+            tasks=TaskSets(hard, tuple(k for k in spec.tasks if not k.hard)),
             arena_inner=sc.arena.inner,
             nmpc=sc.nmpc,
             cbf=sc.cbf,
