@@ -1,5 +1,7 @@
 """The run recorder: a read-only Zenoh peer that turns what the fleet publishes into the same
-artefacts ``stlfleet simulate`` writes (``runlog.write``), so the two modes can be compared."""
+artefacts ``stlfleet simulate`` writes (``runlog.write``), so the two modes can be compared.
+The streams are written line by line and the summary every :data:`CHECKPOINT_EVERY` mission
+seconds, so a run killed halfway leaves artefacts that are a valid prefix."""
 
 from __future__ import annotations
 
@@ -30,6 +32,10 @@ from stlfleet.runlog.write import RunRecorder
 
 log = logging.getLogger("stlfleet.recorder")
 
+CHECKPOINT_EVERY = 5.0
+"""Mission seconds between the summaries of the run so far (``RunRecorder.checkpoint``): a
+launcher killed outright still leaves a ``summary.json`` and ``tasks.json`` of a prefix."""
+
 
 class FleetRecorder:
     """Subscribes to poses, telemetry, events, acks, task lists, commands and the clock; with
@@ -50,6 +56,7 @@ class FleetRecorder:
         self.tasks: dict[int, tuple[TaskRecord, ...]] = {}
         self.clock: Clock | None = None
         self.last_pose_t: dict[str, float] = {}
+        self.next_checkpoint = CHECKPOINT_EVERY
         for expr in (
             keys.poses(),
             keys.telemetries(),
@@ -84,6 +91,10 @@ class FleetRecorder:
             handler = self._RECORD.get(type(msg))
             if handler is not None:
                 handler(self, msg)
+        c = self.clock
+        if c is not None and c.step >= 0 and c.t >= self.next_checkpoint:
+            self.next_checkpoint = c.t + CHECKPOINT_EVERY
+            self.rec.checkpoint(self.scenario, self._final_tasks())
 
     def _on_pose(self, msg: Pose) -> None:
         if msg.t > self.last_pose_t.get(msg.body, -1.0):  # one sample per body and time
@@ -125,7 +136,7 @@ class FleetRecorder:
         if self.rerun is not None:
             self.rerun.rec.flush()
             self.rerun.rec.disconnect()
-        final = {}
-        for agent, records in self.tasks.items():
-            final[agent] = list(tasks_of(records))
-        return self.rec.finish(self.scenario, final)
+        return self.rec.finish(self.scenario, self._final_tasks())
+
+    def _final_tasks(self) -> dict[int, list[Any]]:
+        return {agent: list(tasks_of(records)) for agent, records in self.tasks.items()}

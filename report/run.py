@@ -10,6 +10,7 @@ telemetry.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -141,12 +142,19 @@ def load_run(run_dir: str | Path, scenario_path: str | Path | None = None) -> Ru
             run / missing[0],
             f"missing (the run directory lacks {', '.join(missing)}; is it a finished run?)",
         )
+    # a run killed halfway (summary.json of a checkpoint): its streams are a prefix, and the
+    # last line of one may have been cut
+    partial = _checkpoint_time(run / "summary.json")
+    lenient = partial is not None
+    skipped: list[str] = []
     try:
         summary = read_summary(run / "summary.json")
         records = read_tasks(run / "tasks.json")
-        trajectories = read_trajectories(run / "trajectories.csv")
-        events = read_events(run / "events.jsonl")
-        telemetry = telemetry_arrays(read_telemetry(run / "telemetry.jsonl"))
+        trajectories = read_trajectories(run / "trajectories.csv", lenient=lenient, skipped=skipped)
+        events = read_events(run / "events.jsonl", lenient=lenient, skipped=skipped)
+        telemetry = telemetry_arrays(
+            read_telemetry(run / "telemetry.jsonl", lenient=lenient, skipped=skipped)
+        )
         scenario = read_scenario(run, scenario_path)
     except RunLogError as exc:
         raise ReportError(exc.file, exc.message) from exc
@@ -175,8 +183,30 @@ def load_run(run_dir: str | Path, scenario_path: str | Path | None = None) -> Ru
         events=events,
         telemetry=telemetry,
         trajectories=trajectories,
-        warnings=_warnings(scenario, spath, summary, trajectories, telemetry),
+        warnings=_warnings(scenario, spath, summary, trajectories, telemetry)
+        + (
+            []
+            if partial is None
+            else [
+                f"the run did not finish: summary.json and tasks.json are of its first "
+                f"{partial:g} s (a checkpoint), the streams go on to where it was stopped",
+                *skipped,
+            ]
+        ),
     )
+
+
+def _checkpoint_time(path: Path) -> float | None:
+    """The mission time of a checkpoint ``summary.json`` (None: a finished run's, or unreadable:
+    :func:`read_summary` then says why)."""
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if isinstance(obj, dict) and obj.get("checkpoint") is True:
+        duration = obj.get("duration")
+        return float(duration) if isinstance(duration, int | float) else 0.0
+    return None
 
 
 def _warnings(

@@ -60,11 +60,16 @@ class RunRecorder:
     def __init__(self, out_dir: str | Path) -> None:
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self._traj: TextIO = open(self.out / "trajectories.csv", "w", newline="")  # noqa: SIM115
+        # line-buffered: a run killed at any moment leaves whole lines, a prefix of the full run
+        self._traj: TextIO = open(  # noqa: SIM115
+            self.out / "trajectories.csv", "w", newline="", buffering=1
+        )
         self._csv = csv.writer(self._traj)
         self._csv.writerow(["t", "body", "x", "y", "theta"])
-        self._events: TextIO = open(self.out / "events.jsonl", "w")  # noqa: SIM115
-        self._telemetry: TextIO = open(self.out / "telemetry.jsonl", "w")  # noqa: SIM115
+        self._events: TextIO = open(self.out / "events.jsonl", "w", buffering=1)  # noqa: SIM115
+        self._telemetry: TextIO = open(  # noqa: SIM115
+            self.out / "telemetry.jsonl", "w", buffering=1
+        )
         self.samples: dict[str, list[tuple[float, float, float]]] = defaultdict(list)
         self.times: list[float] = []
         self.solve_ms: dict[int, list[float]] = defaultdict(list)
@@ -154,6 +159,16 @@ class RunRecorder:
             return np.empty((0, 2))
         return np.c_[np.interp(times, s[:, 0], s[:, 1]), np.interp(times, s[:, 0], s[:, 2])]
 
+    def checkpoint(
+        self, scenario: Scenario, final_tasks: Mapping[int, Sequence[Task]]
+    ) -> dict[str, Any]:
+        """Score the run so far and write ``tasks.json`` and ``summary.json`` (marked
+        ``"checkpoint": true``) while it goes on, so a run killed later still has a summary of
+        its prefix; returns that summary object."""
+        for f in (self._traj, self._events, self._telemetry):
+            f.flush()
+        return self._score(scenario, final_tasks, checkpoint=True)
+
     def finish(
         self, scenario: Scenario, final_tasks: Mapping[int, Sequence[Task]]
     ) -> dict[str, Any]:
@@ -162,6 +177,14 @@ class RunRecorder:
         self._traj.close()
         self._events.close()
         self._telemetry.close()
+        return self._score(scenario, final_tasks)
+
+    def _score(
+        self,
+        scenario: Scenario,
+        final_tasks: Mapping[int, Sequence[Task]],
+        checkpoint: bool = False,
+    ) -> dict[str, Any]:
         times = np.asarray(self.times, dtype=float)
         human_body = scenario.human.body if scenario.human else None
         paths = {a.body: self._path(a.body, times) for a in scenario.agents}
@@ -200,6 +223,8 @@ class RunRecorder:
         ):
             shutil.copyfile(src, self.out / "scenario.toml")  # the run's own copy, for reports
         summary = self.summary.to_json()
+        if checkpoint:
+            summary["checkpoint"] = True
         write_json(self.out / "summary.json", summary)
         return summary
 
