@@ -175,6 +175,8 @@ class AgentNode:
         self.plans: dict[int, Plan] = {}
         self.commands: list[HumanCommand] = []
         self.pending: dict[str, _PendingAllocation] = {}
+        # decided "n agents" commands: the allocation, its bids and its winners now
+        self.decided: dict[str, tuple[_PendingAllocation, dict[int, float], tuple[int, ...]]] = {}
         self.bids: dict[str, dict[int, Bid]] = {}
         self.seen_commands: set[str] = set()
         self.batch_m22: dict[float, float] = {}  # t_h → eq. 22 value before that batch
@@ -209,6 +211,7 @@ class AgentNode:
             self.plans.pop(agent_id, None)
             self.stale_since.pop(agent_id, None)
             self.emit(ev.NeighbourLost(t, self.agent_id, agent_id))
+            self._reallocate(agent_id, t)
 
     def receive(self, msg: Message) -> None:
         """Take in one decoded message from the bus (anything not for this agent is ignored)."""
@@ -374,20 +377,44 @@ class AgentNode:
     ) -> Ack:
         return Ack(self.agent_id, cmd.command_id, accepted, reason, took, tasks, bids or {})
 
+    def _reallocate(self, dead: int, t: float) -> None:
+        """Algorithm 1 again for every decided "n agents" command that agent ``dead`` had won:
+        its subject count among the live bidders, by the same eq. 35 bids (lowest wins). Every
+        agent decides alike from the bids it holds; one that wins now takes the soft tasks (the
+        hard ones it has). An ``allocation`` event says so."""
+        for cid, (p, bids, winners) in list(self.decided.items()):
+            if dead not in winners:
+                continue
+            alive = {k: v for k, v in bids.items() if k == self.agent_id or k in self.live}
+            new = tuple(allocate(alive, min(p.parsed.subject.count, len(alive))))
+            self.decided[cid] = (p, bids, new)
+            text = f"{p.command.text} (re-allocated: agent {dead} lost)"
+            shown = {str(k): v for k, v in sorted(alive.items())}
+            self.emit(ev.Allocation(t, self.agent_id, cid, text, new, shown, {}, (dead,)))
+            if self.agent_id in new and self.agent_id not in winners:
+                self._apply(p.command, p.parsed, p.human_tasks, p.t_h, True, hard=False)
+
     def _apply(
-        self, cmd: HumanCommand, parsed: Any, ht: Any, t_h: float, takes: bool
+        self,
+        cmd: HumanCommand,
+        parsed: Any,
+        ht: Any,
+        t_h: float,
+        takes: bool,
+        *,
+        hard: bool = True,
     ) -> tuple[str, ...]:
         before = {t.uid for t in self.planner.tasks.all()}
         sets, info = apply_command(
             self.planner.tasks,
-            hard=ht.hard,
+            hard=ht.hard if hard else (),
             soft=ht.soft,
             duration=ht.duration,
             priority_kind=parsed.priority.kind,
             at_time=parsed.priority.time,
             t_h=t_h,
             takes_soft=takes,
-            uid_prefix=f"{cmd.command_id}",
+            uid_prefix=f"{cmd.command_id}" if hard else f"{cmd.command_id}:again",
         )
         self.planner.tasks = sets
         added = tuple(t.describe() for t in sets.all() if t.uid not in before)
@@ -467,6 +494,7 @@ class AgentNode:
             out.append(
                 self._ack(p.command, True, "", takes, added, {str(k): v for k, v in bids.items()})
             )
+            self.decided[cid] = (p, bids, tuple(winners))
             del self.pending[cid]
             self.bids.pop(cid, None)
         return out

@@ -282,3 +282,40 @@ def test_a_neighbour_going_stale_and_fresh_again_is_an_event(scenario) -> None:
     fresh = step(20, True)
     assert [(e.kind, e.neighbour) for e in fresh] == [("neighbour_fresh", 1)]
     assert fresh[0].gap == pytest.approx(0.9)
+
+
+def test_a_follow_me_whose_winner_dies_goes_to_the_next_lowest_live_bid(scenario) -> None:
+    """Algorithm 1 again on death: agent 2 wins "one agent follow me later" and dies; agents 1
+    and 3 re-run it with the same eq. 35 bids among the live ones, so agent 3 (next lowest)
+    takes the follow-me tasks and says so, and agent 1 does not."""
+    nodes = {i: node_at(scenario, i) for i in (1, 3)}
+    bids = {1: 1800.0, 2: 1400.0, 3: 1700.0}
+    for i, node in nodes.items():
+        feed_poses(node, 45.0, START)
+        node.receive(HumanCommand("hc2", 45.0, "one agent follow me later", (3.2, 4.0)))
+        node.begin_step(450, 45.0)
+        node.pending["hc2"].bids[i] = bids[i]  # the eq. 35 values of the reference run
+        for j in (1, 2, 3):
+            if j != i:
+                node.receive(Bid(j, "hc2", 45.0, bids[j], {}))
+        node.finish_step(450, 45.0)
+        won = [e for e in node.take_events() if isinstance(e, Allocation)]
+        assert won and won[0].winners == (2,)
+    before = {i: len(n.planner.tasks.soft) for i, n in nodes.items()}
+    for i, node in nodes.items():
+        node.set_live(2, False, 50.0)
+        events = node.take_events()
+        again = [e for e in events if isinstance(e, Allocation)]
+        assert len(again) == 1 and again[0].winners == (3,), again
+        assert "re-allocated: agent 2 lost" in again[0].text and again[0].missing == (2,)
+        assert set(again[0].bids) == {"1", "3"}
+        took = [e for e in events if isinstance(e, TasksUpdated)]
+        if i == 3:
+            assert took and took[0].took_soft and took[0].added
+            assert len(node.planner.tasks.soft) > before[3]
+        else:
+            assert not took and len(node.planner.tasks.soft) == before[1]
+    node = nodes[3]
+    node.set_live(2, True, 51.0)
+    node.set_live(2, False, 52.0)  # it is not taken twice
+    assert not [e for e in node.take_events() if isinstance(e, TasksUpdated)]
