@@ -49,7 +49,11 @@ class Child:
     _log: IO[bytes] | None = field(default=None, repr=False)
 
     def start(self, env: dict[str, str]) -> None:
-        self._log = open(self.log_path, "wb")  # noqa: SIM115
+        """Start the process (again, after it ended: its log is appended to)."""
+        restart = self.proc is not None
+        if self._log is not None:
+            self._log.close()
+        self._log = open(self.log_path, "ab" if restart else "wb")  # noqa: SIM115
         self.proc = subprocess.Popen(
             self.argv, stdout=self._log, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )

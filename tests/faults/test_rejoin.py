@@ -1,0 +1,86 @@
+"""Death, reallocation and rejoin on real processes (``stlfleet run``, lockstep): agent 2 wins
+"one agent follow me later" at 45 s (Algorithm 1), is SIGKILLed at 47 s and started again at
+49 s. Agents 1 and 3 see it go at once (its liveliness token vanishes) and re-run Algorithm 1
+with the same eq. 35 bids: the lowest live bid takes the follow-me, and the events say so. The
+restarted agent rejoins with its scenario tasks and plans on; no collision."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from stlfleet.launcher.run import Child, run_fleet
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.runtime import PARENT_ENV
+from tests.faults.artefacts import closest, events, telemetry
+
+ROOT = Path(__file__).resolve().parents[2]
+VINEYARD = ROOT / "scenarios" / "vineyard.toml"
+pytestmark = [pytest.mark.network, pytest.mark.scenario]
+
+KILL_AT, RESTART_AT, STEPS = 470, 490, 560
+
+
+def test_a_dead_winner_is_replaced_and_the_restarted_agent_rejoins(tmp_path: Path) -> None:
+    sc = load_scenario(VINEYARD)
+    handles: dict[str, Child] = {}
+    done: dict[str, float] = {}
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
+
+    def progress(step: int, _n: int) -> None:
+        kid = handles.get("agent2")
+        if kid is None or kid.proc is None:
+            return
+        if step >= KILL_AT and "kill" not in done:
+            os.kill(kid.proc.pid, signal.SIGKILL)
+            kid.proc.wait()
+            done["kill"] = time.time()
+        elif step >= RESTART_AT and "kill" in done and "start" not in done:
+            kid.start(env)
+            done["start"] = time.time()
+
+    summary = run_fleet(
+        VINEYARD,
+        sc,
+        tmp_path,
+        steps=STEPS,
+        record=False,
+        progress=progress,
+        on_start=lambda kids: handles.update({k.name: k for k in kids}),
+    )
+    assert "start" in done, "agent 2 was not restarted"
+    assert "failure" not in summary, summary.get("failure")
+    evs = events(tmp_path)
+    first = [e for e in evs if e["kind"] == "allocation" and "re-allocated" not in e["text"]]
+    follow = [e for e in first if "follow" in e["text"]]
+    assert follow and all(tuple(e["winners"]) == (2,) for e in follow), follow
+    bids = {int(k): v for k, v in follow[0]["bids"].items()}
+    expected = min((a for a in bids if a != 2), key=lambda a: bids[a])
+    # (the end of the mission, processes leaving one by one, is not looked at)
+    again = [
+        e
+        for e in evs
+        if e["kind"] == "allocation" and "re-allocated" in e["text"] and e["t"] < RESTART_AT * sc.dt
+    ]
+    assert {e["agent"] for e in again} == {1, 3}, again
+    assert all(tuple(e["winners"]) == (expected,) for e in again), again
+    assert all(e["wall"] - done["kill"] < 2.0 for e in again)  # seen at once
+    took = [e for e in evs if e["kind"] == "tasks_updated" and e["agent"] == expected]
+    # it took the follow-me (placed after its own work, "later") once agent 2 was gone
+    assert any(e["took_soft"] and e["added"] and e["wall"] > done["kill"] for e in took), took
+    joined = [
+        e
+        for e in evs
+        if e["kind"] == "neighbour_joined" and e["neighbour"] == 2 and e["wall"] > done["start"]
+    ]
+    assert {e["agent"] for e in joined} == {1, 3}
+    steps2 = [r["step"] for r in telemetry(tmp_path) if r["agent"] == 2]
+    assert max(steps2) == STEPS - 1 and any(s > RESTART_AT for s in steps2)
+    c = closest(sc, tmp_path)
+    print(f"re-allocated to agent {expected} (bids {bids}); closest {c}")
+    assert c["agent"] >= sc.agent_safe and c["pole"] >= 0.4, c
+    assert c["human"] >= sc.human.safe_distance, c
