@@ -81,6 +81,11 @@ def test_a_dead_winner_is_replaced_and_the_restarted_agent_rejoins(tmp_path: Pat
     steps2 = [r["step"] for r in telemetry(tmp_path) if r["agent"] == 2]
     assert max(steps2) == STEPS - 1 and any(s > RESTART_AT for s in steps2)
     c = closest(sc, tmp_path)
-    print(f"re-allocated to agent {expected} (bids {bids}); closest {c}")
+    realloc = max(e["wall"] for e in again) - done["kill"]
+    rejoin = max(e["wall"] for e in joined) - done["start"]
+    print(
+        f"re-allocated to agent {expected} (bids {bids}) {realloc:.2f} s after the kill; "
+        f"rejoined {rejoin:.2f} s after the restart; closest {c}"
+    )
     assert c["agent"] >= sc.agent_safe and c["pole"] >= 0.4, c
     assert c["human"] >= sc.human.safe_distance, c
