@@ -139,19 +139,25 @@ class AgentDriver:
 
     # -- inputs ----------------------------------------------------------------------------------
     def pump(self) -> None:
-        """Feed everything that arrived to the node: presence first, then messages in order."""
-        for key, alive in self.presence.drain():
+        """Feed everything that arrived to the node: presence first, then messages in order.
+        Once the mission is over (a clock of step −1, also in this batch) agents leaving is
+        the end of the run, not a fault: presence is no longer fed (no re-allocations then)."""
+        presence = self.presence.drain()
+        msgs = [
+            m
+            for key, payload in self.inbox.drain()
+            if (m := accept(self.keys, key, payload, self.drops, log=log)) is not None
+        ]
+        over = any(isinstance(m, Clock) and m.step < 0 for m in msgs) or (
+            self.clock is not None and self.clock.step < 0
+        )
+        for key, alive in presence if not over else ():
             j = self.keys.agent_id(key)
             if j is not None and j in self.scenario.agent_ids:
                 self.node.set_live(j, alive, self.t)
-        for key, payload in self.inbox.drain():
-            self._accept(key, payload)
-        self._flush_events()
-
-    def _accept(self, key: str, payload: bytes) -> None:
-        msg = accept(self.keys, key, payload, self.drops, log=log)
-        if msg is not None:
+        for msg in msgs:
             self._handlers.get(type(msg), self.node.receive)(msg)
+        self._flush_events()
 
     def _on_clock(self, msg: Clock) -> None:
         if self.clock is None or msg.step > self.clock.step or msg.step < 0:
