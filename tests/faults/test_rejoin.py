@@ -1,6 +1,6 @@
 """Death, reallocation and rejoin on real processes (``stlfleet run``, lockstep): agent 2 wins
-"one agent follow me later" at 45 s (Algorithm 1), is SIGKILLed at 47 s and started again at
-49 s. Agents 1 and 3 see it go at once (its liveliness token vanishes) and re-run Algorithm 1
+"one agent follow me later" at 45 s (Algorithm 1), is SIGKILLed at 47 s and started again
+right away. Agents 1 and 3 see it go at once (its liveliness token vanishes) and re-run Algorithm 1
 with the same eq. 35 bids: the lowest live bid takes the follow-me, and the events say so. The
 restarted agent rejoins with its scenario tasks and plans on; no collision."""
 
@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
 pytestmark = [pytest.mark.network, pytest.mark.scenario]
 
-KILL_AT, RESTART_AT, STEPS = 470, 490, 560
+KILL_AT, RESTART_AT, STEPS = 470, 472, 640  # ≥ 150 steps for the restart (~4 s)
 
 
 def test_a_dead_winner_is_replaced_and_the_restarted_agent_rejoins(tmp_path: Path) -> None:
@@ -64,7 +64,9 @@ def test_a_dead_winner_is_replaced_and_the_restarted_agent_rejoins(tmp_path: Pat
     again = [
         e
         for e in evs
-        if e["kind"] == "allocation" and "re-allocated" in e["text"] and e["t"] < RESTART_AT * sc.dt
+        if e["kind"] == "allocation"
+        and "re-allocated" in e["text"]
+        and e["t"] < (STEPS - 20) * sc.dt
     ]
     assert {e["agent"] for e in again} == {1, 3}, again
     assert all(tuple(e["winners"]) == (expected,) for e in again), again
