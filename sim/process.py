@@ -17,8 +17,9 @@ missing); mission time t = 0 starts then.
   command, subject to ``command_timeout`` of mission time); apply the commands; integrate over
   [t_k, t_k + Δt]. An agent that joins mid-step is waited for from the next step.
 * ``realtime``: a monotonic schedule from a fixed start (no drift): every Δt a Clock tick, raw
-  poses at ``mocap_rate`` Hz; commands apply as they arrive (stamped with the sim's mission time),
-  and a robot without a fresh command for ``command_timeout`` s stops. A tick more than one
+  poses at ``mocap_rate`` Hz; commands apply as they arrive, stamped with the time of the step
+  they were computed for, and a robot whose command is older than ``command_timeout`` s stops (a
+  command arriving later than that is dropped as ``late_step``). A tick more than one
   period late is skipped (counted as an overrun), never published in a burst.
 
 End of mission: after ``steps`` steps (default ``scenario.steps``), or when stopped, the sim
@@ -238,13 +239,30 @@ class SimProcess:
             if cmd is None:
                 continue
             if self.mode == "realtime":
-                self.plant.command(cmd.agent, cmd.u, self.t)
+                self._realtime_command(key, cmd)
             elif cmd.step == self._current_step:
                 self._step_cmds[cmd.agent] = cmd.u
             else:
                 now = self._current_step
                 kind = "stale_step" if now is not None and cmd.step < now else "future_step"
                 self._drop(kind, key, f"CmdVel for step {cmd.step} during step {now}")
+
+    def _realtime_command(self, key: str, cmd: CmdVel) -> None:
+        """Apply a command stamped with the time of the step it was computed for, so it is held
+        at most ``command_timeout`` from the state it was planned from: one that arrives later
+        than that (an agent that overran its deadline) is dropped as ``late_step``, and one
+        older than the robot's current command is not applied."""
+        t_cmd = cmd.step * self.dt
+        robot = self.plant.robots[cmd.agent]
+        if self.t - t_cmd > self.command_timeout:
+            self._drop(
+                "late_step",
+                key,
+                f"CmdVel for step {cmd.step} arrived {self.t - t_cmd:.2f} s after its step "
+                f"(limit {self.command_timeout:g} s)",
+            )
+        elif t_cmd >= robot.u_time:
+            self.plant.command(cmd.agent, cmd.u, t_cmd)
 
     def _drop(self, kind: str, key: str, detail: str) -> None:
         if self.drops.drop(kind, key, detail):

@@ -366,14 +366,16 @@ def test_realtime_stops_a_robot_whose_commands_stop(
     wall0 = time.monotonic()
 
     end = time.monotonic() + 1.0
-    while time.monotonic() < end:
-        agents.send(1, 0, (0.5, 0.0))
+    latest: Clock | None = None
+    while time.monotonic() < end:  # an agent commands the step it is in
+        while not agents.clocks.empty():
+            wall, latest = agents.clocks.get_nowait()
+        agents.send(1, latest.step if latest is not None else 0, (0.5, 0.0))
         time.sleep(0.05)
     stopped_sending = time.monotonic()
     time.sleep(1.5)
 
     # ticks keep to the schedule: mission time follows the wall clock
-    latest: Clock | None = None
     while not agents.clocks.empty():
         wall, latest = agents.clocks.get_nowait()
     assert latest is not None and latest.step > 0
