@@ -112,6 +112,9 @@ class AgentDriver:
         self._tasks_of: object = None
         self._tasks_sent: tuple[TaskRecord, ...] | None = None
         self._spent = 0.0  # s of this agent's own waiting and work in the current step
+        self.deadline_misses = 0
+        """Real time: steps whose command went out more than Δt after they began, plus clock
+        steps skipped (each in telemetry as the running count)."""
         self._block_start: float | None = None
 
     # -- wiring ----------------------------------------------------------------------------------
@@ -137,19 +140,25 @@ class AgentDriver:
 
     # -- inputs ----------------------------------------------------------------------------------
     def pump(self) -> None:
-        """Feed everything that arrived to the node: presence first, then messages in order."""
-        for key, alive in self.presence.drain():
+        """Feed everything that arrived to the node: presence first, then messages in order.
+        Once the mission is over (a clock of step −1, also in this batch) agents leaving is
+        the end of the run, not a fault: presence is no longer fed (no re-allocations then)."""
+        presence = self.presence.drain()
+        msgs = [
+            m
+            for key, payload in self.inbox.drain()
+            if (m := accept(self.keys, key, payload, self.drops, log=log)) is not None
+        ]
+        over = any(isinstance(m, Clock) and m.step < 0 for m in msgs) or (
+            self.clock is not None and self.clock.step < 0
+        )
+        for key, alive in presence if not over else ():
             j = self.keys.agent_id(key)
             if j is not None and j in self.scenario.agent_ids:
                 self.node.set_live(j, alive, self.t)
-        for key, payload in self.inbox.drain():
-            self._accept(key, payload)
-        self._flush_events()
-
-    def _accept(self, key: str, payload: bytes) -> None:
-        msg = accept(self.keys, key, payload, self.drops, log=log)
-        if msg is not None:
+        for msg in msgs:
             self._handlers.get(type(msg), self.node.receive)(msg)
+        self._flush_events()
 
     def _on_clock(self, msg: Clock) -> None:
         if self.clock is None or msg.step > self.clock.step or msg.step < 0:
@@ -218,6 +227,8 @@ class AgentDriver:
             log.warning(
                 "skipped %d clock steps (computing too slowly?)", clock.step - last.step - 1
             )
+            if not clock.lockstep:
+                self.deadline_misses += clock.step - last.step - 1
         self.current, self.t = clock, clock.t
         self._spent = 0.0
 
@@ -250,10 +261,18 @@ class AgentDriver:
             out = self.node.finish_step(clock.step, clock.t)
             self._flush_events()
             step_ms = self._elapsed_ms()
+            if not clock.lockstep and step_ms > 1e3 * clock.dt:
+                self.deadline_misses += 1
+                log.warning("step %d overran Δt: %.0f ms", clock.step, step_ms)
             # plans and telemetry first: with every cmd_vel in, the simulator starts the next step
             for msg in sorted(out, key=lambda m: isinstance(m, CmdVel)):
                 if isinstance(msg, Telemetry):
-                    msg = replace(msg, step_ms=step_ms, exchange_ms=exchange_ms)
+                    msg = replace(
+                        msg,
+                        step_ms=step_ms,
+                        exchange_ms=exchange_ms,
+                        deadline_misses=self.deadline_misses,
+                    )
                 self._publish(msg)
             self._publish_tasks(clock.t, force=clock.step % TASKS_EVERY == 0)
         self.steps_done += 1

@@ -23,11 +23,14 @@ Late and lost messages:
   is at most ``mvalue_max_age`` old, else ranked *above* this agent (so this agent avoids it);
 * a bid for an "n agents" command is awaited up to ``bid_max_wait`` of mission time; a
   neighbour whose bid is still missing then is left out of that allocation (and logged);
-* a neighbour's plan is used in absolute time; a plan older than ``plan_max_age`` is replaced by
-  the neighbour standing at its last reported position (still avoided, never ignored);
+* a neighbour's plan is used in absolute time; a plan older than ``plan_max_age`` (or none) is
+  replaced by the disc of every point the neighbour can have reached since it was last known
+  (the freshest of its plan, M-value and pose), growing at its top speed with the age of that
+  data and over the horizon (``planner.tunnel``); it is avoided over the whole horizon whatever
+  its rank, and the robot stops while that disc holds it;
 * a pose older than ``pose_max_age`` (or missing) stops the robot: zero command, logged reason;
 * a robot that mocap still sees but whose agent is not a live neighbour (it died, is cut off, or
-  was never started) is avoided as a robot standing at its tracked position.
+  was never started) is avoided as the same growing disc around its tracked position.
 
 A fleet stop (:class:`~protocol.messages.FleetStop`) bypasses everything else: from the first
 step that starts after it arrived until a resume, the agent commands zero, shares a plan of
@@ -65,7 +68,7 @@ from stlfleet.planner.prediction import (
 from stlfleet.planner.priority import Rank, higher_priority, rank_with_hysteresis
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Predicate, Task
-from stlfleet.planner.tunnel import PredictedPath
+from stlfleet.planner.tunnel import PredictedPath, Sighting, last_known
 from stlfleet.protocol import events as ev
 from stlfleet.protocol.messages import (
     Ack,
@@ -153,10 +156,11 @@ class AgentNode:
         sc, spec = self.scenario, self.scenario.agent(self.agent_id)
         end = max(sc.mission_end(), sc.duration)
         hard = sc.obstacle_tasks(end) + sc.human_task(end)
+        hard += tuple(k for k in spec.tasks if k.hard)  # a scenario task marked hard is hard
         self.planner = AgentPlanner(
             agent_id=self.agent_id,
             dynamics=make_dynamics(spec.dynamics, spec.u_max),
-            tasks=TaskSets(hard, spec.tasks),
+            tasks=TaskSets(hard, tuple(k for k in spec.tasks if not k.hard)),
             arena_inner=sc.arena.inner,
             nmpc=sc.nmpc,
             cbf=sc.cbf,
@@ -166,6 +170,7 @@ class AgentNode:
             obstacles=tuple(Disc(o.center, o.clearance, o.name) for o in sc.obstacles),
         )
         self.body = spec.body
+        self.top_speed = {a.id: make_dynamics(a.dynamics, a.u_max).max_speed for a in sc.agents}
         self.tracks: dict[str, deque[tuple[float, float, float]]] = {}
         self._violating = False
         self._braking = False
@@ -178,11 +183,14 @@ class AgentNode:
         self.backoff_until = -math.inf
         self.detour: Task | None = None
         self.live: set[int] = set()
+        self.stale_since: dict[int, float] = {}  # neighbour → when its plans went stale
         self.poses: dict[str, Pose] = {}
         self.mvalues: dict[int, MValue] = {}
         self.plans: dict[int, Plan] = {}
         self.commands: list[HumanCommand] = []
         self.pending: dict[str, _PendingAllocation] = {}
+        # decided "n agents" commands: the allocation, its bids and its winners now
+        self.decided: dict[str, tuple[_PendingAllocation, dict[int, float], tuple[int, ...]]] = {}
         self.bids: dict[str, dict[int, Bid]] = {}
         self.seen_commands: set[str] = set()
         self.batch_m22: dict[float, float] = {}  # t_h → eq. 22 value before that batch
@@ -217,7 +225,9 @@ class AgentNode:
             self.live.discard(agent_id)
             self.mvalues.pop(agent_id, None)
             self.plans.pop(agent_id, None)
+            self.stale_since.pop(agent_id, None)
             self.emit(ev.NeighbourLost(t, self.agent_id, agent_id))
+            self._reallocate(agent_id, t)
 
     def receive(self, msg: Message) -> None:
         """Take in one decoded message from the bus (anything not for this agent is ignored)."""
@@ -327,23 +337,48 @@ class AgentNode:
         return out
 
     def neighbour_path(self, j: int, t: float) -> PredictedPath | None:
+        """Agent j's plan if it is at most ``plan_max_age`` old; else the disc of everything j
+        can have reached since it was last known (``planner.tunnel``: the freshest of its plan,
+        M-value and pose, growing at its top speed); None if nothing is known of it."""
         plan = self.plans.get(j)
         if plan is not None and t - plan.t0 <= self.timing.plan_max_age:
             return PredictedPath(f"agent{j}", plan.t0, plan.dt, np.c_[plan.xs, plan.ys])
-        if plan is not None:
-            return PredictedPath.stationary(f"agent{j}", t, (plan.xs[-1], plan.ys[-1]))
-        m = self.mvalues.get(j)
-        if m is not None:
-            return PredictedPath.stationary(f"agent{j}", t, (m.x, m.y))
-        pose = self.poses.get(f"agent{j}")
-        if pose is not None:
-            return PredictedPath.stationary(f"agent{j}", t, (pose.x, pose.y))
-        return None
+        return self._reachable(j)
+
+    def _reachable(self, j: int) -> PredictedPath | None:
+        seen = self.last_seen(j)
+        if seen is None:
+            return None
+        return PredictedPath.reachable(f"agent{j}", seen.t, (seen.x, seen.y), self.top_speed[j])
+
+    def _watch_stale(self, t: float, paths: dict[int, PredictedPath]) -> None:
+        """An event when a neighbour that had sent plans goes stale, and when it is fresh again."""
+        for j, path in paths.items():
+            if path.growth > 0 and j in self.plans and j not in self.stale_since:
+                self.stale_since[j] = t
+                seen = self.last_seen(j)
+                source = seen.source if seen else ""
+                self.emit(ev.NeighbourStale(t, self.agent_id, j, t - path.t0, source))
+            elif path.growth == 0 and j in self.stale_since:
+                gap = t - self.stale_since.pop(j)
+                self.emit(ev.NeighbourFresh(t, self.agent_id, j, gap))
+
+    def last_seen(self, j: int) -> Sighting | None:
+        """Agent j's freshest position: its plan's start, its M-value or its pose."""
+        plan, m, pose = self.plans.get(j), self.mvalues.get(j), self.poses.get(f"agent{j}")
+        return last_known(
+            (
+                Sighting(plan.t0, plan.xs[0], plan.ys[0], "plan") if plan else None,
+                Sighting(m.t, m.x, m.y, "mvalue") if m else None,
+                Sighting(pose.t, pose.x, pose.y, "pose") if pose else None,
+            )
+        )
 
     def silent_robots(self, t: float) -> list[PredictedPath]:
         """Robots still tracked by motion capture whose agent is not a live neighbour (dead,
-        partitioned, not started): they stand where mocap sees them and are avoided like a
-        higher-priority neighbour standing still."""
+        partitioned, not started): nothing says where they go, so each is the disc of what it
+        can reach from where mocap last saw it (growing at its top speed, ``planner.tunnel``),
+        avoided like a higher-priority neighbour."""
         nb = set(self.neighbours())
         out = []
         for a in self.scenario.agents:
@@ -351,7 +386,9 @@ class AgentNode:
                 continue
             pose = self.poses.get(a.body)
             if pose is not None and t - pose.t <= self.timing.pose_max_age:
-                out.append(PredictedPath.stationary(a.body, t, (pose.x, pose.y)))
+                out.append(
+                    PredictedPath.reachable(a.body, pose.t, (pose.x, pose.y), self.top_speed[a.id])
+                )
         return out
 
     # -- human commands ------------------------------------------------------------------------
@@ -366,20 +403,44 @@ class AgentNode:
     ) -> Ack:
         return Ack(self.agent_id, cmd.command_id, accepted, reason, took, tasks, bids or {})
 
+    def _reallocate(self, dead: int, t: float) -> None:
+        """Algorithm 1 again for every decided "n agents" command that agent ``dead`` had won:
+        its subject count among the live bidders, by the same eq. 35 bids (lowest wins). Every
+        agent decides alike from the bids it holds; one that wins now takes the soft tasks (the
+        hard ones it has). An ``allocation`` event says so."""
+        for cid, (p, bids, winners) in list(self.decided.items()):
+            if dead not in winners:
+                continue
+            alive = {k: v for k, v in bids.items() if k == self.agent_id or k in self.live}
+            new = tuple(allocate(alive, min(p.parsed.subject.count, len(alive))))
+            self.decided[cid] = (p, bids, new)
+            text = f"{p.command.text} (re-allocated: agent {dead} lost)"
+            shown = {str(k): v for k, v in sorted(alive.items())}
+            self.emit(ev.Allocation(t, self.agent_id, cid, text, new, shown, {}, (dead,)))
+            if self.agent_id in new and self.agent_id not in winners:
+                self._apply(p.command, p.parsed, p.human_tasks, p.t_h, True, hard=False)
+
     def _apply(
-        self, cmd: HumanCommand, parsed: Any, ht: Any, t_h: float, takes: bool
+        self,
+        cmd: HumanCommand,
+        parsed: Any,
+        ht: Any,
+        t_h: float,
+        takes: bool,
+        *,
+        hard: bool = True,
     ) -> tuple[str, ...]:
         before = {t.uid for t in self.planner.tasks.all()}
         sets, info = apply_command(
             self.planner.tasks,
-            hard=ht.hard,
+            hard=ht.hard if hard else (),
             soft=ht.soft,
             duration=ht.duration,
             priority_kind=parsed.priority.kind,
             at_time=parsed.priority.time,
             t_h=t_h,
             takes_soft=takes,
-            uid_prefix=f"{cmd.command_id}",
+            uid_prefix=f"{cmd.command_id}" if hard else f"{cmd.command_id}:again",
         )
         self.planner.tasks = sets
         added = tuple(t.describe() for t in sets.all() if t.uid not in before)
@@ -459,6 +520,7 @@ class AgentNode:
             out.append(
                 self._ack(p.command, True, "", takes, added, {str(k): v for k, v in bids.items()})
             )
+            self.decided[cid] = (p, bids, tuple(winners))
             del self.pending[cid]
             self.bids.pop(cid, None)
         return out
@@ -716,11 +778,12 @@ class AgentNode:
         neighbours (and robots that went silent) to avoid (eq. 24), lower ones for the two-way
         tunnels, every body's predicted path, the person's prediction, and the deadlock state."""
         above = higher_priority(self.agent_id, ranking)
-        higher = [p for j in above if (p := self.neighbour_path(j, t))]
+        paths = {j: p for j in self.neighbours() if (p := self.neighbour_path(j, t))}
+        # a neighbour without a fresh plan is avoided over the whole horizon, whatever its rank
+        self._watch_stale(t, paths)
+        higher = [p for j, p in paths.items() if j in above or p.growth > 0]
         higher += self.silent_robots(t)
-        lower = [
-            p for j in self.neighbours() if j not in above and (p := self.neighbour_path(j, t))
-        ]
+        lower = [p for j, p in paths.items() if j not in above and p.growth == 0]
         bodies: dict[str, PredictedPath] = {}
         persons: dict[str, PersonPrediction] = {}
         if (pp := self.person_prediction(t)) is not None:

@@ -10,6 +10,9 @@ with a second solver (``NmpcConfig.retry_solver``):
 2. the CBF-QP of Lemma 2 (eq. 18) on the hard tasks and the arena walls;
 3. stop (zero input).
 
+A neighbour whose plan is stale or missing is the growing disc of ``planner.tunnel`` (the points
+it can have reached since it was last known); when that disc already holds the robot it stops.
+
 Beyond the paper (``MethodConfig``, docs/method.md): two-way tunnels against lower-priority
 neighbours, reach tasks guided along the shortest path (``planner.guidance``), predicted people
 (``planner.prediction``), yielding and backing off in deadlocks (``planner.deadlock``), and the
@@ -49,7 +52,7 @@ from stlfleet.planner.safety import (
     safety_filter,
 )
 from stlfleet.planner.stl import Predicate, Task
-from stlfleet.planner.tunnel import PredictedPath, tunnel_stage_centres
+from stlfleet.planner.tunnel import PredictedPath, reach_margin, tunnel_stage_centres
 
 _SHIFT_TOLERANCE = 5e-3  # m: a shifted plan may violate a hard CBF by at most this much
 _PLAN_DRIFT = 0.05  # m: a shifted plan is only used if the robot is where it predicted
@@ -237,19 +240,28 @@ class AgentPlanner:
         """Two slots per neighbour path (eq. 24 sampled at both ends of each step): the
         higher-priority neighbours' over the whole horizon, padded by ``tunnel_margin``; the
         lower-priority neighbours' (two-way avoidance) over the first ``stages`` stages, unpadded.
-        (The robots' CBFs at the current state come from their measured positions instead.)"""
+        (The robots' CBFs at the current state come from their measured positions instead.)
+
+        A path that grows (a neighbour known only up to t_j, ``planner.tunnel``) has the grown
+        CBF ‖p − p_j(t_j)‖ − d_safe − v̄_j (min(t_k, t + Δt) − t_j) ≥ γ_k as a hard constraint:
+        its γ is designed from the grown value now and raised by the disc's growth up to the next
+        step (b = h − γ, so a larger γ is a larger disc). That much is always feasible while the
+        robot is not braking (:meth:`_reached_by`); the growth over the rest of the horizon is
+        imposed as a soft constraint (:meth:`_reach_soft_slots`), since a disc that grows as fast
+        as the robot can drive cannot be outrun and a hard slack would be shared with the poles."""
         N, dt = self.nmpc.horizon, self.nmpc.dt
         radius = self.agent_safe + (self.cbf.tunnel_margin if pad else 0.0)
         # γ ≤ γ∞ for an avoid ramp, so a path that stays this far all horizon cannot bind
-        # (:meth:`_binding`) and is not worth its two slots
+        # (:meth:`_binding`) and is not worth its two slots (a growing one's γ is raised: kept)
         far = radius + self.cbf.gamma_inf_avoid + self.dynamics.max_speed * N * dt + 0.05
         slots = []
         for path in paths:
             stage = tunnel_stage_centres(path, t, dt, N)  # (N, 2, 2)
             rel = stage.reshape(-1, 2) - p
-            if float(np.min(np.hypot(rel[:, 0], rel[:, 1]))) > far:
+            if path.growth <= 0 and float(np.min(np.hypot(rel[:, 0], rel[:, 1]))) > far:
                 continue
-            h0 = float(np.linalg.norm(p - path.at(t)[0]) - self.agent_safe)
+            grow_now = float(path.extra_radius(t)[0])
+            h0 = float(np.linalg.norm(p - path.at(t)[0]) - self.agent_safe) - grow_now
             probe = Task(
                 "G",
                 Predicate("avoid", (0.0, 0.0), self.agent_safe),
@@ -260,11 +272,42 @@ class AgentPlanner:
             )
             gamma = design_gamma(probe, h0, t, self.cbf)
             g = gamma(times)
+            if path.growth > 0:
+                g = g + path.extra_radius(np.minimum(times, t + dt))
             if stages is not None:
                 g = np.where(np.arange(N) < stages, g, INACTIVE)
             slots.append((stage[:, 0, :], g, radius, -1.0))
             slots.append((stage[:, 1, :], g, radius, -1.0))
         return slots
+
+    def _reach_soft_slots(
+        self, times: np.ndarray, paths: Sequence[PredictedPath]
+    ) -> list[tuple[np.ndarray, np.ndarray, float, float]]:
+        """One soft slot per growing path: the grown eq. 24 CBF over the whole horizon,
+        ‖p_k − p_j(t_j)‖ − d_safe − v̄_j (t_k − t_j) ≥ γ∞, so the robot keeps out of where the
+        neighbour may be later when it can (see :meth:`_tunnel_slots`)."""
+        return [
+            (
+                np.tile(path.at(path.t0)[0], (times.size, 1)),
+                self.cbf.gamma_inf_avoid + path.extra_radius(times),
+                self.agent_safe,
+                -1.0,
+            )
+            for path in paths
+            if path.growth > 0
+        ]
+
+    def _reached_by(
+        self, p: np.ndarray, t: float, paths: Sequence[PredictedPath]
+    ) -> tuple[str, ...]:
+        """The growing paths whose disc may hold the robot by the next step (grown eq. 24 CBF
+        at t + Δt below 0, ``planner.tunnel.reach_margin``): no input is known to be safe."""
+        t_next = t + self.nmpc.dt
+        return tuple(
+            f"{path.body} last known {t - path.t0:.2f} s ago, may be {-m:.2f} m inside d_safe"
+            for path in paths
+            if path.growth > 0 and (m := reach_margin(path, p, t_next, self.agent_safe)) < 0
+        )
 
     def _binding(
         self,
@@ -551,6 +594,7 @@ class AgentPlanner:
         hard_slots = self._binding(tunnel + static, p, times - t)
         dropped_hard = max(0, len(hard_slots) - self.nmpc.n_hard)
         soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown, guided=guided)
+        soft_slots += self._reach_soft_slots(times, [*higher, *lower])
         g_away = np.full(N, self.cbf.gamma_inf_avoid)
         if yield_to is not None and yield_to in bodies:
             soft_slots.append((bodies[yield_to].at(times), g_away, yield_clearance, -1.0))
@@ -604,6 +648,10 @@ class AgentPlanner:
                 safety, binding, u = fr.action, fr.binding, fr.u
                 if fr.action == "brake":  # the plan no longer says where the robot goes
                     X = np.repeat(x[None, :], N + 1, axis=0)
+        reached = self._reached_by(p, t, [*higher, *lower])
+        if reached:  # a neighbour known only from old data may already be here: stop
+            safety, binding, u = "brake", reached, np.zeros(self.dynamics.nu)
+            X = np.repeat(x[None, :], N + 1, axis=0)
         violation = worst if b_hard < -HARD_TOLERANCE else self._outside_walls(p)
         if violation:
             status = "hard_violation"

@@ -17,8 +17,9 @@ missing); mission time t = 0 starts then.
   command, subject to ``command_timeout`` of mission time); apply the commands; integrate over
   [t_k, t_k + Δt]. An agent that joins mid-step is waited for from the next step.
 * ``realtime``: a monotonic schedule from a fixed start (no drift): every Δt a Clock tick, raw
-  poses at ``mocap_rate`` Hz; commands apply as they arrive (stamped with the sim's mission time),
-  and a robot without a fresh command for ``command_timeout`` s stops. A tick more than one
+  poses at ``mocap_rate`` Hz; commands apply as they arrive, stamped with the time of the step
+  they were computed for, and a robot whose command is older than ``command_timeout`` s stops (a
+  command arriving later than that is dropped as ``late_step``). A tick more than one
   period late is skipped (counted as an overrun), never published in a burst.
 
 ROS 2 robots (``twist_keys``): the robots of the agents it names take ``geometry_msgs/msg/Twist``
@@ -251,8 +252,8 @@ class SimProcess:
         """Take in queued liveliness changes, then queued commands (validated; bad ones dropped).
 
         Lockstep keeps the commands of the current step; realtime applies each at once, stamped
-        with the plant's mission time ``t``.
-        """
+        with the time of its step (:meth:`_realtime_command`), a Twist with the mission time
+        ``t`` it arrived at (it carries no step)."""
         for key, alive in self._live_inbox.drain():
             self._liveliness(key, alive)
         for key, payload in self._cmd_inbox.drain():
@@ -264,7 +265,7 @@ class SimProcess:
             if cmd is None:
                 continue
             if self.mode == "realtime":
-                self.plant.command(cmd.agent, cmd.u, self.t)
+                self._realtime_command(key, cmd)
             elif cmd.step == self._current_step:
                 self._step_cmds[cmd.agent] = cmd.u
             else:
@@ -283,6 +284,23 @@ class SimProcess:
             return
         dynamics = self.plant.robots[agent].dynamics.name
         self.plant.command(agent, twist_to_u(linear, angular, dynamics), self.t)
+
+    def _realtime_command(self, key: str, cmd: CmdVel) -> None:
+        """Apply a command stamped with the time of the step it was computed for, so it is held
+        at most ``command_timeout`` from the state it was planned from: one that arrives later
+        than that (an agent that overran its deadline) is dropped as ``late_step``, and one
+        older than the robot's current command is not applied."""
+        t_cmd = cmd.step * self.dt
+        robot = self.plant.robots[cmd.agent]
+        if self.t - t_cmd > self.command_timeout:
+            self._drop(
+                "late_step",
+                key,
+                f"CmdVel for step {cmd.step} arrived {self.t - t_cmd:.2f} s after its step "
+                f"(limit {self.command_timeout:g} s)",
+            )
+        elif t_cmd >= robot.u_time:
+            self.plant.command(cmd.agent, cmd.u, t_cmd)
 
     def _drop(self, kind: str, key: str, detail: str) -> None:
         if self.drops.drop(kind, key, detail):

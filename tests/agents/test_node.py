@@ -10,7 +10,15 @@ import pytest
 from stlfleet.agents.node import AgentNode, command_time
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.codec import decode, encode
-from stlfleet.protocol.events import Allocation, Halted, Resumed, RunEvent, Stopped, TasksUpdated
+from stlfleet.protocol.events import (
+    Allocation,
+    Halted,
+    Resumed,
+    RunEvent,
+    SafetyBrake,
+    Stopped,
+    TasksUpdated,
+)
 from stlfleet.protocol.messages import (
     Ack,
     Bid,
@@ -63,17 +71,58 @@ def test_missing_m_value_ranks_the_neighbour_above_and_it_is_avoided(scenario) -
     assert order.index(2) < order.index(1)  # 442 < 778 (eq. 22)
 
 
-def test_old_plans_are_read_in_absolute_time_and_stale_ones_stand_still(scenario) -> None:
+def test_old_plans_are_read_in_absolute_time_and_stale_ones_grow(scenario) -> None:
     node = node_at(scenario)
     xs = tuple(0.5 + 0.05 * k for k in range(31))
     ys = tuple(2.3 for _ in range(31))
     node.receive(Plan(1, 9, 0.9, 0.1, xs, ys))  # made one step ago
     path = node.neighbour_path(1, 1.0)
-    assert path is not None
+    assert path is not None and path.growth == 0.0
     assert path.at(1.0)[0] == pytest.approx([0.55, 2.3])  # shifted by one step
-    stale = node.neighbour_path(1, 0.9 + node.timing.plan_max_age + 0.2)
+    t = 0.9 + node.timing.plan_max_age + 0.2
+    stale = node.neighbour_path(1, t)
+    # not the plan's end (it may never have got there): where the plan started, at t0 = 0.9,
+    # growing at agent 1's top speed (0.5 m/s) from then on
     assert stale is not None and stale.positions.shape == (1, 2)
-    assert stale.at(5.0)[0] == pytest.approx([xs[-1], ys[-1]])  # standing at its last position
+    assert stale.at(5.0)[0] == pytest.approx([xs[0], ys[0]])
+    assert stale.t0 == pytest.approx(0.9) and stale.growth == pytest.approx(0.5)
+    assert stale.extra_radius(t)[0] == pytest.approx(0.5 * (t - 0.9))
+
+
+def test_stale_neighbour_is_centred_on_its_freshest_sighting(scenario) -> None:
+    node = node_at(scenario)
+    node.receive(Plan(1, 9, 0.9, 0.1, (0.5,) * 31, (2.3,) * 31))
+    node.receive(MValue(1, 20, 2.0, 700.0, 0.8, 2.3))
+    assert node.neighbour_path(1, 4.0).at(4.0)[0] == pytest.approx([0.8, 2.3])  # M-value
+    node.receive(Pose("agent1", 3.0, 1.0, 2.4, 0.0))
+    path = node.neighbour_path(1, 4.0)
+    assert path.at(4.0)[0] == pytest.approx([1.0, 2.4]) and path.t0 == 3.0  # the pose
+    assert node.neighbour_path(3, 4.0) is None  # nothing known of agent 3
+
+
+def test_robot_stops_once_a_stale_neighbour_may_have_reached_it(scenario) -> None:
+    node = node_at(scenario)
+    where = dict(START, agent1=(0.5, 1.6, 0.0))  # 0.7 m from agent 2
+    feed_poses(node, 0.0, where)
+    for t in (0.0, 0.4):  # agent 1's last news is from t = 0; agent 3's plan is fresh
+        node.receive(MValue(1, 0, 0.0, 700.0, 0.5, 1.6))
+        node.receive(Plan(3, 0, t, 0.1, (0.9,) * 31, (1.25,) * 31))
+        feed_poses(node, t, {k: v for k, v in where.items() if k != "agent1"})
+        node.begin_step(round(t / 0.1), t)
+        node.receive(MValue(3, round(t / 0.1), t, 900.0, 0.9, 1.25))
+        out = node.finish_step(round(t / 0.1), t)
+    # by t = 0.5 agent 1 may be 0.25 m closer than it was: not yet within d_safe (0.7 − 0.4 − 0.25)
+    assert not [e for e in node.take_events() if "agent1 last known" in e.describe()]
+    t = 0.8  # by 0.9 it may be 0.45 m closer: 0.7 − 0.4 − 0.45 < 0, nothing is known safe
+    feed_poses(node, t, {k: v for k, v in where.items() if k != "agent1"})
+    node.receive(Plan(3, 7, t, 0.1, (0.9,) * 31, (1.25,) * 31))
+    node.begin_step(8, t)
+    node.receive(MValue(3, 8, t, 900.0, 0.9, 1.25))
+    out = node.finish_step(8, t)
+    cmd = next(m for m in out if isinstance(m, CmdVel))
+    assert cmd.u == (0.0, 0.0)
+    brakes = [e for e in node.take_events() if isinstance(e, SafetyBrake)]
+    assert brakes and "agent1 last known 0.80 s ago" in brakes[0].reason
 
 
 def test_stale_pose_stops_the_robot_and_says_why(scenario) -> None:
@@ -116,6 +165,7 @@ def test_silent_robots_are_avoided_where_mocap_sees_them(scenario) -> None:
     silent = node.silent_robots(0.0)
     assert [p.body for p in silent] == ["agent3"]
     assert silent[0].at(3.0)[0] == pytest.approx([0.9, 1.25])
+    assert silent[0].growth == pytest.approx(0.5)  # it may drive off at its top speed
 
 
 def test_command_time_uses_the_console_stamp_within_tolerance() -> None:
@@ -255,3 +305,71 @@ def test_fleet_stop_commands_zero_within_the_step_and_resume_plans_again(scenari
     cmd = next(m for m in out if isinstance(m, CmdVel))
     assert any(abs(u) > 1e-3 for u in cmd.u)
     assert next(m for m in out if isinstance(m, Telemetry)).status != "halted"
+
+
+def test_a_neighbour_going_stale_and_fresh_again_is_an_event(scenario) -> None:
+    node = node_at(scenario)
+
+    def step(k: int, plan_of_1: bool) -> list:
+        t = 0.1 * k
+        feed_poses(node, t, START)
+        for j in (1, 3):
+            if j == 3 or plan_of_1:
+                node.receive(
+                    Plan(
+                        j,
+                        k - 1,
+                        t - 0.1,
+                        0.1,
+                        (START[f"agent{j}"][0],) * 31,
+                        (START[f"agent{j}"][1],) * 31,
+                    )
+                )
+        node.begin_step(k, t)
+        node.finish_step(k, t)
+        return [e for e in node.take_events() if e.kind in ("neighbour_stale", "neighbour_fresh")]
+
+    assert step(1, True) == []
+    assert step(10, False) == []  # agent 1's plan of t = 0 is 1.0 s old: still within the limit
+    stale = step(11, False)  # 1.1 s: stale, avoided from its pose (fresh, from mocap)
+    assert [(e.kind, e.neighbour, e.source) for e in stale] == [("neighbour_stale", 1, "pose")]
+    fresh = step(20, True)
+    assert [(e.kind, e.neighbour) for e in fresh] == [("neighbour_fresh", 1)]
+    assert fresh[0].gap == pytest.approx(0.9)
+
+
+def test_a_follow_me_whose_winner_dies_goes_to_the_next_lowest_live_bid(scenario) -> None:
+    """Algorithm 1 again on death: agent 2 wins "one agent follow me later" and dies; agents 1
+    and 3 re-run it with the same eq. 35 bids among the live ones, so agent 3 (next lowest)
+    takes the follow-me tasks and says so, and agent 1 does not."""
+    nodes = {i: node_at(scenario, i) for i in (1, 3)}
+    bids = {1: 1800.0, 2: 1400.0, 3: 1700.0}
+    for i, node in nodes.items():
+        feed_poses(node, 45.0, START)
+        node.receive(HumanCommand("hc2", 45.0, "one agent follow me later", (3.2, 4.0)))
+        node.begin_step(450, 45.0)
+        node.pending["hc2"].bids[i] = bids[i]  # the eq. 35 values of the reference run
+        for j in (1, 2, 3):
+            if j != i:
+                node.receive(Bid(j, "hc2", 45.0, bids[j], {}))
+        node.finish_step(450, 45.0)
+        won = [e for e in node.take_events() if isinstance(e, Allocation)]
+        assert won and won[0].winners == (2,)
+    before = {i: len(n.planner.tasks.soft) for i, n in nodes.items()}
+    for i, node in nodes.items():
+        node.set_live(2, False, 50.0)
+        events = node.take_events()
+        again = [e for e in events if isinstance(e, Allocation)]
+        assert len(again) == 1 and again[0].winners == (3,), again
+        assert "re-allocated: agent 2 lost" in again[0].text and again[0].missing == (2,)
+        assert set(again[0].bids) == {"1", "3"}
+        took = [e for e in events if isinstance(e, TasksUpdated)]
+        if i == 3:
+            assert took and took[0].took_soft and took[0].added
+            assert len(node.planner.tasks.soft) > before[3]
+        else:
+            assert not took and len(node.planner.tasks.soft) == before[1]
+    node = nodes[3]
+    node.set_live(2, True, 51.0)
+    node.set_live(2, False, 52.0)  # it is not taken twice
+    assert not [e for e in node.take_events() if isinstance(e, TasksUpdated)]
