@@ -243,6 +243,8 @@ class AgentDriver:
         with self._timed():
             out = self.node.begin_step(self.current.step, self.current.t)
             self._flush_events()
+            # the task sets first: whoever reads an ack then already has the tasks it changed
+            self._publish_tasks(self.current.t)
             for msg in out:
                 self._publish(msg)
 
@@ -264,7 +266,9 @@ class AgentDriver:
             if not clock.lockstep and step_ms > 1e3 * clock.dt:
                 self.deadline_misses += 1
                 log.warning("step %d overran Δt: %.0f ms", clock.step, step_ms)
-            # plans and telemetry first: with every cmd_vel in, the simulator starts the next step
+            # task sets (before the acks that changed them), plans and telemetry first: with
+            # every cmd_vel in, the simulator starts the next step
+            self._publish_tasks(clock.t, force=clock.step % TASKS_EVERY == 0)
             for msg in sorted(out, key=lambda m: isinstance(m, CmdVel)):
                 if isinstance(msg, Telemetry):
                     msg = replace(
@@ -274,7 +278,6 @@ class AgentDriver:
                         deadline_misses=self.deadline_misses,
                     )
                 self._publish(msg)
-            self._publish_tasks(clock.t, force=clock.step % TASKS_EVERY == 0)
         self.steps_done += 1
 
     def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:
