@@ -5,7 +5,7 @@ simulator and on robots alike) says, per robot, which driver turns its agent's `
 what the robot understands, on which keys, and with which limits::
 
     rate = 10.0                  # Hz the drivers publish at (default 1/Δt of the scenario)
-    command_timeout = 0.5        # s: a command older than this is replaced by zero
+    command_timeout = 0.15       # s: a command older than this (from its step) is replaced by zero
     pose_timeout = 0.5           # s: no pose of the robot for this long: zero
 
     [[robots]]
@@ -72,7 +72,7 @@ class Deployment:
 
     robots: tuple[RobotConfig, ...]
     rate: float
-    command_timeout: float = 0.5
+    command_timeout: float = 0.15
     pose_timeout: float = 0.5
     source: str = ""
 
@@ -123,7 +123,7 @@ def parse_deployment(data: dict, scenario: Scenario, source: str = "") -> Deploy
     """A deployment from parsed TOML for ``scenario``; :class:`ScenarioError` naming the field."""
     root = _Table(data, "", source)
     rate = root.number("rate", 1.0 / scenario.dt, positive=True)
-    command_timeout = root.number("command_timeout", 0.5, positive=True)
+    command_timeout = root.number("command_timeout", 0.15, positive=True)
     pose_timeout = root.number("pose_timeout", 0.5, positive=True)
     listed: dict[int, RobotConfig] = {}
     keys: dict[str, str] = {}

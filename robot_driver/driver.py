@@ -70,7 +70,7 @@ class CommandGate:
         nu: int = 2,
         max_linear: float,
         max_angular: float,
-        command_timeout: float = 0.5,
+        command_timeout: float = 0.15,
         pose_timeout: float = 0.5,
         need_pose: bool = True,
     ) -> None:

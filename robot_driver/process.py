@@ -81,6 +81,7 @@ class DriverProcess:
         self.fresh = False
         """Whether the last :meth:`tick` took in a new command or presence change."""
         self._clock = clock
+        self._mission_t: float | None = None  # mission time of the robot's newest pose
         self._inbox: Inbox[tuple[str, bytes | bool]] = Inbox(1000)  # bool: liveliness
 
     # -- Zenoh side -------------------------------------------------------------------------
@@ -126,10 +127,16 @@ class DriverProcess:
                 if len(msg.u) != len(self.gate.zero):
                     self._drop("wrong_size", key, f"u has {len(msg.u)} values")
                 else:
-                    self.gate.command(msg.u, now)
+                    # a command ages from the step it was computed for, not from its arrival:
+                    # one from an agent that overran is as old as its step (mission time, by
+                    # the robot's newest pose)
+                    age = max(0.0, self._mission_t - msg.t) if self._mission_t is not None else 0.0
+                    self.gate.command(msg.u, now - age)
                     changed = True
             else:
                 self.gate.pose(now)
+                if self._mission_t is None or msg.t > self._mission_t:
+                    self._mission_t = msg.t
         return changed
 
     def tick(self, due: bool = True) -> Decision | None:

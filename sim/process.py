@@ -73,6 +73,12 @@ __all__ = [
 log = logging.getLogger("stlfleet.sim")
 
 Mode = Literal["lockstep", "realtime"]
+
+COMMAND_HOLD = 0.15
+"""Mission seconds a robot keeps a command from the step it was computed for (1.5 control
+steps at 10 Hz). The agent's safety filter checks a command over one step; an agent that
+overruns (a stall, a starved machine) must not leave its robot driving on an old plan, so the
+robot stops once this has passed without a newer command."""
 Publish = Callable[[str, bytes], None]
 
 MISSION_OVER = -1
@@ -163,7 +169,7 @@ class SimProcess:
         wait_agents: float = 30.0,
         wait_gateway: float = 0.0,
         step_timeout: float = 10.0,
-        command_timeout: float = 0.5,
+        command_timeout: float = COMMAND_HOLD,
         clock: Callable[[], float] = time.monotonic,
         twist_keys: Mapping[int, str] | None = None,
     ) -> None:
@@ -590,7 +596,7 @@ def sim_main(
     wait_agents: float = 30.0,
     wait_gateway: float = 0.0,
     step_timeout: float = 10.0,
-    command_timeout: float = 0.5,
+    command_timeout: float = COMMAND_HOLD,
     stop: threading.Event | None = None,
     heading_noise_std: float | None = None,
     twist_keys: Mapping[int, str] | None = None,

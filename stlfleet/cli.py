@@ -414,8 +414,12 @@ def sim(
         float, typer.Option(help="Lockstep: give up on a late agent's command after this long (s).")
     ] = 10.0,
     command_timeout: Annotated[
-        float, typer.Option(help="Stop a robot whose last command is older than this (s).")
-    ] = 0.5,
+        float,
+        typer.Option(
+            help="Stop a robot whose last command is older than this (s of mission time from "
+            "the step it was computed for; 1.5 steps at 10 Hz)."
+        ),
+    ] = 0.15,
     deployment: DeploymentOpt = None,
     fleet: FleetOpt = "stlfleet",
     connect: ConnectOpt = None,

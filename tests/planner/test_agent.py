@@ -265,19 +265,20 @@ def test_only_slots_that_can_bind_reach_p3_most_critical_first():
 def test_a_growing_neighbour_raises_every_stage_of_its_tunnel_by_its_reach():
     """Grown eq. 24: ‖p_k − p_j(t_j)‖ − d_safe ≥ γ_k + v̄ (t_k − t_j) at each stage t_k."""
     ap = planner()
-    p, t = np.array([0.3, 1.0]), 2.0
+    # 0.8 m away (within reach over the horizon, so its tunnel is imposed), last known 0.2 s ago
+    p, t = np.array([0.8, 1.0]), 2.0
     times = t + DT * np.arange(1, N + 1)
-    fixed = PredictedPath.stationary("agent2", 1.0, (1.6, 1.0))
-    grown = PredictedPath.reachable("agent2", 1.0, (1.6, 1.0), 0.5)
+    fixed = PredictedPath.stationary("agent2", 1.8, (1.6, 1.0))
+    grown = PredictedPath.reachable("agent2", 1.8, (1.6, 1.0), 0.5)
     (c0, g0, r0, _), _ = ap._tunnel_slots(p, t, times, [fixed])
     (c1, g1, r1, _), _ = ap._tunnel_slots(p, t, times, [grown])
     assert np.allclose(c0, c1) and r0 == r1
-    # hard: the disc as it may be by the next step, t + Δt − t_j = 1.1 s at 0.5 m/s
-    assert g1 - g0 == pytest.approx(np.full(N, 0.5 * 1.1))
+    # hard: the disc as it may be by the next step, t + Δt − t_j = 0.3 s at 0.5 m/s
+    assert g1 - g0 == pytest.approx(np.full(N, 0.5 * 0.3))
     # soft: its growth over the whole horizon
     ((c, g, r, sign),) = ap._reach_soft_slots(times, [grown, fixed])
     assert np.allclose(c, [1.6, 1.0]) and r == ap.agent_safe and sign == -1.0
-    assert g == pytest.approx(ap.cbf.gamma_inf_avoid + 0.5 * (times - 1.0))
+    assert g == pytest.approx(ap.cbf.gamma_inf_avoid + 0.5 * (times - 1.8))
 
 
 def test_a_growing_neighbour_that_may_be_here_brakes_the_robot():
@@ -298,3 +299,16 @@ def test_a_growing_neighbour_that_may_be_here_brakes_the_robot():
     # a fresh plan of the same neighbour standing there: no brake
     r = ap.step(5.0, x, [PredictedPath.stationary("agent2", 5.0, (1.3, 1.0))])
     assert r.safety != "brake"
+
+
+def test_a_neighbour_out_of_reach_all_horizon_gets_no_tunnel_unless_its_disc_grows():
+    ap = planner()
+    p, t = np.array([0.3, 1.0]), 2.0
+    times = t + DT * np.arange(1, N + 1)
+    # 0.4 + 0.02 + γ∞ + v_max · N Δt = 0.93 m: 1.3 m away cannot bind within the horizon
+    far = PredictedPath.stationary("agent2", 1.9, (1.6, 1.0))
+    assert ap._tunnel_slots(p, t, times, [far]) == []
+    near = PredictedPath.stationary("agent2", 1.9, (1.1, 1.0))
+    assert len(ap._tunnel_slots(p, t, times, [near])) == 2
+    grown = PredictedPath.reachable("agent2", 1.0, (1.6, 1.0), 0.5)  # may be anywhere nearer
+    assert len(ap._tunnel_slots(p, t, times, [grown])) == 2

@@ -241,3 +241,18 @@ def test_the_documented_deployments_parse() -> None:
         robot = parse_deployment(tomllib.loads(text), VINEYARD).robot(1)
         assert (robot.driver, robot.cmd_vel_key) == ("ros2", "robot1/cmd_vel")
         assert robot.max_linear == 0.3 and robot.connect == ("tcp/10.0.0.21:7447",)
+
+
+def test_a_command_ages_from_its_step_not_from_its_arrival() -> None:
+    """An agent that overran sends a command computed for a step long past: the driver judges
+    its age by mission time (the robot's newest pose), so it goes out as zero at once."""
+    keys = Keys("drv")
+    out = Recorder()
+    dep = all_ros2(VINEYARD)
+    proc = DriverProcess(VINEYARD, dep.robot(1), dep, keys, out, clock=lambda: 100.0)
+    proc.on_liveliness(keys.alive_agent(1), True)
+    proc.on_sample(keys.pose("agent1"), encode(Pose("agent1", 5.0, 1.0, 1.0, 0.0)))
+    proc.on_sample(keys.cmd_vel(1), encode(CmdVel(1, 4.95, 49, (0.3, 0.1))))  # 50 ms old: fresh
+    assert proc.tick(due=False).reason == "ok"
+    proc.on_sample(keys.cmd_vel(1), encode(CmdVel(1, 4.7, 47, (0.3, 0.1))))  # 0.3 s: too old
+    assert proc.tick(due=False).reason == "stale_command" and out.sent[-1] == (0.0, 0.0)
