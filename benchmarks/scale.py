@@ -199,7 +199,7 @@ def main() -> None:
     ap.add_argument("--agents", default="3,6,10,16,32", help="comma-separated fleet sizes")
     ap.add_argument("--steps", type=int, default=150, help="real-time steps per fleet size")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--central-steps", type=int, default=30)
+    ap.add_argument("--central-steps", type=int, default=20)
     ap.add_argument("--central-limit", type=float, default=10.0, help="s per joint step")
     ap.add_argument("--no-centralized", action="store_true")
     ap.add_argument("--json", type=Path, default=RESULTS / "scale.json")
@@ -215,10 +215,13 @@ def main() -> None:
             console.print(f"N = {n}: real-time fleet, {args.steps} steps …")
             entry = run_distributed(path, Path(tmp) / f"dist-{n}", args.steps, n)
             if not args.no_centralized:
+                # a joint problem slower than the limit at N is slower still at larger N
+                over = any("centralized_solve_ms" in e and not e["centralized_solve_ms"]
+                           for e in entries)  # fmt: skip
                 console.print(f"N = {n}: centralized, {args.central_steps} steps …")
-                entry["centralized_solve_ms"] = run_centralized(
+                entry["centralized_solve_ms"] = None if over else run_centralized(
                     path, Path(tmp) / f"cent-{n}", args.central_steps, args.central_limit
-                )
+                )  # fmt: skip
             entries.append(entry)
             console.print(table(entries[-1:]))
     console.print(table(entries))
