@@ -9,13 +9,14 @@ clock to ``cmd_vel``) and ``exchange_ms`` (clock to the NMPC start: pose wait an
 M-value/plan exchange). A fleet step *misses its deadline* when an agent that had already
 joined produced no command for it (it was still busy with an earlier step, so it skipped this
 one) or took longer than Δt; ``deadline_miss_rate`` is the missed fraction of the fleet steps
-after every agent's first step. The centralized planner (one joint P3, in one process) solves
+after every agent's first step, ``steady_deadline_miss_rate`` the same after ``--warmup`` s of
+mission (the first solves and the first builds of each problem size fall in the warm-up). The centralized planner (one joint P3, in one process) solves
 ``--central-steps`` steps of the same scenario for as long as a step stays under
 ``--central-limit`` seconds.
 
 Prints a table, writes JSON with one entry per N and plots time against N (PNG).
 
-    python benchmarks/scale.py [--agents 3,6,10,16,32] [--steps 150] [--seed 0]
+    python benchmarks/scale.py [--agents 3,6,10,16,32] [--steps 250] [--warmup 5] [--seed 0]
         [--json benchmarks/results/scale.json] [--png benchmarks/results/scale.png]
 """
 
@@ -53,9 +54,12 @@ def read_telemetry(out: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def deadline_misses(rows: list[dict[str, Any]], n_agents: int, dt: float) -> tuple[int, int]:
-    """(missed, counted) fleet steps: a step counts from the first one every agent has run; it
-    is missed when an agent has no row for it (skipped: still busy) or its step took > Δt."""
+def deadline_misses(
+    rows: list[dict[str, Any]], n_agents: int, dt: float, warmup: float = 0.0
+) -> tuple[int, int]:
+    """(missed, counted) fleet steps: a step counts from the first one every agent has run and
+    ``warmup`` s of mission time on; it is missed when an agent has no row for it (skipped:
+    still busy) or its step took > Δt."""
     by_step: dict[int, dict[int, float]] = defaultdict(dict)
     for r in rows:
         by_step[int(r["step"])][int(r["agent"])] = float(r["step_ms"])
@@ -65,7 +69,9 @@ def deadline_misses(rows: list[dict[str, Any]], n_agents: int, dt: float) -> tup
             first.setdefault(a, k)
     if len(first) < n_agents:
         return len(by_step), len(by_step)  # an agent never stepped: every step is short of it
-    start, last = max(first.values()), max(by_step)
+    start, last = max(max(first.values()), round(warmup / dt)), max(by_step)
+    if start > last:
+        return 0, 0
     missed = 0
     for k in range(start, last + 1):
         step = by_step.get(k, {})
@@ -74,7 +80,7 @@ def deadline_misses(rows: list[dict[str, Any]], n_agents: int, dt: float) -> tup
     return missed, last - start + 1
 
 
-def run_distributed(path: Path, out: Path, steps: int, n: int) -> dict[str, Any]:
+def run_distributed(path: Path, out: Path, steps: int, n: int, warmup: float) -> dict[str, Any]:
     sc = load_scenario(path)
     t0 = time.perf_counter()
     summary = run_fleet(
@@ -83,6 +89,7 @@ def run_distributed(path: Path, out: Path, steps: int, n: int) -> dict[str, Any]
     wall = time.perf_counter() - t0
     rows = read_telemetry(out)
     missed, counted = deadline_misses(rows, n, sc.nmpc.dt)
+    steady, steady_counted = deadline_misses(rows, n, sc.nmpc.dt, warmup)
 
     def col(key: str) -> list[float]:
         return [float(r[key]) for r in rows]
@@ -99,6 +106,9 @@ def run_distributed(path: Path, out: Path, steps: int, n: int) -> dict[str, Any]
         "fleet_steps": counted,
         "deadline_misses": missed,
         "deadline_miss_rate": missed / counted if counted else 1.0,
+        "warmup_s": warmup,
+        "steady_deadline_misses": steady,
+        "steady_deadline_miss_rate": steady / steady_counted if steady_counted else 1.0,
         "hard_violations": sum(r["status"] == "hard_violation" for r in rows),
         "run_failure": summary.get("failure", ""),
     }
@@ -173,6 +183,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
         "exchange p99",
         "fleet steps",
         "missed",
+        "missed after warm-up",
         "centralized p50",
     )
     for c in cols:
@@ -187,6 +198,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
             f"{e['exchange_ms']['p99']:.2f}",
             str(e["fleet_steps"]),
             f"{e['deadline_misses']} ({100 * e['deadline_miss_rate']:.1f} %)",
+            f"{e['steady_deadline_misses']} ({100 * e['steady_deadline_miss_rate']:.1f} %)",
             f"{cent['p50']:.1f}" if cent else cent_cell,
         )
     return t
@@ -197,8 +209,11 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--agents", default="3,6,10,16,32", help="comma-separated fleet sizes")
-    ap.add_argument("--steps", type=int, default=150, help="real-time steps per fleet size")
+    ap.add_argument("--steps", type=int, default=250, help="real-time steps per fleet size")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--warmup", type=float, default=5.0, help="s of mission left out of the steady miss rate"
+    )
     ap.add_argument("--central-steps", type=int, default=20)
     ap.add_argument("--central-limit", type=float, default=10.0, help="s per joint step")
     ap.add_argument("--no-centralized", action="store_true")
@@ -213,7 +228,7 @@ def main() -> None:
             path = Path(tmp) / f"gen-{n}.toml"
             path.write_text(generate(n, args.seed))
             console.print(f"N = {n}: real-time fleet, {args.steps} steps …")
-            entry = run_distributed(path, Path(tmp) / f"dist-{n}", args.steps, n)
+            entry = run_distributed(path, Path(tmp) / f"dist-{n}", args.steps, n, args.warmup)
             if not args.no_centralized:
                 # a joint problem slower than the limit at N is slower still at larger N
                 over = any("centralized_solve_ms" in e and not e["centralized_solve_ms"]
@@ -225,9 +240,15 @@ def main() -> None:
             entries.append(entry)
             console.print(table(entries[-1:]))
     console.print(table(entries))
-    ok = [e["agents"] for e in entries if e["deadline_miss_rate"] < 0.01 and not e["run_failure"]]
+    ok = [
+        e["agents"]
+        for e in entries
+        if e["steady_deadline_miss_rate"] < 0.01 and not e["run_failure"]
+    ]
     largest = max(ok) if ok else None
-    console.print(f"largest N in real time with < 1 % missed deadlines: {largest}")
+    console.print(
+        f"largest N in real time with < 1 % missed deadlines after {args.warmup:g} s: {largest}"
+    )
     plot(entries, args.png)
     sizes_b = message_sizes(load_scenario(ROOT / "scenarios" / "vineyard.toml").nmpc.horizon)
     console.print("message sizes (bytes): " + ", ".join(f"{k} {v}" for k, v in sizes_b.items()))
