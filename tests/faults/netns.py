@@ -1,5 +1,5 @@
-"""Hosts for fault tests: Linux network namespaces joined by veth pairs to a bridge in a hub
-namespace, created and removed by the test (as ``tests/launcher/test_netns.py``)."""
+"""Hosts for the multi-host and fault tests: Linux network namespaces joined by veth pairs to a
+bridge in a hub namespace, created and removed by the test."""
 
 from __future__ import annotations
 

@@ -4,75 +4,32 @@ bridge, created and removed by the test, explicit endpoints, no multicast."""
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from tests.faults.netns import SUBNET, Hosts, why_no_namespaces
+from tests.faults.netns import hosts as make_hosts
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
 pytestmark = [pytest.mark.network, pytest.mark.scenario]
 
-SUBNET = "10.213.7"
-
-
-def sh(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(list(args), capture_output=True, text=True, check=True)
-
-
-def can_make_namespaces() -> str | None:
-    if shutil.which("ip") is None:
-        return "the ip tool (iproute2) is not installed"
-    if os.geteuid() != 0:
-        return "creating network namespaces needs root"
-    probe = f"stlfprobe{os.getpid()}"
-    r = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
-    if r.returncode != 0:
-        return f"ip netns add failed: {r.stderr.strip()}"
-    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
-    return None
-
 
 @pytest.fixture()
-def hosts():
-    why = can_make_namespaces()
+def hosts() -> Iterator[Hosts]:
+    why = why_no_namespaces()
     if why:
         pytest.skip(f"network namespaces unavailable: {why}")
-    tag = f"{os.getpid() % 100000}"
-    hub = f"stlf{tag}hub"
-    agents = {i: f"stlf{tag}a{i}" for i in (1, 2, 3)}
-    made: list[str] = []
-    try:
-        for ns in (hub, *agents.values()):
-            sh("ip", "netns", "add", ns)
-            made.append(ns)
-            sh("ip", "-n", ns, "link", "set", "lo", "up")
-        sh("ip", "-n", hub, "link", "add", "br0", "type", "bridge")
-        sh("ip", "-n", hub, "addr", "add", f"{SUBNET}.1/24", "dev", "br0")
-        sh("ip", "-n", hub, "link", "set", "br0", "up")
-        for i, ns in agents.items():
-            host_end, agent_end = f"sv{tag}h{i}", f"sv{tag}a{i}"
-            sh("ip", "link", "add", host_end, "type", "veth", "peer", "name", agent_end)
-            sh("ip", "link", "set", host_end, "netns", hub)
-            sh("ip", "link", "set", agent_end, "netns", ns)
-            sh("ip", "-n", hub, "link", "set", host_end, "master", "br0")
-            sh("ip", "-n", hub, "link", "set", host_end, "up")
-            sh("ip", "-n", ns, "addr", "add", f"{SUBNET}.{10 + i}/24", "dev", agent_end)
-            sh("ip", "-n", ns, "link", "set", agent_end, "up")
-        yield hub, agents
-    finally:
-        for ns in made:
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+    with make_hosts() as h:
+        yield h
 
 
-def test_agents_on_separate_hosts_complete_the_first_tasks(hosts, tmp_path: Path) -> None:
-    hub, agents = hosts
-    places = []
-    for i, ns in agents.items():
-        places += ["--place", f"agent{i}={ns}:{SUBNET}.{10 + i}"]
+def test_agents_on_separate_hosts_complete_the_first_tasks(hosts: Hosts, tmp_path: Path) -> None:
+    hub, agents, places = hosts.hub, hosts.agents, hosts.places()
     r = subprocess.run(
         [
             "ip",
