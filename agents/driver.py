@@ -22,7 +22,13 @@ so nothing waits. Telemetry carries ``exchange_ms`` (step start → NMPC start) 
 (step start → command out), counting only this agent's own waits and work.
 
 Presence is the liveliness token ``<fleet>/alive/agent/<id>``; neighbours appear and disappear
-with theirs. The node's events are logged, published on ``<fleet>/agent/<id>/event`` and handed
+with theirs. Every agent serves its memory of the fleet's accepted human commands
+(:meth:`AgentNode.ledger`) on the queryable ``<fleet>/agent/<id>/ledger``, answered from a
+snapshot taken on the step thread; whenever a neighbour appears the driver asks that neighbour's
+ledger (again every :data:`ASK_EVERY` s, up to :data:`ASK_TRIES` times, until it answers: a
+queryable may be announced after the token) and the replies go through the inbox and the
+routing checks like any message, so a restarted agent takes back its human tasks (``agents.node``).
+The node's events are logged, published on ``<fleet>/agent/<id>/event`` and handed
 to ``on_event`` if given (the in-process run records them directly).
 """
 
@@ -39,20 +45,25 @@ from typing import Any
 from stlfleet.agents.node import AgentNode, NodeEvent, NodeTiming, Readiness
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.bus import Bus
-from stlfleet.protocol.codec import DropCounter, EncodeError
+from stlfleet.protocol.codec import DropCounter, EncodeError, encode
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import Clock, CmdVel, TaskList, Telemetry
+from stlfleet.protocol.messages import Clock, CmdVel, CommandLedger, TaskList, Telemetry
 from stlfleet.protocol.records import TaskRecord
 from stlfleet.protocol.routing import AGENT_TOPIC_TYPES, accept
 from stlfleet.protocol.transport import Inbox
 from stlfleet.runlog.tasks import records_of
 
-__all__ = ["TASKS_EVERY", "AgentDriver", "AgentTiming"]
+__all__ = ["ASK_EVERY", "ASK_TRIES", "TASKS_EVERY", "AgentDriver", "AgentTiming"]
 
 log = logging.getLogger("stlfleet.agent")
 
 TASKS_EVERY = 50
 """Steps between unconditional task-list publications (for consoles and viewers joining late)."""
+
+ASK_EVERY = 0.5
+"""s (wall clock) between asks of a neighbour's ledger that has not answered yet."""
+ASK_TRIES = 8
+"""Asks of one appearing neighbour's ledger before giving up (it is logged)."""
 
 _POLL = 0.01  # s: longest a wait blocks on the inbox before it looks at presence again
 
@@ -116,14 +127,19 @@ class AgentDriver:
         """Real time: steps whose command went out more than Δt after they began, plus clock
         steps skipped (each in telemetry as the running count)."""
         self._block_start: float | None = None
+        self._ledger: bytes | None = None  # the snapshot the queryable answers with
+        self._ledger_version = -1
+        self._asking: dict[int, tuple[float, int]] = {}  # neighbour → (next ask, asks so far)
 
     # -- wiring ----------------------------------------------------------------------------------
     def start(self) -> None:
         """Subscribe to the agent's inputs, watch presence, declare its token, publish its tasks."""
         k = self.keys
         inputs = (k.poses(), k.mvalues(), k.plans(), k.bids(), k.human_command(), k.stop())
-        for expr in (*inputs, k.clock()):
+        for expr in (*inputs, k.acks(), k.clock()):
             self.bus.subscribe(expr, self.inbox.handler)
+        self._snapshot_ledger()
+        self.bus.declare_queryable(k.ledger(self.agent_id), lambda: self._ledger)
         self.bus.watch_liveliness(k.alive_agents(), self._on_presence)
         self.bus.declare_token(k.alive_agent(self.agent_id))
         self._publish_tasks(0.0)
@@ -155,10 +171,40 @@ class AgentDriver:
         for key, alive in presence if not over else ():
             j = self.keys.agent_id(key)
             if j is not None and j in self.scenario.agent_ids:
+                if alive and j != self.agent_id and j not in self.node.live:
+                    self._asking[j] = (0.0, 0)  # a neighbour appeared: ask what it remembers
                 self.node.set_live(j, alive, self.t)
         for msg in msgs:
+            if isinstance(msg, CommandLedger):
+                self._asking.pop(msg.agent, None)
             self._handlers.get(type(msg), self.node.receive)(msg)
         self._flush_events()
+        self._snapshot_ledger()
+        if self._asking:
+            self._ask_ledgers()
+
+    def _ask_ledgers(self) -> None:
+        """Ask the ledger of each appeared neighbour that has not answered yet, when due."""
+        now = time.monotonic()
+        for j, (due, tries) in list(self._asking.items()):
+            if j not in self.node.live or tries >= ASK_TRIES:
+                if tries >= ASK_TRIES:
+                    log.warning("agent %d never answered for its ledger (%d asks)", j, tries)
+                del self._asking[j]
+            elif now >= due:
+                self._asking[j] = (now + ASK_EVERY, tries + 1)
+                self.bus.query(self.keys.ledger(j), self.inbox.handler, timeout=ASK_EVERY)
+
+    def _snapshot_ledger(self) -> None:
+        """Encode the node's ledger for the queryable when it changed (read on Zenoh threads)."""
+        if self.node.ledger_version == self._ledger_version:
+            return
+        self._ledger_version = self.node.ledger_version
+        try:
+            self._ledger = encode(self.node.ledger(self.t))
+        except EncodeError as exc:  # too big or invalid: answer with the last good one
+            if self.drops.drop("encode", self.keys.ledger(self.agent_id), str(exc)):
+                log.warning("ledger not served: %s", exc)
 
     def _on_clock(self, msg: Clock) -> None:
         if self.clock is None or msg.step > self.clock.step or msg.step < 0:
@@ -247,6 +293,7 @@ class AgentDriver:
             self._publish_tasks(self.current.t)
             for msg in out:
                 self._publish(msg)
+            self._snapshot_ledger()
 
     def finish(self) -> None:
         """Step 2 and the NMPC: publish plan, telemetry and acks, then ``cmd_vel``. Logs what the
@@ -278,6 +325,7 @@ class AgentDriver:
                         deadline_misses=self.deadline_misses,
                     )
                 self._publish(msg)
+            self._snapshot_ledger()
         self.steps_done += 1
 
     def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:

@@ -32,6 +32,27 @@ Late and lost messages:
 * a robot that mocap still sees but whose agent is not a live neighbour (it died, is cut off, or
   was never started) is avoided as the same growing disc around its tracked position.
 
+Restart and rejoin — every agent is a witness of the fleet's human commands: it keeps each
+command it took in (with its t_h) and every agent's :class:`~protocol.messages.Ack` of it (every
+agent hears every command and every ack), and serves that memory as a
+:class:`~protocol.messages.CommandLedger` (:meth:`ledger`; the driver answers queries on
+``<fleet>/agent/<id>/ledger`` with it). A robot computer that reboots has lost its memory, so
+when a neighbour appears the driver asks it for its ledger (:meth:`receive` takes the reply)
+and at the next step the node re-applies, in their original order and at their original t_h,
+the commands this agent had accepted (:meth:`_recover`): the tasks come back with their original
+mission-time windows (the rules of section IV replayed on the scenario's sets give the same
+shifts), the soft part only where it still holds it (an "n agents" command re-allocated while
+it was away stays with its new winners, and the Algorithm 1 state comes back for later
+re-allocations), tasks whose window has closed are left out, and a command already taken in is
+never applied twice. A ``tasks_recovered`` event says what came back. There is no single point
+of failure: any live agent remembers, the restarted one becomes a witness again from the
+ledgers, and the console, which keeps nothing, re-sends nothing. When several witnesses answer
+at once, the soft part comes back only if every witness that saw this agent accept agrees that
+it still holds it (a duplicate is worse than a task left to the console). An on-disk journal
+would not survive a replaced computer and adds a file to keep consistent; the witnesses already
+hold everything. A command issued while the agent was down was never accepted by it and is not
+applied (its witnesses' ledgers keep it for the record).
+
 A fleet stop (:class:`~protocol.messages.FleetStop`) bypasses everything else: from the first
 step that starts after it arrived until a resume, the agent commands zero, shares a plan of
 standing where it is and keeps its tasks (events ``halted`` / ``resumed``).
@@ -48,7 +69,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -74,8 +95,10 @@ from stlfleet.protocol.messages import (
     Ack,
     Bid,
     CmdVel,
+    CommandLedger,
     FleetStop,
     HumanCommand,
+    LedgerEntry,
     MValue,
     Plan,
     Pose,
@@ -202,6 +225,12 @@ class AgentNode:
         self.outbox: list[NodeEvent] = []
         self.halt: FleetStop | None = None  # the fleet stop in force (None: running)
         self._halted_at = 0.0
+        # witness memory (see the module docstring): commands taken in with their t_h, in order,
+        # and every agent's ack of each; ledgers received and not yet applied
+        self.applied: dict[str, tuple[HumanCommand, float]] = {}
+        self.acks: dict[str, dict[int, Ack]] = {}
+        self.ledger_version = 0
+        self.ledgers_in: list[CommandLedger] = []
 
     # -- events ------------------------------------------------------------------------------
     def emit(self, event: NodeEvent) -> None:
@@ -260,6 +289,22 @@ class AgentNode:
             self.seen_commands.add(msg.command_id)
             self.commands.append(msg)
 
+    def _on_ack(self, msg: Ack) -> None:
+        acks = self.acks.get(msg.command_id)
+        if acks is None:
+            if len(self.acks) >= MAX_REMEMBERED:
+                unknown = next((c for c in self.acks if c not in self.applied), None)
+                if unknown is None:
+                    return  # memory full of commands taken in: an unknown id is not kept
+                del self.acks[unknown]
+            acks = self.acks[msg.command_id] = {}
+        acks[msg.agent] = msg
+        self.ledger_version += 1
+
+    def _on_ledger(self, msg: CommandLedger) -> None:
+        if msg.agent != self.agent_id:
+            self.ledgers_in.append(msg)
+
     def _on_stop(self, msg: FleetStop) -> None:
         t = self.poses[self.body].t if self.body in self.poses else msg.t
         if msg.stop and self.halt is None:
@@ -276,6 +321,8 @@ class AgentNode:
         Plan: _on_plan,
         Bid: _on_bid,
         HumanCommand: _on_command,
+        Ack: _on_ack,
+        CommandLedger: _on_ledger,
     }
     """What each message type the node takes in does (others are ignored)."""
 
@@ -401,7 +448,9 @@ class AgentNode:
         tasks: tuple[str, ...] = (),
         bids: dict[str, float] | None = None,
     ) -> Ack:
-        return Ack(self.agent_id, cmd.command_id, accepted, reason, took, tasks, bids or {})
+        ack = Ack(self.agent_id, cmd.command_id, accepted, reason, took, tasks, bids or {})
+        self._on_ack(ack)  # this agent is a witness of its own answers too
+        return ack
 
     def _reallocate(self, dead: int, t: float) -> None:
         """Algorithm 1 again for every decided "n agents" command that agent ``dead`` had won:
@@ -414,6 +463,7 @@ class AgentNode:
             alive = {k: v for k, v in bids.items() if k == self.agent_id or k in self.live}
             new = tuple(allocate(alive, min(p.parsed.subject.count, len(alive))))
             self.decided[cid] = (p, bids, new)
+            self.ledger_version += 1
             text = f"{p.command.text} (re-allocated: agent {dead} lost)"
             shown = {str(k): v for k, v in sorted(alive.items())}
             self.emit(ev.Allocation(t, self.agent_id, cid, text, new, shown, {}, (dead,)))
@@ -470,6 +520,7 @@ class AgentNode:
             self.emit(
                 ev.CommandUnderstood(t, self.agent_id, cmd.command_id, cmd.text, parsed.describe())
             )
+            self.applied[cmd.command_id] = (cmd, t_h)
             subj = parsed.subject
             if subj.kind == "count":
                 value, terms = bid(self.planner.tasks, batch_m22, t_h, ht.duration, sc.priority)
@@ -521,9 +572,119 @@ class AgentNode:
                 self._ack(p.command, True, "", takes, added, {str(k): v for k, v in bids.items()})
             )
             self.decided[cid] = (p, bids, tuple(winners))
+            self.ledger_version += 1
             del self.pending[cid]
             self.bids.pop(cid, None)
         return out
+
+    # -- restart and rejoin (see the module docstring) -----------------------------------------
+    def ledger(self, t: float) -> CommandLedger:
+        """What this agent knows of the fleet's accepted human commands at ``t``: each command
+        it took in (or recovered) that some agent accepted, in the order it applied them, with
+        its t_h, the agents that accepted it and those holding its soft part now."""
+        entries = []
+        for cid, (cmd, t_h) in self.applied.items():
+            acks = self.acks.get(cid, {})
+            accepted = tuple(sorted(j for j, a in acks.items() if a.accepted))
+            if not accepted:
+                continue
+            bids: dict[str, float] = {}
+            if cid in self.decided:
+                _p, raw, winners = self.decided[cid]
+                took = tuple(sorted(winners))
+                bids = {str(k): float(v) for k, v in sorted(raw.items())}
+            else:
+                took = tuple(sorted(j for j, a in acks.items() if a.accepted and a.took))
+            entries.append(LedgerEntry(cmd, t_h, accepted, took, bids))
+        return CommandLedger(self.agent_id, t, tuple(entries))
+
+    def _merged_ledgers(self) -> tuple[tuple[int, ...], list[tuple[LedgerEntry, bool]]]:
+        """The witnesses and the entries of the ledgers received, one per command (accepting
+        agents merged), in order of t_h, each with whether this agent holds its soft part:
+        only if every witness that saw it accept says so."""
+        witnesses = tuple(sorted({m.agent for m in self.ledgers_in}))
+        merged: dict[str, LedgerEntry] = {}
+        holds: dict[str, bool] = {}
+        for msg in self.ledgers_in:
+            for e in msg.entries:
+                cid = e.command.command_id
+                if self.agent_id in e.accepted:
+                    holds[cid] = holds.get(cid, True) and self.agent_id in e.took
+                old = merged.get(cid)
+                if old is None:
+                    merged[cid] = e
+                else:
+                    accepted = tuple(sorted({*old.accepted, *e.accepted}))
+                    merged[cid] = replace(old, accepted=accepted, bids=old.bids or e.bids)
+        self.ledgers_in.clear()
+        ordered = sorted(merged.values(), key=lambda e: e.t_h)  # stable: first-seen order
+        return witnesses, [(e, holds.get(e.command.command_id, False)) for e in ordered]
+
+    def _recover(self, t: float) -> None:
+        """Take in the ledgers received: remember every command they hold (this agent is a
+        witness again), and re-apply those this agent had accepted and does not hold yet, at
+        their t_h; then leave out their tasks whose window closed before ``t``. One
+        ``tasks_recovered`` event when anything of this agent's came back."""
+        witnesses, entries = self._merged_ledgers()
+        sc = self.scenario
+        again: list[str] = []
+        took: list[str] = []
+        skipped: list[str] = []
+        before = {k.uid for k in self.planner.tasks.all()}
+        for e, holds in entries:
+            cmd, cid = e.command, e.command.command_id
+            if cid in self.seen_commands:
+                if self.agent_id in e.accepted:
+                    skipped.append(cid)
+                continue
+            self.seen_commands.add(cid)
+            self.applied[cid] = (cmd, e.t_h)
+            acks = self.acks.setdefault(cid, {})
+            for j in e.accepted:
+                acks.setdefault(j, Ack(j, cid, True, "", j in e.took))
+            self.ledger_version += 1
+            try:
+                parsed = parse_command(cmd.text, places=list(sc.places), agent_ids=sc.agent_ids)
+                ht = command_tasks(
+                    parsed, places=sc.place_table(), human_position=cmd.human, defaults=sc.defaults
+                )
+            except CommandError:
+                continue  # a witness's command this scenario cannot read: nothing to take back
+            if parsed.subject.kind == "count":
+                bids = {int(k): v for k, v in e.bids.items() if k.isdigit()}
+                p = _PendingAllocation(cmd, parsed, ht, e.t_h, bids, {}, e.t_h)
+                self.decided[cid] = (p, bids, tuple(e.took))
+            if self.agent_id not in e.accepted:
+                continue
+            self._apply(cmd, parsed, ht, e.t_h, holds)
+            again.append(cid)
+            if holds:
+                took.append(cid)
+        if not again:
+            return
+        sets = self.planner.tasks
+        mine = tuple(f"{cid}:" for cid in again)
+        back = [k for k in sets.all() if k.uid not in before and k.uid.startswith(mine)]
+        expired = [k for k in back if k.b < t]
+        if expired:
+            gone = {k.uid for k in expired}
+            sets = TaskSets(
+                tuple(k for k in sets.hard if k.uid not in gone),
+                tuple(k for k in sets.soft if k.uid not in gone),
+            )
+            self.planner.tasks = sets
+        self.emit(
+            ev.TasksRecovered(
+                t,
+                self.agent_id,
+                witnesses,
+                tuple(again),
+                tuple(took),
+                tuple(k.describe() for k in back if k.b >= t),
+                tuple(k.describe() for k in expired),
+                tuple(skipped),
+            )
+        )
 
     # -- the step ------------------------------------------------------------------------------
     def begin_step(self, step: int, t: float) -> list[Message]:
@@ -537,6 +698,8 @@ class AgentNode:
         else:
             self.my_m, self.my_terms = math.inf, {}
             pos = np.array([math.nan, math.nan])
+        if self.ledgers_in:
+            self._recover(t)
         out += self._take_commands(t, self.my_m if math.isfinite(self.my_m) else 1e9)
         if math.isfinite(pos[0]):
             out.insert(
@@ -828,6 +991,9 @@ class AgentNode:
         if res.dropped_slots:
             self.emit(ev.DroppedSlots(t, me, res.dropped_hard, res.dropped_soft))
 
+
+MAX_REMEMBERED = 4096
+"""Command ids whose acks an agent keeps (acks of ids it never heard go first beyond this)."""
 
 COMMAND_CLOCK_TOLERANCE = 2.0
 """s: a command stamped up to this long before the agent's clock is placed at its own time."""

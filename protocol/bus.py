@@ -2,7 +2,8 @@
 
 :class:`Bus` is what agents, the simulator and the gateway need of a network: publish a message
 (encoded by :mod:`protocol.codec`) or raw bytes on a key, subscribe to a key expression with a
-``handler(key, payload_bytes)``, declare a liveliness token and watch tokens come and go.
+``handler(key, payload_bytes)``, declare a liveliness token and watch tokens come and go, serve
+a key to queries and query keys.
 :class:`protocol.transport.ZenohBus` implements it over Zenoh; :class:`MemoryBus` implements it
 in memory for ``stlfleet simulate`` and tests, with the same key expressions and the same bytes
 on the wire, so what runs in one process goes through the codec and the routing checks exactly
@@ -14,7 +15,10 @@ of chunks (``zenoh.KeyExpr`` decides, so both buses agree on what matches).
 :class:`MemoryBus` delivers synchronously: ``publish`` calls every matching subscriber's
 handler before it returns, in subscription order, from the publishing thread. Handlers should
 only enqueue (e.g. :meth:`protocol.transport.Inbox.handler`), as on Zenoh, so a step driver can
-decide when to look. Several :class:`MemoryBus` sessions share one :class:`MemoryNetwork`
+decide when to look. :meth:`Bus.query` never waits for its replies: each reaches
+``on_reply(key, payload)`` on a Zenoh thread later (in memory, before ``query`` returns), so
+``on_reply`` only enqueues too; a queryable's ``answer()`` runs where the query arrives and only
+reads a prepared value. Several :class:`MemoryBus` sessions share one :class:`MemoryNetwork`
 (:meth:`MemoryBus.peer`); closing a session withdraws its tokens and subscriptions, the way a
 killed process's do.
 """
@@ -37,6 +41,7 @@ __all__ = [
     "MemoryBus",
     "MemoryDeclaration",
     "MemoryNetwork",
+    "QueryAnswer",
     "SampleHandler",
     "Subscription",
     "parse_key_expr",
@@ -49,6 +54,10 @@ SampleHandler = Callable[[str, bytes], None]
 
 LivelinessHandler = Callable[[str, bool], None]
 """``on_change(token_key, alive)`` of a liveliness watch."""
+
+QueryAnswer = Callable[[], bytes | None]
+"""``answer()`` of a queryable: the reply's payload (None: no reply). It runs on the transport's
+threads, so it only reads a value prepared beforehand."""
 
 
 @runtime_checkable
@@ -99,6 +108,17 @@ class Bus(Protocol):
         ``history`` tokens that already exist are reported too."""
         ...
 
+    def declare_queryable(self, key: str, answer: QueryAnswer) -> Subscription:
+        """Answer every query matching the concrete ``key`` with ``answer()``, replying on
+        ``key`` itself, until undeclared or the bus closes."""
+        ...
+
+    def query(self, selector: str, on_reply: SampleHandler, timeout: float = 1.0) -> None:
+        """Ask every queryable matching ``selector``; return at once. Each reply comes to
+        ``on_reply(key, payload)`` (which should only enqueue) within ``timeout`` s; a key
+        nobody serves gets no reply."""
+        ...
+
     def close(self) -> None:
         """Undeclare everything this bus declared and release it; idempotent."""
         ...
@@ -145,7 +165,7 @@ class Session:
 class _Entry:
     """One declaration on the network: a subscription, a liveliness watch or a token."""
 
-    kind: str  # "sub", "watch" or "token"
+    kind: str  # "sub", "watch", "token" or "queryable"
     key_expr: str
     kexpr: zenoh.KeyExpr
     session: MemoryBus
@@ -228,6 +248,11 @@ class MemoryNetwork:
                     self._matches.clear()
                 self._matches[key] = found
             return found
+
+    def queryables(self, selector: str) -> list[_Entry]:
+        """Queryables whose key intersects ``selector`` (ValueError for a bad expression)."""
+        with self._lock:
+            return self._matching("queryable", parse_key_expr(selector))
 
     def entries_of(self, session: MemoryBus) -> list[_Entry]:
         """Everything ``session`` declared and has not undeclared."""
@@ -313,3 +338,28 @@ class MemoryBus(Session):
         """Call ``on_change(key, alive)`` when a token matching ``key_expr`` appears (True) or
         goes (False); with ``history`` the tokens that exist now are reported first."""
         return self.network.add(self._declare("watch", key_expr, on_change), history)
+
+    # -- queries --------------------------------------------------------------------------------
+
+    def declare_queryable(self, key: str, answer: QueryAnswer) -> MemoryDeclaration:
+        """Answer the queries matching ``key`` with ``answer()`` (replies on ``key``)."""
+        return self.network.add(self._declare("queryable", key, answer))
+
+    def query(self, selector: str, on_reply: SampleHandler, timeout: float = 1.0) -> None:
+        """Ask every queryable on the network matching ``selector`` (its own too, as on Zenoh)
+        and hand each non-None answer to ``on_reply(key, payload)`` before returning; an
+        exception in an ``answer`` is logged and that queryable gives no reply."""
+        self._check_open()
+        del timeout  # in memory every answer is immediate
+        for entry in self.network.queryables(selector):
+            assert entry.handler is not None
+            try:
+                data = entry.handler()
+            except Exception:
+                log.exception("queryable %s failed", entry.key_expr)
+                continue
+            if data is not None:
+                try:
+                    on_reply(entry.key_expr, bytes(data))
+                except Exception:
+                    log.exception("reply handler for %s failed", selector)

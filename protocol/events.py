@@ -434,6 +434,38 @@ class Resumed(RunEvent):
         return f"[{self.command_id}] {self.who} resumed after {self.held:.1f} s halted"
 
 
+@dataclass(frozen=True)
+class TasksRecovered(RunEvent):
+    """A (re)started agent took back the human commands it had accepted before, as its live
+    neighbours remembered them (``witnesses``): ``commands`` re-applied at their original t_h
+    (their tasks keep their mission-time windows; ``took`` those whose soft part it holds),
+    ``restored`` the tasks that came back, ``expired`` the tasks left out because their window
+    had closed by ``t``, and ``skipped`` commands it had taken in already (never twice)."""
+
+    KIND: ClassVar[str] = "tasks_recovered"
+    CHANNEL: ClassVar[str] = "commands"
+    LEVEL: ClassVar[str] = "WARN"
+    witnesses: tuple[int, ...]
+    commands: tuple[str, ...]
+    took: tuple[str, ...] = ()
+    restored: tuple[str, ...] = ()
+    expired: tuple[str, ...] = ()
+    skipped: tuple[str, ...] = ()
+
+    def describe(self) -> str:
+        by = ", ".join(f"agent {w}" for w in self.witnesses) or "nobody"
+        text = (
+            f"{self.who} rejoined and took back {len(self.commands)} human command(s) "
+            f"[{', '.join(self.commands)}] as remembered by {by}: "
+            + ("; ".join(self.restored) or "no task still open")
+        )
+        if self.expired:
+            text += f" | window closed, left out: {'; '.join(self.expired)}"
+        if self.skipped:
+            text += f" | already held: {', '.join(self.skipped)}"
+        return text
+
+
 AGENT_EVENTS: tuple[type[RunEvent], ...] = (
     NeighbourJoined,
     NeighbourLost,
@@ -453,6 +485,7 @@ AGENT_EVENTS: tuple[type[RunEvent], ...] = (
     DroppedSlots,
     Halted,
     Resumed,
+    TasksRecovered,
 )
 """The events an agent publishes on its ``event`` key (wire message types)."""
 

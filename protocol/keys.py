@@ -10,6 +10,7 @@ Layout (``<fleet>`` defaults to ``stlfleet``, so several fleets can share one ne
     <fleet>/agent/<id>/telemetry      per-step health and CBF values
     <fleet>/agent/<id>/ack            answer to a human command
     <fleet>/agent/<id>/bid            eq. 35 value for a human command (Algorithm 1)
+    <fleet>/agent/<id>/ledger         queryable: the human commands agent <id> knows were accepted
     <fleet>/mocap/raw/<body>          raw mocap sample (sim / mocap system → gateway)
     <fleet>/pose/<body>               validated pose (gateway → agents)
     <fleet>/human/command             human text command (console → agents)
@@ -33,7 +34,7 @@ _BODY_RE = re.compile(_CHUNK)
 _ID_RE = re.compile(r"0|[1-9][0-9]{0,8}")
 
 AGENT_TOPICS: frozenset[str] = frozenset(
-    {"mvalue", "plan", "cmd_vel", "telemetry", "ack", "bid", "event", "tasks"}
+    {"mvalue", "plan", "cmd_vel", "telemetry", "ack", "bid", "event", "tasks", "ledger"}
 )
 """Per-agent topics under ``<fleet>/agent/<id>/``."""
 
@@ -135,6 +136,15 @@ class Keys:
     def bids(self) -> str:
         """Wildcard over every agent's bids."""
         return self._agents("bid")
+
+    def ledger(self, i: int) -> str:
+        """Agent ``i``'s queryable of the fleet's accepted human commands (a rejoining agent
+        asks it; the reply is a :class:`~protocol.messages.CommandLedger` on this key)."""
+        return self._agent(i, "ledger")
+
+    def ledgers(self) -> str:
+        """Wildcard over every agent's ledger queryable."""
+        return self._agents("ledger")
 
     # -- bodies ---------------------------------------------------------------------------------
 

@@ -9,6 +9,11 @@ immutable
 An agent's events (commands taken in, allocations, priority changes, fallbacks, …) are the
 typed events of ``protocol.events`` (:data:`~protocol.events.AGENT_EVENTS`), wire messages
 like the rest; ``MESSAGE_TYPES`` holds them too.
+
+:class:`CommandLedger` is the one message that travels as a query's reply rather than a
+publication (a rejoining agent asks ``<fleet>/agent/<id>/ledger`` of each neighbour; see
+``agents.node``). It is a type of its own, so a build that does not know it drops it as
+``unknown_type`` and no existing message changed: the schema version stays.
 """
 
 from __future__ import annotations
@@ -139,6 +144,31 @@ class Ack:
 
 
 @dataclass(frozen=True)
+class LedgerEntry:
+    """One human command as a witness agent remembers it (nested in :class:`CommandLedger`):
+    the command as the console sent it, the mission time t_h it was placed at, the agents whose
+    :class:`Ack` accepted it and those holding its soft part now (for "n agents": the winners of
+    Algorithm 1 after any re-allocation), and, for "n agents", the eq. 35 bids (agent id as
+    text)."""
+
+    command: HumanCommand
+    t_h: float
+    accepted: tuple[int, ...]
+    took: tuple[int, ...]
+    bids: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CommandLedger:
+    """Agent ``agent``'s memory of the fleet's accepted human commands at mission time ``t``,
+    in the order it applied them: its reply to a rejoining agent's query on its ``ledger`` key."""
+
+    agent: int
+    t: float
+    entries: tuple[LedgerEntry, ...] = ()
+
+
+@dataclass(frozen=True)
 class Telemetry:
     """Per-step health and CBF values of one agent (agent → viewer / console).
 
@@ -209,6 +239,7 @@ MESSAGE_TYPES: dict[str, type] = {
         Ack,
         Telemetry,
         TaskList,
+        CommandLedger,
         Clock,
         *AGENT_EVENTS,
     )

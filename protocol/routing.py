@@ -22,6 +22,7 @@ from stlfleet.protocol.messages import (
     Bid,
     Clock,
     CmdVel,
+    CommandLedger,
     FleetStop,
     HumanCommand,
     MValue,
@@ -41,6 +42,7 @@ AGENT_TOPIC_TYPES: dict[str, type | tuple[type, ...]] = {
     "ack": Ack,
     "event": AGENT_EVENTS,
     "tasks": TaskList,
+    "ledger": CommandLedger,
 }
 """The message type of each per-agent topic ``<fleet>/agent/<id>/<topic>``."""
 

@@ -1,5 +1,5 @@
 """Zenoh transport of stlfleet: session configuration, :class:`ZenohBus` (the Zenoh
-implementation of :class:`protocol.bus.Bus`: publish/subscribe/liveliness) and a thread-safe
+implementation of :class:`protocol.bus.Bus`: publish/subscribe/liveliness/queries) and a thread-safe
 inbox. With ``protocol.bus`` (which uses Zenoh's key expressions) the only modules that import
 zenoh.
 
@@ -394,3 +394,45 @@ class ZenohBus(Session):
 
         sub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=history)
         return self._register(key_expr, sub)
+
+    # -- queries --------------------------------------------------------------------------------
+
+    def declare_queryable(self, key: str, answer: Callable[[], bytes | None]) -> Declaration:
+        """Answer every query matching the concrete ``key`` with ``answer()``, replying on
+        ``key`` (Zenoh wants a concrete reply key, not the query's wildcard). ``answer`` runs
+        on a Zenoh thread: it must only read a prepared value."""
+        self._check_open()
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                data = answer()
+                if data is not None:
+                    query.reply(key, data)
+            except Exception:
+                log.exception("queryable %s failed", key)
+            finally:
+                query.drop()  # finalize now: the querier need not wait for its timeout
+
+        queryable = self._session.declare_queryable(key, on_query)
+        return self._register(key, queryable)
+
+    def query(
+        self, selector: str, on_reply: Callable[[str, bytes], None], timeout: float = 1.0
+    ) -> None:
+        """Ask every queryable matching ``selector`` and return at once; each reply comes to
+        ``on_reply(key, payload)`` on a Zenoh thread (only enqueue there). Error replies are
+        logged; a selector nobody serves gets no reply."""
+        self._check_open()
+
+        def on_answer(reply: zenoh.Reply) -> None:
+            sample = reply.ok
+            if sample is None:
+                err = reply.err
+                log.debug("query %s: error reply %s", selector, err.payload if err else "?")
+                return
+            try:
+                on_reply(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:
+                log.exception("reply handler for %s failed", selector)
+
+        self._session.get(selector, on_answer, timeout=timeout)

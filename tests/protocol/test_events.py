@@ -37,6 +37,7 @@ from stlfleet.protocol.events import (
     SafetyBrake,
     Stopped,
     StopSent,
+    TasksRecovered,
     TasksUpdated,
     format_bids,
     from_record,
@@ -125,6 +126,11 @@ SAMPLES: dict[type[RunEvent], tuple[RunEvent, str]] = {
         "[s1] agent 2 halted by console: zero command until resumed",
     ),
     Resumed: (Resumed(70.1, 2, "r1", 10.0), "[r1] agent 2 resumed after 10.0 s halted"),
+    TasksRecovered: (
+        TasksRecovered(47.3, 2, (1, 3), ("c1", "c2"), ("c1",), ("reach human",), ("F shelf",)),
+        "agent 2 rejoined and took back 2 human command(s) [c1, c2] as remembered by agent 1, "
+        "agent 3: reach human | window closed, left out: F shelf",
+    ),
 }
 
 LEVELS = {
@@ -140,6 +146,7 @@ LEVELS = {
     DroppedSlots: "WARN",
     StopSent: "WARN",
     Halted: "WARN",
+    TasksRecovered: "WARN",
 }
 
 
@@ -156,7 +163,7 @@ def test_describe_level_and_channel_of_each_kind(cls: type[RunEvent]) -> None:
     assert event.level == LEVELS.get(cls, "INFO")
     assert event.kind == cls.KIND
     commands = {CommandSent, CommandUnderstood, CommandRejected, Allocation, TasksUpdated, AckSeen}
-    commands |= {StopSent, Halted, Resumed}
+    commands |= {StopSent, Halted, Resumed, TasksRecovered}
     assert event.channel == ("commands" if cls in commands else "events")
 
 
