@@ -421,7 +421,9 @@ class ZenohBus(Session):
     ) -> None:
         """Ask every queryable matching ``selector`` and return at once; each reply comes to
         ``on_reply(key, payload)`` on a Zenoh thread (only enqueue there). Error replies are
-        logged; a selector nobody serves gets no reply."""
+        logged; a selector nobody serves gets no reply. Replies are not consolidated: every
+        queryable's reply comes as it arrives, two on one key included (Zenoh's default keeps
+        the latest per key and holds them until the query ends)."""
         self._check_open()
 
         def on_answer(reply: zenoh.Reply) -> None:
@@ -435,4 +437,6 @@ class ZenohBus(Session):
             except Exception:
                 log.exception("reply handler for %s failed", selector)
 
-        self._session.get(selector, on_answer, timeout=timeout)
+        self._session.get(
+            selector, on_answer, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
+        )

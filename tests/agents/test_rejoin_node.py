@@ -88,7 +88,7 @@ def test_a_restarted_agent_takes_back_its_commands_with_their_windows_not_a_real
 ) -> None:
     nodes = fleet_at_45(scenario)
     before = by_uid(nodes[2].planner.tasks.all())
-    assert any(u.startswith("hc1:s:") for u in before) and any(u.startswith("hc2:s:") for u in before)
+    assert {u[:7] for u in before} >= {"hc1:s:0", "hc2:s:0"}
     for i in (1, 3):  # agent 2's computer reboots: the others re-allocate its follow-me
         nodes[i].set_live(2, False, 47.0)
         again = [e for e in nodes[i].take_events() if isinstance(e, Allocation)]

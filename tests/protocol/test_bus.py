@@ -12,6 +12,7 @@ from stlfleet.protocol.codec import decode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, Pose
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
+from tests.support import free_port
 
 KEYS = Keys("f")
 
@@ -167,3 +168,47 @@ def test_a_token_held_by_two_sessions_goes_when_the_last_one_does() -> None:
     assert seen == [(KEYS.alive_gateway(), True)]
     a.close()  # its watch is undeclared with it: nobody is left to hear the token go
     assert a.network.tokens(KEYS.alive_gateway()) == []
+
+
+def test_memory_queries_reach_matching_queryables_and_their_answers() -> None:
+    net = MemoryBus()
+    a, b = net.peer(), net.peer()
+    a.declare_queryable(KEYS.ledger(1), lambda: b"one")
+    quiet = b.declare_queryable(KEYS.ledger(2), lambda: None)  # no reply
+    got = Inbox()
+    net.query(KEYS.ledgers(), got.handler)
+    assert got.drain() == [("f/agent/1/ledger", b"one")]
+    net.query(KEYS.ledger(3), got.handler)  # nobody serves it: no reply
+    assert got.drain() == []
+    quiet.undeclare()
+    a.close()
+    net.query(KEYS.ledgers(), got.handler)
+    assert got.drain() == []
+
+
+@pytest.mark.network
+@pytest.mark.timeout(30)
+def test_zenoh_queries_get_the_replies_of_another_session(caplog) -> None:
+    """A queryable in one real session answers a query of another over loopback, replying on
+    its own concrete key; an answer of None or one that fails gives no reply."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        ZenohBus(TransportOptions(listen=(ep,), multicast_scouting=False)) as a,
+        ZenohBus(TransportOptions(connect=(ep,), multicast_scouting=False)) as b,
+    ):
+        assert b.wait_for_peers(1, timeout=10)
+
+        def broken() -> bytes:
+            raise RuntimeError("answer bug")
+
+        a.declare_queryable(KEYS.ledger(1), lambda: b"one")
+        a.declare_queryable(KEYS.ledger(2), lambda: None)
+        a.declare_queryable(KEYS.ledger(3), broken)
+        got = Inbox()
+        deadline = time.monotonic() + 10
+        while not got and time.monotonic() < deadline:  # until the declarations arrive
+            b.query(KEYS.ledgers(), got.handler, timeout=1.0)
+            got.wait(0.5)
+        time.sleep(0.3)
+        assert set(got.drain()) == {("f/agent/1/ledger", b"one")}
+        assert "answer bug" in caplog.text

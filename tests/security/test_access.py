@@ -179,3 +179,28 @@ def test_a_member_never_links_to_a_plain_peer_it_scouts(certs: Path, tmp_path: P
         time.sleep(1.0)  # scouting runs on: plenty of chances to dial the plain peer
         assert plain.zid() not in sim.peers() + agent1.peers()
         assert plain.peers() == []
+
+
+def test_only_agent_i_answers_on_agent_is_ledger(certs: Path) -> None:
+    """A rejoining agent asks its neighbours' ledgers (``<fleet>/agent/<j>/ledger``): every
+    member may query, but a reply on agent 1's ledger key from agent 2 never arrives."""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    prof = SecureProfile.load(certs / "fleet", "agent1", FLEET)
+    with (
+        ZenohBus(TransportOptions(listen=(ep,), multicast_scouting=False, secure=prof)) as one,
+        _member(certs / "fleet", "agent2", [ep]) as two,
+        _member(certs / "fleet", "viewer", [ep]) as asker,
+    ):
+        for bus in (two, asker):
+            assert bus.wait_for_peers(1, timeout=10), bus.peers()
+        one.declare_queryable(f"{FLEET}/agent/1/ledger", lambda: b"one")
+        two.declare_queryable(f"{FLEET}/agent/2/ledger", lambda: b"two")
+        two.declare_queryable(f"{FLEET}/agent/1/ledger", lambda: b"forged")  # not its key
+        got: list[tuple[str, bytes]] = []  # appended on Zenoh threads
+        deadline = time.monotonic() + 10
+        while len({k for k, _ in got}) < 2 and time.monotonic() < deadline:
+            asker.query(f"{FLEET}/agent/*/ledger", lambda k, p: got.append((k, p)), timeout=1.0)
+            time.sleep(0.3)
+        time.sleep(0.5)  # the forged reply had every chance
+        replies = set(got)
+    assert replies == {(f"{FLEET}/agent/1/ledger", b"one"), (f"{FLEET}/agent/2/ledger", b"two")}
