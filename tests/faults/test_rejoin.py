@@ -2,21 +2,27 @@
 "one agent follow me later" at 45 s (Algorithm 1), is SIGKILLed at 47 s and started again
 right away. Agents 1 and 3 see it go at once (its liveliness token vanishes) and re-run Algorithm 1
 with the same eq. 35 bids: the lowest live bid takes the follow-me, and the events say so. The
-restarted agent rejoins with its scenario tasks and plans on; no collision."""
+restarted agent rejoins with its scenario tasks, asks its neighbours' ledgers and takes back the
+named command "agent 1 and 2 go to my position now" it had accepted before the kill: its final
+task list (``tasks.json``) holds that task with the window it had before (the one agent 1, also
+named, holds), met on the trajectories; the re-allocated follow-me stays with its new winner
+only. No collision."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from stlfleet.launcher.run import Child, run_fleet
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.runtime import PARENT_ENV
-from tests.faults.artefacts import closest, events, telemetry
+from tests.faults.artefacts import closest, events, paths, telemetry
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
@@ -82,12 +88,57 @@ def test_a_dead_winner_is_replaced_and_the_restarted_agent_rejoins(tmp_path: Pat
     assert {e["agent"] for e in joined} == {1, 3}
     steps2 = [r["step"] for r in telemetry(tmp_path) if r["agent"] == 2]
     assert max(steps2) == STEPS - 1 and any(s > RESTART_AT for s in steps2)
+    recovered = _took_back_the_named_command(tmp_path, evs, follow[0]["command_id"], done)
     c = closest(sc, tmp_path)
     realloc = max(e["wall"] for e in again) - done["kill"]
     rejoin = max(e["wall"] for e in joined) - done["start"]
     print(
         f"re-allocated to agent {expected} (bids {bids}) {realloc:.2f} s after the kill; "
-        f"rejoined {rejoin:.2f} s after the restart; closest {c}"
+        f"rejoined {rejoin:.2f} s after the restart; took back its human tasks "
+        f"{recovered:.2f} s after the restart; closest {c}"
     )
     assert c["agent"] >= sc.agent_safe and c["pole"] >= 0.4, c
     assert c["human"] >= sc.human.safe_distance, c
+
+
+def _took_back_the_named_command(
+    out: Path, evs: list[dict], follow_id: str, done: dict[str, float]
+) -> float:
+    """Agent 2's named task is in its final task list with its original window and was met;
+    the follow-me's soft part is held by one agent only. Returns the s from the restart to the
+    ``tasks_recovered`` event."""
+    named = next(e for e in evs if e["kind"] == "command_sent" and "agent 1 and 2" in e["text"])
+    cid = named["command_id"]
+    before = [
+        e
+        for e in evs
+        if e["kind"] == "tasks_updated"
+        and e["agent"] == 2
+        and e["command_id"] == cid
+        and e["wall"] < done["kill"]
+    ]
+    assert before and before[0]["took_soft"] and before[0]["added"], before
+    (rec,) = [e for e in evs if e["kind"] == "tasks_recovered" and e["agent"] == 2]
+    assert rec["wall"] > done["start"] and set(rec["witnesses"]) == {1, 3}, rec
+    assert cid in rec["commands"] and cid in rec["took"] and follow_id not in rec["took"], rec
+    assert set(before[0]["added"]) <= set(rec["restored"]), (before, rec)  # the same windows
+    tasks = {int(a): rs for a, rs in json.loads((out / "tasks.json").read_text())["agents"].items()}
+    mine = [r for r in tasks[2] if r["uid"].startswith(f"{cid}:s:")]
+    ref = {r["uid"]: r for r in tasks[1] if r["uid"].startswith(f"{cid}:s:")}  # agent 1's copy
+    assert mine and all(r["window"] == ref[r["uid"]]["window"] for r in mine), (mine, ref)
+    assert [r["uid"] for r in tasks[2]].count(mine[0]["uid"]) == 1  # not twice
+    # met, judged on the raw trajectory: inside the goal disc at a sample within the window
+    track = paths(out)["agent2"]
+    for r in mine:
+        a, b = r["window"]
+        centre, radius = r["predicate"]["center"], r["predicate"]["radius"]
+        inside = track[(track[:, 0] >= a) & (track[:, 0] <= b)]
+        gap = float(np.min(np.hypot(inside[:, 1] - centre[0], inside[:, 2] - centre[1])))
+        assert gap <= radius and r["satisfied"], (r, gap)
+    holders = [
+        a
+        for a, rs in tasks.items()
+        if any(r["uid"].startswith(f"{follow_id}:") and not r["hard"] for r in rs)
+    ]
+    assert len(holders) == 1 and holders != [2], holders
+    return rec["wall"] - done["start"]
