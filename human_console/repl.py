@@ -55,6 +55,7 @@ from stlfleet.human_console.state import (
     LiveNotice,
     MissionOverNotice,
     Notice,
+    RecoveryNotice,
     SafetyNotice,
     SentCommand,
     understand,
@@ -295,6 +296,9 @@ class ConsoleApp:
                 self._stop_in_force = None
         self.print(notice.event.describe(), soft_wrap=True)
 
+    def _on_recovery(self, notice: RecoveryNotice) -> None:
+        self.print(notice.event.describe(), soft_wrap=True)
+
     def _on_mission_over(self, notice: MissionOverNotice) -> None:
         self.print(f"mission over at t={notice.t:.1f} s (the fleet clock stopped)")
 
@@ -305,6 +309,7 @@ class ConsoleApp:
         SafetyNotice: _on_safety,
         MissionOverNotice: _on_mission_over,
         HaltNotice: _on_halt,
+        RecoveryNotice: _on_recovery,
     }
 
     def _flush(self, sent: SentCommand) -> None:

@@ -9,8 +9,10 @@ filtered and braked commands), and the acknowledgements and allocation events
 (:class:`protocol.events.Allocation`) of every command id. Safety events of the agents
 (:data:`SAFETY_EVENTS`: hard violations, brakes, deadlocks and their ends) become
 :class:`SafetyNotice` items for the person, fleet stops (``halted`` / ``resumed``)
-:class:`HaltNotice` items. It keeps a trail of every body's poses, so a task whose window has
-closed is judged when it was met and with what robustness (:meth:`FleetState.outcome`).
+:class:`HaltNotice` items, and a restarted agent taking back its human tasks
+(``tasks_recovered``) a :class:`RecoveryNotice`. It keeps a trail of every body's poses, so a
+task whose window has closed is judged when it was met and with what robustness
+(:meth:`FleetState.outcome`).
 
 :func:`understand` is the console's check of a typed command before anything is sent: the
 planner's parser and Table II mapping (:mod:`planner.commands`), then the live fleet (the
@@ -65,6 +67,7 @@ from stlfleet.protocol.events import (
     Resumed,
     RunEvent,
     SafetyBrake,
+    TasksRecovered,
 )
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Ack, Clock, Pose, TaskList, Telemetry
@@ -83,6 +86,7 @@ __all__ = [
     "MissionOverNotice",
     "Notice",
     "PlacedTask",
+    "RecoveryNotice",
     "SafetyNotice",
     "SentCommand",
     "TaskOutcome",
@@ -197,6 +201,14 @@ class HaltNotice:
 
 
 @dataclass(frozen=True)
+class RecoveryNotice:
+    """A restarted agent took back the human commands it had accepted
+    (:class:`~protocol.events.TasksRecovered`)."""
+
+    event: TasksRecovered
+
+
+@dataclass(frozen=True)
 class SafetyNotice:
     """A safety event of one agent (a type in :data:`SAFETY_EVENTS`); ``suppressed`` counts the
     events of the same agent and kind not told since the last one."""
@@ -217,7 +229,15 @@ class SafetyNotice:
         return self.event.kind
 
 
-Notice = AckNotice | AllocationNotice | LiveNotice | MissionOverNotice | SafetyNotice | HaltNotice
+Notice = (
+    AckNotice
+    | AllocationNotice
+    | LiveNotice
+    | MissionOverNotice
+    | SafetyNotice
+    | HaltNotice
+    | RecoveryNotice
+)
 
 
 def _scenario_tasks(scenario: Scenario, agent_id: int) -> tuple[Task, ...]:
@@ -394,6 +414,8 @@ class FleetState:
             with self._lock:
                 (self._halted.add if isinstance(msg, Halted) else self._halted.discard)(msg.agent)
             return [HaltNotice(msg)]
+        if isinstance(msg, TasksRecovered):
+            return [RecoveryNotice(msg)]
         if not isinstance(msg, Allocation) or msg.agent is None:
             return []
         with self._lock:

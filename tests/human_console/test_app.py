@@ -321,3 +321,15 @@ def test_stop_and_resume_go_out_past_allocation_and_the_agents_answers_are_shown
     # "stop" followed by more words is not the console command: it goes to the grammar
     h.app.handle_line("stop shelf 4")
     assert len(stops) == 3 and "not sent" in h.output()
+
+
+def test_a_restarted_agent_taking_back_its_tasks_is_told() -> None:
+    from stlfleet.protocol.events import TasksRecovered
+
+    h = Harness()
+    event = TasksRecovered(
+        47.3, 2, (1, 3), ("c1",), ("c1",), ("F[45,60] reach human r=0.6 (soft)",), ()
+    )
+    told = h.feed(KEYS.event(2), event)
+    assert "agent 2 rejoined and took back 1 human command(s) [c1]" in told
+    assert "remembered by agent 1, agent 3: F[45,60] reach human" in told
