@@ -24,11 +24,12 @@ so nothing waits. Telemetry carries ``exchange_ms`` (step start → NMPC start) 
 Presence is the liveliness token ``<fleet>/alive/agent/<id>``; neighbours appear and disappear
 with theirs. Every agent serves its memory of the fleet's accepted human commands
 (:meth:`AgentNode.ledger`) on the queryable ``<fleet>/agent/<id>/ledger``, answered from a
-snapshot taken on the step thread; whenever a neighbour appears the driver asks that neighbour's
-ledger (again every :data:`ASK_EVERY` s, up to :data:`ASK_TRIES` times, until it answers: a
-queryable may be announced after the token) and the replies go through the inbox and the
-routing checks like any message, so a restarted agent takes back its human tasks (``agents.node``).
-The node's events are logged, published on ``<fleet>/agent/<id>/event`` and handed
+snapshot taken on the step thread at the end of each step; whenever a neighbour appears the
+driver asks that neighbour's ledger (again every :data:`ASK_EVERY` s, up to :data:`ASK_TRIES`
+times, until it answers: a queryable may be announced after the token), and the replies go
+through the inbox and the routing checks like any message, so a restarted agent takes back its
+human tasks (``agents.node``). The node's events are logged, published on
+``<fleet>/agent/<id>/event`` and handed
 to ``on_event`` if given (the in-process run records them directly).
 """
 
@@ -179,7 +180,6 @@ class AgentDriver:
                 self._asking.pop(msg.agent, None)
             self._handlers.get(type(msg), self.node.receive)(msg)
         self._flush_events()
-        self._snapshot_ledger()
         if self._asking:
             self._ask_ledgers()
 
@@ -196,7 +196,8 @@ class AgentDriver:
                 self.bus.query(self.keys.ledger(j), self.inbox.handler, timeout=ASK_EVERY)
 
     def _snapshot_ledger(self) -> None:
-        """Encode the node's ledger for the queryable when it changed (read on Zenoh threads)."""
+        """Encode the node's ledger for the queryable when it changed (read on Zenoh threads);
+        once per step at most, after the step's acks (a few ms for hundreds of commands)."""
         if self.node.ledger_version == self._ledger_version:
             return
         self._ledger_version = self.node.ledger_version
@@ -293,7 +294,6 @@ class AgentDriver:
             self._publish_tasks(self.current.t)
             for msg in out:
                 self._publish(msg)
-            self._snapshot_ledger()
 
     def finish(self) -> None:
         """Step 2 and the NMPC: publish plan, telemetry and acks, then ``cmd_vel``. Logs what the

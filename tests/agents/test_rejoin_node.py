@@ -175,6 +175,7 @@ def test_a_restarted_driver_asks_its_neighbours_and_publishes_the_tasks_back(sce
     one.begin()
     old.publish(keys.ack(2), Ack(2, "c1", True, took=True))
     one.pump()
+    one.finish()  # the ledger it serves is the one of its last step
     tasks = Inbox()
     net.subscribe(keys.tasks(2), tasks.handler)
     two = AgentDriver(scenario, 2, net.peer(), keys)
