@@ -190,3 +190,29 @@ def test_a_restarted_driver_asks_its_neighbours_and_publishes_the_tasks_back(sce
     assert "c1:s:0" in mine and tuple(mine["c1:s:0"]) == theirs["c1:s:0"]
     assert not any(r.uid.startswith("c1:s:") for r in lists[0].tasks)  # not before the rejoin
     assert not two._asking  # agent 1 answered: not asked again
+
+
+def test_a_neighbour_is_asked_again_until_it_answers_then_given_up(scenario, caplog) -> None:
+    """A token may be seen before the neighbour's queryable: the driver asks again when due,
+    stops once the ledger is in, and gives up (saying so) after ASK_TRIES asks."""
+    from stlfleet.agents.driver import ASK_TRIES
+
+    keys = Keys("rq")
+    net = MemoryBus()
+    three = net.peer()
+    three.declare_token(keys.alive_agent(3))  # agent 3 is there, its queryable not yet
+    two = AgentDriver(scenario, 2, net.peer(), keys)
+    two.start()
+    two.pump()
+    assert two._asking[3][1] == 1  # asked once, no answer
+    three.declare_queryable(keys.ledger(3), lambda: encode(CommandLedger(3, 1.0)))
+    two._asking[3] = (0.0, 1)  # due again
+    two.pump()  # asked again: the reply is in the inbox
+    two.pump()
+    assert 3 not in two._asking
+    one = net.peer()
+    one.declare_token(keys.alive_agent(1))  # never answers
+    two.pump()
+    two._asking[1] = (0.0, ASK_TRIES)
+    two.pump()
+    assert 1 not in two._asking and "agent 1 never answered for its ledger" in caplog.text
