@@ -10,9 +10,9 @@ M-value/plan exchange). A fleet step *misses its deadline* when an agent that ha
 joined produced no command for it (it was still busy with an earlier step, so it skipped this
 one) or took longer than Δt; ``deadline_miss_rate`` is the missed fraction of the fleet steps
 after every agent's first step, ``steady_deadline_miss_rate`` the same after ``--warmup`` s of
-mission (the first solves and the first builds of each problem size fall in the warm-up). The centralized planner (one joint P3, in one process) solves
-``--central-steps`` steps of the same scenario for as long as a step stays under
-``--central-limit`` seconds.
+mission (the first solves and the first builds of each problem size fall in the warm-up).
+The centralized planner (one joint P3, in one process) solves ``--central-steps`` steps of the
+same scenario for as long as a step stays under ``--central-limit`` seconds.
 
 Prints a table, writes JSON with one entry per N and plots time against N (PNG).
 
