@@ -131,10 +131,16 @@ class JoinInfo:
 @dataclass(frozen=True)
 class Placement:
     """Where a process runs: a Linux network namespace (None: the launcher's) and the address
-    it listens on there. Namespaces let one machine stand in for several hosts."""
+    it listens on there. Namespaces let one machine stand in for several hosts.
+
+    ``via`` (agents only): an endpoint the agent dials instead of the launcher's, such as a
+    relay in front of it. The agent then joins as a Zenoh client of that one link, with no
+    listener, so all its traffic takes it: as a peer, the others would learn its locators by
+    gossip and connect to it directly. The launcher routes for its clients."""
 
     netns: str | None = None
     ip: str = "127.0.0.1"
+    via: str | None = None
 
 
 def plan_children(
@@ -166,6 +172,10 @@ def plan_children(
 
     def child(name: str, args: list[str]) -> Child:
         where = placements.get(name, Placement(ip=hub_ip))
+        links = ["--listen", f"{proto}/{where.ip}:{free_port()}"]
+        links += ["--connect", f"{proto}/{hub_ip}:{hub[1]}"]
+        if where.via is not None:
+            links = ["--connect", where.via, "--zenoh-mode", "client"]
         argv = [
             sys.executable,
             "-m",
@@ -173,10 +183,7 @@ def plan_children(
             *args,
             "--fleet",
             fleet,
-            "--listen",
-            f"{proto}/{where.ip}:{free_port()}",
-            "--connect",
-            f"{proto}/{hub_ip}:{hub[1]}",
+            *links,
             "--no-multicast",
             *secure_args,
         ]

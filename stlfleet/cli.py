@@ -287,6 +287,14 @@ LeaseOpt = Annotated[
     int,
     typer.Option("--lease-ms", help="Link lease in ms: a silent peer is dropped after this long."),
 ]
+ZenohModeOpt = Annotated[
+    str,
+    typer.Option(
+        "--zenoh-mode",
+        help="Zenoh mode: peer (default), or client of the one endpoint it dials, "
+        "which then routes all its traffic.",
+    ),
+]
 SecureOpt = Annotated[
     Path | None,
     typer.Option(
@@ -307,6 +315,7 @@ def _transport(
     secure: Path | None = None,
     role: str = "",
     fleet: str = "stlfleet",
+    mode: str = "peer",
 ) -> TransportOptions:
     """The shared transport flags as the options every process takes; exit 2 on a bad one.
     With ``secure`` the process joins as ``role`` (its certificate's common name)."""
@@ -320,6 +329,7 @@ def _transport(
             config_file=str(zenoh_config) if zenoh_config else None,
             multicast_scouting=not no_multicast,
             lease_ms=lease_ms,
+            mode=mode,
             secure=SecureProfile.load(secure, role, fleet) if secure else None,
         )
     except ValueError as exc:
@@ -362,6 +372,7 @@ def agent(
     zenoh_config: ZenohConfigOpt = None,
     lease_ms: LeaseOpt = 2000,
     secure: SecureOpt = None,
+    zenoh_mode: ZenohModeOpt = "peer",
 ) -> None:
     """Run one robot: presence token, M-value and plan exchange with its neighbours, NMPC, cmd_vel.
 
@@ -376,7 +387,15 @@ def agent(
             sc,
             id,
             _transport(
-                connect, listen, no_multicast, zenoh_config, lease_ms, secure, f"agent{id}", fleet
+                connect,
+                listen,
+                no_multicast,
+                zenoh_config,
+                lease_ms,
+                secure,
+                f"agent{id}",
+                fleet,
+                zenoh_mode,
             ),
             fleet=fleet,
         )
