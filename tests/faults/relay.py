@@ -82,28 +82,29 @@ class Relay:
                 if not data:
                     break
                 await asyncio.sleep(max(0.0, release - time.monotonic()))
+                self.forwarded += len(data)
                 writer.write(data)
                 await writer.drain()
-                self.forwarded += len(data)
 
         sender = asyncio.ensure_future(send())
         last = 0.0
         try:
-            while data := await reader.read(CHUNK):
-                last = max(last, time.monotonic() + self.hold())  # never before the one ahead
-                queue.put_nowait((last, data))
-        except (ConnectionError, OSError):
-            pass
-        queue.put_nowait((0.0, b""))
-        with contextlib.suppress(ConnectionError, OSError):
-            await sender
-        writer.close()
+            with contextlib.suppress(ConnectionError, OSError):
+                while data := await reader.read(CHUNK):
+                    last = max(last, time.monotonic() + self.hold())  # never before the one ahead
+                    queue.put_nowait((last, data))
+            queue.put_nowait((0.0, b""))
+            with contextlib.suppress(ConnectionError, OSError):
+                await sender
+        finally:
+            sender.cancel()
+            writer.close()
 
     # -- a thread of its own -----------------------------------------------------------------
     def start(self, timeout: float = 5.0) -> Relay:
         """Serve in a daemon thread; returns once listening (:attr:`port` set)."""
         self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_until_complete, args=(self._run(),))
+        self._thread = threading.Thread(target=self._thread_main)
         self._thread.daemon = True
         self._thread.start()
         end = time.monotonic() + timeout
@@ -112,6 +113,13 @@ class Relay:
                 raise RuntimeError(f"relay on {self.listen} did not start")
             time.sleep(0.01)
         return self
+
+    def _thread_main(self) -> None:
+        assert self._loop is not None
+        try:
+            self._loop.run_until_complete(self._run())
+        finally:
+            self._loop.close()
 
     async def _run(self) -> None:
         self._main = asyncio.current_task()
