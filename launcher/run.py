@@ -175,6 +175,8 @@ def plan_children(
         links = ["--listen", f"{proto}/{where.ip}:{free_port()}"]
         links += ["--connect", f"{proto}/{hub_ip}:{hub[1]}"]
         if where.via is not None:
+            if args[0] != "agent":
+                raise ValueError(f"placement of {name}: only an agent can dial a 'via' endpoint")
             links = ["--connect", where.via, "--zenoh-mode", "client"]
         argv = [
             sys.executable,
