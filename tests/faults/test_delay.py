@@ -6,8 +6,8 @@ Three stages, judged from the trajectories, the events and the arrival times of 
 the hub namespace (``OUT/delay.json``):
 
 * 150 ± 50 ms one way: agent 1 sees the clock and poses late and its plans reach the others
-  0.2–1 s after their step; they are used in absolute time (``planner.tunnel``), below
-  ``plan_max_age``;
+  about 0.35–0.45 s (median) after their step; they are used in absolute time
+  (``planner.tunnel``), below ``plan_max_age``;
 * 700 ± 100 ms one way: its plans are more than ``plan_max_age`` old when they arrive, so agents
   2 and 3 treat robot 1 as a disc growing at its top speed from where mocap last saw it
   (``neighbour_stale``), and its commands come later than the simulator's ``command_timeout``
@@ -15,11 +15,12 @@ the hub namespace (``OUT/delay.json``):
 * no delay: plans are fresh again (``neighbour_fresh``) and robot 1 drives on.
 
 One run serves all the tests of the module. Measured here (Dec 2026): robot 1 drives under
-150 ± 50 ms, but its agent plans from poses about 0.15 s old and its commands act 0.3–0.45 s
-after the state they were computed for, which the discrete-time CBF of eq. 24 does not allow
-for; in one run of three it came 0.34 m from robot 2 (d_safe 0.4 m) and 0.393 m from a pole,
-with ``hard_violation`` in its telemetry. That judgement is an expected failure until the lag
-is accounted for; the stages where robot 1 stands and after the delay are judged strictly.
+150 ± 50 ms, but on commands that act 0.3–0.45 s after the state they were planned from, and
+when its agent stalls (one step of 1.95 s, its NMPC taking 50 ms of it) the simulator holds its
+last command for ``command_timeout`` (0.5 s), which the CBF of eq. 24 and the neighbours' use of
+its plan do not allow for. In one run of five it came 0.34 m from robot 2 (d_safe 0.4 m) and
+0.393 m from a pole, with ``hard_violation`` in its telemetry. That judgement is an expected
+failure; the stages where robot 1 stands and after the delay are judged strictly.
 """
 
 from __future__ import annotations
@@ -183,8 +184,9 @@ def test_no_collision_while_robot_1_stands_and_after(run: Run) -> None:
 
 
 @pytest.mark.xfail(
-    reason="the agent does not allow for its own link's lag: under 150 ± 50 ms its commands act "
-    "0.3-0.45 s after the state they were planned from (measured 0.34 m to robot 2 once in three)",
+    reason="under 150 ± 50 ms robot 1's commands act 0.3-0.45 s after the state they were planned "
+    "from, and its last one is held 0.5 s when its agent stalls: once in five runs it came 0.34 m "
+    "from robot 2 (d_safe 0.4 m)",
     strict=False,
 )
 def test_no_collision_while_robot_1_drives_with_150_ms_of_delay(run: Run) -> None:
