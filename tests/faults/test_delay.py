@@ -140,9 +140,10 @@ def test_the_delayed_agent_talks_only_through_the_relay(run: Run) -> None:
             run.measured[f"agent{a} plans late at {name}: min/median/max (s)"] = [
                 round(float(f(x)), 3) for f in (np.min, np.median, np.max)
             ]
-    # 4 s after the delay went, agent 1's plans are on time again (nothing left in the relay)
+    # 4 s after the delay went, agent 1's plans are on time again (nothing left in the relay:
+    # the 2 × 150 ms are gone, whatever the load of the machine adds to both)
     again = lateness(late["1"], off["step"] + 40, STEPS)
-    assert again.size > 10 and np.median(again) < 0.2, again
+    assert again.size > 10 and np.median(again) < np.median(under) - 0.15, (again, under)
     run.measured["agent1 plans late after (median s)"] = round(float(np.median(again)), 3)
     report(run)
 
@@ -174,12 +175,16 @@ def test_stale_plans_are_noticed_robot_1_stands_and_the_fleet_recovers(run: Run)
     report(run)
 
 
-def test_no_collision_while_robot_1_stands_and_after(run: Run) -> None:
-    """From the raw trajectories and the scenario file: the 700 ms stage and what follows."""
-    c = closest_in(run.sc, run.out, run.stage(1)[0], STEPS * run.sc.dt)
-    run.measured.update({f"closest {k} from 700 ms on (m)": v for k, v in c.items()})
-    report(run)
-    assert c["agent"] >= run.sc.agent_safe and c["pole"] >= 0.4, c
+def test_no_collision_before_the_delay_while_robot_1_stands_and_after(run: Run) -> None:
+    """From the raw trajectories and the scenario file: all but the 150 ms stage."""
+    for name, (lo, hi) in (
+        ("before", (0.0, run.stage(0)[0])),
+        ("from 700 ms on", (run.stage(1)[0], STEPS * run.sc.dt)),
+    ):
+        c = closest_in(run.sc, run.out, lo, hi)
+        run.measured.update({f"closest {k} {name} (m)": v for k, v in c.items()})
+        report(run)
+        assert c["agent"] >= run.sc.agent_safe and c["pole"] >= 0.4, (name, c)
     assert closest(run.sc, run.out)["human"] >= run.sc.human.safe_distance
 
 
