@@ -18,7 +18,7 @@ One run serves all the tests of the module. Measured here (Dec 2026): robot 1 dr
 150 ± 50 ms, but on commands that act 0.3–0.45 s after the state they were planned from, and
 when its agent stalls (one step of 1.95 s, its NMPC taking 50 ms of it) the simulator holds its
 last command for ``command_timeout`` (0.5 s), which the CBF of eq. 24 and the neighbours' use of
-its plan do not allow for. In two runs of seven it came 0.34 m from robot 2 (d_safe 0.4 m) or
+its plan do not allow for. In two runs of eight it came 0.34 m from robot 2 (d_safe 0.4 m) or
 0.37 m from a pole, with ``hard_violation`` in its telemetry. That judgement is an expected
 failure; the time before the delay, the stage where robot 1 stands and after are judged strictly
 (on a machine with a load average of 20 on 2 cores, agents stalling 2–3.5 s, they failed too).
@@ -191,7 +191,7 @@ def test_no_collision_before_the_delay_while_robot_1_stands_and_after(run: Run) 
 
 @pytest.mark.xfail(
     reason="under 150 ± 50 ms robot 1's commands act 0.3-0.45 s after the state they were planned "
-    "from, and its last one is held 0.5 s when its agent stalls: in two runs of seven it came "
+    "from, and its last one is held 0.5 s when its agent stalls: in two runs of eight it came "
     "0.34 m from robot 2 (d_safe 0.4 m) or 0.37 m from a pole",
     strict=False,
 )
