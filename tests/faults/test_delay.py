@@ -7,21 +7,20 @@ the hub namespace (``OUT/delay.json``):
 
 * 150 ± 50 ms one way: agent 1 sees the clock and poses late and its plans reach the others
   about 0.35–0.45 s (median) after their step; they are used in absolute time
-  (``planner.tunnel``), below ``plan_max_age``;
+  (``planner.tunnel``), below ``plan_max_age``; its commands come later than the simulator
+  keeps a command, so robot 1 stands;
 * 700 ± 100 ms one way: its plans are more than ``plan_max_age`` old when they arrive, so agents
   2 and 3 treat robot 1 as a disc growing at its top speed from where mocap last saw it
   (``neighbour_stale``), and its commands come later than the simulator's ``command_timeout``
   and are dropped, so robot 1 stands;
 * no delay: plans are fresh again (``neighbour_fresh``) and robot 1 drives on.
 
-One run serves all the tests of the module. Measured here (Dec 2026): robot 1 drives under
-150 ± 50 ms, but on commands that act 0.3–0.45 s after the state they were planned from, and
-when its agent stalls (one step of 1.95 s, its NMPC taking 50 ms of it) the simulator holds its
-last command for ``command_timeout`` (0.5 s), which the CBF of eq. 24 and the neighbours' use of
-its plan do not allow for. In two runs of eight it came 0.34 m from robot 2 (d_safe 0.4 m) or
-0.37 m from a pole, with ``hard_violation`` in its telemetry. That judgement is an expected
-failure; the time before the delay, the stage where robot 1 stands and after are judged strictly
-(on a machine with a load average of 20 on 2 cores, agents stalling 2–3.5 s, they failed too).
+One run serves all the tests of the module. Measured here (Dec 2026): under 150 ± 50 ms robot
+1's commands arrive 0.3–0.45 s after their step, later than the simulator keeps a command
+(``command_timeout``, 0.15 s from its step), so they are dropped and robot 1 stands (it moved
+1 cm in 6 s). With the earlier hold of 0.5 s it drove on commands acting that late, and in two
+runs of eight it came 0.34 m from robot 2 (d_safe 0.4 m) or 0.37 m from a pole; every stage is
+now judged strictly.
 """
 
 from __future__ import annotations
@@ -189,13 +188,7 @@ def test_no_collision_before_the_delay_while_robot_1_stands_and_after(run: Run) 
     assert closest(run.sc, run.out)["human"] >= run.sc.human.safe_distance
 
 
-@pytest.mark.xfail(
-    reason="under 150 ± 50 ms robot 1's commands act 0.3-0.45 s after the state they were planned "
-    "from, and its last one is held 0.5 s when its agent stalls: in two runs of eight it came "
-    "0.34 m from robot 2 (d_safe 0.4 m) or 0.37 m from a pole",
-    strict=False,
-)
-def test_no_collision_while_robot_1_drives_with_150_ms_of_delay(run: Run) -> None:
+def test_no_collision_with_150_ms_of_delay_on_robot_1s_link(run: Run) -> None:
     c = closest_in(run.sc, run.out, *run.stage(0))
     run.measured.update({f"closest {k} at 150 ms (m)": v for k, v in c.items()})
     report(run)
