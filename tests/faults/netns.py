@@ -3,12 +3,18 @@ bridge in a hub namespace, created and removed by the test."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[2]
 
 SUBNET = "10.213.9"
 
@@ -79,3 +85,23 @@ def hosts(ids: tuple[int, ...] = (1, 2, 3)) -> Iterator[Hosts]:
     finally:
         for ns in made:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def run_in_hub(h: Hosts, module: str, args: list[str], out: Path) -> dict[str, Any]:
+    """``python -m MODULE ARGS`` in the hub namespace, with the launcher on the hub's address and
+    every agent placed on its own host; the run's ``out/summary.json``, which must not report a
+    failure."""
+    r = subprocess.run(
+        [
+            *("ip", "netns", "exec", h.hub, sys.executable, "-m", module, *args),
+            *("--hub-ip", f"{SUBNET}.1", *h.places()),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert "failure" not in summary, summary.get("failure")
+    return summary

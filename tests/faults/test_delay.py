@@ -26,8 +26,6 @@ now judged strictly.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +34,7 @@ import pytest
 
 from stlfleet.planner.scenario import Scenario, load_scenario
 from tests.faults.artefacts import closest, events, paths, speed
-from tests.faults.netns import SUBNET, hosts, why_no_namespaces
+from tests.faults.netns import hosts, run_in_hub, why_no_namespaces
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
@@ -106,22 +104,9 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
         pytest.skip(f"network namespaces unavailable: {why}")
     sc, out = load_scenario(VINEYARD), tmp_path_factory.mktemp("delay")
     with hosts() as h:
-        r = subprocess.run(
-            [
-                *("ip", "netns", "exec", h.hub, sys.executable, "-m"),
-                "tests.faults.delay_run",
-                *(str(VINEYARD), str(out), "--agent", "1"),
-                *(arg for s in STAGES for arg in ("--delay", ":".join(map(str, s)))),
-                *("--steps", str(STEPS), "--hub-ip", f"{SUBNET}.1", *h.places()),
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-    assert r.returncode == 0, r.stderr[-3000:]
-    summary = json.loads((out / "summary.json").read_text())
-    assert "failure" not in summary, summary.get("failure")
+        args = [str(VINEYARD), str(out), "--agent", "1", "--steps", str(STEPS)]
+        args += [arg for s in STAGES for arg in ("--delay", ":".join(map(str, s)))]
+        run_in_hub(h, "tests.faults.delay_run", args, out)
     d = json.loads((out / "delay.json").read_text())
     assert [c["step"] for c in d["changes"]] == [s[0] for s in STAGES], d["changes"]
     return Run(sc, out, d, events(out), {})

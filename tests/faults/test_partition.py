@@ -9,15 +9,13 @@ mocap still sees. After the link returns the fleet carries on. Judged from the t
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from stlfleet.planner.scenario import load_scenario
 from tests.faults.artefacts import closest, events, paths, speed, telemetry
-from tests.faults.netns import SUBNET, hosts, why_no_namespaces
+from tests.faults.netns import hosts, run_in_hub, why_no_namespaces
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
@@ -48,22 +46,9 @@ def test_a_cut_link_causes_no_collision_and_the_fleet_recovers(tmp_path: Path) -
         pytest.skip(f"network namespaces unavailable: {why}")
     sc = load_scenario(VINEYARD)
     with hosts() as h:
-        r = subprocess.run(
-            [
-                *("ip", "netns", "exec", h.hub, sys.executable, "-m"),
-                "tests.faults.partition_run",
-                *(str(VINEYARD), str(tmp_path), "--link", h.links[1]),
-                *("--down", str(DOWN), "--up", str(UP), "--steps", str(STEPS)),
-                *("--hub-ip", f"{SUBNET}.1", *h.places()),
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-    assert r.returncode == 0, r.stderr[-3000:]
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert "failure" not in summary, summary.get("failure")
+        args = [str(VINEYARD), str(tmp_path), "--link", h.links[1], "--steps", str(STEPS)]
+        args += ["--down", str(DOWN), "--up", str(UP)]
+        run_in_hub(h, "tests.faults.partition_run", args, tmp_path)
     cut = json.loads((tmp_path / "cut.json").read_text())
     t_down, t_up = cut["down_step"] * sc.dt, cut["up_step"] * sc.dt
     evs = events(tmp_path)
