@@ -57,10 +57,20 @@ def open_ended_scenario(path: Path, out: Path) -> Path:
     return dst
 
 
+_GIVEN_PORTS: set[int] = set()
+
+
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A TCP port free now, and never one this process handed out before: the ports of a run's
+    processes are chosen before they start, and the kernel may offer a just-closed one again."""
+    for _ in range(1000):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port not in _GIVEN_PORTS:
+            _GIVEN_PORTS.add(port)
+            return port
+    raise RuntimeError("no TCP port left that this process has not handed out")
 
 
 @dataclass

@@ -53,3 +53,10 @@ def test_the_agent_refuses_an_unknown_zenoh_mode() -> None:
     err = " ".join(r.stderr.split())
     assert r.returncode == 2, err
     assert "network option error" in err and "mode must be one of peer, client, router" in err
+
+
+def test_free_ports_are_never_handed_out_twice() -> None:
+    from stlfleet.launcher.run import free_port
+
+    ports = [free_port() for _ in range(300)]
+    assert len(set(ports)) == len(ports)
