@@ -37,8 +37,10 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import statistics
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from typing import Any
@@ -54,7 +56,7 @@ from stlfleet.protocol.routing import AGENT_TOPIC_TYPES, accept
 from stlfleet.protocol.transport import Inbox
 from stlfleet.runlog.tasks import records_of
 
-__all__ = ["ASK_EVERY", "ASK_TRIES", "TASKS_EVERY", "AgentDriver", "AgentTiming"]
+__all__ = ["ASK_EVERY", "ASK_TRIES", "TASKS_EVERY", "AgentDriver", "AgentTiming", "LeadEstimate"]
 
 log = logging.getLogger("stlfleet.agent")
 
@@ -131,6 +133,7 @@ class AgentDriver:
         self._ledger: bytes | None = None  # the snapshot the queryable answers with
         self._ledger_version = -1
         self._asking: dict[int, tuple[float, int]] = {}  # neighbour → (next ask, asks so far)
+        self.lead = LeadEstimate()
 
     # -- wiring ----------------------------------------------------------------------------------
     def start(self) -> None:
@@ -210,6 +213,8 @@ class AgentDriver:
     def _on_clock(self, msg: Clock) -> None:
         if self.clock is None or msg.step > self.clock.step or msg.step < 0:
             self.clock = msg
+            if not msg.lockstep and msg.step >= 0:
+                self.lead.clock_seen(msg.t, time.monotonic())
 
     def next_clock(self) -> Clock | None:
         """The newest clock if it starts a step not run yet (or ends the mission), else None."""
@@ -307,9 +312,11 @@ class AgentDriver:
                     "step %d: exchange deadline passed, missing %s", clock.step, missing.describe()
                 )
             exchange_ms = self._elapsed_ms()
-            out = self.node.finish_step(clock.step, clock.t)
+            lead = 0.0 if clock.lockstep else self.lead.lead(clock.t, clock.dt, time.monotonic())
+            out = self.node.finish_step(clock.step, clock.t, lead=lead)
             self._flush_events()
             step_ms = self._elapsed_ms()
+            self.lead.worked(1e-3 * (step_ms - exchange_ms))
             if not clock.lockstep and step_ms > 1e3 * clock.dt:
                 self.deadline_misses += 1
                 log.warning("step %d overran Δt: %.0f ms", clock.step, step_ms)
@@ -323,6 +330,7 @@ class AgentDriver:
                         step_ms=step_ms,
                         exchange_ms=exchange_ms,
                         deadline_misses=self.deadline_misses,
+                        lead_ms=1e3 * lead,
                     )
                 self._publish(msg)
             self._snapshot_ledger()
@@ -376,3 +384,35 @@ class AgentDriver:
         if self.drops.total:
             log.info("dropped messages: %s", self.drops.counts())
         return 0
+
+
+class LeadEstimate:
+    """How long after its step's time a real-time command starts to act (``planner.latency``).
+
+    The fleet clock ticks on a fixed schedule, so the arrival of each tick gives the offset
+    between this machine's monotonic clock and mission time; the smallest offset over the last
+    :attr:`window` ticks is the one least delayed by this process being busy. The lead of a step
+    is then the mission time now, minus the step's time, plus the median time the rest of a step
+    (order, tunnels, P3, publishing) took recently, capped at Δt."""
+
+    window = 50
+
+    def __init__(self) -> None:
+        self._offsets: deque[float] = deque(maxlen=self.window)
+        self._work: deque[float] = deque(maxlen=20)
+
+    def clock_seen(self, t: float, wall: float) -> None:
+        """A tick of mission time ``t`` (s) was taken in at monotonic time ``wall``."""
+        self._offsets.append(wall - t)
+
+    def worked(self, seconds: float) -> None:
+        """A step's planning and publishing took ``seconds``."""
+        self._work.append(max(0.0, seconds))
+
+    def lead(self, t: float, dt: float, wall: float) -> float:
+        """Seconds after ``t`` at which a command planned now acts (0 before any tick)."""
+        if not self._offsets:
+            return 0.0
+        now = wall - min(self._offsets)
+        work = statistics.median(self._work) if self._work else 0.0
+        return min(max(now - t + work, 0.0), dt)

@@ -80,6 +80,7 @@ from stlfleet.planner.commands import CommandError, command_tasks, parse_command
 from stlfleet.planner.deadlock import DeadlockParams, ProgressMonitor, should_yield
 from stlfleet.planner.dynamics import make_dynamics
 from stlfleet.planner.guidance import Disc
+from stlfleet.planner.latency import CommandHistory
 from stlfleet.planner.prediction import (
     PersonPrediction,
     PredictorParams,
@@ -92,6 +93,7 @@ from stlfleet.planner.stl import Predicate, Task
 from stlfleet.planner.tunnel import PredictedPath, Sighting, last_known
 from stlfleet.protocol import events as ev
 from stlfleet.protocol.messages import (
+    COMMAND_HOLD,
     Ack,
     Bid,
     CmdVel,
@@ -118,6 +120,7 @@ class NodeTiming:
     plan_max_age: float = 1.0
     mvalue_max_age: float = 0.5
     bid_max_wait: float = 0.5
+    command_hold: float = COMMAND_HOLD  # how long the robot keeps a command (planner.latency)
 
 
 @dataclass
@@ -193,6 +196,9 @@ class AgentNode:
             obstacles=tuple(Disc(o.center, o.clearance, o.name) for o in sc.obstacles),
         )
         self.body = spec.body
+        # the commands sent, to predict the state the next one acts on (planner.latency)
+        self.history = CommandHistory(self.planner.dynamics, self.timing.command_hold)
+        self._own_plan: Any = None  # the last plan shared: the track error is measured from it
         self.top_speed = {a.id: make_dynamics(a.dynamics, a.u_max).max_speed for a in sc.agents}
         self.tracks: dict[str, deque[tuple[float, float, float]]] = {}
         self._violating = False
@@ -850,12 +856,17 @@ class AgentNode:
             reason = f"no progress for {self.deadlock.window:g} s: backing off"
             self.emit(ev.Deadlock(t, self.agent_id, (self.agent_id,), self.agent_id, 0, reason))
 
-    def finish_step(self, step: int, t: float) -> list[Message]:
+    def finish_step(self, step: int, t: float, lead: float = 0.0) -> list[Message]:
         """Step 2 of Fig. 2 and the NMPC: order, allocate, tunnels, P3, command.
 
         An "n agents" allocation is decided once every live neighbour's bid is in, or when the
         bid deadline (``bid_max_wait`` of mission time) has passed — never merely because this
         step's exchange deadline did, so slow agents do not make their peers decide differently.
+
+        ``lead`` (s, real time): the command is expected to act that long after ``t``; P3 then
+        plans at t + lead from the state predicted to that time under the commands the robot is
+        executing (``planner.latency``), and the shared plan starts there. With ``lead`` 0 the
+        pose is the state at ``t`` (lockstep: poses and commands are exact at the step time).
         """
         out: list[Message] = list(self._decide_allocations(t))
         ranking = self._order(t)
@@ -864,16 +875,24 @@ class AgentNode:
             m = {str(r.agent): r.m for r in ranking}
             self.emit(ev.PriorityChanged(t, self.agent_id, tuple(order), m))
         self.ranking = ranking
+        t_act = t + max(lead, 0.0)
         if self.halt is not None:
-            return out + self._halted_step(step, t)
+            return out + self._halted_step(step, t, t_act)
         x, why = self.state(t)
         if x is None:
             self.emit(ev.Stopped(t, self.agent_id, why))
-            out.append(
-                CmdVel(self.agent_id, t, step, tuple(0.0 for _ in range(self.planner.dynamics.nu)))
-            )
+            zero = tuple(0.0 for _ in range(self.planner.dynamics.nu))
+            self.history.record(t_act, t, zero)
+            self._own_plan = None
+            out.append(CmdVel(self.agent_id, t, step, zero))
             return out
-        res = self._plan(t, x, ranking)
+        pose = self.poses[self.body]
+        track_err = self._track_error(pose)
+        if t_act > t:
+            x = self.history.predict(x, pose.t, t_act)
+        res = self._plan(t_act, x, ranking)
+        self.history.record(t_act, t, res.u)
+        self._own_plan = res.plan
         if self.yield_to or t < self.backoff_until:
             self.progress.reset()
             self.blocked = False
@@ -888,7 +907,7 @@ class AgentNode:
             Plan(
                 self.agent_id,
                 step,
-                t,
+                res.plan.t0,
                 res.plan.dt,
                 tuple(map(float, pos[:, 0])),
                 tuple(map(float, pos[:, 1])),
@@ -912,11 +931,21 @@ class AgentNode:
                 violation=res.violation,
                 safety=res.safety,
                 yielding=self.yield_to,
+                track_err=track_err,
             )
         )
         return out
 
-    def _halted_step(self, step: int, t: float) -> list[Message]:
+    def _track_error(self, pose: Pose) -> float:
+        """m: the measured position's distance from where the last shared plan put it at the
+        pose's time (0 without a plan)."""
+        plan = self._own_plan
+        if plan is None or not (math.isfinite(pose.x) and math.isfinite(pose.y)):
+            return 0.0
+        px, py = plan.at(pose.t)[0]
+        return float(math.hypot(pose.x - px, pose.y - py))
+
+    def _halted_step(self, step: int, t: float, t_act: float) -> list[Message]:
         """A step under a fleet stop: zero command, a plan of standing at the last pose (so the
         neighbours' tunnels keep avoiding it), telemetry ``halted``; the tasks stay as they are
         and standing still is not taken for a deadlock."""
@@ -925,6 +954,8 @@ class AgentNode:
         nu = self.planner.dynamics.nu
         self.planner.u_prev = np.zeros(nu)  # what the robot was told: the resume starts from rest
         zero = CmdVel(self.agent_id, t, step, tuple(0.0 for _ in range(nu)))
+        self.history.record(t_act, t, zero.u)
+        self._own_plan = None
         pose = self.poses.get(self.body)
         if pose is None or not (math.isfinite(pose.x) and math.isfinite(pose.y)):
             return [zero]

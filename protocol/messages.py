@@ -57,12 +57,20 @@ class Pose:
 @dataclass(frozen=True)
 class CmdVel:
     """Control input for one robot (agent → sim / driver). ``u`` follows the robot's dynamics:
-    unicycle (v m/s, ω rad/s), single integrator (vx, vy m/s)."""
+    unicycle (v m/s, ω rad/s), single integrator (vx, vy m/s). In real time a robot acts on
+    it from when it arrives until the next one, and at most :data:`COMMAND_HOLD` s after
+    ``step``'s time."""
 
     agent: int
     t: float
     step: int
     u: tuple[float, ...]
+
+
+COMMAND_HOLD = 0.15
+"""Mission seconds a robot keeps a real-time command from the time of the step it was computed
+for (1.5 control steps at 10 Hz); then it stops. The simulator and the ROS 2 driver default to
+it, and agents predict their robot's motion with it (``planner.latency``)."""
 
 
 @dataclass(frozen=True)
@@ -180,6 +188,10 @@ class Telemetry:
     empty otherwise. ``yielding`` names the agent this one makes way for in a deadlock (0: none).
     ``deadline_misses`` counts, in real time, the agent's steps so far whose command went out
     later than Δt after the step began, plus the clock steps it skipped (0 in lockstep).
+    ``lead_ms`` is how long after the step's time the agent expected its command to act (it
+    planned from its state predicted to then, ``planner.latency``; 0 in lockstep), and
+    ``track_err`` (m) how far the measured position of this step was from where the agent's
+    previous plan put it at the pose's time (how well the plan the CBFs checked was followed).
     """
 
     agent: int
@@ -201,6 +213,8 @@ class Telemetry:
     safety: str = ""
     yielding: int = 0
     deadline_misses: int = 0
+    lead_ms: float = 0.0
+    track_err: float = 0.0
 
 
 @dataclass(frozen=True)

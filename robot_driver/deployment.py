@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from stlfleet.planner.scenario import Scenario, ScenarioError, _Table
+from stlfleet.protocol.messages import COMMAND_HOLD
 from stlfleet.robot_driver.cdr import POSE_STAMPED, POSE_TYPES
 
 __all__ = [
@@ -72,7 +73,7 @@ class Deployment:
 
     robots: tuple[RobotConfig, ...]
     rate: float
-    command_timeout: float = 0.15
+    command_timeout: float = COMMAND_HOLD
     pose_timeout: float = 0.5
     source: str = ""
 
@@ -123,7 +124,7 @@ def parse_deployment(data: dict, scenario: Scenario, source: str = "") -> Deploy
     """A deployment from parsed TOML for ``scenario``; :class:`ScenarioError` naming the field."""
     root = _Table(data, "", source)
     rate = root.number("rate", 1.0 / scenario.dt, positive=True)
-    command_timeout = root.number("command_timeout", 0.15, positive=True)
+    command_timeout = root.number("command_timeout", COMMAND_HOLD, positive=True)
     pose_timeout = root.number("pose_timeout", 0.5, positive=True)
     listed: dict[int, RobotConfig] = {}
     keys: dict[str, str] = {}

@@ -24,6 +24,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from stlfleet.protocol.messages import COMMAND_HOLD
 from stlfleet.robot_driver.cdr import encode_twist
 
 __all__ = [
@@ -70,7 +71,7 @@ class CommandGate:
         nu: int = 2,
         max_linear: float,
         max_angular: float,
-        command_timeout: float = 0.15,
+        command_timeout: float = COMMAND_HOLD,
         pose_timeout: float = 0.5,
         need_pose: bool = True,
     ) -> None:

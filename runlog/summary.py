@@ -4,10 +4,11 @@ Per agent: tasks met of the total, the closest approaches to a pole, another age
 (centre to centre), the smallest hard CBF value of its telemetry, NMPC solve-time, step-time and
 iteration percentiles, NMPC failures and the fallbacks that answered them, and the steps that
 broke a hard CBF, needed a hard slack, had their command filtered or replaced by a brake, or
-yielded in a deadlock, and (``deadline_misses``) its real-time steps that overran Δt or were
-skipped. For the run: the scenario, the mission time reached, the total of hard
-violations and ``pass``; a centrally planned run (``simulate --planner centralized``) adds
-``centralized: {solve_ms: {p50, p90, p99, max}}``, the joint P3 solve per step.
+yielded in a deadlock, (``deadline_misses``) its real-time steps that overran Δt or were
+skipped, and (``track_err_mm``) how far its measured positions were from where its own previous
+plan put them (telemetry ``track_err``). For the run: the scenario, the mission time reached,
+the total of hard violations and ``pass``; a centrally planned run (``simulate --planner
+centralized``) adds ``centralized: {solve_ms: {p50, p90, p99, max}}``, the joint P3 solve per step.
 
 :meth:`RunSummary.to_json` gives exactly the object ``summary.json`` holds (before non-finite
 numbers are mapped by :func:`protocol.records.json_value`); :meth:`RunSummary.from_json` reads
@@ -96,6 +97,7 @@ class AgentSummary:
     brake_steps: int | None = None
     yield_steps: int | None = None
     deadline_misses: int | None = None  # None: read from a summary written before it existed
+    track_err_mm: Percentiles = field(default_factory=Percentiles)
 
     def counts(self) -> dict[str, int | None]:
         """The :data:`HARD_COUNTS` by name."""
@@ -122,6 +124,7 @@ class AgentSummary:
             "fallbacks": self.fallbacks,
             **{k: v for k, v in self.counts().items() if v is not None},
             **({} if self.deadline_misses is None else {"deadline_misses": self.deadline_misses}),
+            "track_err_mm": self.track_err_mm.to_json(),
         }
 
     @classmethod
@@ -153,6 +156,9 @@ class AgentSummary:
             fallbacks=count("fallbacks", None, required=True),
             **{k: count(k, None) for k in HARD_COUNTS},
             deadline_misses=count("deadline_misses", None),
+            track_err_mm=Percentiles.from_json(
+                a.get("track_err_mm", {}), where, f"{name}.track_err_mm"
+            ),
         )
 
 

@@ -74,6 +74,7 @@ class RunRecorder:
         self.times: list[float] = []
         self.solve_ms: dict[int, list[float]] = defaultdict(list)
         self.step_ms: dict[int, list[float]] = defaultdict(list)
+        self.track_err_mm: dict[int, list[float]] = defaultdict(list)
         self.iterations: dict[int, list[int]] = defaultdict(list)
         self.failures: dict[int, int] = defaultdict(int)
         self.hard_violations: dict[int, int] = defaultdict(int)
@@ -111,6 +112,8 @@ class RunRecorder:
         )
         # a running count: the largest seen is the agent's (a lost line loses nothing)
         self.deadline_misses[msg.agent] = max(self.deadline_misses[msg.agent], msg.deadline_misses)
+        if msg.status != "halted":
+            self.track_err_mm[msg.agent].append(1e3 * msg.track_err)
         self._telemetry.write(json.dumps(_jsonable(asdict(msg)), sort_keys=True) + "\n")
 
     def step_stats(
@@ -265,6 +268,7 @@ class RunRecorder:
             brake_steps=self.brakes.get(aid, 0),
             yield_steps=self.yields.get(aid, 0),
             deadline_misses=self.deadline_misses.get(aid, 0),
+            track_err_mm=Percentiles.of(percentiles(self.track_err_mm.get(aid, []))),
         )
 
     @staticmethod

@@ -43,10 +43,14 @@ class Plant:
         r.u_time = t
 
     def advance(self, t: float, dt: float) -> None:
-        """Integrate every robot over [t, t + dt] with its held command (zero if timed out)."""
+        """Integrate every robot over [t, t + dt] with its held command, which stops acting
+        ``command_timeout`` after its time (zero from then on)."""
         for r in self.robots.values():
-            u = r.u if t - r.u_time <= self.command_timeout else np.zeros_like(r.u)
-            r.x = r.dynamics.step(r.x, u, dt)
+            held = min(max(r.u_time + self.command_timeout - t, 0.0), dt)
+            if held > 0.0:
+                r.x = r.dynamics.step(r.x, r.u, held)
+            if dt - held > 0.0:
+                r.x = r.dynamics.step(r.x, np.zeros_like(r.u), dt - held)
 
     def pose(self, agent: int, t: float) -> Pose:
         r = self.robots[agent]

@@ -55,7 +55,7 @@ import numpy as np
 from stlfleet.planner.scenario import Scenario
 from stlfleet.protocol.codec import DropCounter, encode
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import Clock, CmdVel, RawPose
+from stlfleet.protocol.messages import COMMAND_HOLD, Clock, CmdVel, RawPose
 from stlfleet.protocol.routing import Refusal, check
 from stlfleet.protocol.transport import Inbox, TransportOptions, ZenohBus
 from stlfleet.runtime import stop_on_signals
@@ -74,11 +74,6 @@ log = logging.getLogger("stlfleet.sim")
 
 Mode = Literal["lockstep", "realtime"]
 
-COMMAND_HOLD = 0.15
-"""Mission seconds a robot keeps a command from the step it was computed for (1.5 control
-steps at 10 Hz). The agent's safety filter checks a command over one step; an agent that
-overruns (a stall, a starved machine) must not leave its robot driving on an old plan, so the
-robot stops once this has passed without a newer command."""
 Publish = Callable[[str, bytes], None]
 
 MISSION_OVER = -1
@@ -503,8 +498,15 @@ class SimProcess:
             t_due = self._delayed[0][0] if self._delayed else math.inf
             t_event = min(t_tick, t_mocap, t_due)
             wait = start + t_event - self._clock()
-            if wait > 0 and stop.wait(wait):
-                return
+            if wait > 0:
+                # a robot acts on a command when it arrives, not at the next tick or sample
+                self._cmd_inbox.wait(min(wait, _POLL))
+                if stop.is_set():
+                    return
+                now = self._clock() - start
+                if now < t_event - _EPS:
+                    self._command_arrived(now)
+                    continue
             if t_event > self.t + _EPS:
                 self.plant.advance(self.t, t_event - self.t)
                 self.t = t_event
@@ -530,6 +532,16 @@ class SimProcess:
                 self.step = min(self.step + behind_ticks, self.steps)
             j = max(j, math.floor(now * self.mocap_rate))
             self._frame = j
+
+    def _command_arrived(self, now: float) -> None:
+        """Between events (real time): move the plant on to mission time ``now`` under the
+        commands it had, then take in what arrived, acting from ``now``."""
+        if len(self._cmd_inbox) == 0 and len(self._live_inbox) == 0:
+            return
+        if now > self.t + _EPS:
+            self.plant.advance(self.t, now - self.t)
+            self.t = now
+        self.pump()
 
     def _maybe_log(self) -> None:
         if self.t + _EPS < self._next_log:

@@ -13,6 +13,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from stlfleet.protocol.messages import COMMAND_HOLD
+
 if TYPE_CHECKING:
     from stlfleet.launcher.run import JoinInfo, Placement
     from stlfleet.planner.scenario import Scenario
@@ -438,7 +440,7 @@ def sim(
             help="Stop a robot whose last command is older than this (s of mission time from "
             "the step it was computed for; 1.5 steps at 10 Hz)."
         ),
-    ] = 0.15,
+    ] = COMMAND_HOLD,
     deployment: DeploymentOpt = None,
     fleet: FleetOpt = "stlfleet",
     connect: ConnectOpt = None,

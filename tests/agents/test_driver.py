@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from stlfleet.agents.driver import AgentDriver, AgentTiming
+from stlfleet.agents.driver import AgentDriver, AgentTiming, LeadEstimate
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.bus import MemoryBus
 from stlfleet.protocol.codec import decode
@@ -156,3 +156,18 @@ def test_the_clock_loop_waits_on_any_bus_and_ends_with_the_mission(scenario) -> 
         thread.join(10)
     cmds = [m for m in (decode(p) for _k, p in out.drain()) if isinstance(m, CmdVel)]
     assert [c.step for c in cmds] == [0, 1]
+
+
+def test_lead_is_mission_time_now_plus_the_usual_planning_time() -> None:
+    """The least-delayed tick fixes mission time on this machine; the lead adds the median of
+    the recent planning times and never exceeds Δt."""
+    lead = LeadEstimate()
+    assert lead.lead(1.0, 0.1, 50.0) == 0.0  # no tick seen yet: nothing to go by
+    for k, late in enumerate((0.004, 0.001, 0.030, 0.002)):  # taken in 1–30 ms after the tick
+        lead.clock_seen(0.1 * k, 100.0 + 0.1 * k + late)
+    for work in (0.008, 0.012, 0.010):
+        lead.worked(work)
+    # at wall 100.325 it is mission time 0.324; the step of t = 0.3 plans 24 ms in, +10 ms
+    assert lead.lead(0.3, 0.1, 100.325) == pytest.approx(0.034)
+    assert lead.lead(0.3, 0.1, 100.9) == pytest.approx(0.1)  # capped at one step
+    assert lead.lead(0.5, 0.1, 100.2) == 0.0  # a step ahead of time: no negative lead

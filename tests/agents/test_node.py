@@ -373,3 +373,55 @@ def test_a_follow_me_whose_winner_dies_goes_to_the_next_lowest_live_bid(scenario
     node.set_live(2, True, 51.0)
     node.set_live(2, False, 52.0)  # it is not taken twice
     assert not [e for e in node.take_events() if isinstance(e, TasksUpdated)]
+
+
+def _step(node: AgentNode, k: int, t: float, lead: float = 0.0) -> list:
+    node.begin_step(k, t)
+    for j in (1, 3):
+        node.receive(MValue(j, k, t, 900.0 + j, *START[f"agent{j}"][:2]))
+    return node.finish_step(k, t, lead=lead)
+
+
+def test_real_time_plans_from_the_state_predicted_to_when_the_command_acts(scenario) -> None:
+    """With a lead, the plan starts at t + lead, where the robot will be under the command it is
+    executing; the command goes out stamped with its step."""
+    node = node_at(scenario)
+    feed_poses(node, 0.0, START)
+    _step(node, 0, 0.0)
+    assert node.history.sent[-1].t_act == 0.0  # lockstep: acts at its step's time
+    u0 = (0.4, 0.2)  # say step 0's command reached the robot at 0.1, as the pose was taken
+    node.history.record(0.1, 0.0, u0)
+    feed_poses(node, 0.1, START)
+    out = _step(node, 1, 0.1, lead=0.04)
+    plan = next(m for m in out if isinstance(m, Plan))
+    cmd = next(m for m in out if isinstance(m, CmdVel))
+    assert cmd.step == 1 and plan.t0 == pytest.approx(0.14)
+    x, y, th = START["agent2"]
+    want = node.planner.dynamics.step(np.array([x, y, th]), np.array(u0), 0.04)
+    assert (plan.xs[0], plan.ys[0]) == pytest.approx(tuple(want[:2]), abs=1e-9)
+    assert plan.ys[0] > y + 0.9 * 0.04 * u0[0]  # moved north by about v·lead
+    assert node.history.sent[-1].t_act == pytest.approx(0.14)
+
+
+def test_lockstep_plans_from_the_pose_at_the_step_time(scenario) -> None:
+    node = node_at(scenario)
+    feed_poses(node, 0.0, START)
+    _step(node, 0, 0.0)
+    feed_poses(node, 0.1, START)
+    plan = next(m for m in _step(node, 1, 0.1) if isinstance(m, Plan))
+    assert plan.t0 == 0.1 and (plan.xs[0], plan.ys[0]) == START["agent2"][:2]
+
+
+def test_track_error_is_the_distance_from_the_last_plan_at_the_pose_time(scenario) -> None:
+    node = node_at(scenario)
+    feed_poses(node, 0.0, START)
+    plan0 = next(m for m in _step(node, 0, 0.0) if isinstance(m, Plan))
+    on_plan = (plan0.xs[1], plan0.ys[1], START["agent2"][2])
+    feed_poses(node, 0.1, dict(START, agent2=on_plan))
+    tel = next(m for m in _step(node, 1, 0.1) if isinstance(m, Telemetry))
+    assert tel.track_err == pytest.approx(0.0, abs=1e-9)
+    plan1 = node._own_plan
+    off = (plan1.positions[1][0] + 0.03, plan1.positions[1][1] - 0.04, on_plan[2])
+    feed_poses(node, 0.2, dict(START, agent2=off))
+    tel = next(m for m in _step(node, 2, 0.2) if isinstance(m, Telemetry))
+    assert tel.track_err == pytest.approx(0.05, abs=1e-9)

@@ -29,6 +29,7 @@ from stlfleet.protocol.codec import decode, encode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, CmdVel, RawPose
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
+from stlfleet.sim.plant import Plant
 from stlfleet.sim.process import MISSION_OVER, SimProcess, raw_pose
 from tests.support import PythonChild
 
@@ -232,6 +233,17 @@ def test_raw_pose_is_planar_with_a_yaw_quaternion() -> None:
     assert decode(encode(p), RawPose) == p
 
 
+def test_plant_stops_a_robot_at_its_command_hold_even_between_events() -> None:
+    """A command held 0.15 s from its time moves the robot 0.5 m/s × 0.15 s over a 0.3 s
+    interval, not the whole interval (nor none of it)."""
+    plant = Plant(load_scenario(SCENARIO), command_timeout=0.15)
+    plant.command(1, (0.5, 0.0), 0.0)
+    plant.advance(0.0, 0.3)
+    assert plant.pose(1, 0.3).x == pytest.approx(START[1][0] + 0.5 * 0.15)
+    plant.advance(0.3, 0.2)  # long expired: it stands
+    assert plant.pose(1, 0.5).x == pytest.approx(START[1][0] + 0.5 * 0.15)
+
+
 def test_inprocess_lockstep_integrates_commands_and_delays_samples_by_latency() -> None:
     sim, rec = inprocess_sim(u=(0.5, 0.0), steps=10, latency=0.25)
     assert sim.run(threading.Event()) == 0
@@ -396,6 +408,28 @@ def test_realtime_stops_a_robot_whose_commands_stop(
     agents.expect_clock(MISSION_OVER)
     assert sim.finish() == 0, sim.output()
     assert "SIGTERM received" in sim.output()
+
+
+@pytest.mark.network
+@pytest.mark.timeout(20)
+def test_realtime_robot_acts_on_a_command_when_it_arrives(
+    spawn: Callable[..., Child], fleet: tuple[Agents, str]
+) -> None:
+    """A command sent just after tick k moves the robot before tick k + 1, as a real robot
+    would; it does not wait for the next tick or mocap sample (10 Hz here)."""
+    agents, endpoint = fleet
+    agents.declare(1, 2, 3)
+    sim = start_sim(spawn, agents.keys, endpoint, mode="realtime")
+    agents.expect_clock(0, timeout=12.0)
+    k = agents.expect_clock(5).step
+    agents.send(1, k, (0.5, 0.0))
+    x0 = agents.pose("agent1", k)["position"][0]
+    x1 = agents.pose("agent1", k + 1)["position"][0]
+    # 0.5 m/s from its arrival (a few ms after tick k) to tick k + 1, 0.1 s later: ≈ 0.05 m
+    assert x0 == START[1][0]
+    assert 0.02 < x1 - x0 <= 0.05 + 1e-9, (x0, x1)
+    sim.proc.send_signal(signal.SIGTERM)
+    assert sim.finish() == 0, sim.output()
 
 
 @pytest.mark.network
