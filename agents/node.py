@@ -119,7 +119,7 @@ class NodeTiming:
     pose_max_age: float = 0.5
     plan_max_age: float = 1.0
     mvalue_max_age: float = 0.5
-    bid_max_wait: float = 0.5
+    bid_max_wait: float = 2.0  # the liveliness lease: a slow neighbour's bid still counts
     command_hold: float = COMMAND_HOLD  # how long the robot keeps a command (planner.latency)
 
 
