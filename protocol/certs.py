@@ -21,7 +21,13 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from stlfleet.protocol.security import MANIFEST, MANIFEST_FORMAT, SecurityError, fleet_roles
+from stlfleet.protocol.security import (
+    MANIFEST,
+    MANIFEST_FORMAT,
+    RobotKeys,
+    SecurityError,
+    fleet_roles,
+)
 
 __all__ = ["write_fleet_certs"]
 
@@ -160,16 +166,26 @@ def _check_target(directory: Path, force: bool) -> None:
 
 
 def write_fleet_certs(
-    directory: Path, fleet: str, agents: Sequence[int], *, days: int = 365, force: bool = False
+    directory: Path,
+    fleet: str,
+    agents: Sequence[int],
+    *,
+    robots: Sequence[RobotKeys] = (),
+    days: int = 365,
+    force: bool = False,
 ) -> list[Path]:
     """Write the CA, one certificate and key per role (:func:`protocol.security.fleet_roles`)
-    and the manifest into ``directory``; return the files written. SecurityError when
-    ``directory`` holds something else, or already holds certificates and not ``force``."""
+    and the manifest into ``directory``; return the files written. ``robots``: the ROS 2
+    robots' keys (a deployment file's), which add their drivers' and the bridge's roles and go
+    into the manifest for the access rules. SecurityError when ``directory`` holds something
+    else, or already holds certificates and not ``force``."""
     if not isinstance(fleet, str) or not fleet.strip() or len(fleet) > 64:
         raise SecurityError(f"fleet name must be 1..64 characters, got {fleet!r}")
     if days < 1:
         raise SecurityError(f"certificate validity must be at least 1 day, got {days}")
-    roles = fleet_roles(agents)  # validates the ids
+    roles = fleet_roles(agents, robots)  # validates the ids
+    if any(r.agent not in agents for r in robots):
+        raise SecurityError(f"robots of agents {[r.agent for r in robots]} not all in {agents}")
     directory = Path(directory)
     _check_target(directory, force)
     directory.mkdir(parents=True, exist_ok=True)
@@ -189,6 +205,7 @@ def write_fleet_certs(
         "fleet": fleet,
         "agents": sorted(set(agents)),
         "roles": list(roles),
+        **({"robots": [r.to_json() for r in robots]} if robots else {}),
         "not_after": (now + dt.timedelta(days=days)).isoformat(timespec="seconds"),
     }
     _write(directory / MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode(), 0o644)

@@ -9,15 +9,20 @@ A certificate directory (written by ``stlfleet certs``, see :mod:`protocol.certs
     <role>.pem/.key   one certificate and key per process, common name = role
 
 Roles are ``console``, ``gateway``, ``sim``, ``driver``, ``viewer``, ``launcher`` and
-``agent<i>``. Every process accepts, on its own ingress, only what the sender's role may
-publish in the fleet ``<fleet>`` (:func:`access_control`):
+``agent<i>``; a fleet with ROS 2 robots (certificates made with a deployment file) adds
+``robot<i>``, the ``stlfleet driver`` of agent *i*'s robot, and ``bridge``, the ROS 2 side
+(zenoh-bridge-ros2dds or rmw_zenoh on the robots). Every process accepts, on its own ingress,
+only what the sender's role may publish in the fleet ``<fleet>`` (:func:`access_control`):
 
 - ``console``: human commands (``<fleet>/human/command``);
 - ``agent<i>``: agent *i*'s keys (``<fleet>/agent/<i>/*``: plan, M-value, cmd_vel, …) and its
   liveliness token;
 - ``gateway``: validated poses (``<fleet>/pose/*``) and its liveliness token;
 - ``sim``: the clock and raw mocap samples; ``driver``: the clock;
-- every role: subscriptions, queries and liveliness queries on ``<fleet>/**``.
+- ``robot<i>``: the Twist key of robot *i* (its ``cmd_vel_key``); ``bridge``: the robots' pose
+  keys (``pose_key``); these keys lie outside ``<fleet>/**`` and are named in ``fleet.json``;
+- every role: subscriptions, queries and liveliness queries on ``<fleet>/**`` and on the
+  robots' keys.
 
 A role may also delete, and serve queries on, the keys it may put.
 
@@ -40,15 +45,18 @@ from typing import Any
 from stlfleet.protocol.keys import Keys
 
 __all__ = [
+    "BRIDGE_ROLE",
     "FIXED_ROLES",
     "MANIFEST",
     "MANIFEST_FORMAT",
     "SECURE_PROTOCOLS",
+    "RobotKeys",
     "SecureProfile",
     "SecurityError",
     "access_control",
     "agent_role",
     "fleet_roles",
+    "robot_role",
     "tls_settings",
 ]
 
@@ -59,7 +67,9 @@ FIXED_ROLES: tuple[str, ...] = ("console", "gateway", "sim", "driver", "viewer",
 SECURE_PROTOCOLS: tuple[str, ...] = ("tls",)
 """Endpoint protocols that carry the fleet certificates (and so the common names)."""
 
-_ROLE_RE = re.compile(r"agent(0|[1-9][0-9]{0,8})|" + "|".join(FIXED_ROLES))
+BRIDGE_ROLE = "bridge"
+"""The ROS 2 side of a fleet with ROS 2 robots: it publishes the robots' poses."""
+_ROLE_RE = re.compile(r"(agent|robot)(0|[1-9][0-9]{0,8})|" + "|".join((*FIXED_ROLES, BRIDGE_ROLE)))
 _READ = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query")
 _OWN = ("put", "delete", "declare_queryable", "reply")
 """What a role may do on the keys it owns: publish them, and answer queries on them."""
@@ -86,14 +96,45 @@ def agent_role(agent: int) -> str:
     return f"agent{agent}"
 
 
-def fleet_roles(agents: Sequence[int]) -> tuple[str, ...]:
-    """Every role of a fleet with these agent ids, fixed roles first."""
-    return (*FIXED_ROLES, *(agent_role(a) for a in sorted(set(agents))))
+def robot_role(agent: int) -> str:
+    """The role of the ``stlfleet driver`` of agent ``agent``'s ROS 2 robot: ``robot<id>``."""
+    Keys().alive_agent(agent)  # validates the id
+    return f"robot{agent}"
 
 
-def _publish_rights(keys: Keys, role: str) -> tuple[list[str], list[str]]:
+@dataclass(frozen=True)
+class RobotKeys:
+    """The Zenoh keys of one ROS 2 robot (from a deployment file): the Twist its driver puts
+    on ``cmd_vel_key`` and the pose the bridge puts on ``pose_key`` (None: poses come from
+    motion capture)."""
+
+    agent: int
+    cmd_vel_key: str
+    pose_key: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"agent": self.agent, "cmd_vel_key": self.cmd_vel_key, "pose_key": self.pose_key}
+
+    def key_exprs(self) -> list[str]:
+        return [self.cmd_vel_key, *([self.pose_key] if self.pose_key else [])]
+
+
+def fleet_roles(agents: Sequence[int], robots: Sequence[RobotKeys] = ()) -> tuple[str, ...]:
+    """Every role of a fleet with these agent ids (and ROS 2 robots), fixed roles first."""
+    extra = (*(robot_role(r.agent) for r in robots), BRIDGE_ROLE) if robots else ()
+    return (*FIXED_ROLES, *(agent_role(a) for a in sorted(set(agents))), *extra)
+
+
+def _publish_rights(
+    keys: Keys, role: str, robots: Sequence[RobotKeys] = ()
+) -> tuple[list[str], list[str]]:
     """(keys ``role`` may put, liveliness tokens it may declare) in the fleet of ``keys``."""
     f = keys.fleet
+    if role == BRIDGE_ROLE:
+        return [r.pose_key for r in robots if r.pose_key], []
+    if role.startswith("robot"):
+        i = int(role.removeprefix("robot"))
+        return [r.cmd_vel_key for r in robots if r.agent == i], []
     if role == "console":
         return [keys.human_command(), keys.stop()], []
     if role == "gateway":
@@ -110,35 +151,39 @@ def _publish_rights(keys: Keys, role: str) -> tuple[list[str], list[str]]:
     return [], []  # viewer: reads only
 
 
-def access_control(keys: Keys, roles: Sequence[str]) -> dict[str, Any]:
+def access_control(
+    keys: Keys, roles: Sequence[str], robots: Sequence[RobotKeys] = ()
+) -> dict[str, Any]:
     """The Zenoh ``access_control`` section of the fleet of ``keys`` whose members are ``roles``.
 
     Default deny. Every member may send anything to every member (egress) and subscribe /
-    query on ``<fleet>/**``; on ingress each member may put, delete, reply and declare
-    queryables (and liveliness tokens) only on its role's keys (see the module docstring).
-    Subjects are certificate common names, so the links must be TLS with mutual authentication.
+    query on ``<fleet>/**`` and the ``robots``' keys; on ingress each member may put, delete,
+    reply and declare queryables (and liveliness tokens) only on its role's keys (see the
+    module docstring). Subjects are certificate common names, so the links must be TLS with
+    mutual authentication.
     """
     roles = list(dict.fromkeys(roles))
     for role in roles:
         if not isinstance(role, str) or _ROLE_RE.fullmatch(role) is None:
             raise SecurityError(
-                f"unknown role {role!r} (expected one of {FIXED_ROLES} or agent<id>)"
+                f"unknown role {role!r} (expected one of {FIXED_ROLES}, agent<id>, robot<id> or "
+                f"{BRIDGE_ROLE})"
             )
-    everything = keys.everything()
+    everything = [keys.everything(), *dict.fromkeys(k for r in robots for k in r.key_exprs())]
     rules: list[dict[str, Any]] = [
         {
             "id": "egress",
             "messages": list(_ALL_MESSAGES),
             "flows": ["egress"],
             "permission": "allow",
-            "key_exprs": [everything],
+            "key_exprs": everything,
         },
         {
             "id": "read",
             "messages": list(_READ),
             "flows": ["ingress"],
             "permission": "allow",
-            "key_exprs": [everything],
+            "key_exprs": everything,
         },
     ]
     subjects: list[dict[str, Any]] = [{"id": "members", "cert_common_names": roles}]
@@ -146,7 +191,7 @@ def access_control(keys: Keys, roles: Sequence[str]) -> dict[str, Any]:
         {"id": "members", "rules": ["egress", "read"], "subjects": ["members"]}
     ]
     for role in roles:
-        puts, tokens = _publish_rights(keys, role)
+        puts, tokens = _publish_rights(keys, role, robots)
         ids = []
         if puts:
             ids.append(f"put-{role}")
@@ -227,7 +272,33 @@ def _read_manifest(directory: Path) -> dict[str, Any]:
         raise SecurityError(f"secure profile: {path}: 'agents' must be a list of agent ids")
     if not isinstance(data.get("fleet"), str):
         raise SecurityError(f"secure profile: {path}: 'fleet' must be a string")
+    data["robots"] = _robots(data.get("robots", []), path, agents)
     return data
+
+
+def _robot_key(value: Any, where: str, optional: bool = False) -> str | None:
+    if value is None and optional:
+        return None
+    if not isinstance(value, str) or not value or "*" in value or "$" in value:
+        raise SecurityError(f"{where}: must be a concrete Zenoh key, got {value!r}")
+    return value
+
+
+def _robots(raw: Any, path: Path, agents: Sequence[int]) -> tuple[RobotKeys, ...]:
+    """The ``robots`` of a manifest (absent in a fleet without ROS 2 robots)."""
+    if not isinstance(raw, list):
+        raise SecurityError(f"secure profile: {path}: 'robots' must be a list")
+    out: list[RobotKeys] = []
+    for i, r in enumerate(raw):
+        where = f"secure profile: {path}: robots[{i}]"
+        if not isinstance(r, dict) or not isinstance(r.get("agent"), int):
+            raise SecurityError(f"{where}: needs an integer 'agent'")
+        if r["agent"] not in agents or any(o.agent == r["agent"] for o in out):
+            raise SecurityError(f"{where}.agent: {r['agent']} is not one agent of 'agents'")
+        cmd = _robot_key(r.get("cmd_vel_key"), f"{where}.cmd_vel_key")
+        pose = _robot_key(r.get("pose_key"), f"{where}.pose_key", optional=True)
+        out.append(RobotKeys(r["agent"], str(cmd), pose))
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -241,6 +312,7 @@ class SecureProfile:
     prefix: str = "stlfleet"
     fleet_name: str = ""
     agents: tuple[int, ...] = ()
+    robots: tuple[RobotKeys, ...] = ()
 
     @classmethod
     def load(cls, directory: Path | str, role: str, prefix: str = "stlfleet") -> SecureProfile:
@@ -250,12 +322,14 @@ class SecureProfile:
         Keys(prefix)  # validates the prefix
         data = _read_manifest(directory)
         agents = tuple(sorted(set(data["agents"])))
-        if role not in fleet_roles(agents):
+        robots = data["robots"]
+        if role not in fleet_roles(agents, robots):
             raise SecurityError(
                 f"secure profile: {directory} has no certificate for {role!r} (it has "
-                f"{', '.join(fleet_roles(agents))}); regenerate it with `stlfleet certs`"
+                f"{', '.join(fleet_roles(agents, robots))}); regenerate it with `stlfleet certs`"
+                + ("" if robots or not role.startswith("robot") else " --deployment FILE")
             )
-        profile = cls(directory, role, prefix, data["fleet"], agents)
+        profile = cls(directory, role, prefix, data["fleet"], agents, robots)
         for path in (profile.ca, profile.certificate, profile.key):
             if not path.is_file():
                 raise SecurityError(f"secure profile: {path} is missing")
@@ -275,7 +349,7 @@ class SecureProfile:
 
     def roles(self) -> tuple[str, ...]:
         """Every role with a certificate in the directory."""
-        return fleet_roles(self.agents)
+        return fleet_roles(self.agents, self.robots)
 
     def zenoh_settings(self) -> dict[str, Any]:
         """Zenoh config sections (``/``-separated key → value): links of TLS only (Zenoh then
@@ -284,5 +358,5 @@ class SecureProfile:
         return {
             "transport/link/protocols": list(SECURE_PROTOCOLS),
             "transport/link/tls": tls_settings(self.ca, self.certificate, self.key),
-            "access_control": access_control(Keys(self.prefix), self.roles()),
+            "access_control": access_control(Keys(self.prefix), self.roles(), self.robots),
         }

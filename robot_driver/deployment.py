@@ -30,6 +30,7 @@ from pathlib import Path
 
 from stlfleet.planner.scenario import Scenario, ScenarioError, _Table
 from stlfleet.protocol.messages import COMMAND_HOLD
+from stlfleet.protocol.security import RobotKeys
 from stlfleet.robot_driver.cdr import POSE_STAMPED, POSE_TYPES
 
 __all__ = [
@@ -87,6 +88,10 @@ class Deployment:
     def by_driver(self, kind: str) -> tuple[RobotConfig, ...]:
         """The robots driven by ``kind``."""
         return tuple(r for r in self.robots if r.driver == kind)
+
+    def robot_keys(self) -> tuple[RobotKeys, ...]:
+        """The Zenoh keys of the ROS 2 robots, for the secure profile's access rules."""
+        return tuple(RobotKeys(r.agent, r.cmd_vel_key, r.pose_key) for r in self.by_driver("ros2"))
 
 
 def _key(t: _Table, name: str, default: str | None) -> str | None:

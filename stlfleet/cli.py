@@ -498,6 +498,7 @@ def driver(
     no_multicast: NoMulticastOpt = False,
     zenoh_config: ZenohConfigOpt = None,
     lease_ms: LeaseOpt = 2000,
+    secure: SecureOpt = None,
 ) -> None:
     """Drive one ROS 2 robot from its agent's commands (geometry_msgs/msg/Twist CDR).
 
@@ -510,7 +511,9 @@ def driver(
 
     sc = _load(scenario)
     dep = _deployment(deployment, sc) if deployment else all_ros2(sc)
-    transport = _transport(connect, listen, no_multicast, zenoh_config, lease_ms)
+    transport = _transport(
+        connect, listen, no_multicast, zenoh_config, lease_ms, secure, f"robot{id}", fleet
+    )
     try:
         code = driver_main(sc, id, dep, kind=kind, fleet=fleet, transport=transport)
     except (ValueError, KeyError) as exc:
@@ -908,12 +911,7 @@ def run(
         _check_fleet(fleet)
     sc = _load(scenario)
     if secure is not None:
-        if deployment is not None:
-            # a ROS 2 bridge is a peer outside the fleet's CA, and robot keys lie outside the
-            # fleet's access rules: the two do not combine yet
-            console.print("[red]--secure and --deployment cannot be combined yet[/red]")
-            raise typer.Exit(2)
-        _check_secure_dir(secure, sc)
+        _check_secure_dir(secure, sc, _deployment(deployment, sc) if deployment else None)
     if deployment is not None and _deployment(deployment, sc).by_driver("ros2") and not realtime:
         console.print("[red]robots on the ros2 driver (--deployment) need --realtime[/red]")
         raise typer.Exit(2)
@@ -961,13 +959,23 @@ def run(
         raise typer.Exit(1)
 
 
-def _check_secure_dir(directory: Path, sc: Scenario) -> None:
-    """Exit 2 unless ``directory`` has a certificate for every process of a run of ``sc``."""
+def _check_secure_dir(directory: Path, sc: Scenario, deployment: Deployment | None) -> None:
+    """Exit 2 unless ``directory`` has a certificate for every process of a run of ``sc`` (and
+    of ``deployment``'s ROS 2 drivers, with the same robot keys in its access rules)."""
     from stlfleet.protocol.security import FIXED_ROLES, SecureProfile, SecurityError, agent_role
 
+    robots = deployment.robot_keys() if deployment is not None else ()
     try:
-        for role in (*FIXED_ROLES, *(agent_role(a.id) for a in sc.agents)):
-            SecureProfile.load(directory, role)
+        roles = (*FIXED_ROLES, *(agent_role(a.id) for a in sc.agents))
+        profile = None
+        for role in (*roles, *(f"robot{r.agent}" for r in robots)):
+            profile = SecureProfile.load(directory, role)
+        if profile is not None and robots and set(robots) != set(profile.robots):
+            raise SecurityError(
+                f"secure profile: {directory} was made for other robot keys than the "
+                f"deployment's ({', '.join(k for r in robots for k in r.key_exprs())}); "
+                f"regenerate it with `stlfleet certs ... --deployment`"
+            )
     except SecurityError as exc:
         console.print(f"[red]network option error[/red] {exc}")
         raise typer.Exit(2) from exc
@@ -994,6 +1002,14 @@ def certs(
             metavar="SCENARIO",
         ),
     ] = None,
+    deployment: Annotated[
+        Path | None,
+        typer.Option(
+            help="Deployment TOML of the scenario (needs --scenario): adds robot<id> for each "
+            "ROS 2 robot's driver and bridge for the ROS 2 side, and lets them use the robots' "
+            "keys (cmd_vel_key, pose_key)."
+        ),
+    ] = None,
     days: Annotated[int, typer.Option(help="Validity of every certificate (days).")] = 365,
     force: Annotated[
         bool, typer.Option("--force", help="Replace the certificates DIR already holds.")
@@ -1003,8 +1019,10 @@ def certs(
 
     Writes ca.pem, ca.key, ROLE.pem and ROLE.key for console, gateway, sim, driver, viewer,
     launcher and agent<id> (the common name is the role the access rules check), and fleet.json.
-    Keys are readable by their owner only. Give each machine fleet.json, ca.pem and the
-    ROLE.pem/ROLE.key of the processes it runs; keep ca.key off the robots."""
+    With --deployment also robot<id> (`stlfleet driver --id ID`) and bridge (the ROS 2 side,
+    e.g. zenoh-bridge-ros2dds). Keys are readable by their owner only. Give each machine
+    fleet.json, ca.pem and the ROLE.pem/ROLE.key of the processes it runs; keep ca.key off the
+    robots."""
     from stlfleet.protocol.certs import write_fleet_certs
     from stlfleet.protocol.security import SecurityError
 
@@ -1014,17 +1032,22 @@ def certs(
     if agents is not None and agents < 1:
         console.print(f"[red]--agents must be at least 1, got {agents}[/red]")
         raise typer.Exit(2)
-    ids = (
-        list(range(1, agents + 1)) if agents is not None else [a.id for a in _load(scenario).agents]
-    )
+    if deployment is not None and scenario is None:
+        console.print("[red]--deployment needs --scenario (the deployment is of a scenario)[/red]")
+        raise typer.Exit(2)
+    sc = _load(scenario) if scenario is not None else None
+    ids = list(range(1, agents + 1)) if sc is None else [a.id for a in sc.agents]
+    robots = _deployment(deployment, sc).robot_keys() if deployment and sc else ()
     try:
-        written = write_fleet_certs(directory, fleet, ids, days=days, force=force)
+        written = write_fleet_certs(directory, fleet, ids, robots=robots, days=days, force=force)
     except (SecurityError, OSError) as exc:
         console.print(f"[red]certs error[/red] {exc}")
         raise typer.Exit(2) from exc
     console.print(
         f"wrote {len(written)} files to {directory}/: CA and certificates of fleet {fleet!r} "
-        f"for agents {', '.join(map(str, ids))}; use them with --secure {directory}"
+        f"for agents {', '.join(map(str, ids))}"
+        + (f" and ROS 2 robots {', '.join(str(r.agent) for r in robots)}" if robots else "")
+        + f"; use them with --secure {directory}"
     )
 
 

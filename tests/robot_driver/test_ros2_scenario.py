@@ -1,7 +1,9 @@
 """The vineyard with the ROS 2 driver in the loop: ``stlfleet run --realtime --deployment``
 puts one ``stlfleet driver --kind ros2`` process between each agent and its robot, and the
 simulator moves each robot by the ``geometry_msgs/msg/Twist`` CDR on that robot's key — the
-chain a real robot behind zenoh-bridge-ros2dds sees. Everything else is the usual fleet.
+chain a real robot behind zenoh-bridge-ros2dds sees. Everything else is the usual fleet, under
+the secure profile with certificates made for the deployment (each driver joins as robot<id>,
+the only role that may put its robot's Twist).
 Judged from the trajectories and the scenario file: a short run (32 s) covers the first task
 window of every agent."""
 
@@ -31,10 +33,17 @@ def test_vineyard_through_ros2_drivers(tmp_path: Path) -> None:
     text = (REPO / "deployments" / "vineyard-ros2.toml").read_text()
     # robot 3 on a key of another form (as rmw_zenoh or a namespace would give)
     dep.write_text(text.replace('"robot3/cmd_vel"', '"site/robot3/cmd_vel"'))
-    out = tmp_path / "run"
+    out, certs = tmp_path / "run", tmp_path / "certs"
+    made = subprocess.run(
+        [sys.executable, "-m", "stlfleet", "certs", str(certs), "--fleet", "vineyard",
+         "--scenario", str(VINEYARD), "--deployment", str(dep)],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr
     r = subprocess.run(
         [sys.executable, "-m", "stlfleet", "run", str(VINEYARD), "--realtime", "--steps",
-         str(STEPS), "--deployment", str(dep), "--out", str(out), "-q", "--no-record"],
+         str(STEPS), "--deployment", str(dep), "--secure", str(certs), "--out", str(out), "-q",
+         "--no-record"],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert r.returncode in (0, 1), r.stderr[-3000:]  # 1: later windows are still open

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from stlfleet.protocol.certs import write_fleet_certs
-from stlfleet.protocol.security import SecureProfile
+from stlfleet.protocol.security import RobotKeys, SecureProfile
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
 from tests.support import PythonChild, free_port
 
@@ -25,6 +25,7 @@ import sys, threading, time
 from stlfleet.protocol.security import SecureProfile
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
 certs, role, port = sys.argv[1], sys.argv[2], sys.argv[3]
+exprs = sys.argv[4].split(",") if len(sys.argv) > 4 else ["fl/**"]
 opts = TransportOptions(listen=(f"tls/127.0.0.1:{port}",), multicast_scouting=False,
                         secure=SecureProfile.load(certs, role, "fl"))
 lock = threading.Lock()
@@ -32,7 +33,8 @@ def say(*words):
     with lock:  # callbacks run on several Zenoh threads
         print(*words, flush=True)
 with ZenohBus(opts) as bus:
-    bus.subscribe("fl/**", lambda k, b: say("GOT", k, b.decode(errors="replace")))
+    for expr in exprs:
+        bus.subscribe(expr, lambda k, b: say("GOT", k, b.decode(errors="replace")))
     bus.watch_liveliness("fl/alive/**", lambda k, a: say("TOKEN", k, a))
     print("READY", flush=True)
     time.sleep(60)
@@ -44,6 +46,8 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.mktemp("acl")
     write_fleet_certs(base / "fleet", "vineyard", [1, 2])
     write_fleet_certs(base / "other", "stranger", [1, 2])  # same roles, another CA
+    robots = [RobotKeys(1, "robot1/cmd_vel", "robot1/pose"), RobotKeys(2, "site/r2/cmd_vel")]
+    write_fleet_certs(base / "ros", "vineyard", [1, 2], robots=robots)
     return base
 
 
@@ -204,3 +208,35 @@ def test_only_agent_i_answers_on_agent_is_ledger(certs: Path) -> None:
         time.sleep(0.5)  # the forged reply had every chance
         replies = set(got)
     assert replies == {(f"{FLEET}/agent/1/ledger", b"one"), (f"{FLEET}/agent/2/ledger", b"two")}
+
+
+def test_only_robot_is_driver_puts_its_twist_and_only_the_bridge_its_pose(
+    spawn: Callable[..., PythonChild], certs: Path
+) -> None:
+    """ROS 2 robots' keys lie outside the fleet prefix; the access rules name them: robot 1's
+    driver (role robot1) alone may put robot 1's Twist, the bridge alone the robots' poses."""
+    port = free_port()
+    robot = spawn(RECEIVER, str(certs / "ros"), "sim", str(port), "robot1/cmd_vel,robot1/pose")
+    robot.expect("READY", timeout=30)
+    eps = [f"tls/127.0.0.1:{port}"]
+    members = {r: _member(certs / "ros", r, eps) for r in ("robot1", "robot2", "agent1", "bridge")}
+    try:
+        for bus in members.values():
+            assert bus.wait_for_peers(1, timeout=10), bus.peers()
+        time.sleep(0.3)
+        for role, bus in members.items():
+            if role != "robot1":
+                bus.publish_bytes("robot1/cmd_vel", role.encode())
+            if role != "bridge":
+                bus.publish_bytes("robot1/pose", role.encode())
+        members["robot1"].publish_bytes("robot1/cmd_vel", b"driver")
+        members["bridge"].publish_bytes("robot1/pose", b"bridge")
+        robot.expect("GOT robot1/cmd_vel driver", timeout=10)
+        robot.expect("GOT robot1/pose bridge", timeout=10)
+        time.sleep(0.5)
+    finally:
+        for bus in members.values():
+            bus.close()
+    robot.close()
+    got = [line for line in robot.output().splitlines() if line.startswith("GOT")]
+    assert sorted(set(got)) == ["GOT robot1/cmd_vel driver", "GOT robot1/pose bridge"], got

@@ -16,8 +16,15 @@ from stlfleet.launcher.run import plan_children
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.certs import write_fleet_certs
 from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.security import SecureProfile, SecurityError, access_control, fleet_roles
+from stlfleet.protocol.security import (
+    RobotKeys,
+    SecureProfile,
+    SecurityError,
+    access_control,
+    fleet_roles,
+)
 from stlfleet.protocol.transport import TransportOptions
+from tests.support import REPO
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
@@ -152,3 +159,52 @@ def test_cli_certs_and_secure_errors(tmp_path: Path, certs: Path) -> None:
         "--connect", "tcp/127.0.0.1:9",
     )  # fmt: skip
     assert r.returncode == 2 and "is not tls" in r.stderr, r.stderr
+
+
+def test_ros2_robots_add_their_drivers_and_the_bridge_with_their_keys(tmp_path: Path) -> None:
+    robots = [RobotKeys(1, "robot1/cmd_vel", "robot1/pose"), RobotKeys(3, "site/r3/cmd_vel")]
+    acl = access_control(Keys("fl"), fleet_roles([1, 3], robots), robots)
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["put-robot1"]["key_exprs"] == ["robot1/cmd_vel"]
+    assert rules["put-robot3"]["key_exprs"] == ["site/r3/cmd_vel"]
+    assert rules["put-bridge"]["key_exprs"] == ["robot1/pose"]
+    for rule in ("read", "egress"):  # everyone may read them and send on them
+        assert rules[rule]["key_exprs"] == [
+            "fl/**",
+            "robot1/cmd_vel",
+            "robot1/pose",
+            "site/r3/cmd_vel",
+        ]
+    d = tmp_path / "ros"
+    write_fleet_certs(d, "vineyard", [1, 3], robots=robots)
+    p = SecureProfile.load(d, "robot3", "fl")
+    assert p.robots == tuple(robots) and p.roles()[-3:] == ("robot1", "robot3", "bridge")
+    with pytest.raises(SecurityError, match=r"no certificate for 'robot2'"):
+        SecureProfile.load(d, "robot2")
+    manifest = json.loads((d / "fleet.json").read_text())
+    manifest["robots"][1]["cmd_vel_key"] = "robot/*/cmd_vel"
+    (d / "fleet.json").write_text(json.dumps(manifest))
+    with pytest.raises(SecurityError, match=r"robots\[1\]\.cmd_vel_key: must be a concrete"):
+        SecureProfile.load(d, "robot3")
+
+
+def test_a_secure_run_with_ros2_robots_needs_certificates_made_for_its_deployment(
+    tmp_path: Path, certs: Path
+) -> None:
+    dep = str(REPO / "deployments" / "vineyard-ros2.toml")
+    run = ("run", "vineyard", "--realtime", "--steps", "5", "--deployment", dep, "--secure")
+    r = _stlfleet(*run, str(certs), "--out", str(tmp_path / "r"))
+    assert r.returncode == 2 and "no certificate for 'robot1'" in r.stderr, r.stderr
+    other = tmp_path / "other"  # certificates for a deployment with other keys
+    (tmp_path / "other.toml").write_text(
+        Path(dep).read_text().replace('"robot2/cmd_vel"', '"site/robot2/cmd_vel"')
+    )
+    made = _stlfleet(
+        "certs", str(other), "--fleet", "v", "-s", "vineyard", "--deployment",
+        str(tmp_path / "other.toml"),
+    )  # fmt: skip
+    assert made.returncode == 0 and "ROS 2 robots 1, 2, 3" in made.stderr
+    r = _stlfleet(*run, str(other), "--out", str(tmp_path / "r"))
+    assert r.returncode == 2 and "made for other robot keys" in r.stderr, r.stderr
+    r = _stlfleet("certs", str(tmp_path / "x"), "--fleet", "v", "-n", "3", "--deployment", dep)
+    assert r.returncode == 2 and "--deployment needs --scenario" in r.stderr, r.stderr
