@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import logging
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -308,35 +312,80 @@ SecureOpt = Annotated[
 ]
 
 
-def _transport(
-    connect: list[str] | None,
-    listen: list[str] | None,
-    no_multicast: bool,
-    zenoh_config: Path | None,
-    lease_ms: int,
-    secure: Path | None = None,
-    role: str = "",
-    fleet: str = "stlfleet",
-    mode: str = "peer",
-) -> TransportOptions:
-    """The shared transport flags as the options every process takes; exit 2 on a bad one.
-    With ``secure`` the process joins as ``role`` (its certificate's common name)."""
-    from stlfleet.protocol.security import SecureProfile
-    from stlfleet.protocol.transport import TransportOptions
+@dataclass(frozen=True)
+class Network:
+    """The network options every process command shares (added by :func:`network_options`)."""
 
-    try:
-        return TransportOptions(
-            connect=tuple(connect or ()),
-            listen=tuple(listen or ()),
-            config_file=str(zenoh_config) if zenoh_config else None,
-            multicast_scouting=not no_multicast,
-            lease_ms=lease_ms,
-            mode=mode,
-            secure=SecureProfile.load(secure, role, fleet) if secure else None,
-        )
-    except ValueError as exc:
-        console.print(f"[red]network option error[/red] {exc}")
-        raise typer.Exit(2) from exc
+    fleet: str = "stlfleet"
+    connect: list[str] | None = None
+    listen: list[str] | None = None
+    no_multicast: bool = False
+    zenoh_config: Path | None = None
+    lease_ms: int = 2000
+    secure: Path | None = None
+
+    def transport(self, role: str, mode: str = "peer") -> TransportOptions:
+        """The options as the transport takes them; exit 2 on a bad one. With ``secure`` the
+        process joins as ``role`` (its certificate's common name)."""
+        from stlfleet.protocol.security import SecureProfile
+        from stlfleet.protocol.transport import TransportOptions
+
+        try:
+            return TransportOptions(
+                connect=tuple(self.connect or ()),
+                listen=tuple(self.listen or ()),
+                config_file=str(self.zenoh_config) if self.zenoh_config else None,
+                multicast_scouting=not self.no_multicast,
+                lease_ms=self.lease_ms,
+                mode=mode,
+                secure=SecureProfile.load(self.secure, role, self.fleet) if self.secure else None,
+            )
+        except ValueError as exc:
+            console.print(f"[red]network option error[/red] {exc}")
+            raise typer.Exit(2) from exc
+
+
+_NETWORK_OPTIONS = (
+    ("fleet", FleetOpt),
+    ("connect", ConnectOpt),
+    ("listen", ListenOpt),
+    ("no_multicast", NoMulticastOpt),
+    ("zenoh_config", ZenohConfigOpt),
+    ("lease_ms", LeaseOpt),
+    ("secure", SecureOpt),
+)
+
+
+def network_options(command: Callable[..., None]) -> Callable[..., None]:
+    """Give a process command the shared network options (--fleet, --connect, --listen,
+    --no-multicast, --zenoh-config, --lease-ms, --secure) in place of its ``net`` parameter,
+    which then receives them as one :class:`Network`."""
+    sig = inspect.signature(command, eval_str=True)
+    defaults = Network()
+    params: list[inspect.Parameter] = []
+    for p in sig.parameters.values():
+        if p.name != "net":
+            params.append(p.replace(kind=inspect.Parameter.KEYWORD_ONLY))
+            continue
+        for name, annotation in _NETWORK_OPTIONS:
+            params.append(
+                inspect.Parameter(
+                    name,
+                    inspect.Parameter.KEYWORD_ONLY,
+                    default=getattr(defaults, name),
+                    annotation=annotation,
+                )
+            )
+
+    @functools.wraps(command)
+    def wrapper(**kwargs: Any) -> None:
+        net = Network(**{name: kwargs.pop(name) for name, _ in _NETWORK_OPTIONS})
+        command(net=net, **kwargs)
+
+    wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+    wrapper.__annotations__ = {p.name: p.annotation for p in params} | {"return": None}
+    del wrapper.__wrapped__  # typer reads the signature above, not the command's own
+    return wrapper
 
 
 DeploymentOpt = Annotated[
@@ -364,16 +413,11 @@ ScenarioOpt = Annotated[
 
 
 @app.command()
+@network_options
 def agent(
     id: Annotated[int, typer.Option("--id", help="Agent id in the scenario.")],
     scenario: ScenarioOpt,
-    fleet: FleetOpt = "stlfleet",
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    no_multicast: NoMulticastOpt = False,
-    zenoh_config: ZenohConfigOpt = None,
-    lease_ms: LeaseOpt = 2000,
-    secure: SecureOpt = None,
+    net: Network = Network(),
     zenoh_mode: ZenohModeOpt = "peer",
 ) -> None:
     """Run one robot: presence token, M-value and plan exchange with its neighbours, NMPC, cmd_vel.
@@ -388,23 +432,14 @@ def agent(
         agent_main(
             sc,
             id,
-            _transport(
-                connect,
-                listen,
-                no_multicast,
-                zenoh_config,
-                lease_ms,
-                secure,
-                f"agent{id}",
-                fleet,
-                zenoh_mode,
-            ),
-            fleet=fleet,
+            net.transport(f"agent{id}", zenoh_mode),
+            fleet=net.fleet,
         )
     )
 
 
 @app.command()
+@network_options
 def sim(
     scenario: ScenarioOpt,
     mode: Annotated[
@@ -442,13 +477,7 @@ def sim(
         ),
     ] = COMMAND_HOLD,
     deployment: DeploymentOpt = None,
-    fleet: FleetOpt = "stlfleet",
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    no_multicast: NoMulticastOpt = False,
-    zenoh_config: ZenohConfigOpt = None,
-    lease_ms: LeaseOpt = 2000,
-    secure: SecureOpt = None,
+    net: Network = Network(),
 ) -> None:
     """Emulate the robots (eq. 37) and the human: integrate cmd_vel, publish mocap poses, clock."""
     from stlfleet.sim.process import sim_main
@@ -464,10 +493,8 @@ def sim(
     raise typer.Exit(
         sim_main(
             sc,
-            fleet=fleet,
-            transport=_transport(
-                connect, listen, no_multicast, zenoh_config, lease_ms, secure, "sim", fleet
-            ),
+            fleet=net.fleet,
+            transport=net.transport("sim"),
             mode=mode,
             steps=steps,
             mocap_rate=mocap_rate,
@@ -485,6 +512,7 @@ def sim(
 
 
 @app.command()
+@network_options
 def driver(
     id: Annotated[int, typer.Option("--id", help="Agent id of the robot in the scenario.")],
     scenario: ScenarioOpt,
@@ -492,13 +520,7 @@ def driver(
         str, typer.Option(help="ros2: geometry_msgs/msg/Twist CDR on the robot's Zenoh key.")
     ] = "ros2",
     deployment: DeploymentOpt = None,
-    fleet: FleetOpt = "stlfleet",
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    no_multicast: NoMulticastOpt = False,
-    zenoh_config: ZenohConfigOpt = None,
-    lease_ms: LeaseOpt = 2000,
-    secure: SecureOpt = None,
+    net: Network = Network(),
 ) -> None:
     """Drive one ROS 2 robot from its agent's commands (geometry_msgs/msg/Twist CDR).
 
@@ -511,11 +533,9 @@ def driver(
 
     sc = _load(scenario)
     dep = _deployment(deployment, sc) if deployment else all_ros2(sc)
-    transport = _transport(
-        connect, listen, no_multicast, zenoh_config, lease_ms, secure, f"robot{id}", fleet
-    )
+    transport = net.transport(f"robot{id}")
     try:
-        code = driver_main(sc, id, dep, kind=kind, fleet=fleet, transport=transport)
+        code = driver_main(sc, id, dep, kind=kind, fleet=net.fleet, transport=transport)
     except (ValueError, KeyError) as exc:
         console.print(f"[red]driver error[/red] {exc}")
         raise typer.Exit(2) from exc
@@ -523,6 +543,7 @@ def driver(
 
 
 @app.command()
+@network_options
 def gateway(
     scenario: ScenarioOpt,
     source: Annotated[
@@ -566,13 +587,7 @@ def gateway(
             "--fault", help="Spoil the feed on purpose: BODY:dropout|nan|jump|frozen:START:END."
         ),
     ] = None,
-    fleet: FleetOpt = "stlfleet",
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    no_multicast: NoMulticastOpt = False,
-    zenoh_config: ZenohConfigOpt = None,
-    lease_ms: LeaseOpt = 2000,
-    secure: SecureOpt = None,
+    net: Network = Network(),
 ) -> None:
     """Feed validated poses to the fleet: the only way poses reach agents.
 
@@ -585,9 +600,7 @@ def gateway(
     from stlfleet.mocap_gateway.ros2 import PoseTopic
 
     sc = _load(scenario)
-    transport = _transport(
-        connect, listen, no_multicast, zenoh_config, lease_ms, secure, "gateway", fleet
-    )
+    transport = net.transport("gateway")
     robots = _deployment(deployment, sc).robots if deployment else ()
     poses = tuple(
         PoseTopic(r.pose_key, f"agent{r.agent}", r.pose_type) for r in robots if r.pose_key
@@ -596,7 +609,7 @@ def gateway(
         code = gateway_main(
             sc,
             source,
-            fleet=fleet,
+            fleet=net.fleet,
             transport=transport,
             feed_options=FeedOptions(
                 qtm_host=qtm_host,
@@ -624,6 +637,7 @@ def gateway(
 
 
 @app.command()
+@network_options
 def view(
     scenario: ScenarioOpt,
     spawn: Annotated[bool, typer.Option("--spawn", help="Open a native Rerun viewer.")] = False,
@@ -635,13 +649,7 @@ def view(
         Path | None, typer.Option("--save", help="Write the stream to FILE.rrd.")
     ] = None,
     grpc_port: Annotated[int, typer.Option(help="gRPC port of --serve.")] = 9876,
-    fleet: FleetOpt = "stlfleet",
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    no_multicast: NoMulticastOpt = False,
-    zenoh_config: ZenohConfigOpt = None,
-    lease_ms: LeaseOpt = 2000,
-    secure: SecureOpt = None,
+    net: Network = Network(),
 ) -> None:
     """Watch the fleet in Rerun: map, robots, plans, tunnels, CBFs (Fig. 4), M-values, slacks,
     solve times, commands and allocations, on mission and wall-clock timelines."""
@@ -651,10 +659,8 @@ def view(
     raise typer.Exit(
         view_main(
             sc,
-            fleet=fleet,
-            transport=_transport(
-                connect, listen, no_multicast, zenoh_config, lease_ms, secure, "viewer", fleet
-            ),
+            fleet=net.fleet,
+            transport=net.transport("viewer"),
             spawn=spawn,
             serve=serve,
             save=str(save) if save else None,
@@ -664,6 +670,7 @@ def view(
 
 
 @app.command(name="console")
+@network_options
 def console_cmd(
     scenario: ScenarioOpt,
     script: Annotated[
@@ -688,13 +695,7 @@ def console_cmd(
             "(default: the scenario's duration; inf: open-ended)."
         ),
     ] = None,
-    fleet: FleetOpt = "stlfleet",
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    no_multicast: NoMulticastOpt = False,
-    zenoh_config: ZenohConfigOpt = None,
-    lease_ms: LeaseOpt = 2000,
-    secure: SecureOpt = None,
+    net: Network = Network(),
 ) -> None:
     """Steer the fleet with text commands ("agent 1 and 2 go to my position now").
 
@@ -710,9 +711,7 @@ def console_cmd(
     from stlfleet.runtime import stop_on_signals
 
     sc = _load(scenario)
-    transport = _transport(
-        connect, listen, no_multicast, zenoh_config, lease_ms, secure, "console", fleet
-    )
+    transport = net.transport("console")
     if script is not None and from_scenario:
         console.print("[red]give at most one of --script FILE or --from-scenario[/red]")
         raise typer.Exit(2)
@@ -722,7 +721,7 @@ def console_cmd(
         try:
             code = console_main(
                 sc,
-                fleet=fleet,
+                fleet=net.fleet,
                 transport=transport,
                 stdin_mode=stdin,
                 ack_timeout=ack_timeout,
@@ -742,11 +741,12 @@ def console_cmd(
         raise typer.Exit(2) from exc
     stop = threading.Event()
     with stop_on_signals(stop, name="console"), ZenohBus(transport) as bus:
-        code = run_script(cmds, bus, Keys(fleet), stop)
+        code = run_script(cmds, bus, Keys(net.fleet), stop)
     raise typer.Exit(code)
 
 
 @app.command()
+@network_options
 def stop(
     resume: Annotated[
         bool, typer.Option("--resume", help="Let the robots go on after a stop.")
@@ -754,13 +754,7 @@ def stop(
     wait: Annotated[
         float, typer.Option(help="Wait this long (s) for the agents, and for them to obey.")
     ] = 5.0,
-    fleet: FleetOpt = "stlfleet",
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    no_multicast: NoMulticastOpt = False,
-    zenoh_config: ZenohConfigOpt = None,
-    lease_ms: LeaseOpt = 2000,
-    secure: SecureOpt = None,
+    net: Network = Network(),
 ) -> None:
     """Stop every robot of a running fleet now (zero command, plans held), or --resume.
 
@@ -770,15 +764,14 @@ def stop(
     """
     from stlfleet.human_console.stop import stop_main
 
-    transport = _transport(
-        connect, listen, no_multicast, zenoh_config, lease_ms, secure, "console", fleet
-    )
+    transport = net.transport("console")
     raise typer.Exit(
-        stop_main(fleet=fleet, transport=transport, resume=resume, wait=wait, out=typer.echo)
+        stop_main(fleet=net.fleet, transport=transport, resume=resume, wait=wait, out=typer.echo)
     )
 
 
 @app.command()
+@network_options
 def clock(
     scenario: ScenarioOpt,
     steps: Annotated[
@@ -790,13 +783,7 @@ def clock(
     wait_agents: Annotated[
         float, typer.Option(help="Wait this long (s) for every scenario agent before step 0.")
     ] = 30.0,
-    fleet: FleetOpt = "stlfleet",
-    connect: ConnectOpt = None,
-    listen: ListenOpt = None,
-    no_multicast: NoMulticastOpt = False,
-    zenoh_config: ZenohConfigOpt = None,
-    lease_ms: LeaseOpt = 2000,
-    secure: SecureOpt = None,
+    net: Network = Network(),
 ) -> None:
     """Publish the fleet clock in real time (<fleet>/clock) when no simulator runs: real robots.
 
@@ -813,10 +800,8 @@ def clock(
     raise typer.Exit(
         clock_main(
             sc,
-            fleet=fleet,
-            transport=_transport(
-                connect, listen, no_multicast, zenoh_config, lease_ms, secure, "driver", fleet
-            ),
+            fleet=net.fleet,
+            transport=net.transport("driver"),
             steps=steps,
             open_ended=open_ended,
             wait_agents=wait_agents,
