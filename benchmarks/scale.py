@@ -14,10 +14,16 @@ mission (the first solves and the first builds of each problem size fall in the 
 The centralized planner (one joint P3, in one process) solves ``--central-steps`` steps of the
 same scenario for as long as a step stays under ``--central-limit`` seconds.
 
+``--network loopback,netns`` runs each N on both networks: ``netns`` puts every agent in a
+Linux network namespace of its own, joined to the simulator's by a veth pair and a bridge (the
+benchmark creates and removes them; root), so the exchange crosses a real network stack;
+``exchange_ms`` p99 then measures the protocol's overhead from the clock to the NMPC start.
+
 Prints a table, writes JSON with one entry per N and plots time against N (PNG).
 
     python benchmarks/scale.py [--agents 3,6,10,16,32] [--steps 250] [--warmup 5] [--seed 0]
-        [--json benchmarks/results/scale.json] [--png benchmarks/results/scale.png]
+        [--network loopback[,netns]] [--json benchmarks/results/scale.json]
+        [--png benchmarks/results/scale.png]
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -80,12 +88,36 @@ def deadline_misses(
     return missed, last - start + 1
 
 
-def run_distributed(path: Path, out: Path, steps: int, n: int, warmup: float) -> dict[str, Any]:
+def run_in_namespaces(path: Path, out: Path, steps: int, n: int) -> dict[str, Any]:
+    """``stlfleet run --realtime`` with the launcher, sim, gateway and console in a hub
+    namespace and every agent in a namespace of its own; the run's summary."""
+    sys.path.insert(0, str(ROOT))
+    from tests.faults.netns import SUBNET, hosts, why_no_namespaces
+
+    why = why_no_namespaces()
+    if why:
+        raise SystemExit(f"--network netns: {why}")
+    sc = load_scenario(path)
+    with hosts(tuple(a.id for a in sc.agents)) as h:
+        cmd = ["ip", "netns", "exec", h.hub, sys.executable, "-m", "stlfleet", "run", str(path)]
+        cmd += ["--realtime", "--steps", str(steps), "--out", str(out), "-q", "--no-record"]
+        cmd += ["--hub-ip", f"{SUBNET}.1", *h.places()]
+        subprocess.run(cmd, cwd=ROOT, capture_output=True, timeout=600 + 20 * n)
+    summary = out / "summary.json"
+    return json.loads(summary.read_text()) if summary.exists() else {"failure": "no summary"}
+
+
+def run_distributed(
+    path: Path, out: Path, steps: int, n: int, warmup: float, network: str = "loopback"
+) -> dict[str, Any]:
     sc = load_scenario(path)
     t0 = time.perf_counter()
-    summary = run_fleet(
-        path, sc, out, realtime=True, steps=steps, record=False, startup_timeout=60.0 + 8.0 * n
-    )
+    if network == "netns":
+        summary = run_in_namespaces(path, out, steps, n)
+    else:
+        summary = run_fleet(
+            path, sc, out, realtime=True, steps=steps, record=False, startup_timeout=60.0 + 8.0 * n
+        )
     wall = time.perf_counter() - t0
     rows = read_telemetry(out)
     missed, counted = deadline_misses(rows, n, sc.nmpc.dt)
@@ -96,6 +128,7 @@ def run_distributed(path: Path, out: Path, steps: int, n: int, warmup: float) ->
 
     entry: dict[str, Any] = {
         "agents": n,
+        "network": network,
         "dt_s": sc.nmpc.dt,
         "steps": steps,
         "rows": len(rows),
@@ -147,6 +180,8 @@ def plot(entries: list[dict[str, Any]], png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    netns = [e for e in entries if e.get("network") == "netns"]
+    entries = [e for e in entries if e.get("network", "loopback") == "loopback"]
     ns = [e["agents"] for e in entries]
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.0, 4.0))
     for key, label in (("solve_ms", "NMPC solve"), ("step_ms", "agent step")):
@@ -156,6 +191,10 @@ def plot(entries: list[dict[str, Any]], png: Path) -> None:
     if cn:
         cv = [e["centralized_solve_ms"]["p50"] for e in entries if e.get("centralized_solve_ms")]
         ax.plot(cn, cv, "s-", label="centralized joint solve p50")
+    for e_set, label in ((entries, "loopback"), (netns, "network namespaces")):
+        if e_set:
+            ax.plot([e["agents"] for e in e_set], [e["exchange_ms"]["p99"] for e in e_set], "^:",
+                    label=f"exchange p99 ({label})")  # fmt: skip
     ax.axhline(1e3 * entries[0]["dt_s"], color="grey", lw=0.8, label="Δt")
     ax.set_yscale("log")
     ax.set_xlabel("agents N")
@@ -175,9 +214,10 @@ def plot(entries: list[dict[str, Any]], png: Path) -> None:
 
 
 def table(entries: list[dict[str, Any]]) -> Table:
-    t = Table(title="scale: real-time fleet of processes over Zenoh on loopback (ms)")
+    t = Table(title="scale: real-time fleet of processes over Zenoh (ms)")
     cols = (
         "N",
+        "network",
         "solve p50/p99",
         "step p50/p99",
         "exchange p99",
@@ -193,6 +233,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
         cent_cell = "—" if "centralized_solve_ms" not in e else "> limit"
         t.add_row(
             str(e["agents"]),
+            e.get("network", "loopback"),
             f"{e['solve_ms']['p50']:.2f}/{e['solve_ms']['p99']:.2f}",
             f"{e['step_ms']['p50']:.2f}/{e['step_ms']['p99']:.2f}",
             f"{e['exchange_ms']['p99']:.2f}",
@@ -217,18 +258,30 @@ def main() -> None:
     ap.add_argument("--central-steps", type=int, default=20)
     ap.add_argument("--central-limit", type=float, default=10.0, help="s per joint step")
     ap.add_argument("--no-centralized", action="store_true")
+    ap.add_argument(
+        "--network", default="loopback", help="comma-separated: loopback, netns (see above)"
+    )
     ap.add_argument("--json", type=Path, default=RESULTS / "scale.json")
     ap.add_argument("--png", type=Path, default=RESULTS / "scale.png")
     args = ap.parse_args()
     sizes = [int(s) for s in args.agents.split(",") if s.strip()]
+    networks = [w.strip() for w in args.network.split(",") if w.strip()]
+    if not networks or set(networks) - {"loopback", "netns"}:
+        ap.error(f"--network takes loopback and/or netns, not {args.network!r}")
     entries = []
     console = Console()
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             path = Path(tmp) / f"gen-{n}.toml"
             path.write_text(generate(n, args.seed))
-            console.print(f"N = {n}: real-time fleet, {args.steps} steps …")
-            entry = run_distributed(path, Path(tmp) / f"dist-{n}", args.steps, n, args.warmup)
+            for network in networks[1:]:
+                console.print(f"N = {n}: real-time fleet on {network}, {args.steps} steps …")
+                out = Path(tmp) / f"dist-{n}-{network}"
+                entries.append(run_distributed(path, out, args.steps, n, args.warmup, network))
+                console.print(table(entries[-1:]))
+            console.print(f"N = {n}: real-time fleet on {networks[0]}, {args.steps} steps …")
+            out = Path(tmp) / f"dist-{n}"
+            entry = run_distributed(path, out, args.steps, n, args.warmup, networks[0])
             if not args.no_centralized:
                 # a joint problem slower than the limit at N is slower still at larger N
                 over = any("centralized_solve_ms" in e and not e["centralized_solve_ms"]
@@ -243,7 +296,9 @@ def main() -> None:
     ok = [
         e["agents"]
         for e in entries
-        if e["steady_deadline_miss_rate"] < 0.01 and not e["run_failure"]
+        if e["steady_deadline_miss_rate"] < 0.01
+        and not e["run_failure"]
+        and e["network"] == networks[0]
     ]
     largest = max(ok) if ok else None
     console.print(
