@@ -26,10 +26,25 @@ IPOPT, then ``retry_solver`` on failure. Without the soft-slack guard RTI missed
 tight vineyard (a robot stalled behind a neighbour on a plan that one QP does not undo); with
 it the four bundled scenarios pass. ``codegen``: the functions as C compiled once per problem
 shape into a disk cache in the background (``planner.codegen``), interpreted until ready.
+
+Problem sizes: P3 is built in a few slot capacities (:meth:`NmpcSolver.bucket`), each on first
+use — 0.1–0.3 s per capacity and solver on an idle core. Where a step must not wait for that (real
+time), :meth:`NmpcSolver.prepare` builds the largest capacity before the mission clock starts and
+:meth:`NmpcSolver.defer_builds` stops :meth:`NmpcSolver.solve` from building: a capacity not built
+yet is solved by the smallest built instance with room, its extra slots INACTIVE (the same
+problem: an inactive hard row is slack by 10³, an inactive soft term adds e^{−η·10³} to the
+smooth min of eq. 7), and the exact one is built off the step (a background thread, or
+:meth:`NmpcSolver.build_pending` in the caller's idle time) and used from the next step after it
+is ready. Without ``defer_builds`` (``stlfleet simulate``, lockstep) every step uses the exact
+capacity, built on first use, so runs stay deterministic.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import threading
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -134,6 +149,9 @@ class NmpcSolution:
     iterations: int
     cost: float
     solver_ms: float = 0.0
+    # (hard, soft) slot room of the P3 instance that gave this solution: larger than the
+    # capacity the input needs when it was solved padded (NmpcSolver.defer_builds)
+    capacity: tuple[int, int] = (0, 0)
 
 
 @dataclass(frozen=True)
@@ -185,7 +203,22 @@ class NmpcSolver:
         self._fixed_bounds: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm_key: tuple[int, int] | None = None
+        self._warm_size: tuple[int, int] | None = None  # room of the instance that gave _warm
         self._pending: dict[tuple[str, int, int], Pending] = {}
+        # deferred builds (defer_builds): keys queued, built ones waiting to be taken in on
+        # the solving thread, the worker thread while it runs; _lock guards the three
+        self.deferred = False
+        self.background = True
+        self.builds_in_solve = 0
+        """Instances built inside :meth:`solve` (every first use unless builds are deferred;
+        with deferral only when no built instance has room)."""
+        self.padded_solves = 0
+        """Solver calls answered by a larger instance than the input's capacity."""
+        self._queue: list[tuple[str, int, int]] = []
+        self._ready: dict[tuple[str, int, int], tuple[_Variant, Pending | None]] = {}
+        self._worker: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._idle = threading.Condition(self._lock)
         self._pbuf: dict[tuple[int, int], np.ndarray] = {}
         self._pbuf_pad: dict[tuple[int, int], np.ndarray] = {}
         self.codegen: CodegenCache | None = None
@@ -210,15 +243,170 @@ class NmpcSolver:
         built in a few sizes and the smallest that fits is used)."""
         name = solver or self.config.solver
         key = (name, n_hard, n_soft)
+        self._take_built()
         if key not in self._variants:
-            var = self._variants[key] = self._build(n_hard, n_soft, name)
-            if self.codegen is not None and name != "ipopt":  # compiled ipopt is no faster
-                pending = self.codegen.request(var.solver, f"p3_{name}_{n_hard}_{n_soft}")
-                if pending is not None:
-                    self._pending[key] = pending
+            var, pending = self._build_and_request(key)
+            self._install(key, var, pending)
         if key in self._pending:
             self._swap_in_compiled(key)
         return self._variants[key]
+
+    def _build_and_request(self, key: tuple[str, int, int]) -> tuple[_Variant, Pending | None]:
+        """Build ``key`` = (solver, n_hard, n_soft) and ask for its compiled library (codegen)."""
+        name, n_hard, n_soft = key
+        var = self._build(n_hard, n_soft, name)
+        pending = None
+        if self.codegen is not None and name != "ipopt":  # compiled ipopt is no faster
+            pending = self.codegen.request(var.solver, f"p3_{name}_{n_hard}_{n_soft}")
+        return var, pending
+
+    def _install(self, key: tuple[str, int, int], var: _Variant, pending: Pending | None) -> None:
+        self._variants[key] = var
+        if pending is not None:
+            self._pending[key] = pending
+
+    # -- building ahead of need (real time) ---------------------------------------------------
+    def chain(self) -> tuple[str, ...]:
+        """The solvers a step may call, in order: ``rti`` (when on), ``solver``, then
+        ``retry_solver`` (when set and different)."""
+        c = self.config
+        names = (["rti"] if c.rti else []) + [c.solver]
+        if c.retry_solver and c.retry_solver != c.solver:
+            names.append(c.retry_solver)
+        return tuple(names)
+
+    def prepare(self, sizes: Iterable[tuple[int, int]] | None = None) -> int:
+        """Build now, for every solver of :meth:`chain`, the instances with room for ``sizes``
+        ((n_hard, n_soft) pairs; default: the configured capacity, which every input fits
+        padded); returns how many were built. Call it before the mission clock starts. It
+        changes no result: without :meth:`defer_builds` each step still uses its own
+        capacity."""
+        c = self.config
+        wanted = [(c.n_hard, c.n_soft)] if sizes is None else list(sizes)
+        built = 0
+        for n_hard, n_soft in wanted:
+            if n_hard > c.n_hard or n_soft > c.n_soft:
+                raise ValueError(
+                    f"capacity ({n_hard}, {n_soft}) exceeds the configured ({c.n_hard}, {c.n_soft})"
+                )
+            for name in self.chain():
+                if (name, n_hard, n_soft) not in self._variants:
+                    self.variant(n_hard, n_soft, solver=name)
+                    built += 1
+        return built
+
+    def defer_builds(self, background: bool = True) -> None:
+        """From now on :meth:`solve` builds nothing while a built instance has room: a capacity
+        not built yet is solved padded by the smallest built one that fits and queued. Queued
+        instances are built one at a time in a background thread (``background``; CasADi
+        releases the GIL while it creates a solver and its symbolics are thread-safe), or
+        only when the caller runs :meth:`build_pending` (its idle time between steps). The
+        exact instance is used from the first solve after it is built. Real time only: when
+        an instance is ready depends on the wall clock, so results are not reproducible."""
+        with self._lock:
+            self.deferred, self.background = True, background
+        if background:
+            self._start_worker()
+
+    @property
+    def pending_builds(self) -> tuple[tuple[str, int, int], ...]:
+        """(solver, n_hard, n_soft) queued or being built, oldest first."""
+        with self._lock:
+            return tuple(self._queue)
+
+    def build_pending(self, limit: int = 1) -> int:
+        """Build up to ``limit`` queued instances on the calling thread (for ``background``
+        False: call it in idle time after a step, one at a time — each takes 0.1–0.3 s);
+        they are used from the next solve. Returns how many were built."""
+        done = 0
+        while done < limit:
+            with self._lock:
+                if not self._queue or self._worker is not None:
+                    break
+                key = self._queue[0]
+            self._build_queued(key)
+            done += 1
+        return done
+
+    def wait_builds(self, timeout: float | None = None) -> bool:
+        """Block until no queued build is left (tests, benchmarks) and take the built ones in;
+        True when the queue is empty."""
+        with self._idle:
+            self._idle.wait_for(lambda: not self._queue or self._worker is None, timeout)
+            empty = not self._queue
+        self._take_built()
+        return empty
+
+    def _enqueue(self, key: tuple[str, int, int]) -> None:
+        with self._lock:
+            if key in self._queue or key in self._ready:
+                return
+            self._queue.append(key)
+            start = self.background
+        if start:
+            self._start_worker()
+
+    def _start_worker(self) -> None:
+        with self._lock:
+            if self._worker is not None or not self._queue:
+                return
+            self._worker = threading.Thread(target=self._work, name="nmpc-build", daemon=True)
+            self._worker.start()
+
+    def _work(self) -> None:
+        """The background builder: queued keys in order until the queue is empty. Niced, so
+        that on a busy machine the solving threads of this and other processes go first."""
+        with contextlib.suppress(AttributeError, OSError):  # elsewhere: normal priority
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+        while True:
+            with self._lock:
+                if not self._queue:
+                    self._worker = None
+                    self._idle.notify_all()
+                    return
+                key = self._queue[0]
+            self._build_queued(key)
+
+    def _build_queued(self, key: tuple[str, int, int]) -> None:
+        """Build ``key`` (whichever thread runs this) and hand it to the solving thread."""
+        try:
+            built: tuple[_Variant, Pending | None] | None = self._build_and_request(key)
+        except (RuntimeError, ValueError):  # stays padded; solve builds it if nothing fits
+            built = None
+        with self._lock:
+            if built is not None:
+                self._ready[key] = built
+            if key in self._queue:
+                self._queue.remove(key)
+            self._idle.notify_all()
+
+    def _take_built(self) -> None:
+        """Move instances built off the step into use (on the solving thread only)."""
+        if not self._ready:
+            return
+        with self._lock:
+            ready, self._ready = self._ready, {}
+        for key, (var, pending) in ready.items():
+            if key not in self._variants:
+                self._install(key, var, pending)
+
+    def _pick(self, name: str, key: tuple[int, int]) -> _Variant:
+        """The instance of solver ``name`` to solve an input of capacity ``key`` with: the exact
+        one; with deferred builds, while that is not built, the smallest built one with room
+        (the exact one is queued), and only when none has room, the exact one built now."""
+        exact = (name, *key)
+        if exact in self._variants or not self.deferred:
+            if exact not in self._variants:
+                self.builds_in_solve += 1
+            return self.variant(*key, solver=name)
+        roomy = [k for k in self._variants if k[0] == name and k[1] >= key[0] and k[2] >= key[1]]
+        if not roomy:  # not prepared: nothing to pad into
+            self.builds_in_solve += 1
+            return self.variant(*key, solver=name)
+        self._enqueue(exact)
+        self.padded_solves += 1
+        best = min(roomy, key=lambda k: (k[1] + k[2], k[1]))
+        return self.variant(best[1], best[2], solver=name)
 
     def _swap_in_compiled(self, key: tuple[str, int, int]) -> None:
         """Replace the interpreted solver of ``key`` by the compiled one once its library is
@@ -513,6 +701,7 @@ class NmpcSolver:
         """Forget the warm start (after a failure or a jump in the state)."""
         self._warm = None
         self._warm_key = None
+        self._warm_size = None
 
     def solve(self, inp: NmpcInput) -> NmpcSolution:
         """Solve P3 for ``inp``; never raises for numeric trouble — check ``ok``."""
@@ -521,16 +710,18 @@ class NmpcSolver:
             self.bucket(inp.hard.radius.size, c.n_hard),
             self.bucket(inp.soft.radius.size, c.n_soft),
         )
-        var = self.variant(*key)
+        self._take_built()
+        var = self._pick(c.solver, key)
         p = self._param_vector(inp, var)
         lbw, ubw = self._bounds(inp)
         warm = self._shifted_warm(inp)
-        args = {"p": p, "lbx": lbw, "ubx": ubw, "lbg": var.lbg, "ubg": var.ubg}
+        args = {"lbx": lbw, "ubx": ubw}
+        lam_g: np.ndarray | None = None
         if warm is not None:
-            w0, lam_x, lam_g = warm
+            w0, lam_x, lam_g_prev = warm
             args.update(x0=np.clip(w0, lbw, ubw), lam_x0=lam_x)
-            if self._warm_key == key:  # constraint multipliers only fit the same problem size
-                args["lam_g0"] = lam_g
+            if self._warm_key == key:  # constraint multipliers only fit the same problem
+                lam_g = lam_g_prev
         else:
             args["x0"] = np.clip(self._initial_guess(inp), lbw, ubw)
         if not (
@@ -543,23 +734,27 @@ class NmpcSolver:
             return self._failed("non-finite input")
         spent, before = 0.0, ""
         if c.rti:
-            rti = self.variant(*key, solver="rti")
-            step = self._run(rti, args)
+            rti = self._pick("rti", key)
+            p_rti = self._param_vector(inp, rti)
+            step = self._run(rti, self._args_for(rti, args, p_rti, lam_g))
             w_rti = step[1]
-            viol = self.violation(rti, w_rti, p, lbw, ubw) if w_rti.size else np.inf
+            viol = self.violation(rti, w_rti, p_rti, lbw, ubw) if w_rti.size else np.inf
             qps = 1
             while step[0] and viol > c.rti_guard and qps <= c.rti_extra_steps:
                 # a further SQP step from the last one (its point and multipliers)
                 spent += step[-1].solver_ms
                 again = {
                     **args,
+                    "p": p_rti,
+                    "lbg": rti.lbg,
+                    "ubg": rti.ubg,
                     "x0": np.clip(w_rti, lbw, ubw),
                     "lam_x0": np.asarray(step[2]["lam_x"]).reshape(-1),
                     "lam_g0": np.asarray(step[2]["lam_g"]).reshape(-1),
                 }
                 step = self._run(rti, again)
                 w_rti = step[1]
-                viol = self.violation(rti, w_rti, p, lbw, ubw) if w_rti.size else np.inf
+                viol = self.violation(rti, w_rti, p_rti, lbw, ubw) if w_rti.size else np.inf
                 qps += 1
             # an RTI point that leans on the hard slack is refined too: one QP from the last
             # plan need not find the slack-free solution that the NLP finds
@@ -571,7 +766,7 @@ class NmpcSolver:
             ):
                 sol = step[-1]
                 step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
-                return self._finish(step, key, spent)
+                return self._finish(step, key, rti, spent)
             # the guard: refine with the NLP solver from the RTI point when that point is finite
             slack = float(np.max(step[-1].eps_h)) if step[0] else np.inf
             soft = float(np.max(step[-1].eps_s)) if step[0] else np.inf
@@ -579,16 +774,53 @@ class NmpcSolver:
             before = f"rti violation {viol:.1e}, ε_H {slack:.1e}, ε_S {soft:.2f}"
             if w_rti.size and np.all(np.isfinite(w_rti)):
                 args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
-        first = self._run(var, args)
+        first = self._run(var, self._args_for(var, args, p, lam_g))
         if first[0] or not c.retry_solver or c.retry_solver == c.solver:
-            return self._finish(first, key, spent, before)
+            return self._finish(first, key, var, spent, before)
         # the fallback chain starts with a second solver on the same problem and initial guess:
         # interior-point solvers fail in different places (fatrop's iteration cap in tight turns)
-        retry = self.variant(*key, solver=c.retry_solver)
-        args = {k: v for k, v in args.items() if k != "lam_g0"}
-        second = self._run(retry, args)
+        retry = self._pick(c.retry_solver, key)
+        second = self._run(retry, self._args_for(retry, args, self._param_vector(inp, retry)))
         status = f"{first[-1].status}, after {before}" if before else first[-1].status
-        return self._finish(second, key, spent + first[-1].solver_ms, status)
+        return self._finish(second, key, retry, spent + first[-1].solver_ms, status)
+
+    def _args_for(
+        self, var: _Variant, args: dict, p: np.ndarray, lam_g: np.ndarray | None = None
+    ) -> dict:
+        """The solver arguments for instance ``var``: its parameters and row bounds, and the
+        constraint multipliers of the warm start laid out for its rows."""
+        out = {**args, "p": p, "lbg": var.lbg, "ubg": var.ubg}
+        if lam_g is not None:
+            src = self._warm_size or (var.n_hard, var.n_soft)
+            out["lam_g0"] = self._resize_rows(lam_g, src, (var.n_hard, var.n_soft))
+        return out
+
+    def _resize_rows(
+        self, lam: np.ndarray, src: tuple[int, int], dst: tuple[int, int]
+    ) -> np.ndarray:
+        """Constraint multipliers of an instance with room ``src`` = (n_hard, n_soft) laid out
+        for one with room ``dst`` (the same input padded differently): per stage the hard rows
+        of the slots both have (the input's slots come first), zero for rows only ``dst`` has
+        (inactive slots), and the soft row (zero when ``src`` has none). Rows: as in
+        :meth:`_shift_rows`."""
+        if src == dst or lam.size == 0:
+            return lam
+        nz, N = self._nz, self.config.horizon
+        (h1, s1), (h2, s2) = src, dst
+        m1, m2 = h1 + (1 if s1 else 0), h2 + (1 if s2 else 0)
+
+        def stage_rows(rows: np.ndarray) -> np.ndarray:
+            new = np.zeros((rows.shape[0], m2))
+            h = min(h1, h2)
+            new[:, :h] = rows[:, :h]
+            if s1 and s2:
+                new[:, h2] = rows[:, h1]
+            return new
+
+        body = lam[2 * nz : 2 * nz + (N - 1) * (nz + m1)].reshape(N - 1, nz + m1)
+        tail = lam[2 * nz + (N - 1) * (nz + m1) :].reshape(1, m1)
+        body2 = np.hstack([body[:, :nz], stage_rows(body[:, nz:])])
+        return np.concatenate([lam[: 2 * nz], body2.reshape(-1), stage_rows(tail).reshape(-1)])
 
     @staticmethod
     def violation(
@@ -635,21 +867,23 @@ class NmpcSolver:
         self,
         run: tuple[bool, np.ndarray, dict, NmpcSolution],
         key: tuple[int, int],
+        var: _Variant,
         extra_ms: float,
         first_status: str = "",
     ) -> NmpcSolution:
         ok, w, duals, sol = run
+        size = (var.n_hard, var.n_soft)
         if ok:
             self._warm = (
                 w,
                 np.asarray(duals["lam_x"]).reshape(-1),
                 np.asarray(duals["lam_g"]).reshape(-1),
             )
-            self._warm_key = key
+            self._warm_key, self._warm_size = key, size
         else:
             self.reset()
         status = f"{sol.status} (after {first_status})" if first_status else sol.status
-        return replace(sol, status=status, solver_ms=sol.solver_ms + extra_ms)
+        return replace(sol, status=status, solver_ms=sol.solver_ms + extra_ms, capacity=size)
 
 
 def nlp_options(solver: str, c: NmpcConfig, equality: list[bool]) -> dict[str, Any]:
