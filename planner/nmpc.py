@@ -711,8 +711,9 @@ class NmpcSolver:
             self.bucket(inp.soft.radius.size, c.n_soft),
         )
         self._take_built()
-        var = self._pick(c.solver, key)
-        p = self._param_vector(inp, var)
+        # the instance of the first solver called (RTI when on), the NLP's once it is needed
+        head = self._pick("rti" if c.rti else c.solver, key)
+        p = self._param_vector(inp, head)
         lbw, ubw = self._bounds(inp)
         warm = self._shifted_warm(inp)
         args = {"lbx": lbw, "ubx": ubw}
@@ -734,8 +735,7 @@ class NmpcSolver:
             return self._failed("non-finite input")
         spent, before = 0.0, ""
         if c.rti:
-            rti = self._pick("rti", key)
-            p_rti = self._param_vector(inp, rti)
+            rti, p_rti = head, p
             step = self._run(rti, self._args_for(rti, args, p_rti, lam_g))
             w_rti = step[1]
             viol = self.violation(rti, w_rti, p_rti, lbw, ubw) if w_rti.size else np.inf
@@ -774,7 +774,8 @@ class NmpcSolver:
             before = f"rti violation {viol:.1e}, ε_H {slack:.1e}, ε_S {soft:.2f}"
             if w_rti.size and np.all(np.isfinite(w_rti)):
                 args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
-        first = self._run(var, self._args_for(var, args, p, lam_g))
+        var = self._pick(c.solver, key) if c.rti else head
+        first = self._run(var, self._args_for(var, args, self._param_vector(inp, var), lam_g))
         if first[0] or not c.retry_solver or c.retry_solver == c.solver:
             return self._finish(first, key, var, spent, before)
         # the fallback chain starts with a second solver on the same problem and initial guess:

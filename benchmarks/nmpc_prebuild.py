@@ -1,0 +1,271 @@
+"""What building P3 instances ahead of need (``NmpcSolver.prepare`` / ``defer_builds``) buys.
+
+On recorded P3 instances of a scenario (as ``benchmarks/nmpc_solve.py`` records them: one run in
+process with the scenario's own settings) this measures:
+
+1. **build** — the time to build one instance per solver (rti, fatrop, ipopt) for a small and the
+   full slot capacity, on this thread with nothing else running;
+2. **first need** — each agent's sequence replayed by a solver that builds on first use (as
+   ``stlfleet simulate``) and by one that was prepared (full capacity built before) and defers
+   builds to a background thread: the wall time of ``solve`` at every step whose capacity had
+   not been needed before, the slowest step overall, and how many solves ran padded or while a
+   build was running. ``--period`` paces the replay like the 10 Hz loop (sleep to the next
+   period; 0: back to back, the worst case for the solving thread);
+3. **padded vs exact** — every instance solved by a solver with every capacity it needs built
+   (exact) and by one that only has the full capacity (every input padded), side by side
+   instance by instance, each warm-started from its own solutions: solve time (CasADi's and the
+   wall time of ``solve``) p50/p90/p99/max and how far the padded solution is from the exact
+   one (first input and the whole plan);
+4. **concurrent build** — one instance solved again and again (warm) while a background thread
+   builds the full-capacity instance of every solver, against the same loop with no build.
+
+    python benchmarks/nmpc_prebuild.py [--scenario FILE] [--steps N] [--instances FILE.pkl]
+        [--period S] [--out FILE.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import platform
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from stlfleet.planner.evaluation import percentiles
+from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from nmpc_solve import record  # the same recorder as the solver comparison
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def capacity(s: NmpcSolver, inp: NmpcInput) -> tuple[int, int]:
+    c = s.config
+    return s.bucket(inp.hard.radius.size, c.n_hard), s.bucket(inp.soft.radius.size, c.n_soft)
+
+
+def builds(rec: dict, cfg: NmpcConfig) -> list[dict]:
+    dyn = rec["agents"][0][0]
+    out = []
+    for size in ((4, 2), (cfg.n_hard, cfg.n_soft)):
+        for name in ("rti", "fatrop", "ipopt"):
+            s = NmpcSolver(dyn, cfg)
+            t = time.perf_counter()
+            s.variant(*size, solver=name)
+            out.append({"size": size, "solver": name, "ms": 1e3 * (time.perf_counter() - t)})
+    return out
+
+
+def first_need(rec: dict, cfg: NmpcConfig, deferred: bool, period: float) -> dict:
+    """Replay every agent's sequence with a fresh solver; wall ms of each solve."""
+    walls, first, during = [], [], []
+    prepare_ms, padded, in_solve = 0.0, 0, 0
+    for dyn, seq in rec["agents"]:
+        s = NmpcSolver(dyn, cfg)
+        if deferred:
+            t = time.perf_counter()
+            s.prepare()
+            prepare_ms += 1e3 * (time.perf_counter() - t)
+            s.defer_builds()
+        seen: set[tuple[int, int]] = set()
+        due = time.perf_counter()
+        for inp in seq:
+            key = capacity(s, inp)
+            busy = bool(s.pending_builds)
+            t = time.perf_counter()
+            s.solve(inp)
+            ms = 1e3 * (time.perf_counter() - t)
+            walls.append(ms)
+            if busy:
+                during.append(ms)
+            if key not in seen:
+                seen.add(key)
+                first.append({"capacity": key, "ms": ms})
+            if period > 0 and deferred:  # the lazy solver has nothing to do in between
+                due += period
+                time.sleep(max(0.0, due - time.perf_counter()))
+        s.wait_builds(30.0)
+        padded += s.padded_solves
+        in_solve += s.builds_in_solve
+    return {
+        "mode": "prepared + deferred" if deferred else "build on first use",
+        "prepare_ms": prepare_ms,
+        "wall_ms": percentiles(walls),
+        "first_need_ms": percentiles([f["ms"] for f in first]),
+        "first_need": first,
+        "wall_ms_while_building": percentiles(during),
+        "solves_while_building": len(during),
+        "padded_solves": padded,
+        "builds_in_solve": in_solve,
+    }
+
+
+def padded_vs_exact(rec: dict, cfg: NmpcConfig) -> dict:
+    stats: dict[str, dict[str, list[float]]] = {
+        m: {"solve": [], "wall": []} for m in ("exact", "padded")
+    }
+    du, dx, fail = [], [], {"exact": 0, "padded": 0}
+    for dyn, seq in rec["agents"]:
+        exact, padded = NmpcSolver(dyn, cfg), NmpcSolver(dyn, cfg)
+        exact.prepare(sorted({capacity(exact, inp) for inp in seq}))
+        padded.prepare()
+        padded.defer_builds(background=False)  # never built: every input padded
+        for inp in seq:
+            sols = {}
+            for name, s in (("exact", exact), ("padded", padded)):
+                t = time.perf_counter()
+                sols[name] = s.solve(inp)
+                stats[name]["wall"].append(1e3 * (time.perf_counter() - t))
+                stats[name]["solve"].append(sols[name].solver_ms)
+                fail[name] += not sols[name].ok
+            if sols["exact"].ok and sols["padded"].ok:
+                du.append(float(np.max(np.abs(sols["exact"].U[0] - sols["padded"].U[0]))))
+                dx.append(float(np.max(np.abs(sols["exact"].X - sols["padded"].X))))
+        assert exact.builds_in_solve == 0 and padded.builds_in_solve == 0
+    return {
+        "instances": len(stats["exact"]["wall"]),
+        **{f"{m}_{k}_ms": percentiles(v) for m, by in stats.items() for k, v in by.items()},
+        "failures": fail,
+        "du0_padded_vs_exact": percentiles(du),
+        "dX_padded_vs_exact": percentiles(dx),
+    }
+
+
+def concurrent(rec: dict, cfg: NmpcConfig) -> dict:
+    """The same warm solve repeated: alone, then while another thread builds."""
+    dyn, seq = rec["agents"][0]
+    inp = max(seq, key=lambda i: i.hard.radius.size)
+    s = NmpcSolver(dyn, cfg)
+    s.variant(*capacity(s, inp))
+    for _ in range(20):
+        s.solve(inp)
+
+    def loop(while_alive: threading.Thread | None, n: int) -> list[float]:
+        ms = []
+        while (while_alive is not None and while_alive.is_alive()) or (
+            while_alive is None and len(ms) < n
+        ):
+            t = time.perf_counter()
+            s.solve(inp)
+            ms.append(1e3 * (time.perf_counter() - t))
+        return ms
+
+    other = NmpcSolver(dyn, cfg)
+    t0 = time.perf_counter()
+    th = threading.Thread(target=other.prepare)
+    th.start()
+    during = loop(th, 0)
+    build_s = time.perf_counter() - t0
+    alone = loop(None, max(50, len(during)))
+    return {
+        "instance_capacity": capacity(s, inp),
+        "alone_ms": percentiles(alone),
+        "during_build_ms": percentiles(during),
+        "solves_during_build": len(during),
+        "build_in_background_s": build_s,
+    }
+
+
+def show(con: Console, doc: dict) -> None:
+    t = Table(title="build one instance (ms)")
+    for col in ("capacity", "solver", "ms"):
+        t.add_column(col, justify="right")
+    for b in doc["build"]:
+        t.add_row(str(tuple(b["size"])), b["solver"], f"{b['ms']:.0f}")
+    con.print(t)
+    t = Table(title=f"first need of a capacity — period {doc['period']} s")
+    cols = ["mode", "prepare ms", "first-need p50/max", "wall p50/p99/max", "while building"]
+    for col in (*cols, "padded", "built in solve"):
+        t.add_column(col, justify="right")
+    for r in doc["first_need"]:
+        f, w, d = r["first_need_ms"], r["wall_ms"], r["wall_ms_while_building"]
+        t.add_row(
+            r["mode"],
+            f"{r['prepare_ms']:.0f}",
+            f"{f['p50']:.1f}/{f['max']:.1f}",
+            f"{w['p50']:.2f}/{w['p99']:.2f}/{w['max']:.1f}",
+            f"{r['solves_while_building']}: p50 {d['p50']:.2f} max {d['max']:.1f}",
+            str(r["padded_solves"]),
+            str(r["builds_in_solve"]),
+        )
+    con.print(t)
+    pv = doc["padded_vs_exact"]
+    t = Table(title=f"padded vs exact on {pv['instances']} instances (ms)")
+    for col in ("", "solve p50", "p90", "p99", "max", "wall p50", "p99", "failures"):
+        t.add_column(col, justify="right")
+    for m in ("exact", "padded"):
+        s, w = pv[f"{m}_solve_ms"], pv[f"{m}_wall_ms"]
+        t.add_row(
+            m,
+            *(f"{s[k]:.2f}" for k in ("p50", "p90", "p99", "max")),
+            f"{w['p50']:.2f}",
+            f"{w['p99']:.2f}",
+            str(pv["failures"][m]),
+        )
+    con.print(t)
+    du, dx = pv["du0_padded_vs_exact"], pv["dX_padded_vs_exact"]
+    con.print(
+        f"|Δu0| padded vs exact p50 {du['p50']:.1e} p99 {du['p99']:.1e} max {du['max']:.1e}; "
+        f"|ΔX| p99 {dx['p99']:.1e} max {dx['max']:.1e}"
+    )
+    cc = doc["concurrent"]
+    con.print(
+        f"solve of a {tuple(cc['instance_capacity'])} instance: alone p50 "
+        f"{cc['alone_ms']['p50']:.2f} p99 {cc['alone_ms']['p99']:.2f} max "
+        f"{cc['alone_ms']['max']:.1f} ms; while a thread builds ({cc['build_in_background_s']:.2f}"
+        f" s) p50 {cc['during_build_ms']['p50']:.2f} p99 {cc['during_build_ms']['p99']:.2f} max "
+        f"{cc['during_build_ms']['max']:.1f} ms ({cc['solves_during_build']} solves)"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--scenario", type=Path, default=ROOT / "scenarios" / "vineyard.toml")
+    ap.add_argument("--steps", type=int, default=None, help="control steps to record")
+    ap.add_argument("--instances", type=Path, default=None, help="pickle to reuse or save")
+    ap.add_argument("--period", type=float, default=0.0, help="s between solves (0: no pause)")
+    ap.add_argument(
+        "--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_prebuild.json"
+    )
+    args = ap.parse_args()
+    con = Console(width=160)
+    if args.instances is not None and args.instances.exists():
+        rec = pickle.loads(args.instances.read_bytes())
+    else:
+        con.print(f"recording P3 instances of {args.scenario.name} …")
+        rec = record(args.scenario, args.steps)
+        if args.instances is not None:
+            args.instances.write_bytes(pickle.dumps(rec))
+    cfg = rec["config"]
+    doc = {
+        "machine": platform.platform(),
+        "scenario": rec["scenario"],
+        "period": args.period,
+        "config": {"rti": cfg.rti, "solver": cfg.solver, "retry": cfg.retry_solver},
+    }
+    con.print("builds …")
+    doc["build"] = builds(rec, cfg)
+    con.print("first need …")
+    doc["first_need"] = [first_need(rec, cfg, d, args.period) for d in (False, True)]
+    con.print("padded vs exact …")
+    doc["padded_vs_exact"] = padded_vs_exact(rec, cfg)
+    con.print("concurrent build …")
+    doc["concurrent"] = concurrent(rec, cfg)
+    show(con, doc)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=1))
+    con.print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
