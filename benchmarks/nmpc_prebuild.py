@@ -175,12 +175,26 @@ def concurrent(rec: dict, cfg: NmpcConfig) -> dict:
 
 
 def show(con: Console, doc: dict) -> None:
+    if "build" in doc:
+        show_builds(con, doc)
+    if "first_need" in doc:
+        show_first(con, doc)
+    if "padded_vs_exact" in doc:
+        show_padded(con, doc)
+    if "concurrent" in doc:
+        show_concurrent(con, doc)
+
+
+def show_builds(con: Console, doc: dict) -> None:
     t = Table(title="build one instance (ms)")
     for col in ("capacity", "solver", "ms"):
         t.add_column(col, justify="right")
     for b in doc["build"]:
         t.add_row(str(tuple(b["size"])), b["solver"], f"{b['ms']:.0f}")
     con.print(t)
+
+
+def show_first(con: Console, doc: dict) -> None:
     t = Table(title=f"first need of a capacity — period {doc['period']} s")
     cols = ["mode", "prepare ms", "first-need p50/max", "wall p50/p99/max", "while building"]
     for col in (*cols, "padded", "built in solve"):
@@ -197,6 +211,9 @@ def show(con: Console, doc: dict) -> None:
             str(r["builds_in_solve"]),
         )
     con.print(t)
+
+
+def show_padded(con: Console, doc: dict) -> None:
     pv = doc["padded_vs_exact"]
     t = Table(title=f"padded vs exact on {pv['instances']} instances (ms)")
     for col in ("", "solve p50", "p90", "p99", "max", "wall p50", "p99", "failures"):
@@ -216,6 +233,9 @@ def show(con: Console, doc: dict) -> None:
         f"|Δu0| padded vs exact p50 {du['p50']:.1e} p99 {du['p99']:.1e} max {du['max']:.1e}; "
         f"|ΔX| p99 {dx['p99']:.1e} max {dx['max']:.1e}"
     )
+
+
+def show_concurrent(con: Console, doc: dict) -> None:
     cc = doc["concurrent"]
     con.print(
         f"solve of a {tuple(cc['instance_capacity'])} instance: alone p50 "
@@ -234,6 +254,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None, help="control steps to record")
     ap.add_argument("--instances", type=Path, default=None, help="pickle to reuse or save")
     ap.add_argument("--period", type=float, default=0.0, help="s between solves (0: no pause)")
+    ap.add_argument("--agents", default="", help="agent indices to replay (e.g. 0,2; all)")
+    ap.add_argument("--limit", type=int, default=0, help="instances per agent (0: all)")
+    ap.add_argument(
+        "--sections", default="build,first,padded,concurrent", help="which measurements"
+    )
     ap.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_prebuild.json"
     )
@@ -246,21 +271,31 @@ def main() -> None:
         rec = record(args.scenario, args.steps)
         if args.instances is not None:
             args.instances.write_bytes(pickle.dumps(rec))
+    if args.agents:
+        rec["agents"] = [rec["agents"][int(i)] for i in args.agents.split(",")]
+    if args.limit:
+        rec["agents"] = [(dyn, seq[: args.limit]) for dyn, seq in rec["agents"]]
     cfg = rec["config"]
+    want = set(args.sections.split(","))
     doc = {
         "machine": platform.platform(),
         "scenario": rec["scenario"],
         "period": args.period,
         "config": {"rti": cfg.rti, "solver": cfg.solver, "retry": cfg.retry_solver},
     }
-    con.print("builds …")
-    doc["build"] = builds(rec, cfg)
-    con.print("first need …")
-    doc["first_need"] = [first_need(rec, cfg, d, args.period) for d in (False, True)]
-    con.print("padded vs exact …")
-    doc["padded_vs_exact"] = padded_vs_exact(rec, cfg)
-    con.print("concurrent build …")
-    doc["concurrent"] = concurrent(rec, cfg)
+    doc["instances"] = [len(seq) for _, seq in rec["agents"]]
+    if "build" in want:
+        con.print("builds …")
+        doc["build"] = builds(rec, cfg)
+    if "first" in want:
+        con.print("first need …")
+        doc["first_need"] = [first_need(rec, cfg, d, args.period) for d in (False, True)]
+    if "padded" in want:
+        con.print("padded vs exact …")
+        doc["padded_vs_exact"] = padded_vs_exact(rec, cfg)
+    if "concurrent" in want:
+        con.print("concurrent build …")
+        doc["concurrent"] = concurrent(rec, cfg)
     show(con, doc)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=1))

@@ -220,6 +220,8 @@ class NmpcSolver:
         self._lock = threading.Lock()
         self._idle = threading.Condition(self._lock)
         self._pbuf: dict[tuple[int, int], np.ndarray] = {}
+        self._problems: dict[tuple[int, int], tuple[dict, list[str], ca.Function]] = {}
+        self._problem_lock = threading.Lock()
         self._pbuf_pad: dict[tuple[int, int], np.ndarray] = {}
         self.codegen: CodegenCache | None = None
         if c.codegen:
@@ -434,7 +436,17 @@ class NmpcSolver:
         return not self._pending
 
     # -- construction ----------------------------------------------------------------------
-    def _build(self, nH: int, nS: int, solver: str) -> _Variant:
+    def _problem(self, nH: int, nS: int) -> tuple[dict, list[str], ca.Function]:
+        """P3 with room for ``nH`` hard and ``nS`` soft slots as expressions (x, p, f, g), the
+        kind of each row of g and g(w, p): formulated once per size and shared by the
+        instances of every solver (formulating is over half of an instance's build time)."""
+        with self._problem_lock:
+            got = self._problems.get((nH, nS))
+            if got is None:
+                got = self._problems[(nH, nS)] = self._formulate(nH, nS)
+            return got
+
+    def _formulate(self, nH: int, nS: int) -> tuple[dict, list[str], ca.Function]:
         d, c = self.dynamics, self.config
         N, nx, nu = c.horizon, d.nx, d.nu
         p_x0 = ca.SX.sym("x0", nx)
@@ -500,6 +512,13 @@ class NmpcSolver:
         cost += path(N)  # terminal stage: the set C_F of eq. 30
 
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(*params), "f": cost, "g": ca.vertcat(*g)}
+        return nlp, g_kind, ca.Function(f"g_{nH}_{nS}", [nlp["x"], nlp["p"]], [nlp["g"]])
+
+    def _build(self, nH: int, nS: int, solver: str) -> _Variant:
+        c, N = self.config, self.config.horizon
+        if solver not in ("ipopt", "fatrop", "rti"):
+            raise ValueError(f"unknown NMPC solver {solver!r}; use 'ipopt' or 'fatrop'")
+        nlp, g_kind, g_fn = self._problem(nH, nS)
         if solver in ("ipopt", "fatrop"):
             opts = nlp_options(solver, c, [k == "eq" for k in g_kind])
         elif solver == "rti":
@@ -539,7 +558,7 @@ class NmpcSolver:
             solver=ca.nlpsol(f"p3_{solver}_{nH}_{nS}", solver_plugin, nlp, opts),
             lbg=np.zeros(len(g_kind)),
             ubg=np.array([0.0 if k == "eq" else np.inf for k in g_kind]),
-            g=ca.Function(f"g_{nH}_{nS}", [nlp["x"], nlp["p"]], [nlp["g"]]),
+            g=g_fn,
             rti=solver == "rti",
             plugin=solver_plugin,
             opts=opts,
