@@ -41,6 +41,7 @@ capacity, built on first use, so runs stay deterministic.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import threading
@@ -170,6 +171,15 @@ class _Variant:
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
 
+# solvers whose background builder runs, by id (the dataclass is not hashable)
+_BUILDERS: dict[int, NmpcSolver] = {}
+
+
+@atexit.register
+def _stop_all_builds() -> None:
+    for solver in list(_BUILDERS.values()):
+        solver._stop_builds(timeout=5.0)
+
 
 def _status_name(raw: object) -> str:
     """IPOPT reports names, fatrop integer codes (0 success, 1 iteration cap)."""
@@ -214,6 +224,7 @@ class NmpcSolver:
         with deferral only when no built instance has room)."""
         self.padded_solves = 0
         """Solver calls answered by a larger instance than the input's capacity."""
+        self.failed_builds: set[tuple[str, int, int]] = set()
         self._queue: list[tuple[str, int, int]] = []
         self._ready: dict[tuple[str, int, int], tuple[_Variant, Pending | None]] = {}
         self._worker: threading.Thread | None = None
@@ -341,7 +352,7 @@ class NmpcSolver:
 
     def _enqueue(self, key: tuple[str, int, int]) -> None:
         with self._lock:
-            if key in self._queue or key in self._ready:
+            if key in self._queue or key in self._ready or key in self.failed_builds:
                 return
             self._queue.append(key)
             start = self.background
@@ -353,6 +364,7 @@ class NmpcSolver:
             if self._worker is not None or not self._queue:
                 return
             self._worker = threading.Thread(target=self._work, name="nmpc-build", daemon=True)
+            _BUILDERS[id(self)] = self
             self._worker.start()
 
     def _work(self) -> None:
@@ -360,24 +372,40 @@ class NmpcSolver:
         that on a busy machine the solving threads of this and other processes go first."""
         with contextlib.suppress(AttributeError, OSError):  # elsewhere: normal priority
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-        while True:
+        try:
+            while True:
+                with self._lock:
+                    if not self._queue:
+                        return
+                    key = self._queue[0]
+                self._build_queued(key)
+        finally:
             with self._lock:
-                if not self._queue:
-                    self._worker = None
-                    self._idle.notify_all()
-                    return
-                key = self._queue[0]
-            self._build_queued(key)
+                self._worker = None
+                _BUILDERS.pop(id(self), None)
+                self._idle.notify_all()
+
+    def _stop_builds(self, timeout: float) -> None:
+        """Drop the queue and wait (bounded) for a build under way: at interpreter exit, a
+        thread still inside CasADi would outlive the objects it uses."""
+        with self._lock:
+            self._queue[1:] = []
+            worker = self._worker
+        if worker is not None:
+            worker.join(timeout)
 
     def _build_queued(self, key: tuple[str, int, int]) -> None:
-        """Build ``key`` (whichever thread runs this) and hand it to the solving thread."""
+        """Build ``key`` (whichever thread runs this) and hand it to the solving thread; one
+        that fails is not queued again (its inputs stay padded)."""
         try:
             built: tuple[_Variant, Pending | None] | None = self._build_and_request(key)
-        except (RuntimeError, ValueError):  # stays padded; solve builds it if nothing fits
+        except Exception:  # a build failing must not end the solving
             built = None
         with self._lock:
             if built is not None:
                 self._ready[key] = built
+            else:
+                self.failed_builds.add(key)
             if key in self._queue:
                 self._queue.remove(key)
             self._idle.notify_all()

@@ -11,7 +11,10 @@ counts differ).
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,3 +171,54 @@ def test_multipliers_move_between_capacities():
     no_soft = s._resize_rows(lam, (1, 2), (2, 0))
     assert no_soft.size == rows(2) and no_soft[3 * nz + 1] == 0.0
     assert s._resize_rows(lam, (1, 2), (1, 2)) is lam
+
+
+def test_a_build_that_fails_leaves_the_input_padded(monkeypatch):
+    s = NmpcSolver(Unicycle(), CONFIG)
+    s.prepare()
+    s.defer_builds(background=False)
+    real_build = s._build
+
+    def build(n_hard: int, n_soft: int, name: str):
+        if (n_hard, n_soft) == (2, 2):
+            raise RuntimeError("no memory for it")
+        return real_build(n_hard, n_soft, name)
+
+    monkeypatch.setattr(s, "_build", build)
+    closed_loop(s, 1)
+    assert s.build_pending(limit=5) >= 1
+    assert ("rti", 2, 2) in s.failed_builds
+    run = closed_loop(s, 2)
+    assert {sol.capacity for sol in run} == {(4, 2)}
+    assert ("rti", 2, 2) not in s.pending_builds  # not queued again
+
+
+_EXIT_WHILE_BUILDING = """
+import numpy as np
+from stlfleet.planner.dynamics import Unicycle
+from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver, Slots
+N = 30
+s = NmpcSolver(Unicycle(), NmpcConfig(horizon=N, n_hard=16, n_soft=6))
+s.prepare([(16, 6)])
+s.defer_builds()
+hard = Slots.empty(9, N)
+hard.centers[:] = 5.0
+sol = s.solve(NmpcInput(np.zeros(3), np.zeros(2), hard, Slots.empty(1, N),
+                        np.full((N, 2), -9.0), np.full((N, 2), 9.0)))
+assert sol.capacity == (16, 6) and s.pending_builds, (sol.capacity, s.pending_builds)
+print("exiting")
+"""
+
+
+def test_the_process_exits_cleanly_while_a_build_runs():
+    # the builder is inside CasADi when the interpreter exits: it is waited for, not torn down
+    out = subprocess.run(
+        [sys.executable, "-c", _EXIT_WHILE_BUILDING],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["exiting"]
