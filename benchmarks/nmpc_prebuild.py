@@ -66,7 +66,7 @@ def builds(rec: dict, cfg: NmpcConfig) -> list[dict]:
 
 def first_need(rec: dict, cfg: NmpcConfig, deferred: bool, period: float) -> dict:
     """Replay every agent's sequence with a fresh solver; wall ms of each solve."""
-    walls, first, during = [], [], []
+    walls, first, during, slow = [], [], [], []
     prepare_ms, padded, in_solve = 0.0, 0, 0
     for dyn, seq in rec["agents"]:
         s = NmpcSolver(dyn, cfg)
@@ -89,7 +89,8 @@ def first_need(rec: dict, cfg: NmpcConfig, deferred: bool, period: float) -> dic
             if key not in seen:
                 seen.add(key)
                 first.append({"capacity": key, "ms": ms})
-            if period > 0 and deferred:  # the lazy solver has nothing to do in between
+            slow.append((ms, len(walls) - 1, busy, key))
+            if period > 0:
                 due += period
                 time.sleep(max(0.0, due - time.perf_counter()))
         s.wait_builds(30.0)
@@ -105,6 +106,10 @@ def first_need(rec: dict, cfg: NmpcConfig, deferred: bool, period: float) -> dic
         "solves_while_building": len(during),
         "padded_solves": padded,
         "builds_in_solve": in_solve,
+        "slowest": [
+            {"ms": ms, "solve": i, "while_building": busy, "capacity": key}
+            for ms, i, busy, key in sorted(slow, reverse=True)[:5]
+        ],
     }
 
 
@@ -211,6 +216,11 @@ def show_first(con: Console, doc: dict) -> None:
             str(r["builds_in_solve"]),
         )
     con.print(t)
+    for r in doc["first_need"]:
+        top = ", ".join(
+            f"{x['ms']:.0f}{' (building)' if x['while_building'] else ''}" for x in r["slowest"]
+        )
+        con.print(f"{r['mode']}: slowest solves ms {top}")
 
 
 def show_padded(con: Console, doc: dict) -> None:

@@ -201,6 +201,9 @@ class NmpcSolver:
 
     def __post_init__(self) -> None:
         d, c = self.dynamics, self.config
+        for name in (c.solver, c.retry_solver or "ipopt"):  # "" retries with nothing
+            if name not in ("ipopt", "fatrop"):
+                raise ValueError(f"unknown NMPC solver {name!r}; use 'ipopt' or 'fatrop'")
         # stage-wise layout (what fatrop's structure detection needs, and fine for IPOPT):
         # z_k = (x_k, u_{k-1}, ε_H,k, ε_S,k) for k = 0..N and v_k = (u_k, ε_H,k+1, ε_S,k+1)
         # for k = 0..N-1; the previous input and the slacks are carried as states so that the
@@ -502,25 +505,35 @@ class NmpcSolver:
         def dist(p: ca.SX, cx: ca.SX, cy: ca.SX) -> ca.SX:
             return ca.sqrt((p[0] - cx) ** 2 + (p[1] - cy) ** 2 + 1e-8)
 
+        def per_stage(centers: ca.SX, gammas: ca.SX, n: int) -> tuple[ca.SX, ...]:
+            """(N × n) matrices of the slots' centre x, centre y and γ: row k−1 is stage k
+            (slot j, stage k at index j·N + k − 1, centres as (x, y) pairs)."""
+            xy = ca.reshape(centers, 2, n * N)
+            return (
+                ca.reshape(xy[0, :], N, n),
+                ca.reshape(xy[1, :], N, n),
+                ca.reshape(gammas, N, n),
+            )
+
+        hard_x, hard_y, hard_g = per_stage(p_hc, p_hg, nH)
+        soft_x, soft_y, soft_g = per_stage(p_sc, p_sg, nS)
         g: list[ca.SX] = []
         g_kind: list[str] = []
 
         def path(k: int) -> ca.SX:
-            """CBF constraints of stage k ≥ 1 (state z_k, times t_k), and its slack cost."""
+            """CBF constraints of stage k ≥ 1 (state z_k, times t_k), and its slack cost; the
+            slots of a stage as vectors (the same scalar expressions, built in fewer calls)."""
             z = zs[k]
             p, eh, es = z[:2], z[nx + nu], z[nx + nu + 1]
-            for j in range(nH):
-                i = j * N + (k - 1)
-                h = p_hs[j] * (p_hr[j] - dist(p, p_hc[2 * i], p_hc[2 * i + 1]))
-                g.append(h - p_hg[i] + eh)
-                g_kind.append("ge")
+            if nH:
+                cx, cy, gk = (a[k - 1, :].T for a in (hard_x, hard_y, hard_g))
+                h = p_hs * (p_hr - dist(p, cx, cy))
+                g.append(h - gk + eh)
+                g_kind.extend(["ge"] * nH)
             if nS:
-                bs = []
-                for j in range(nS):
-                    i = j * N + (k - 1)
-                    h = p_ss[j] * (p_sr[j] - dist(p, p_sc[2 * i], p_sc[2 * i + 1]))
-                    bs.append(h - p_sg[i])
-                g.append(smooth_min_sym(bs, c.eta) + es)
+                cx, cy, gk = (a[k - 1, :].T for a in (soft_x, soft_y, soft_g))
+                h = p_ss * (p_sr - dist(p, cx, cy))
+                g.append(smooth_min_sym([h - gk], c.eta) + es)
                 g_kind.append("ge")
             return c.dt * (c.w_eps_h * eh**2 + c.w_eps_h_l1 * eh + c.w_eps_s * es**2)
 
