@@ -28,15 +28,18 @@ it the four bundled scenarios pass. ``codegen``: the functions as C compiled onc
 shape into a disk cache in the background (``planner.codegen``), interpreted until ready.
 
 Problem sizes: P3 is built in a few slot capacities (:meth:`NmpcSolver.bucket`), each on first
-use — 0.1–0.3 s per capacity and solver on an idle core. Where a step must not wait for that (real
-time), :meth:`NmpcSolver.prepare` builds the largest capacity before the mission clock starts and
-:meth:`NmpcSolver.defer_builds` stops :meth:`NmpcSolver.solve` from building: a capacity not built
-yet is solved by the smallest built instance with room, its extra slots INACTIVE (the same
-problem: an inactive hard row is slack by 10³, an inactive soft term adds e^{−η·10³} to the
-smooth min of eq. 7), and the exact one is built off the step (a background thread, or
-:meth:`NmpcSolver.build_pending` in the caller's idle time) and used from the next step after it
-is ready. Without ``defer_builds`` (``stlfleet simulate``, lockstep) every step uses the exact
-capacity, built on first use, so runs stay deterministic.
+use: the expressions once per capacity (shared by the rti, fatrop and ipopt instances), then one
+CasADi solver per solver name — together 0.1–0.2 s per capacity on an idle core, several times
+that on a loaded one. Where a step must not wait for that (real time), :meth:`NmpcSolver.prepare`
+builds the full capacity before the mission clock starts and :meth:`NmpcSolver.defer_builds`
+stops :meth:`NmpcSolver.solve` from building: a capacity not built yet is solved by the smallest
+built instance with room, its extra slots INACTIVE (the same problem: an inactive hard row is
+slack by 10³, an inactive soft term adds e^{−η·10³} to the smooth min of eq. 7; the warm start's
+constraint multipliers are moved to the rows of whichever instance solves), and the exact one is
+built off the step (a background thread, or :meth:`NmpcSolver.build_pending` in the caller's idle
+time) and used from the first solve after it is ready. Without ``defer_builds`` (``stlfleet
+simulate``, lockstep) every step uses its exact capacity, built on first use, so runs stay
+deterministic (``benchmarks/nmpc_prebuild.py`` measures both).
 """
 
 from __future__ import annotations
@@ -254,9 +257,9 @@ class NmpcSolver:
         return min(cap, 4 * -(-n // 4))
 
     def variant(self, n_hard: int, n_soft: int, solver: str | None = None) -> _Variant:
-        """The P3 instance with room for ``n_hard`` hard and ``n_soft`` soft slots, built on first
-        use (inequalities of slots that are never active still cost IPOPT time, so problems are
-        built in a few sizes and the smallest that fits is used)."""
+        """The P3 instance with room for ``n_hard`` hard and ``n_soft`` soft slots, built now if
+        it is not yet (inequalities of slots that are never active still cost solver time, so
+        problems are built in a few sizes and the smallest that fits is used)."""
         name = solver or self.config.solver
         key = (name, n_hard, n_soft)
         self._take_built()
