@@ -79,7 +79,7 @@ def first_need(rec: dict, cfg: NmpcConfig, deferred: bool, period: float) -> dic
         due = time.perf_counter()
         for inp in seq:
             key = capacity(s, inp)
-            busy = bool(s.pending_builds)
+            busy = bool(getattr(s, "pending_builds", ()))
             t = time.perf_counter()
             s.solve(inp)
             ms = 1e3 * (time.perf_counter() - t)
@@ -93,9 +93,10 @@ def first_need(rec: dict, cfg: NmpcConfig, deferred: bool, period: float) -> dic
             if period > 0:
                 due += period
                 time.sleep(max(0.0, due - time.perf_counter()))
-        s.wait_builds(30.0)
-        padded += s.padded_solves
-        in_solve += s.builds_in_solve
+        if deferred:
+            s.wait_builds(30.0)
+        padded += getattr(s, "padded_solves", 0)
+        in_solve += getattr(s, "builds_in_solve", -1)  # -1: not counted (older NmpcSolver)
     return {
         "mode": "prepared + deferred" if deferred else "build on first use",
         "prepare_ms": prepare_ms,
@@ -299,7 +300,9 @@ def main() -> None:
         doc["build"] = builds(rec, cfg)
     if "first" in want:
         con.print("first need …")
-        doc["first_need"] = [first_need(rec, cfg, d, args.period) for d in (False, True)]
+        # (an older NmpcSolver without deferral: the baseline alone)
+        modes = (False, True) if hasattr(NmpcSolver, "defer_builds") else (False,)
+        doc["first_need"] = [first_need(rec, cfg, d, args.period) for d in modes]
     if "padded" in want:
         con.print("padded vs exact …")
         doc["padded_vs_exact"] = padded_vs_exact(rec, cfg)
