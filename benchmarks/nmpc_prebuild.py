@@ -3,8 +3,9 @@
 On recorded P3 instances of a scenario (as ``benchmarks/nmpc_solve.py`` records them: one run in
 process with the scenario's own settings) this measures:
 
-1. **build** — the time to build one instance per solver (rti, fatrop, ipopt) for a small and the
-   full slot capacity, on this thread with nothing else running;
+1. **build** — the time to build one instance per solver (rti, fatrop, ipopt) and all three on
+   one ``NmpcSolver`` for a small and the full slot capacity, on this thread with nothing else
+   running (the least of three tries);
 2. **first need** — each agent's sequence replayed by a solver that builds on first use (as
    ``stlfleet simulate``) and by one that was prepared (full capacity built before) and defers
    builds to a background thread: the wall time of ``solve`` at every step whose capacity had
@@ -17,7 +18,11 @@ process with the scenario's own settings) this measures:
    wall time of ``solve``) p50/p90/p99/max and how far the padded solution is from the exact
    one (first input and the whole plan);
 4. **concurrent build** — one instance solved again and again (warm) while a background thread
-   builds the full-capacity instance of every solver, against the same loop with no build.
+   builds the full-capacity instance of every solver (niced like the builder of
+   ``defer_builds``, and at normal priority), against the same loop with no build.
+
+An ``NmpcSolver`` without ``defer_builds`` (an older checkout on ``sys.path``) runs the baseline
+of 1. and 2. alone.
 
     python benchmarks/nmpc_prebuild.py [--scenario FILE] [--steps N] [--instances FILE.pkl]
         [--period S] [--out FILE.json]
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pickle
 import platform
 import sys
@@ -56,11 +62,15 @@ def builds(rec: dict, cfg: NmpcConfig) -> list[dict]:
     dyn = rec["agents"][0][0]
     out = []
     for size in ((4, 2), (cfg.n_hard, cfg.n_soft)):
-        for name in ("rti", "fatrop", "ipopt"):
-            s = NmpcSolver(dyn, cfg)
-            t = time.perf_counter()
-            s.variant(*size, solver=name)
-            out.append({"size": size, "solver": name, "ms": 1e3 * (time.perf_counter() - t)})
+        for name in ("rti", "fatrop", "ipopt", "rti+fatrop+ipopt"):
+            ms = []
+            for _ in range(3):  # the least of three: a shared machine's load only adds
+                s = NmpcSolver(dyn, cfg)
+                t = time.perf_counter()
+                for one in name.split("+"):
+                    s.variant(*size, solver=one)
+                ms.append(1e3 * (time.perf_counter() - t))
+            out.append({"size": size, "solver": name, "ms": min(ms), "ms_all": ms})
     return out
 
 
@@ -164,20 +174,26 @@ def concurrent(rec: dict, cfg: NmpcConfig) -> dict:
             ms.append(1e3 * (time.perf_counter() - t))
         return ms
 
-    other = NmpcSolver(dyn, cfg)
-    t0 = time.perf_counter()
-    th = threading.Thread(target=other.prepare)
-    th.start()
-    during = loop(th, 0)
-    build_s = time.perf_counter() - t0
-    alone = loop(None, max(50, len(during)))
-    return {
-        "instance_capacity": capacity(s, inp),
-        "alone_ms": percentiles(alone),
-        "during_build_ms": percentiles(during),
-        "solves_during_build": len(during),
-        "build_in_background_s": build_s,
-    }
+    out: dict = {"instance_capacity": capacity(s, inp)}
+    for mode in ("niced", "normal"):  # the builder is niced (NmpcSolver.defer_builds)
+        other = NmpcSolver(dyn, cfg)
+
+        def build(nice: bool = mode == "niced", other: NmpcSolver = other) -> None:
+            if nice:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+            other.prepare()
+
+        t0 = time.perf_counter()
+        th = threading.Thread(target=build)
+        th.start()
+        during = loop(th, 0)
+        out[mode] = {
+            "during_build_ms": percentiles(during),
+            "solves_during_build": len(during),
+            "build_in_background_s": time.perf_counter() - t0,
+        }
+        out[mode]["alone_ms"] = percentiles(loop(None, max(50, len(during))))
+    return out
 
 
 def show(con: Console, doc: dict) -> None:
@@ -248,13 +264,15 @@ def show_padded(con: Console, doc: dict) -> None:
 
 def show_concurrent(con: Console, doc: dict) -> None:
     cc = doc["concurrent"]
-    con.print(
-        f"solve of a {tuple(cc['instance_capacity'])} instance: alone p50 "
-        f"{cc['alone_ms']['p50']:.2f} p99 {cc['alone_ms']['p99']:.2f} max "
-        f"{cc['alone_ms']['max']:.1f} ms; while a thread builds ({cc['build_in_background_s']:.2f}"
-        f" s) p50 {cc['during_build_ms']['p50']:.2f} p99 {cc['during_build_ms']['p99']:.2f} max "
-        f"{cc['during_build_ms']['max']:.1f} ms ({cc['solves_during_build']} solves)"
-    )
+    for mode in ("niced", "normal"):
+        r = cc[mode]
+        a, d = r["alone_ms"], r["during_build_ms"]
+        con.print(
+            f"solve of a {tuple(cc['instance_capacity'])} instance: alone p50 {a['p50']:.2f} "
+            f"p99 {a['p99']:.2f} max {a['max']:.1f} ms; while a {mode} thread builds the full "
+            f"capacity ({r['build_in_background_s']:.2f} s) p50 {d['p50']:.2f} p99 "
+            f"{d['p99']:.2f} max {d['max']:.1f} ms ({r['solves_during_build']} solves)"
+        )
 
 
 def main() -> None:
