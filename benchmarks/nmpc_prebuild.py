@@ -20,22 +20,29 @@ process with the scenario's own settings) this measures:
 4. **concurrent build** — one instance solved again and again (warm) while a background thread
    builds the full-capacity instance of every solver (niced like the builder of
    ``defer_builds``, and at normal priority), against the same loop with no build.
+5. **fleet** (``--sections fleet``) — the scenario itself in process, as shipped and with every
+   agent's solver prepared and deferring: the step time at each first need, every step's, and
+   whether the run passes (lockstep: nothing waits, so a background build competes with the
+   other agents' steps — the worst case for how long inputs stay padded).
 
 An ``NmpcSolver`` without ``defer_builds`` (an older checkout on ``sys.path``) runs the baseline
 of 1. and 2. alone.
 
     python benchmarks/nmpc_prebuild.py [--scenario FILE] [--steps N] [--instances FILE.pkl]
-        [--period S] [--out FILE.json]
+        [--period S] [--agents 0,2] [--limit N] [--sections build,first,padded,concurrent,fleet]
+        [--out FILE.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import pickle
 import platform
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -46,6 +53,9 @@ from rich.table import Table
 
 from stlfleet.planner.evaluation import percentiles
 from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver
+from stlfleet.planner.scenario import load_scenario
+from stlfleet.runlog.write import RunRecorder
+from stlfleet.sim.inprocess import InProcessFleet
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from nmpc_solve import record  # the same recorder as the solver comparison
@@ -196,6 +206,88 @@ def concurrent(rec: dict, cfg: NmpcConfig) -> dict:
     return out
 
 
+def fleet(path: Path, deferred: bool, steps: int | None) -> dict:
+    """The scenario in process (lockstep), as shipped or with every agent's solver prepared and
+    deferring its builds: the step time (telemetry ``step_ms``) of each step whose solve needed
+    a capacity that agent had not needed before, every step's, and whether the run passes."""
+    sc = load_scenario(path)
+    calls: list[tuple[int, tuple[int, int], float]] = []  # (agent, capacity, solve ms)
+    owner: dict[int, int] = {}
+    real = NmpcSolver.solve
+
+    def timed(self: NmpcSolver, inp: NmpcInput):
+        t = time.perf_counter()
+        sol = real(self, inp)
+        calls.append((owner[id(self)], capacity(self, inp), 1e3 * (time.perf_counter() - t)))
+        return sol
+
+    NmpcSolver.solve = timed  # type: ignore[method-assign]
+    t_prepare = 0.0
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            run = InProcessFleet(sc, RunRecorder(tmp))
+            for aid, drv in run.drivers.items():
+                owner[id(drv.node.planner.solver)] = aid
+                if deferred:
+                    t = time.perf_counter()
+                    drv.node.planner.solver.prepare()
+                    t_prepare += time.perf_counter() - t
+                    drv.node.planner.solver.defer_builds()
+            n = sc.steps if steps is None else steps
+            step_of: dict[int, list[int]] = {}
+            for k in range(n):
+                before = len(calls)
+                run.step()
+                for c in calls[before:]:
+                    step_of.setdefault(c[0], []).append(k)
+            summary = run.finish()
+            rows = [json.loads(line) for line in (Path(tmp) / "telemetry.jsonl").open()]
+    finally:
+        NmpcSolver.solve = real  # type: ignore[method-assign]
+    step_ms = {(r["agent"], r["step"]): r["step_ms"] for r in rows}
+    seen: set[tuple[int, tuple[int, int]]] = set()
+    first, index = [], dict.fromkeys(step_of, 0)
+    for aid, key, ms in calls:
+        k = step_of[aid][index[aid]]
+        index[aid] += 1
+        if (aid, key) not in seen:
+            seen.add((aid, key))
+            first.append(
+                {
+                    "agent": aid,
+                    "step": k,
+                    "capacity": key,
+                    "solve_ms": ms,
+                    "step_ms": step_ms.get((aid, k), math.nan),
+                }
+            )
+    return {
+        "mode": "prepared + deferred" if deferred else "as shipped (build on first use)",
+        "pass": summary["pass"],
+        "prepare_s": t_prepare,
+        "step_ms": percentiles(list(step_ms.values())),
+        "first_need_step_ms": percentiles([f["step_ms"] for f in first]),
+        "first_need_solve_ms": percentiles([f["solve_ms"] for f in first]),
+        "first_need": first,
+    }
+
+
+def show_fleet(con: Console, doc: dict) -> None:
+    t = Table(title="the scenario in process: step_ms (telemetry)")
+    for col in ("mode", "pass", "prepare s", "first-need step p50/max", "all steps p50/p99/max"):
+        t.add_column(col, justify="right")
+    for r in doc["fleet"]:
+        f, a = r["first_need_step_ms"], r["step_ms"]
+        t.add_row(
+            r["mode"],
+            str(r["pass"]),
+            f"{r['prepare_s']:.2f}",
+            f"{f['p50']:.0f}/{f['max']:.0f}",
+            f"{a['p50']:.1f}/{a['p99']:.1f}/{a['max']:.0f}",
+        )
+    con.print(t)
+
+
 def show(con: Console, doc: dict) -> None:
     if "build" in doc:
         show_builds(con, doc)
@@ -205,6 +297,8 @@ def show(con: Console, doc: dict) -> None:
         show_padded(con, doc)
     if "concurrent" in doc:
         show_concurrent(con, doc)
+    if "fleet" in doc:
+        show_fleet(con, doc)
 
 
 def show_builds(con: Console, doc: dict) -> None:
@@ -292,8 +386,12 @@ def main() -> None:
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_prebuild.json"
     )
     args = ap.parse_args()
+    want = set(args.sections.split(","))
     con = Console(width=160)
-    if args.instances is not None and args.instances.exists():
+    if want == {"fleet"}:
+        rec = {"scenario": args.scenario.name, "config": load_scenario(args.scenario).nmpc}
+        rec["agents"] = []
+    elif args.instances is not None and args.instances.exists():
         rec = pickle.loads(args.instances.read_bytes())
     else:
         con.print(f"recording P3 instances of {args.scenario.name} …")
@@ -305,7 +403,6 @@ def main() -> None:
     if args.limit:
         rec["agents"] = [(dyn, seq[: args.limit]) for dyn, seq in rec["agents"]]
     cfg = rec["config"]
-    want = set(args.sections.split(","))
     doc = {
         "machine": platform.platform(),
         "scenario": rec["scenario"],
@@ -327,6 +424,9 @@ def main() -> None:
     if "concurrent" in want:
         con.print("concurrent build …")
         doc["concurrent"] = concurrent(rec, cfg)
+    if "fleet" in want:  # the scenario itself, not the recorded instances
+        con.print("the scenario in process …")
+        doc["fleet"] = [fleet(args.scenario, d, args.steps) for d in (False, True)]
     show(con, doc)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=1))
