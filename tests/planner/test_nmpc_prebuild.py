@@ -85,6 +85,15 @@ def test_prepare_builds_the_full_capacity_for_every_solver_of_the_chain():
         s.prepare([(8, 2)])
 
 
+def test_expressions_are_formulated_once_per_capacity(monkeypatch):
+    s = NmpcSolver(Unicycle(), CONFIG)
+    sizes: list[tuple[int, int]] = []
+    real = s._formulate
+    monkeypatch.setattr(s, "_formulate", lambda *size: sizes.append(size) or real(*size))
+    assert s.prepare([(4, 2), (2, 0)]) == 6
+    assert sizes == [(4, 2), (2, 0)]  # rti, fatrop and ipopt share one formulation
+
+
 def test_unbuilt_capacity_is_solved_padded_with_the_exact_solution(exact_run, monkeypatch):
     s = NmpcSolver(Unicycle(), CONFIG)
     s.prepare()
