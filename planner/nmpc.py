@@ -334,9 +334,10 @@ class NmpcSolver:
             return tuple(self._queue)
 
     def build_pending(self, limit: int = 1) -> int:
-        """Build up to ``limit`` queued instances on the calling thread (for ``background``
-        False: call it in idle time after a step, one at a time — each takes 0.1–0.3 s);
-        they are used from the next solve. Returns how many were built."""
+        """Build up to ``limit`` queued instances on the calling thread (with ``background``
+        False: call it in idle time after a step, one at a time — each blocks for tens of ms
+        to a few hundred on a loaded machine); they are used from the next solve. Returns how
+        many were built (0 while a background builder runs: it builds them)."""
         done = 0
         while done < limit:
             with self._lock:
