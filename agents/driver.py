@@ -155,6 +155,16 @@ class AgentDriver:
             len(self.scenario.agents) - 1,
         )
 
+    def prepare(self) -> None:
+        """Build the NMPC's instances of full slot capacity before the mission starts, so that a
+        real-time step never waits for a build (``planner.nmpc``: an unbuilt size is solved in a
+        larger built one while its own is built off the step)."""
+        t0 = time.perf_counter()
+        n = self.node.planner.solver.prepare()
+        log.log(
+            self.log_level, "NMPC ready: %d solver instances in %.2f s", n, time.perf_counter() - t0
+        )
+
     def _on_presence(self, key: str, alive: bool) -> None:
         self.presence.put((key, alive))
 
@@ -283,6 +293,8 @@ class AgentDriver:
                 self.deadline_misses += clock.step - last.step - 1
         self.current, self.t = clock, clock.t
         self._spent = 0.0
+        if not clock.lockstep:  # builds off the step; never in lockstep (reproducible results)
+            self.node.planner.solver.defer_builds()
 
     def readiness(self) -> Readiness:
         """What the current step still waits for (see :meth:`AgentNode.readiness`)."""

@@ -48,5 +48,6 @@ def agent_main(
     stop = stop or threading.Event()
     with stop_on_signals(stop, name=f"agent {agent_id}"), ZenohBus(transport) as bus:
         driver = AgentDriver(scenario, agent_id, bus, Keys(fleet), timing=timing)
+        driver.prepare()
         driver.start()
         return driver.run(stop)
