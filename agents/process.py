@@ -38,9 +38,11 @@ def agent_main(
     fleet: str = "stlfleet",
     timing: AgentTiming | None = None,
     stop: threading.Event | None = None,
+    prepare: bool = True,
 ) -> int:
     """Run agent ``agent_id`` of ``scenario`` on Zenoh (``transport``) until the mission ends, or
-    ``stop`` is set, or a stop signal arrives; returns the exit code (0)."""
+    ``stop`` is set, or a stop signal arrives; returns the exit code (0). ``prepare``: build the
+    NMPC's instances before joining (:meth:`AgentDriver.prepare`)."""
     if agent_id not in scenario.agent_ids:
         raise SystemExit(
             f"agent {agent_id} is not in scenario {scenario.name!r} (agents {scenario.agent_ids})"
@@ -48,6 +50,7 @@ def agent_main(
     stop = stop or threading.Event()
     with stop_on_signals(stop, name=f"agent {agent_id}"), ZenohBus(transport) as bus:
         driver = AgentDriver(scenario, agent_id, bus, Keys(fleet), timing=timing)
-        driver.prepare()
+        if prepare:
+            driver.prepare()
         driver.start()
         return driver.run(stop)

@@ -204,7 +204,11 @@ def plan_children(
         return Child(name, argv, logs / f"{name}.log")
 
     sc = ["--scenario", str(scenario_path)]
-    kids = [child(f"agent{a.id}", ["agent", "--id", str(a.id), *sc]) for a in scenario.agents]
+    # a lockstep fleet waits for every agent: only a real-time one builds its solvers ahead
+    ready = [] if realtime else ["--no-prepare"]
+    kids = [
+        child(f"agent{a.id}", ["agent", "--id", str(a.id), *sc, *ready]) for a in scenario.agents
+    ]
     dep: list[str] = []
     if deployment is not None:
         from stlfleet.robot_driver.deployment import load_deployment

@@ -419,6 +419,14 @@ def agent(
     scenario: ScenarioOpt,
     net: Network = Network(),
     zenoh_mode: ZenohModeOpt = "peer",
+    prepare: Annotated[
+        bool,
+        typer.Option(
+            "--prepare/--no-prepare",
+            help="Build the NMPC's solver instances before joining, so that no real-time step "
+            "waits for a build (about 1 s); a lockstep fleet waits for every agent anyway.",
+        ),
+    ] = True,
 ) -> None:
     """Run one robot: presence token, M-value and plan exchange with its neighbours, NMPC, cmd_vel.
 
@@ -434,6 +442,7 @@ def agent(
             id,
             net.transport(f"agent{id}", zenoh_mode),
             fleet=net.fleet,
+            prepare=prepare,
         )
     )
 
