@@ -171,3 +171,14 @@ def test_lead_is_mission_time_now_plus_the_usual_planning_time() -> None:
     assert lead.lead(0.3, 0.1, 100.325) == pytest.approx(0.034)
     assert lead.lead(0.3, 0.1, 100.9) == pytest.approx(0.1)  # capped at one step
     assert lead.lead(0.5, 0.1, 100.2) == 0.0  # a step ahead of time: no negative lead
+
+
+def test_only_a_real_time_clock_defers_solver_builds(scenario) -> None:
+    """Lockstep builds each solver size on first use (reproducible); real time solves an unbuilt
+    size in a larger built one and builds it off the step."""
+    keys = Keys("fl")
+    drv = AgentDriver(scenario, 1, MemoryBus(), keys)
+    drv.start_step(Clock(0.0, 0, 0.1, lockstep=True))
+    assert not drv.node.planner.solver.deferred
+    drv.start_step(Clock(0.1, 1, 0.1, lockstep=False))
+    assert drv.node.planner.solver.deferred
