@@ -110,16 +110,80 @@ def run_scenario(path: Path, mode: str, out: Path) -> Path:
 
         simulate(load_scenario(path), out)
         return out
-    r = subprocess.run(
-        [sys.executable, "-m", "stlfleet", "run", str(path), "--out", str(out), "-q"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=1200,
-    )
-    assert r.returncode in (0, 1), r.stderr[-3000:]
-    assert (out / "logs" / "agent1.log").exists()
-    return out
+    return FleetRun(path, out).wait()
+
+
+class FleetRun:
+    """``stlfleet run PATH --out OUT -q`` (lockstep), started at once in the background;
+    :meth:`wait` returns ``out`` once it ended, checked as :func:`run_scenario` checks it.
+
+    A lockstep fleet waits for every agent's command each step, so it computes the same run
+    however loaded the machine is: a module may start it ahead and compute the in-process run of
+    the same scenario meanwhile (the fleet's processes leave most of a second core idle)."""
+
+    def __init__(self, path: Path, out: Path, timeout: float = 1200.0) -> None:
+        self.out = out
+        self.deadline = time.monotonic() + timeout
+        self._err = open(out.parent / f"{out.name}.stderr.txt", "w+", encoding="utf-8")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "stlfleet", "run", str(path), "--out", str(out), "-q"],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=self._err,
+            text=True,
+        )
+
+    def wait(self) -> Path:
+        try:
+            rc = self.proc.wait(timeout=max(self.deadline - time.monotonic(), 0.0))
+            self._err.seek(0)
+            err = self._err.read()
+        finally:
+            self.close()
+        assert rc in (0, 1), err[-3000:]
+        assert (self.out / "logs" / "agent1.log").exists()
+        return self.out
+
+    def close(self) -> None:
+        """Kill the run if it still goes on (a module that did not wait for it)."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=30)
+        self._err.close()
+
+
+class ModuleRuns:
+    """The runs of a module's ``run`` fixture (params: scenario name and mode), each computed
+    once. The in-process run ("simulate") of a scenario starts that scenario's fleet run
+    ("run") in the background first, when a selected test of the module needs it, so the two
+    overlap; the fleet run is then only waited for."""
+
+    def __init__(self, request: pytest.FixtureRequest, factory: pytest.TempPathFactory) -> None:
+        self.request, self.factory = request, factory
+        self.fleets: dict[str, FleetRun] = {}
+
+    def get(self, name: str, path: Path, mode: str, param: object) -> Path:
+        """The artefacts of ``path`` run in ``mode``; ``param`` is the ``run`` fixture's
+        param of the fleet run of this scenario."""
+        if mode == "simulate":
+            if name not in self.fleets and self.selected(param):
+                self.fleets[name] = FleetRun(path, self.factory.mktemp(f"{name}-run"))
+            return run_scenario(path, "simulate", self.factory.mktemp(f"{name}-simulate"))
+        fleet = self.fleets.pop(name, None) or FleetRun(path, self.factory.mktemp(f"{name}-run"))
+        return fleet.wait()
+
+    def selected(self, param: object) -> bool:
+        """Whether a selected test of this module runs with the ``run`` fixture at ``param``."""
+        return any(
+            item.module is self.request.module
+            and getattr(item, "callspec", None) is not None
+            and item.callspec.params.get("run") == param
+            for item in self.request.session.items
+        )
+
+    def close(self) -> None:
+        for fleet in self.fleets.values():
+            fleet.close()
 
 
 def read_paths(out: Path) -> dict[str, Any]:

@@ -6,13 +6,14 @@ right lane through the work area — in one process and as a fleet of processes 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from stlfleet.planner.scenario import load_scenario
-from tests.support import read_paths, run_scenario, tasks_met_from_trajectories
+from tests.support import ModuleRuns, read_paths, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = {
@@ -22,15 +23,24 @@ SCENARIOS = {
 TOL = 1e-3  # m: the plant integrates more finely than the solver; poses pass the gateway
 
 
+@pytest.fixture(scope="module")
+def runs(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[ModuleRuns]:
+    r = ModuleRuns(request, tmp_path_factory)
+    yield r
+    r.close()
+
+
 @pytest.fixture(
     scope="module",
     params=[(s, m) for s in SCENARIOS for m in ("simulate", "run")],
     ids=lambda p: f"{p[0]}-{p[1]}",
 )
-def run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
+def run(request: pytest.FixtureRequest, runs: ModuleRuns):
+    # a scenario's fleet run goes on in the background while its in-process one computes
     name, mode = request.param
-    out = tmp_path_factory.mktemp(f"{name}-{mode}")
-    return name, SCENARIOS[name], run_scenario(SCENARIOS[name], mode, out)
+    return name, SCENARIOS[name], runs.get(name, SCENARIOS[name], mode, (name, "run"))
 
 
 @pytest.mark.scenario

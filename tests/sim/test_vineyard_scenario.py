@@ -4,22 +4,33 @@ fleet of processes over Zenoh (``stlfleet run``) — judged from the artefacts a
 import json
 import math
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from stlfleet.planner.scenario import load_scenario
-from tests.support import read_paths, run_scenario, tasks_met_from_trajectories
+from tests.support import ModuleRuns, read_paths, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
 
 
+@pytest.fixture(scope="module")
+def runs(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[ModuleRuns]:
+    r = ModuleRuns(request, tmp_path_factory)
+    yield r
+    r.close()
+
+
 @pytest.fixture(scope="module", params=["simulate", "run"])
-def run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    # simulate: in one process; run: sim, gateway, three agents and the console over Zenoh
-    out = run_scenario(VINEYARD, request.param, tmp_path_factory.mktemp(f"v-{request.param}"))
+def run(request: pytest.FixtureRequest, runs: ModuleRuns) -> Path:
+    # simulate: in one process; run: sim, gateway, three agents and the console over Zenoh (the
+    # fleet run goes on in the background while the in-process one computes)
+    out = runs.get("v", VINEYARD, request.param, "run")
     assert json.loads((out / "summary.json").read_text())["pass"] is True
     return out
 
