@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 import tomllib
+from collections.abc import Iterator
 from functools import cache
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from stlfleet.planner.generate import COMMAND_TIME, GenerateError, generate, tra
 from stlfleet.planner.guidance import roadmap_for
 from stlfleet.planner.scenario import Scenario, parse_scenario
 from stlfleet.planner.validation import obstacle_discs, scenario_problems
-from tests.support import read_paths, run_scenario
+from tests.support import PythonChild, read_paths
 
 ROOT = Path(__file__).resolve().parents[2]
 SIZES = (2, 3, 6, 10, 16, 32)
@@ -195,25 +196,54 @@ def test_cli_generate_never_writes_an_invalid_scenario(tmp_path: Path, monkeypat
 
 
 STEPS = 1000  # the first 100 s: the whole 170 s of six robots take about 4 min (over 3 min)
+SIX = "test_a_generated_fleet_of_six_runs_safely_and_meets_its_tasks"
+SIMULATE = """
+import sys, tomllib
+from stlfleet.planner.scenario import parse_scenario
+from stlfleet.sim.inprocess import simulate
+path, out, steps = sys.argv[1:]
+simulate(parse_scenario(tomllib.loads(open(path, encoding="utf-8").read()), path), out,
+         steps=int(steps))
+print("simulated", steps, "steps")
+"""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def six(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[tuple[PythonChild, Path] | None]:
+    """The run of generated N=6, seed 0 (``simulate`` in a child process), started as the module
+    starts when its test is selected: it computes on the second core while the other tests of
+    the module (single-core, clock-free) run."""
+    if not any(
+        item.name == SIX and item.module is request.module for item in request.session.items
+    ):
+        yield None
+        return
+    tmp = tmp_path_factory.mktemp("g6")
+    path, out = tmp / "g6.toml", tmp / "run"
+    path.write_text(text(6, 0), encoding="utf-8")
+    steps = min(STEPS, scenario(6, 0).steps)
+    child = PythonChild(SIMULATE, str(path), str(out), str(steps), name="simulate g6")
+    yield child, out
+    child.close()
 
 
 @pytest.mark.scenario
-def test_a_generated_fleet_of_six_runs_safely_and_meets_its_tasks(tmp_path: Path) -> None:
+def test_a_generated_fleet_of_six_runs_safely_and_meets_its_tasks(
+    six: tuple[PythonChild, Path] | None,
+) -> None:
     """Six robots on generated N=6, seed 0, simulated for STEPS steps and judged from
     trajectories.csv alone: no collision (robots ≥ d_safe, poles, person, walls) and every task
     whose window has closed by then met, including the two human commands'."""
     from stlfleet.planner.evaluation import task_from_record
     from stlfleet.planner.stl import Trace
-    from stlfleet.sim.inprocess import simulate
 
-    path = tmp_path / "g6.toml"
-    path.write_text(text(6, 0), encoding="utf-8")
+    assert six is not None
+    child, out = six
+    rc = child.finish(timeout=1200)
+    assert rc == 0 and "simulated" in child.output(), child.output()[-3000:]
     sc = scenario(6, 0)
-    out = tmp_path / "run"
-    if sc.steps <= STEPS:
-        run_scenario(path, "simulate", out)
-    else:
-        simulate(parse_scenario(tomllib.loads(text(6, 0)), str(path)), out, steps=STEPS)
     paths = read_paths(out)
     t_end = paths["agent1"][-1, 0]
     assert t_end == pytest.approx(min(STEPS, sc.steps) * sc.dt)
