@@ -152,34 +152,100 @@ class FleetRun:
         self._err.close()
 
 
+def selected(session: pytest.Session, module: str, param: object) -> bool:
+    """Whether a test of ``module`` (a file name) selected in ``session`` uses its ``run``
+    fixture at ``param``."""
+    return any(
+        item.path.name == module
+        and getattr(item, "callspec", None) is not None
+        and item.callspec.params.get("run") == param
+        for item in session.items
+    )
+
+
+class FleetQueue:
+    """Fleet runs for other modules, one at a time in the background, while a long in-process
+    run computes (the centralized one): :meth:`start` queues them, :meth:`join` waits until
+    the last has ended (so none outlives the module that started them), and a module's
+    :class:`ModuleRuns` :meth:`take` s its finished run instead of starting one."""
+
+    def __init__(self, factory: pytest.TempPathFactory) -> None:
+        self.factory = factory
+        self.runs: dict[str, FleetRun] = {}
+        self.queued: set[str] = set()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    def start(self, paths: Sequence[Path]) -> None:
+        todo = [p for p in paths if str(p) not in self.queued]
+        self.queued.update(str(p) for p in todo)
+        self._thread = threading.Thread(target=self._work, args=(todo,), daemon=True)
+        self._thread.start()
+
+    def _work(self, paths: list[Path]) -> None:
+        for path in paths:
+            if self._stop.is_set():
+                return
+            fleet = FleetRun(path, self.factory.mktemp(f"{path.stem}-run"))
+            self.runs[str(path)] = fleet
+            while fleet.proc.poll() is None and not self._stop.wait(0.2):
+                pass
+
+    def join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+    def take(self, path: Path) -> FleetRun | None:
+        """The queued run of ``path`` (ended once the module that queued it ended), or None."""
+        if str(path) not in self.queued:
+            return None
+        self.join()
+        return self.runs.pop(str(path), None)
+
+    def close(self) -> None:
+        """Kill what still runs and forget the queue (the modules then run their own)."""
+        self._stop.set()
+        self.join()
+        for fleet in self.runs.values():
+            fleet.close()
+        self.runs.clear()
+        self.queued.clear()
+
+
 class ModuleRuns:
     """The runs of a module's ``run`` fixture (params: scenario name and mode), each computed
     once. The in-process run ("simulate") of a scenario starts that scenario's fleet run
-    ("run") in the background first, when a selected test of the module needs it, so the two
-    overlap; the fleet run is then only waited for."""
+    ("run") in the background first, when a selected test of the module needs it and no
+    :class:`FleetQueue` has it, so the two overlap; the fleet run is then only waited for."""
 
-    def __init__(self, request: pytest.FixtureRequest, factory: pytest.TempPathFactory) -> None:
-        self.request, self.factory = request, factory
+    def __init__(
+        self,
+        request: pytest.FixtureRequest,
+        factory: pytest.TempPathFactory,
+        ahead: FleetQueue | None = None,
+    ) -> None:
+        self.request, self.factory, self.ahead = request, factory, ahead
         self.fleets: dict[str, FleetRun] = {}
 
     def get(self, name: str, path: Path, mode: str, param: object) -> Path:
         """The artefacts of ``path`` run in ``mode``; ``param`` is the ``run`` fixture's
         param of the fleet run of this scenario."""
+        queued = self.ahead is not None and str(path) in self.ahead.queued
         if mode == "simulate":
-            if name not in self.fleets and self.selected(param):
+            module = self.request.path.name
+            if (
+                not queued
+                and name not in self.fleets
+                and selected(self.request.session, module, param)
+            ):
                 self.fleets[name] = FleetRun(path, self.factory.mktemp(f"{name}-run"))
             return run_scenario(path, "simulate", self.factory.mktemp(f"{name}-simulate"))
-        fleet = self.fleets.pop(name, None) or FleetRun(path, self.factory.mktemp(f"{name}-run"))
+        fleet = self.fleets.pop(name, None)
+        if fleet is None and self.ahead is not None:
+            fleet = self.ahead.take(path)
+        if fleet is None:
+            fleet = FleetRun(path, self.factory.mktemp(f"{name}-run"))
         return fleet.wait()
-
-    def selected(self, param: object) -> bool:
-        """Whether a selected test of this module runs with the ``run`` fixture at ``param``."""
-        return any(
-            item.module is self.request.module
-            and getattr(item, "callspec", None) is not None
-            and item.callspec.params.get("run") == param
-            for item in self.request.session.items
-        )
 
     def close(self) -> None:
         for fleet in self.fleets.values():

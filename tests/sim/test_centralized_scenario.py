@@ -10,16 +10,31 @@ import pytest
 
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.sim.inprocess import simulate
-from tests.support import read_paths, tasks_met_from_trajectories
+from tests.support import FleetQueue, read_paths, selected, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
+WALK = ROOT / "scenarios" / "vineyard-walk.toml"
+# fleet runs (lockstep, judged in their own modules) computed in the background meanwhile: the
+# centralized run uses one core, a fleet about 1.35 of the two; these two take about as long
+AHEAD = (
+    (VINEYARD, "test_vineyard_scenario.py", "run"),
+    (WALK, "test_safety_scenarios.py", ("walk", "run")),
+)
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, ahead: FleetQueue
+) -> Path:
     out = tmp_path_factory.mktemp("v-centralized")
-    simulate(load_scenario(VINEYARD), out, planner="centralized")
+    ahead.start([p for p, module, param in AHEAD if selected(request.session, module, param)])
+    try:
+        simulate(load_scenario(VINEYARD), out, planner="centralized")
+    except BaseException:
+        ahead.close()
+        raise
+    ahead.join()  # none of them outlives this module
     return out
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from stlfleet.planner.scenario import load_scenario
-from tests.support import ModuleRuns, read_paths, tasks_met_from_trajectories
+from tests.support import FleetQueue, ModuleRuns, read_paths, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]
 LANE = ROOT / "scenarios" / "lane-swap.toml"
@@ -19,9 +19,9 @@ LANE = ROOT / "scenarios" / "lane-swap.toml"
 
 @pytest.fixture(scope="module")
 def runs(
-    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, ahead: FleetQueue
 ) -> Iterator[ModuleRuns]:
-    r = ModuleRuns(request, tmp_path_factory)
+    r = ModuleRuns(request, tmp_path_factory, ahead)
     yield r
     r.close()
 
