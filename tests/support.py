@@ -119,7 +119,7 @@ class FleetRun:
 
     A lockstep fleet waits for every agent's command each step, so it computes the same run
     however loaded the machine is: a module may start it ahead and compute the in-process run of
-    the same scenario meanwhile (the fleet's processes leave most of a second core idle)."""
+    the same scenario meanwhile (the fleet's processes use about 1.35 of two cores)."""
 
     def __init__(self, path: Path, out: Path, timeout: float = 1200.0) -> None:
         self.out = out
