@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from tests.support import FleetQueue
+from tests.support import FleetQueue, ModuleRuns
 
 
 @pytest.fixture(scope="session")
@@ -16,3 +16,13 @@ def ahead(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FleetQueue]:
     queue = FleetQueue(tmp_path_factory)
     yield queue
     queue.close()
+
+
+@pytest.fixture(scope="module")
+def runs(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, ahead: FleetQueue
+) -> Iterator[ModuleRuns]:
+    """The scenario runs of one module (its ``run`` fixture computes each once)."""
+    r = ModuleRuns(request, tmp_path_factory, ahead)
+    yield r
+    r.close()

@@ -6,14 +6,13 @@ right lane through the work area — in one process and as a fleet of processes 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from stlfleet.planner.scenario import load_scenario
-from tests.support import FleetQueue, ModuleRuns, read_paths, tasks_met_from_trajectories
+from tests.support import ModuleRuns, read_paths, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = {
@@ -21,15 +20,6 @@ SCENARIOS = {
     "walk": ROOT / "scenarios" / "vineyard-walk.toml",
 }
 TOL = 1e-3  # m: the plant integrates more finely than the solver; poses pass the gateway
-
-
-@pytest.fixture(scope="module")
-def runs(
-    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, ahead: FleetQueue
-) -> Iterator[ModuleRuns]:
-    r = ModuleRuns(request, tmp_path_factory, ahead)
-    yield r
-    r.close()
 
 
 @pytest.fixture(

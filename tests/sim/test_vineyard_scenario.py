@@ -4,26 +4,16 @@ fleet of processes over Zenoh (``stlfleet run``) — judged from the artefacts a
 import json
 import math
 from collections import defaultdict
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from stlfleet.planner.scenario import load_scenario
-from tests.support import FleetQueue, ModuleRuns, read_paths, tasks_met_from_trajectories
+from tests.support import ModuleRuns, read_paths, tasks_met_from_trajectories
 
 ROOT = Path(__file__).resolve().parents[2]
 VINEYARD = ROOT / "scenarios" / "vineyard.toml"
-
-
-@pytest.fixture(scope="module")
-def runs(
-    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, ahead: FleetQueue
-) -> Iterator[ModuleRuns]:
-    r = ModuleRuns(request, tmp_path_factory, ahead)
-    yield r
-    r.close()
 
 
 @pytest.fixture(scope="module", params=["simulate", "run"])
