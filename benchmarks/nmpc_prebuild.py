@@ -39,7 +39,6 @@ import argparse
 import json
 import math
 import os
-import pickle
 import platform
 import sys
 import tempfile
@@ -58,7 +57,7 @@ from stlfleet.runlog.write import RunRecorder
 from stlfleet.sim.inprocess import InProcessFleet
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from nmpc_solve import record  # the same recorder as the solver comparison
+from nmpc_solve import recorded  # the same recorder as the solver comparison
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -391,13 +390,8 @@ def main() -> None:
     if want == {"fleet"}:
         rec = {"scenario": args.scenario.name, "config": load_scenario(args.scenario).nmpc}
         rec["agents"] = []
-    elif args.instances is not None and args.instances.exists():
-        rec = pickle.loads(args.instances.read_bytes())
     else:
-        con.print(f"recording P3 instances of {args.scenario.name} …")
-        rec = record(args.scenario, args.steps)
-        if args.instances is not None:
-            args.instances.write_bytes(pickle.dumps(rec))
+        rec = recorded(args.scenario, args.steps, args.instances, con)
     if args.agents:
         rec["agents"] = [rec["agents"][int(i)] for i in args.agents.split(",")]
     if args.limit:

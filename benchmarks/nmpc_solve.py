@@ -187,6 +187,18 @@ def replay(rec: dict, names: list[str], con: Console) -> list[dict]:
     return [v.result() for v in variants]
 
 
+def recorded(scenario: Path, steps: int | None, instances: Path | None, con: Console) -> dict:
+    """The recorded instances: read from ``instances`` when it exists, else recorded now (and
+    saved there when given)."""
+    if instances is not None and instances.exists():
+        return pickle.loads(instances.read_bytes())
+    con.print(f"recording P3 instances of {scenario.name} …")
+    rec = record(scenario, steps)
+    if instances is not None:
+        instances.write_bytes(pickle.dumps(rec))
+    return rec
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -202,13 +214,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_solve.json")
     args = ap.parse_args()
     con = Console(width=220)
-    if args.instances is not None and args.instances.exists():
-        rec = pickle.loads(args.instances.read_bytes())
-    else:
-        con.print(f"recording P3 instances of {args.scenario.name} …")
-        rec = record(args.scenario, args.steps)
-        if args.instances is not None:
-            args.instances.write_bytes(pickle.dumps(rec))
+    rec = recorded(args.scenario, args.steps, args.instances, con)
     names = [s.strip() for s in args.variants.split(",") if s.strip()]
     if names[0] != "shipped":
         names.insert(0, "shipped")
