@@ -152,6 +152,16 @@ class Placement:
     ip: str = "127.0.0.1"
     via: str | None = None
 
+    @staticmethod
+    def parse(spec: str) -> tuple[str, Placement]:
+        """A ``--place NAME=NETNS:IP`` option as (process name, placement); ValueError naming
+        the option when it is not of that form."""
+        name, _, where = spec.partition("=")
+        netns, _, ip = where.partition(":")
+        if not (name and netns and ip):
+            raise ValueError(f"--place needs NAME=NETNS:IP, got {spec!r}")
+        return name, Placement(netns, ip)
+
 
 def plan_children(
     scenario_path: Path,

@@ -1086,15 +1086,11 @@ def _placements(specs: list[str]) -> dict[str, Placement]:
     """``--place NAME=NETNS:IP`` options as the launcher's placements; exit 2 on a bad one."""
     from stlfleet.launcher.run import Placement
 
-    placements: dict[str, Placement] = {}
-    for spec in specs:
-        name, _, where = spec.partition("=")
-        netns, _, ip = where.partition(":")
-        if not (name and netns and ip):
-            console.print(f"[red]--place needs NAME=NETNS:IP, got {spec!r}[/red]")
-            raise typer.Exit(2)
-        placements[name] = Placement(netns, ip)
-    return placements
+    try:
+        return dict(Placement.parse(spec) for spec in specs)
+    except ValueError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from exc
 
 
 @app.command()

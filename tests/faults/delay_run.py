@@ -59,11 +59,7 @@ def main() -> None:
     a = ap.parse_args()
     hub_port = free_port()
     relay = Relay((a.hub_ip, 0), (a.hub_ip, hub_port)).start()
-    placements = {}
-    for spec in a.place:
-        name, where = spec.split("=", 1)
-        ns, ip = where.split(":", 1)
-        placements[name] = Placement(ns, ip)
+    placements = dict(Placement.parse(spec) for spec in a.place)
     name = f"agent{a.agent}"
     ns, ip = placements[name].netns, placements[name].ip
     placements[name] = Placement(ns, ip, via=f"tcp/{a.hub_ip}:{relay.port}")

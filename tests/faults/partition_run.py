@@ -30,11 +30,7 @@ def main() -> None:
     ap.add_argument("--hub-ip", required=True)
     ap.add_argument("--place", action="append", default=[])
     a = ap.parse_args()
-    placements = {}
-    for spec in a.place:
-        name, where = spec.split("=", 1)
-        ns, ip = where.split(":", 1)
-        placements[name] = Placement(ns, ip)
+    placements = dict(Placement.parse(spec) for spec in a.place)
     cut: dict[str, float] = {}
 
     def progress(step: int, _n: int) -> None:
