@@ -808,10 +808,7 @@ class NmpcSolver:
                 # a further SQP step from the last one (its point and multipliers)
                 spent += step[-1].solver_ms
                 again = {
-                    **args,
-                    "p": p_rti,
-                    "lbg": rti.lbg,
-                    "ubg": rti.ubg,
+                    **self._args_for(rti, args, p_rti),
                     "x0": np.clip(w_rti, lbw, ubw),
                     "lam_x0": np.asarray(step[2]["lam_x"]).reshape(-1),
                     "lam_g0": np.asarray(step[2]["lam_g"]).reshape(-1),
