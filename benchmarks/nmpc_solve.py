@@ -18,7 +18,8 @@ Variants (``--solver`` is an alias of ``--variants``): shipped (the scenario's [
 fatrop, fatrop-mu2 / fatrop-mu3 (mu_init 1e-2, the default, / 1e-3), nlp (the scenario's settings
 without RTI), rti (one QP per step, no guard), rti-guard (fatrop refines when the violation
 exceeds 1e-4), rti-guard-x1 (one more SQP step before fatrop), rti-soft (rti-guard that also
-refines when the soft slack exceeds 0.05), and ``<name>+c`` for any of them with the
+refines when the soft slack exceeds 0.05), rti-speed / rti-balance (rti-soft with hpipm's
+speed or balance mode instead of speed_abs), and ``<name>+c`` for any of them with the
 functions compiled to C (``planner.codegen``, -O1; the first build per problem shape compiles,
 the cache under ~/.cache/stlfleet is reused after that).
 """
@@ -68,6 +69,9 @@ def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
             "rti_soft_guard": math.inf,
         },
         "rti-soft": {"rti": True, "rti_guard": VIOLATION, "rti_soft_guard": SOFT_GUARD},
+        # rti-soft with hpipm's other modes (the shipped default is speed_abs)
+        "rti-speed": {"rti": True, "rti_soft_guard": SOFT_GUARD, "hpipm_mode": "speed"},
+        "rti-balance": {"rti": True, "rti_soft_guard": SOFT_GUARD, "hpipm_mode": "balance"},
     }
     if base not in table:
         raise SystemExit(f"unknown variant {name!r}; known: {', '.join(table)} (+c compiled)")

@@ -21,7 +21,8 @@ from the shifted previous solution.
 Solver setups (``NmpcConfig``; ``benchmarks/nmpc_solve.py`` compares them on recorded instances):
 ``rti`` (default): one SQP step with hpipm per control step from the shifted plan, accepted
 only if its constraint violation is within ``rti_guard``, it needs no hard slack and its soft
-slack is within ``rti_soft_guard``, else refined by ``solver``: fatrop (``mu_init`` 1e-2) or
+slack is within ``rti_soft_guard`` (soft rows that the QP leaves short are first met by raising
+ε_S, :meth:`NmpcSolver._rti_point`), else refined by ``solver``: fatrop (``mu_init`` 1e-2) or
 IPOPT, then ``retry_solver`` on failure. Without the soft-slack guard RTI missed tasks in the
 tight vineyard (a robot stalled behind a neighbour on a plan that one QP does not undo); with
 it the four bundled scenarios pass. ``codegen``: the functions as C compiled once per problem
@@ -91,6 +92,10 @@ class NmpcConfig:
     # a plan that no longer fits (a new task, a neighbour in the way) keeps the slack where
     # the NLP would drive it down, and the robot makes no progress (∞: off)
     rti_soft_guard: float = 0.05
+    # hpipm's interior-point mode: speed_abs (the default) stops on the absolute complementarity
+    # and skips the residual checks; balance and robust check residuals at ~2× the time. The
+    # RTI guard judges the NLP's own constraint violation either way.
+    hpipm_mode: str = "speed_abs"
     # the solvers' functions as generated C, compiled once per problem shape in the background
     # and cached (planner.codegen); the interpreted solver runs until the library is ready
     codegen: bool = False
@@ -170,6 +175,10 @@ class _Variant:
     plugin: str = ""
     opts: dict = field(default_factory=dict)
     compiled: bool = False
+    # the soft-CBF row of stages 1..N in g, and ε_S of those stages in w (carried in z_k and in
+    # v_{k−1}): empty without soft slots
+    soft_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    soft_w: np.ndarray = field(default_factory=lambda: np.zeros((2, 0), int))
 
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
@@ -589,7 +598,7 @@ class NmpcSolver:
                     "ng": [self._nz] + [nrow] * N,
                     "error_on_fail": False,
                     "print_time": False,
-                    "hpipm": {"mode": "balance", "iter_max": 50},
+                    "hpipm": {"mode": c.hpipm_mode, "iter_max": 50},
                 },
             }
             solver_plugin = "sqpmethod"
@@ -597,6 +606,7 @@ class NmpcSolver:
             raise ValueError(f"unknown NMPC solver {solver!r}; use 'ipopt' or 'fatrop'")
         if solver != "rti":
             solver_plugin = solver
+        soft_rows, soft_w = self._soft_layout(nH, nS)
         return _Variant(
             n_hard=nH,
             n_soft=nS,
@@ -607,7 +617,25 @@ class NmpcSolver:
             rti=solver == "rti",
             plugin=solver_plugin,
             opts=opts,
+            soft_rows=soft_rows,
+            soft_w=soft_w,
         )
+
+    def _soft_layout(self, nH: int, nS: int) -> tuple[np.ndarray, np.ndarray]:
+        """Where the soft-CBF row of each stage k = 1..N sits in g, and its ε_S in w (z_k's
+        copy, then v_{k−1}'s). Rows: dynamics 0 and the initial condition (nz each), then per
+        stage k = 1..N−1 its dynamics rows (nz) and m = nH + 1 CBF rows, the soft one last,
+        then the m rows of stage N (as in :meth:`_shift_rows`)."""
+        if not nS:
+            return np.zeros(0, int), np.zeros((2, 0), int)
+        N, nz, s = self.config.horizon, self._nz, self._stride
+        nx, nu, m = self.dynamics.nx, self.dynamics.nu, nH + 1
+        k = np.arange(1, N + 1)
+        rows = 2 * nz + (k - 1) * (nz + m) + nz + nH
+        rows[-1] -= nz  # stage N has no dynamics rows of its own
+        in_z = k * s + nx + nu + 1
+        in_v = (k - 1) * s + nz + nu + 1
+        return rows, np.vstack([in_z, in_v])
 
     # -- helpers ---------------------------------------------------------------------------
     def _param_vector(self, inp: NmpcInput, var: _Variant) -> np.ndarray:
@@ -800,9 +828,10 @@ class NmpcSolver:
         spent, before = 0.0, ""
         if c.rti:
             rti, p_rti = head, p
-            step = self._run(rti, self._args_for(rti, args, p_rti, lam_g))
+            step, viol = self._rti_point(
+                rti, self._run(rti, self._args_for(rti, args, p_rti, lam_g)), p_rti, lbw, ubw
+            )
             w_rti = step[1]
-            viol = self.violation(rti, w_rti, p_rti, lbw, ubw) if w_rti.size else np.inf
             qps = 1
             while step[0] and viol > c.rti_guard and qps <= c.rti_extra_steps:
                 # a further SQP step from the last one (its point and multipliers)
@@ -813,9 +842,8 @@ class NmpcSolver:
                     "lam_x0": np.asarray(step[2]["lam_x"]).reshape(-1),
                     "lam_g0": np.asarray(step[2]["lam_g"]).reshape(-1),
                 }
-                step = self._run(rti, again)
+                step, viol = self._rti_point(rti, self._run(rti, again), p_rti, lbw, ubw)
                 w_rti = step[1]
-                viol = self.violation(rti, w_rti, p_rti, lbw, ubw) if w_rti.size else np.inf
                 qps += 1
             # an RTI point that leans on the hard slack is refined too: one QP from the last
             # plan need not find the slack-free solution that the NLP finds
@@ -890,10 +918,46 @@ class NmpcSolver:
     ) -> float:
         """Largest constraint violation of ``w``: constraint rows (dynamics defects, initial
         condition, CBF rows) and variable bounds."""
-        g = np.asarray(var.g(w, p)).reshape(-1)
+        return NmpcSolver._violation(var, np.asarray(var.g(w, p)).reshape(-1), w, lbw, ubw)
+
+    @staticmethod
+    def _violation(
+        var: _Variant, g: np.ndarray, w: np.ndarray, lbw: np.ndarray, ubw: np.ndarray
+    ) -> float:
         rows = np.maximum(var.lbg - g, g - var.ubg)
         box = np.maximum(lbw - w, w - ubw)
         return float(max(rows.max(initial=0.0), box.max(initial=0.0)))
+
+    def _rti_point(
+        self,
+        var: _Variant,
+        step: tuple[bool, np.ndarray, dict, NmpcSolution],
+        p: np.ndarray,
+        lbw: np.ndarray,
+        ubw: np.ndarray,
+    ) -> tuple[tuple[bool, np.ndarray, dict, NmpcSolution], float]:
+        """An RTI step with its soft-CBF rows made exact, and the largest violation left.
+
+        One QP linearises the smooth min of eq. 27, so at the new point a soft row can miss by
+        a little (10⁻³–10⁻¹ at late stages). ε_S is a free variable that enters that row, and
+        only it, linearly: raising it by the deficit d_k = max(0, −g_k) gives a point that meets
+        every soft row exactly and leaves every other row as it was, at the price w_εS·Δt·
+        ((ε_S + d)² − ε_S²) of cost. The soft guard then judges the raised ε_S; dynamics
+        defects, hard CBF rows (eq. 26) and bounds keep the ``rti_guard``."""
+        ok, w, duals, sol = step
+        if not w.size:
+            return step, np.inf
+        g = np.asarray(var.g(w, p)).reshape(-1)
+        if var.soft_rows.size:
+            d = np.maximum(0.0, var.lbg[var.soft_rows] - g[var.soft_rows])
+            if np.any(d > 0.0):
+                w = w.copy()
+                w[var.soft_w[0]] += d
+                w[var.soft_w[1]] += d
+                g = g.copy()
+                g[var.soft_rows] += d
+                sol = replace(sol, eps_s=self._split(w)[3])
+        return (ok, w, duals, sol), self._violation(var, g, w, lbw, ubw)
 
     def _run(self, var: _Variant, args: dict) -> tuple[bool, np.ndarray, dict, NmpcSolution]:
         try:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
 from stlfleet.planner.nmpc import NmpcConfig, NmpcSolver
@@ -136,7 +137,12 @@ def test_extra_sqp_steps_come_before_the_nlp_solver():
     inp, first = turn_around(one)
     v1 = violation_of(one, inp)
     assert v1 > 1e-2 and first.iterations == 1
-    more = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_guard=1e-4, rti_extra_steps=6))
+    # further SQP steps converge only on accurate QPs: hpipm's speed mode checks its residuals,
+    # speed_abs (the default, for the single step) does not
+    more = NmpcSolver(
+        Unicycle(),
+        dataclasses.replace(RTI, rti_guard=1e-4, rti_extra_steps=6, hpipm_mode="speed"),
+    )
     inp, sol = turn_around(more)
     assert sol.ok
     assert sol.status == "rti"  # accepted without the NLP solver
@@ -178,3 +184,35 @@ def test_an_rti_plan_leaning_on_soft_slack_is_refined_when_asked():
     assert sol.ok and "after rti violation" in sol.status and "ε_S" in sol.status
     assert sol.iterations > 1
     assert_finite(sol)
+
+
+def test_an_rti_point_meets_its_soft_rows_by_raising_the_soft_slack():
+    """A soft-CBF row that one QP leaves short is met by raising ε_S (in z_k and in v_{k−1}),
+    which changes no other row: the dynamics rows, the hard rows and the bounds are as before."""
+    s = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_guard=np.inf))
+    inp, sol = turn_around(s)
+    var = s.variant(2, 2, solver="rti")
+    p = s._param_vector(inp, var)
+    lbw, ubw = s._bounds(inp)
+    w = s._warm[0]
+    g = np.asarray(var.g(w, p)).reshape(-1)
+    assert g[var.soft_rows].min() >= -1e-12  # the accepted point meets them
+    short = w.copy()  # take 0.3 of slack away where the row has less than that to spare
+    cut = np.minimum(0.3, w[var.soft_w[0]])
+    short[var.soft_w[0]] -= cut
+    short[var.soft_w[1]] -= cut
+    g_short = np.asarray(var.g(short, p)).reshape(-1)
+    assert g_short[var.soft_rows].min() < -0.05
+    step = (True, short, {}, dataclasses.replace(sol, eps_s=s._split(short)[3]))
+    (_, fixed, _, out), viol = s._rti_point(var, step, p, lbw, ubw)
+    g_fixed = np.asarray(var.g(fixed, p)).reshape(-1)
+    assert g_fixed[var.soft_rows].min() >= -1e-12
+    others = np.ones(g.size, bool)
+    others[var.soft_rows] = False
+    np.testing.assert_allclose(g_fixed[others], g_short[others], atol=1e-12)
+    np.testing.assert_allclose(out.eps_s, s._split(fixed)[3])
+    assert viol == s.violation(var, fixed, p, lbw, ubw)
+    # what is left is the violation of the other rows (this plan's dynamics defects)
+    rows = np.maximum(var.lbg - g_short, g_short - var.ubg)[others]
+    box = np.maximum(lbw - short, short - ubw)
+    assert viol == pytest.approx(max(rows.max(), box.max(), 0.0), abs=1e-12)
