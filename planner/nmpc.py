@@ -183,6 +183,49 @@ class _Variant:
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
 
+
+class _BufferedCall:
+    """A CasADi solver called through its FunctionBuffer: its inputs and outputs live in numpy
+    arrays kept for the solver's lifetime, so a call converts nothing (a call with a dict
+    turns every input and output into a DM, ~0.4–0.6 ms per RTI step of P3).
+
+    CasADi sets no ``t_wall_total`` for a buffered call, but its timers of the solver's parts
+    keep running: the call's time is the sum of what they gained (for sqpmethod: the QP,
+    derivatives, convexification, line search — within ~0.1 ms of ``t_wall_total``). Only for
+    solvers whose work CasADi times in parts (not IPOPT or fatrop, whose own linear algebra is
+    untimed)."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.fn = fn
+        self._buf, self._eval = fn.buffer()
+        self._index = {name: i for i, name in enumerate(fn.name_in())}
+        self._default = [float(fn.default_in(i)) for i in range(fn.n_in())]
+        self._args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self._res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        self._names_out = fn.name_out()
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r))
+        self._timers: dict[str, float] | None = None
+
+    def __call__(self, args: dict) -> tuple[dict[str, np.ndarray], dict, float]:
+        """Outputs (copies) by name, the solver's stats, and the call's time in ms."""
+        for name, i in self._index.items():
+            value = args.get(name)
+            if value is None:
+                self._args[i].fill(self._default[i])
+            else:
+                np.copyto(self._args[i], np.asarray(value, float).reshape(-1))
+        self._eval()
+        stats = self._buf.stats()
+        timers = {k: v for k, v in stats.items() if k.startswith("t_wall_") and k != "t_wall_total"}
+        before = self._timers or {}
+        ms = 1e3 * sum(v - before.get(k, 0.0) for k, v in timers.items())
+        self._timers = timers
+        return {n: r.copy() for n, r in zip(self._names_out, self._res, strict=True)}, stats, ms
+
+
 # solvers whose background builder runs, by id (the dataclass is not hashable)
 _BUILDERS: dict[int, NmpcSolver] = {}
 
@@ -249,6 +292,7 @@ class NmpcSolver:
         self._problems: dict[tuple[int, int], tuple[dict, list[str], ca.Function]] = {}
         self._problem_lock = threading.Lock()
         self._pbuf_pad: dict[tuple[int, int], np.ndarray] = {}
+        self._calls: dict[int, _BufferedCall] = {}  # by id of the RTI solver Function
         self.codegen: CodegenCache | None = None
         if c.codegen:
             flags = tuple(c.codegen_flags.split())
@@ -947,7 +991,7 @@ class NmpcSolver:
         ok, w, duals, sol = step
         if not w.size:
             return step, np.inf
-        g = np.asarray(var.g(w, p)).reshape(-1)
+        g = np.asarray(duals["g"] if "g" in duals else var.g(w, p)).reshape(-1)
         if var.soft_rows.size:
             d = np.maximum(0.0, var.lbg[var.soft_rows] - g[var.soft_rows])
             if np.any(d > 0.0):
@@ -961,8 +1005,15 @@ class NmpcSolver:
 
     def _run(self, var: _Variant, args: dict) -> tuple[bool, np.ndarray, dict, NmpcSolution]:
         try:
-            sol = var.solver(**args)
-            stats = var.solver.stats()
+            if var.rti and isinstance(var.solver, ca.Function):
+                call = self._calls.get(id(var.solver))
+                if call is None or call.fn is not var.solver:
+                    call = self._calls[id(var.solver)] = _BufferedCall(var.solver)
+                sol, stats, ms = call(args)
+            else:
+                sol = var.solver(**args)
+                stats = var.solver.stats()
+                ms = 1e3 * float(stats.get("t_wall_total", 0.0))
         except RuntimeError as exc:  # CasADi raises for evaluation errors (NaN in functions)
             failed = self._failed(f"exception: {exc}")
             return False, np.zeros(0), {}, failed
@@ -984,9 +1035,11 @@ class NmpcSolver:
             eps_s=es,
             iterations=int(stats.get("iter_count", 0)),
             cost=float(np.asarray(sol["f"]).reshape(-1)[0]) if finite else float("nan"),
-            solver_ms=1e3 * float(stats.get("t_wall_total", 0.0)),
+            solver_ms=ms,
         )
-        duals = {"lam_x": sol["lam_x"], "lam_g": sol["lam_g"]} if ok else {}
+        # g at the returned point: sqpmethod evaluates it there after its step (the RTI guard
+        # reads it instead of evaluating g again)
+        duals = {"lam_x": sol["lam_x"], "lam_g": sol["lam_g"], "g": sol["g"]} if ok else {}
         return ok, w, duals, out
 
     def _finish(
