@@ -201,6 +201,10 @@ class AgentNode:
         self._own_plan: Any = None  # the last plan shared: the track error is measured from it
         self.top_speed = {a.id: make_dynamics(a.dynamics, a.u_max).max_speed for a in sc.agents}
         self.tracks: dict[str, deque[tuple[float, float, float]]] = {}
+        # what is derived from a track or a plan, kept until the track or the plan changes
+        self._velocities: dict[str, tuple[float, np.ndarray]] = {}
+        self._persons: dict[str, tuple[float, PersonPrediction]] = {}
+        self._paths: dict[int, tuple[Plan, PredictedPath]] = {}
         self._violating = False
         self._braking = False
         self.deadlock = DeadlockParams()
@@ -363,9 +367,12 @@ class AgentNode:
         track = self.tracks.get(human.body) if human is not None else None
         if human is None or not track or t - track[-1][0] > 2.0:
             return None
+        cached = self._persons.get(human.body)
+        if cached is not None and cached[0] == track[-1][0]:
+            return cached[1]  # from the same samples (a track only grows forward in time)
         arr = np.asarray(track, float)
         model = human.predictor if self.scenario.method.predict_person else "constant_position"
-        return predict_person(
+        pred = predict_person(
             human.body,
             arr[:, 0],
             arr[:, 1:],
@@ -374,6 +381,21 @@ class AgentNode:
             self.scenario.nmpc.dt,
             human.prediction,
         )
+        self._persons[human.body] = (track[-1][0], pred)
+        return pred
+
+    def _velocity(self, body: str) -> np.ndarray:
+        """``body``'s velocity from its track (``planner.prediction.track_velocity``)."""
+        track = self.tracks[body]
+        cached = self._velocities.get(body)
+        if cached is not None and cached[0] == track[-1][0]:
+            return cached[1]
+        window = PredictorParams().window
+        recent = [s for s in track if s[0] >= track[-1][0] - window - 1e-9]
+        arr = np.asarray(recent, float)
+        v = track_velocity(arr[:, 0], arr[:, 1:], window)
+        self._velocities[body] = (track[-1][0], v)
+        return v
 
     def measured_robots(self, t: float) -> list[MeasuredBody]:
         """Every other robot motion capture sees now, for the last safety layer: a live
@@ -384,8 +406,7 @@ class AgentNode:
             pose = self.poses.get(a.body)
             if a.id == self.agent_id or pose is None or t - pose.t > self.timing.pose_max_age:
                 continue
-            track = np.asarray(self.tracks[a.body], float)
-            v = track_velocity(track[:, 0], track[:, 1:], PredictorParams().window)
+            v = self._velocity(a.body)
             out.append(MeasuredBody(a.body, (pose.x, pose.y), (v[0], v[1]), a.id in nb))
         return out
 
@@ -395,7 +416,11 @@ class AgentNode:
         M-value and pose, growing at its top speed); None if nothing is known of it."""
         plan = self.plans.get(j)
         if plan is not None and t - plan.t0 <= self.timing.plan_max_age:
-            return PredictedPath(f"agent{j}", plan.t0, plan.dt, np.c_[plan.xs, plan.ys])
+            cached = self._paths.get(j)
+            if cached is None or cached[0] is not plan:
+                path = PredictedPath(f"agent{j}", plan.t0, plan.dt, np.c_[plan.xs, plan.ys])
+                cached = self._paths[j] = (plan, path)
+            return cached[1]
         return self._reachable(j)
 
     def _reachable(self, j: int) -> PredictedPath | None:

@@ -6,11 +6,40 @@ and fallbacks use the same functions on numbers. Units: metres, radians, seconds
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 
 import casadi as ca
 import numpy as np
+
+
+class NumericFunction:
+    """A CasADi Function of dense inputs and outputs evaluated on numbers through its
+    FunctionBuffer: inputs and outputs live in numpy arrays kept for its lifetime, so a call
+    converts nothing (a plain call turns every argument and result into a DM, ~30 µs for the
+    functions here against ~3 µs). Outputs come back as flat copies of the nonzeros in
+    column-major order; a lock makes calls from several threads safe."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        for i in range(fn.n_out()):
+            if not fn.sparsity_out(i).is_dense():
+                raise ValueError(f"{fn.name()}: output {i} is not dense")
+        self._buf, self._eval = fn.buffer()
+        self._args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self._res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r))
+        self._lock = threading.Lock()
+
+    def __call__(self, *args: np.ndarray | float) -> tuple[np.ndarray, ...]:
+        with self._lock:
+            for a, v in zip(self._args, args, strict=True):
+                a[:] = v
+            self._eval()
+            return tuple(r.copy() for r in self._res)
 
 
 @dataclass(frozen=True)
@@ -37,18 +66,23 @@ class Dynamics:
         """Largest planar speed the inputs allow (m/s), used to bound reachable positions."""
         raise NotImplementedError
 
+    def __getstate__(self) -> dict:
+        """The fields only: the numeric functions cached on first use are rebuilt on demand."""
+        return {k: v for k, v in self.__dict__.items() if k not in _CACHED}
+
     def rhs_sym(self, x: ca.SX, u: ca.SX) -> ca.SX:
         return self.f_sym(x) + ca.mtimes(self.g_sym(x), u)
 
     @cached_property
-    def _fg(self) -> ca.Function:
+    def _fg(self) -> NumericFunction:
         x = ca.SX.sym("x", self.nx)
-        return ca.Function("fg", [x], [self.f_sym(x), self.g_sym(x)])
+        f, g = ca.densify(self.f_sym(x)), ca.densify(self.g_sym(x))
+        return NumericFunction(ca.Function("fg", [x], [f, g]))
 
     def f_g(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Numeric f(x) (nx,) and g(x) (nx, nu)."""
-        f, g = self._fg(np.asarray(x, dtype=float))
-        return np.asarray(f).reshape(-1), np.asarray(g).reshape(self.nx, self.nu)
+        f, g = self._fg(np.asarray(x, dtype=float).reshape(-1))
+        return f, g.reshape(self.nx, self.nu, order="F")
 
     def rk4_sym(self, x: ca.SX, u: ca.SX, dt: float | ca.SX, substeps: int = 1) -> ca.SX:
         """One RK4 step of length dt (zero-order hold on u), the NMPC's shooting map."""
@@ -62,20 +96,27 @@ class Dynamics:
         return x
 
     @cached_property
-    def _step(self) -> ca.Function:
+    def _step(self) -> NumericFunction:
         x = ca.SX.sym("x", self.nx)
         u = ca.SX.sym("u", self.nu)
         dt = ca.SX.sym("dt")
-        return ca.Function("step", [x, u, dt], [self.rk4_sym(x, u, dt, substeps=4)])
+        x1 = ca.densify(self.rk4_sym(x, u, dt, substeps=4))
+        return NumericFunction(ca.Function("step", [x, u, dt], [x1]))
 
     def step(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """Integrate ẋ = f + g u over dt seconds with u held constant (4 RK4 substeps)."""
-        return np.asarray(self._step(np.asarray(x, float), np.asarray(u, float), dt)).reshape(-1)
+        (x1,) = self._step(np.asarray(x, float).reshape(-1), np.asarray(u, float).reshape(-1), dt)
+        return x1
+
+    @cached_property
+    def _u_lim(self) -> np.ndarray:
+        return np.asarray(self.u_max, float)
 
     def clip_u(self, u: np.ndarray) -> np.ndarray:
         """Project u onto the input box (eq. 17); NaN becomes 0."""
-        lim = np.asarray(self.u_max)
-        return np.clip(np.nan_to_num(np.asarray(u, float), nan=0.0), -lim, lim)
+        u = np.asarray(u, float)
+        lim = self._u_lim
+        return np.minimum(np.maximum(np.where(np.isnan(u), 0.0, u), -lim), lim)
 
     @staticmethod
     def position(x: np.ndarray) -> np.ndarray:
@@ -155,6 +196,9 @@ class SingleIntegrator(Dynamics):
     def displacement_map(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """Δp = dt · u exactly."""
         return dt * np.eye(2)
+
+
+_CACHED = ("_fg", "_step", "_u_lim")
 
 
 def make_dynamics(name: str, u_max: tuple[float, ...] | None = None) -> Dynamics:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -51,14 +52,17 @@ class PredictedPath:
     def t_end(self) -> float:
         return self.t0 + self.dt * (self.positions.shape[0] - 1)
 
+    @cached_property
+    def _grid(self) -> np.ndarray:
+        return self.t0 + self.dt * np.arange(self.positions.shape[0])
+
     def at(self, times: np.ndarray | float) -> np.ndarray:
         """Positions at absolute ``times``, linearly interpolated, held before/after the ends."""
         t = np.atleast_1d(np.asarray(times, dtype=float))
-        grid = self.t0 + self.dt * np.arange(self.positions.shape[0])
-        return np.stack(
-            [np.interp(t, grid, self.positions[:, 0]), np.interp(t, grid, self.positions[:, 1])],
-            axis=-1,
-        )
+        out = np.empty((*t.shape, 2))
+        out[..., 0] = np.interp(t, self._grid, self.positions[:, 0])
+        out[..., 1] = np.interp(t, self._grid, self.positions[:, 1])
+        return out
 
     def extra_radius(self, times: np.ndarray | float) -> np.ndarray:
         """How far (m) the body may be from the path at absolute ``times``: v̄ (t − t0), 0 before
