@@ -169,6 +169,18 @@ class Readiness:
         return ", ".join(parts)
 
 
+def _recent(track: deque[tuple[float, float, float]], window: float) -> np.ndarray:
+    """The samples (t, x, y) of ``track`` in its last ``window`` seconds, oldest first, as the
+    predictors of ``planner.prediction`` select them (the last sample always)."""
+    start = track[-1][0] - window - 1e-9
+    recent = []
+    for sample in reversed(track):
+        if sample[0] < start:
+            break
+        recent.append(sample)
+    return np.asarray(recent[::-1], float)
+
+
 @dataclass
 class AgentNode:
     """One robot of ``scenario``; structured events (commands, allocations, priority changes,
@@ -370,7 +382,7 @@ class AgentNode:
         cached = self._persons.get(human.body)
         if cached is not None and cached[0] == track[-1][0]:
             return cached[1]  # from the same samples (a track only grows forward in time)
-        arr = np.asarray(track, float)
+        arr = _recent(track, human.prediction.window)  # all that the predictors read of it
         model = human.predictor if self.scenario.method.predict_person else "constant_position"
         pred = predict_person(
             human.body,
@@ -391,8 +403,7 @@ class AgentNode:
         if cached is not None and cached[0] == track[-1][0]:
             return cached[1]
         window = PredictorParams().window
-        recent = [s for s in track if s[0] >= track[-1][0] - window - 1e-9]
-        arr = np.asarray(recent, float)
+        arr = _recent(track, window)
         v = track_velocity(arr[:, 0], arr[:, 1:], window)
         self._velocities[body] = (track[-1][0], v)
         return v
@@ -418,7 +429,8 @@ class AgentNode:
         if plan is not None and t - plan.t0 <= self.timing.plan_max_age:
             cached = self._paths.get(j)
             if cached is None or cached[0] is not plan:
-                path = PredictedPath(f"agent{j}", plan.t0, plan.dt, np.c_[plan.xs, plan.ys])
+                xy = np.array((plan.xs, plan.ys), float).T
+                path = PredictedPath(f"agent{j}", plan.t0, plan.dt, xy)
                 cached = self._paths[j] = (plan, path)
             return cached[1]
         return self._reachable(j)
