@@ -108,6 +108,8 @@ class AgentDriver:
         self.keys = keys
         self.timing = timing or AgentTiming()
         self.node = AgentNode(scenario, agent_id, timing=node_timing or NodeTiming())
+        # the NMPC's solve time is the wall time of its solver call (the planner reads no clock)
+        self.node.planner.solver.timer = time.perf_counter
         self.on_event = on_event
         self.log_level = log_level
         self.inbox = Inbox()

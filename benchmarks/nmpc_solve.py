@@ -127,7 +127,7 @@ class Variant:
         self.du: list[float] = []
         self.failures = 0
         t0 = time.perf_counter()
-        self.solvers = [NmpcSolver(dyn, self.cfg) for dyn, _ in rec["agents"]]
+        self.solvers = [NmpcSolver(dyn, self.cfg, time.perf_counter) for dyn, _ in rec["agents"]]
         if self.cfg.codegen:  # compile every shape the instances use before timing (cached)
             shared = self.solvers[0].codegen
             for s, (_, seq) in zip(self.solvers, rec["agents"], strict=True):

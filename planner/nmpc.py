@@ -49,7 +49,7 @@ import atexit
 import contextlib
 import os
 import threading
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -189,11 +189,11 @@ class _BufferedCall:
     arrays kept for the solver's lifetime, so a call converts nothing (a call with a dict
     turns every input and output into a DM, ~0.4–0.6 ms per RTI step of P3).
 
-    CasADi sets no ``t_wall_total`` for a buffered call, but its timers of the solver's parts
-    keep running: the call's time is the sum of what they gained (for sqpmethod: the QP,
-    derivatives, convexification, line search — within ~0.1 ms of ``t_wall_total``). Only for
-    solvers whose work CasADi times in parts (not IPOPT or fatrop, whose own linear algebra is
-    untimed)."""
+    CasADi sets no ``t_wall_total`` for a buffered call: the call's time is measured with the
+    ``timer`` given (a monotonic clock of the caller's process), else summed from CasADi's
+    timers of the solver's parts, which keep running (for sqpmethod: the QP, derivatives,
+    convexification, line search — ~0.15 ms short of the whole). Only for solvers whose work
+    CasADi times in parts (not IPOPT or fatrop, whose own linear algebra is untimed)."""
 
     def __init__(self, fn: ca.Function) -> None:
         self.fn = fn
@@ -209,7 +209,9 @@ class _BufferedCall:
             self._buf.set_res(i, memoryview(r))
         self._timers: dict[str, float] | None = None
 
-    def __call__(self, args: dict) -> tuple[dict[str, np.ndarray], dict, float]:
+    def __call__(
+        self, args: dict, timer: Callable[[], float] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict, float]:
         """Outputs (copies) by name, the solver's stats, and the call's time in ms."""
         for name, i in self._index.items():
             value = args.get(name)
@@ -217,12 +219,16 @@ class _BufferedCall:
                 self._args[i].fill(self._default[i])
             else:
                 np.copyto(self._args[i], np.asarray(value, float).reshape(-1))
+        t0 = timer() if timer is not None else 0.0
         self._eval()
+        t1 = timer() if timer is not None else 0.0
         stats = self._buf.stats()
         timers = {k: v for k, v in stats.items() if k.startswith("t_wall_") and k != "t_wall_total"}
         before = self._timers or {}
         ms = 1e3 * sum(v - before.get(k, 0.0) for k, v in timers.items())
         self._timers = timers
+        if timer is not None:
+            ms = 1e3 * (t1 - t0)
         return {n: r.copy() for n, r in zip(self._names_out, self._res, strict=True)}, stats, ms
 
 
@@ -253,6 +259,11 @@ class NmpcSolver:
 
     dynamics: Dynamics
     config: NmpcConfig = field(default_factory=NmpcConfig)
+    timer: Callable[[], float] | None = None
+    """Seconds from a monotonic clock, given by the process that runs the planner (the planner
+    reads no clock itself): with it, an RTI step's ``solver_ms`` is the wall time of the solver
+    call, as CasADi's ``t_wall_total`` of a plain call; without it, the sum of CasADi's timers
+    of the solver's parts (~0.15 ms less: sqpmethod's own bookkeeping is untimed)."""
 
     def __post_init__(self) -> None:
         d, c = self.dynamics, self.config
@@ -1009,7 +1020,7 @@ class NmpcSolver:
                 call = self._calls.get(id(var.solver))
                 if call is None or call.fn is not var.solver:
                     call = self._calls[id(var.solver)] = _BufferedCall(var.solver)
-                sol, stats, ms = call(args)
+                sol, stats, ms = call(args, self.timer)
             else:
                 sol = var.solver(**args)
                 stats = var.solver.stats()
