@@ -77,11 +77,13 @@ class FleetRecorder:
                 attach_sinks,
                 make_recording,
                 save_batcher_config,
+                view_rate,
             )
 
             rec = make_recording(keys.fleet, batcher_config=save_batcher_config())
             attach_sinks(rec, scenario, spawn=False, serve=False, save=str(rrd), grpc_port=0)
-            self.rerun = FleetLogger(scenario, rec)
+            rate = view_rate(len(scenario.agents), scenario.dt)
+            self.rerun = FleetLogger(scenario, rec, max_rate=rate)
 
     def pump(self) -> None:
         for key, payload in self.inbox.drain():

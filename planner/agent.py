@@ -607,7 +607,7 @@ class AgentPlanner:
         hard = self._pack(hard_slots, min(len(hard_slots), self.nmpc.n_hard), N)
         soft = self._pack(soft_slots, min(len(soft_slots), self.nmpc.n_soft), N)
         lo, hi = self._bounds(p)
-        inp = NmpcInput(x, self.u_prev, hard, soft, lo, hi)
+        inp = NmpcInput(x, self.u_prev, hard, soft, lo, hi, t0=t)
         sol = self.solver.solve(inp)
 
         cbf_now = {}

@@ -36,8 +36,10 @@ builds the full capacity before the mission clock starts and :meth:`NmpcSolver.d
 stops :meth:`NmpcSolver.solve` from building: a capacity not built yet is solved by the smallest
 built instance with room, its extra slots INACTIVE (the same problem: an inactive hard row is
 slack by 10³, an inactive soft term adds e^{−η·10³} to the smooth min of eq. 7; the warm start's
-constraint multipliers are moved to the rows of whichever instance solves), and the exact one is
-built off the step (a background thread, or :meth:`NmpcSolver.build_pending` in the caller's idle
+constraint multipliers are moved to the rows of whichever instance solves), and the exact one of
+the first solver of the chain (RTI; the refining NLP solvers run on a few steps in a hundred and
+stay padded) is built off the step (a background thread, or :meth:`NmpcSolver.build_pending` in
+the caller's idle
 time) and used from the first solve after it is ready. Without ``defer_builds`` (``stlfleet
 simulate``, lockstep) every step uses its exact capacity, built on first use, so runs stay
 deterministic (``benchmarks/nmpc_prebuild.py`` measures both).
@@ -145,6 +147,9 @@ class NmpcInput:
     soft: Slots
     pos_lo: np.ndarray  # (N, 2) lower position bound per stage
     pos_hi: np.ndarray  # (N, 2)
+    # the plan's start time (s): the warm start moves the last plan on by the stages that
+    # passed since its own start (more than one after a skipped step); None: one stage
+    t0: float | None = None
 
 
 @dataclass(frozen=True)
@@ -283,6 +288,7 @@ class NmpcSolver:
         self._warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._warm_key: tuple[int, int] | None = None
         self._warm_size: tuple[int, int] | None = None  # room of the instance that gave _warm
+        self._warm_t0: float | None = None  # the start time of the plan in _warm
         self._pending: dict[tuple[str, int, int], Pending] = {}
         # deferred builds (defer_builds): keys queued, built ones waiting to be taken in on
         # the solving thread, the worker thread while it runs; _lock guards the three
@@ -504,7 +510,10 @@ class NmpcSolver:
         if not roomy:  # not prepared: nothing to pad into
             self.builds_in_solve += 1
             return self.variant(*key, solver=name)
-        self._enqueue(exact)
+        if name == self.chain()[0]:
+            # only the solver of every step gets its exact size; the refining ones (a few
+            # steps in a hundred) keep solving padded rather than cost a build per size
+            self._enqueue(exact)
         self.padded_solves += 1
         best = min(roomy, key=lambda k: (k[1] + k[2], k[1]))
         return self.variant(best[1], best[2], solver=name)
@@ -774,12 +783,17 @@ class NmpcSolver:
         w[: self._nz] = self._z0(inp)
         return w
 
-    def _shifted_warm(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """The last solution moved one stage earlier (Theorem 1's candidate), extended at the end
-        by holding the last input for one more Δt."""
-        if self._warm is None:
-            return None
-        w, lam_x, lam_g = self._warm
+    def _stages_passed(self, inp: NmpcInput) -> int:
+        """Whole stages from the last plan's start to this one's: 1 in lockstep and on time,
+        more after skipped steps (a real-time agent that overran), at most the horizon."""
+        if inp.t0 is None or self._warm_t0 is None:
+            return 1
+        k = round((inp.t0 - self._warm_t0) / self.config.dt)
+        return int(min(max(k, 1), self.config.horizon))
+
+    def _shift_once(self, w: np.ndarray) -> np.ndarray:
+        """A plan moved one stage earlier, extended at the end by holding its last input for
+        one more Δt."""
         s, N, nz, nx, nu = (
             self._stride,
             self.config.horizon,
@@ -798,6 +812,19 @@ class NmpcSolver:
         z_new[:nx] = self.dynamics.step(zN[:nx], u_last, self.config.dt)
         z_new[nx : nx + nu] = u_last
         w2[N * s :] = z_new
+        return w2
+
+    def _shifted_warm(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The last solution moved earlier by the stages that passed since it started (one:
+        Theorem 1's candidate), extended at the end by holding the last input."""
+        if self._warm is None:
+            return None
+        w, lam_x, lam_g = self._warm
+        s, N, nz = self._stride, self.config.horizon, self._nz
+        passed = self._stages_passed(inp)
+        w2 = w
+        for _ in range(passed):
+            w2 = self._shift_once(w2)
         z0 = self._z0(inp)
         for a in self.dynamics.angle_states:
             # the measured heading is wrapped to (−π, π]: move the whole guess onto its branch,
@@ -808,7 +835,8 @@ class NmpcSolver:
         w2[:nz] = z0
         if self.config.rti:
             # the exact-Hessian QP weighs the constraints by their multipliers: shift them too
-            lam_x, lam_g = self._shift_stages(lam_x), self._shift_rows(lam_g)
+            for _ in range(passed):
+                lam_x, lam_g = self._shift_stages(lam_x), self._shift_rows(lam_g)
         return w2, lam_x, lam_g
 
     def _shift_stages(self, v: np.ndarray) -> np.ndarray:
@@ -849,6 +877,7 @@ class NmpcSolver:
         self._warm = None
         self._warm_key = None
         self._warm_size = None
+        self._warm_t0 = None
 
     def solve(self, inp: NmpcInput) -> NmpcSolution:
         """Solve P3 for ``inp``; never raises for numeric trouble — check ``ok``."""
@@ -910,7 +939,7 @@ class NmpcSolver:
             ):
                 sol = step[-1]
                 step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
-                return self._finish(step, key, rti, spent)
+                return self._finish(step, key, rti, spent, t0=inp.t0)
             # the guard: refine with the NLP solver from the RTI point when that point is finite
             slack = float(np.max(step[-1].eps_h)) if step[0] else np.inf
             soft = float(np.max(step[-1].eps_s)) if step[0] else np.inf
@@ -921,13 +950,13 @@ class NmpcSolver:
         var = self._pick(c.solver, key) if c.rti else head
         first = self._run(var, self._args_for(var, args, self._param_vector(inp, var), lam_g))
         if first[0] or not c.retry_solver or c.retry_solver == c.solver:
-            return self._finish(first, key, var, spent, before)
+            return self._finish(first, key, var, spent, before, t0=inp.t0)
         # the fallback chain starts with a second solver on the same problem and initial guess:
         # interior-point solvers fail in different places (fatrop's iteration cap in tight turns)
         retry = self._pick(c.retry_solver, key)
         second = self._run(retry, self._args_for(retry, args, self._param_vector(inp, retry)))
         status = f"{first[-1].status}, after {before}" if before else first[-1].status
-        return self._finish(second, key, retry, spent + first[-1].solver_ms, status)
+        return self._finish(second, key, retry, spent + first[-1].solver_ms, status, t0=inp.t0)
 
     def _args_for(
         self, var: _Variant, args: dict, p: np.ndarray, lam_g: np.ndarray | None = None
@@ -1060,6 +1089,8 @@ class NmpcSolver:
         var: _Variant,
         extra_ms: float,
         first_status: str = "",
+        *,
+        t0: float | None = None,
     ) -> NmpcSolution:
         ok, w, duals, sol = run
         size = (var.n_hard, var.n_soft)
@@ -1069,7 +1100,7 @@ class NmpcSolver:
                 np.asarray(duals["lam_x"]).reshape(-1),
                 np.asarray(duals["lam_g"]).reshape(-1),
             )
-            self._warm_key, self._warm_size = key, size
+            self._warm_key, self._warm_size, self._warm_t0 = key, size, t0
         else:
             self.reset()
         status = f"{sol.status} (after {first_status})" if first_status else sol.status

@@ -12,6 +12,7 @@ from stlfleet.viewer.live import (
     make_recording,
     save_batcher_config,
     view_main,
+    view_rate,
 )
 
 __all__ = [
@@ -24,4 +25,5 @@ __all__ = [
     "rrd_from_artefacts",
     "save_batcher_config",
     "view_main",
+    "view_rate",
 ]

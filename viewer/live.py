@@ -198,8 +198,12 @@ class FleetLogger:
         trail_seconds: float = 15.0,
         tunnel_stride: int = 3,
         log_scene: bool = True,
+        max_rate: float | None = None,
     ) -> None:
         self.scenario = scenario
+        self.max_rate = max_rate
+        self._drawn: dict[tuple[str, Any], float] = {}  # (kind, body or agent) → mission time
+        self.thinned: collections.Counter[str] = collections.Counter()
         self.rec = rec
         self.drops = drops if drops is not None else DropCounter()
         self.wall_clock = wall_clock
@@ -341,6 +345,9 @@ class FleetLogger:
         handler = self._HANDLERS.get(type(msg))
         if handler is None:
             return False
+        if not self._due(msg):
+            self.thinned[type(msg).__name__] += 1
+            return True
         try:
             handler(self, msg, wall_time)
         except Exception as exc:  # a message we cannot use must never stop the viewer
@@ -349,6 +356,28 @@ class FleetLogger:
                 log.warning("cannot log a %s: %s: %s (counted)", name, type(exc).__name__, exc)
             return False
         self.counts[type(msg).__name__] += 1
+        return True
+
+    def _due(self, msg: Any) -> bool:
+        """Whether ``msg`` is drawn under ``max_rate``: a body's pose, an agent's plan and its
+        telemetry at most ``max_rate`` times per mission second each. A step that broke a hard
+        constraint, and the next one (which clears its ring), is always drawn."""
+        if self.max_rate is None:
+            return True
+        if isinstance(msg, Pose):
+            key, t = ("pose", msg.body), msg.t
+        elif isinstance(msg, Plan):
+            key, t = ("plan", msg.agent), msg.t0
+        elif isinstance(msg, Telemetry):
+            if msg.status == "hard_violation" or msg.agent in self.violating:
+                return True
+            key, t = ("telemetry", msg.agent), msg.t
+        else:
+            return True
+        last = self._drawn.get(key)
+        if last is not None and last <= t < last + 1.0 / self.max_rate - 1e-6:
+            return False
+        self._drawn[key] = t
         return True
 
     def presence(self, agent_id: int, alive: bool, *, wall_time: float | None = None) -> None:
@@ -741,6 +770,22 @@ class FleetLogger:
 # -- recordings and sinks -----------------------------------------------------------------------
 
 
+VIEW_LOGS_PER_S = 40.0
+"""Poses, plans and telemetry drawn per mission second over the whole fleet, per kind, when a
+fleet is large (:func:`view_rate`)."""
+
+
+def view_rate(n_agents: int, dt: float) -> float | None:
+    """The ``max_rate`` (Hz per body or agent) of a live view of ``n_agents``: every message
+    (None) while the fleet's step rate 1/Δt per agent stays within :data:`VIEW_LOGS_PER_S`,
+    else that budget shared among the agents. Drawing a message costs the process that logs it
+    0.2–2 ms of Python (Rerun's archetypes), so a 16-robot fleet at 10 Hz drawn in full takes
+    most of a core; the run's artefacts (telemetry.jsonl, trajectories.csv) keep every one."""
+    if n_agents <= 0 or dt <= 0 or n_agents / dt <= VIEW_LOGS_PER_S:
+        return None
+    return VIEW_LOGS_PER_S / n_agents
+
+
 def recording_id_for(fleet: str) -> str:
     """The default Rerun recording id of fleet ``fleet``: every viewer of one fleet (and a
     replay saved with the same id) merges into one recording."""
@@ -954,7 +999,9 @@ def view_main(
                 print(_serve_notice(url), flush=True)
             if save:
                 log.info("saving the recording to %s", save)
-            logger = FleetLogger(scenario, rec)
+            logger = FleetLogger(
+                scenario, rec, max_rate=view_rate(len(scenario.agents), scenario.dt)
+            )
             with ZenohBus(transport or TransportOptions()) as bus:
                 viewer = FleetViewer(logger, keys)
                 viewer.start(bus)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -110,8 +111,18 @@ def test_unbuilt_capacity_is_solved_padded_with_the_exact_solution(exact_run, mo
         np.testing.assert_allclose(padded.X, exact.X, atol=1e-4)
 
 
-def test_exact_instance_is_used_once_built_in_idle_time(exact_run, monkeypatch):
-    s = NmpcSolver(Unicycle(), CONFIG)
+# the swap-in of an exact instance, with the NLP solver as the chain's head: with RTI on, a step
+# the guard refines ends in the refining solver's instance, which stays padded
+NLP_HEAD = replace(CONFIG, rti=False)
+
+
+@pytest.fixture(scope="module")
+def exact_nlp_run() -> list:
+    return closed_loop(NmpcSolver(Unicycle(), NLP_HEAD), 4)
+
+
+def test_exact_instance_is_used_once_built_in_idle_time(exact_nlp_run, monkeypatch):
+    s = NmpcSolver(Unicycle(), NLP_HEAD)
     s.prepare()
     s.defer_builds(background=False)
     builds = spy_builds(s, monkeypatch)
@@ -123,16 +134,16 @@ def test_exact_instance_is_used_once_built_in_idle_time(exact_run, monkeypatch):
 
     run = closed_loop(s, 4, between=idle)
     assert builds and not any(inside for *_, inside in builds)
-    assert ("rti", 2, 2, False) in builds
+    assert ("fatrop", 2, 2, False) in builds
     assert s.pending_builds == ()
     assert [sol.capacity for sol in run] == [(4, 2), (4, 2), (2, 2), (2, 2)]
     # the multipliers of the padded solution, laid out for the exact rows, warm the swap-in
-    for got, exact in zip(run, exact_run, strict=True):
+    for got, exact in zip(run, exact_nlp_run, strict=True):
         np.testing.assert_allclose(got.U, exact.U, atol=1e-4)
 
 
-def test_background_build_swaps_in_without_building_in_solve(exact_run, monkeypatch):
-    s = NmpcSolver(Unicycle(), CONFIG)
+def test_background_build_swaps_in_without_building_in_solve(exact_nlp_run, monkeypatch):
+    s = NmpcSolver(Unicycle(), NLP_HEAD)
     s.prepare()
     s.defer_builds()
     builds = spy_builds(s, monkeypatch)
@@ -143,7 +154,21 @@ def test_background_build_swaps_in_without_building_in_solve(exact_run, monkeypa
     assert second.capacity == (2, 2)
     assert builds and not any(inside for *_, inside in builds)
     assert s.builds_in_solve == 0
-    np.testing.assert_allclose(second.U, exact_run[1].U, atol=1e-4)
+    np.testing.assert_allclose(second.U, exact_nlp_run[1].U, atol=1e-4)
+
+
+def test_with_rti_only_the_rti_instance_is_built_to_size(exact_run, monkeypatch):
+    """The refining NLP solvers run on a few steps in a hundred: they keep solving padded in
+    the prepared capacity, and only RTI, the solver of every step, gets its exact size."""
+    s = NmpcSolver(Unicycle(), CONFIG)
+    s.prepare()
+    s.defer_builds(background=False)
+    builds = spy_builds(s, monkeypatch)
+    run = closed_loop(s, 4, between=lambda k: s.build_pending(limit=5))
+    assert {(name, h, n) for name, h, n, _ in builds} == {("rti", 2, 2)}
+    assert ("fatrop", 2, 2) not in s._variants
+    for got, exact in zip(run, exact_run, strict=True):
+        np.testing.assert_allclose(got.U, exact.U, atol=1e-4)
 
 
 def test_without_deferral_each_capacity_is_built_on_first_use(monkeypatch):

@@ -216,3 +216,21 @@ def test_an_rti_point_meets_its_soft_rows_by_raising_the_soft_slack():
     rows = np.maximum(var.lbg - g_short, g_short - var.ubg)[others]
     box = np.maximum(lbw - short, short - ubw)
     assert viol == pytest.approx(max(rows.max(), box.max(), 0.0), abs=1e-12)
+
+
+def test_the_warm_start_moves_on_by_the_stages_that_passed():
+    """A real-time agent that skipped a step plans 2Δt after its last plan: the warm start is
+    that plan moved on two stages, not one (``NmpcInput.t0``); without start times, one."""
+    s = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_guard=np.inf))
+    inp0 = dataclasses.replace(make_input([0.0, 0.0, 0.3], soft=[GOAL]), t0=5.0)
+    s.solve(inp0)
+    w = s._warm[0]
+    stride, nx = s._stride, s.dynamics.nx
+    x_of = lambda v, k: v[k * stride : k * stride + nx]  # noqa: E731
+    later = dataclasses.replace(inp0, x0=x_of(w, 2), t0=5.2)
+    moved = s._shifted_warm(later)[0]
+    for k in range(1, N - 2):
+        np.testing.assert_allclose(x_of(moved, k), x_of(w, k + 2), atol=1e-12)
+    once = s._shifted_warm(dataclasses.replace(later, t0=None))[0]
+    for k in range(1, N - 1):
+        np.testing.assert_allclose(x_of(once, k), x_of(w, k + 1), atol=1e-12)

@@ -52,6 +52,7 @@ from stlfleet.viewer import (
     classify_uid,
     fleet_blueprint,
     make_recording,
+    view_rate,
 )
 from stlfleet.viewer.live import FleetViewer
 
@@ -601,3 +602,39 @@ def test_hard_violations_brakes_and_deadlocks_are_shown(scenario: Scenario, tmp_
     )
     assert logged["agent 2 dropped CBF slots: 2 hard, 1 soft"] == "WARN"
     assert logged["agent 2 deadlock resolved (agent 3 yielded)"] == "INFO"
+
+
+def test_a_large_fleet_is_drawn_at_a_shared_rate_and_violations_always(tmp_path):
+    """``max_rate``: each body's poses, and each agent's plans and telemetry, are drawn at most
+    that often per mission second; a step that broke a hard constraint and the one after it
+    are drawn whatever the rate. A three-agent fleet at 10 Hz is drawn in full."""
+    assert view_rate(3, 0.1) is None
+    assert view_rate(16, 0.1) == pytest.approx(2.5)
+    scenario = load_scenario(VINEYARD)
+    rec = rr.RecordingStream("stlfleet-test-rate")
+    rec.save(str(tmp_path / "rate.rrd"))
+    logger = FleetLogger(scenario, rec, max_rate=2.5)
+    for k in range(20):  # 2 s at 10 Hz
+        t = 0.1 * k
+        logger.log(Pose("agent1", t, 1.0 + 0.01 * k, 1.0, 0.0))
+        bad = k == 7
+        tel = Telemetry(
+            agent=1,
+            step=k,
+            t=t,
+            status="hard_violation" if bad else "ok",
+            solve_ms=1.0,
+            iterations=1,
+            eps_h=0.0,
+            eps_s=0.0,
+            priority=1,
+            m=10.0,
+            b_hard=-0.01 if bad else 0.3,
+            violation="pole1" if bad else "",
+        )
+        logger.log(tel)
+    rec.flush()
+    assert logger.counts["Pose"] == 5  # t = 0, 0.4, 0.8, 1.2, 1.6
+    assert logger.thinned["Pose"] == 15
+    assert logger.counts["Telemetry"] == 7  # the same five, plus steps 7 and 8
+    assert logger.thinned["Telemetry"] == 13
