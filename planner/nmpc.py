@@ -89,7 +89,7 @@ class NmpcConfig:
     # ``retry_solver`` as for any failure
     rti: bool = True
     rti_guard: float = 1e-4
-    rti_extra_steps: int = 0  # further SQP steps, each checked by the guard, before ``solver``
+    rti_extra_steps: int = 1  # further SQP steps, each checked by the guard, before ``solver``
     # an RTI point that leans on the soft slack ε_S more than this is refined too: one QP from
     # a plan that no longer fits (a new task, a neighbour in the way) keeps the slack where
     # the NLP would drive it down, and the robot makes no progress (∞: off)
