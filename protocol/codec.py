@@ -184,7 +184,19 @@ _SCALARS: dict[Any, _Check] = {
 
 
 def _var_tuple(elem: _Check, elem_name: str) -> _Check:
+    floats = elem is _check_float
+
     def check(value: Any) -> tuple[Any, ...]:
+        # an array of finite floats (a plan's xs and ys): one pass, not a call per item; the
+        # sum of finite floats is finite unless it overflows, and then the items are checked
+        # one by one as for any other array
+        if (
+            floats
+            and isinstance(value, list | tuple)
+            and all(type(v) is float for v in value)
+            and math.isfinite(sum(value))
+        ):
+            return tuple(value)
         if not isinstance(value, list | tuple):
             raise _FieldError(
                 WrongType, f"expected array of {elem_name}, got {_tname(value)} {_short(value)}"
