@@ -386,6 +386,14 @@ class AgentDriver:
             c = self.next_clock()
             if c is not None and c.step < 0:
                 log.info("mission over after %d steps", self.steps_done)
+                solver = self.node.planner.solver
+                log.info(
+                    "NMPC: %d solves in a larger instance than their own (padded), "
+                    "%d instances built inside a step, %d sizes built",
+                    solver.padded_solves,
+                    solver.builds_in_solve,
+                    len({k[1:] for k in solver.built_sizes()}),
+                )
                 break
             if c is not None:
                 self.run_step(c)

@@ -39,10 +39,9 @@ slack by 10³, an inactive soft term adds e^{−η·10³} to the smooth min of e
 constraint multipliers are moved to the rows of whichever instance solves), and the exact one of
 the first solver of the chain (RTI; the refining NLP solvers run on a few steps in a hundred and
 stay padded) is built off the step (a background thread, or :meth:`NmpcSolver.build_pending` in
-the caller's idle
-time) and used from the first solve after it is ready. Without ``defer_builds`` (``stlfleet
-simulate``, lockstep) every step uses its exact capacity, built on first use, so runs stay
-deterministic (``benchmarks/nmpc_prebuild.py`` measures both).
+the caller's idle time) and used from the first solve after it is ready. Without
+``defer_builds`` (``stlfleet simulate``, lockstep) every step uses its exact capacity, built on
+first use, so runs stay deterministic (``benchmarks/nmpc_prebuild.py`` measures both).
 """
 
 from __future__ import annotations
@@ -187,6 +186,7 @@ class _Variant:
 
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
+HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 
 
 class _BufferedCall:
@@ -275,6 +275,8 @@ class NmpcSolver:
         for name in (c.solver, c.retry_solver or "ipopt"):  # "" retries with nothing
             if name not in ("ipopt", "fatrop"):
                 raise ValueError(f"unknown NMPC solver {name!r}; use 'ipopt' or 'fatrop'")
+        if c.hpipm_mode not in HPIPM_MODES:
+            raise ValueError(f"unknown hpipm_mode {c.hpipm_mode!r}; use {', '.join(HPIPM_MODES)}")
         # stage-wise layout (what fatrop's structure detection needs, and fine for IPOPT):
         # z_k = (x_k, u_{k-1}, ε_H,k, ε_S,k) for k = 0..N and v_k = (u_k, ε_H,k+1, ε_S,k+1)
         # for k = 0..N-1; the previous input and the slacks are carried as states so that the
@@ -367,9 +369,9 @@ class NmpcSolver:
     def prepare(self, sizes: Iterable[tuple[int, int]] | None = None) -> int:
         """Build now, for every solver of :meth:`chain`, the instances with room for ``sizes``
         ((n_hard, n_soft) pairs; default: the configured capacity, which every input fits
-        padded); returns how many were built. Call it before the mission clock starts. It
-        changes no result: without :meth:`defer_builds` each step still uses its own
-        capacity."""
+        padded, and the RTI instances of :meth:`ladder`); returns how many were built. Call it
+        before the mission clock starts. It changes no result: without :meth:`defer_builds`
+        each step still uses its own capacity."""
         c = self.config
         wanted = [(c.n_hard, c.n_soft)] if sizes is None else list(sizes)
         built = 0
@@ -382,7 +384,25 @@ class NmpcSolver:
                 if (name, n_hard, n_soft) not in self._variants:
                     self.variant(n_hard, n_soft, solver=name)
                     built += 1
+        if sizes is None and c.rti:
+            # and a ladder of smaller RTI instances to pad into while a step's own size is
+            # built: a fleet of many neighbours has a large capacity (50 hard slots for ten
+            # robots), and a QP padded to all of it costs several times one of its own size
+            for n_hard in self.ladder():
+                if ("rti", n_hard, c.n_soft) not in self._variants:
+                    self.variant(n_hard, c.n_soft, solver="rti")
+                    built += 1
         return built
+
+    def ladder(self) -> tuple[int, ...]:
+        """The hard-slot room of the RTI instances :meth:`prepare` builds besides the full
+        capacity: 8, 16, 32, … below it (the soft room is always the full one: P3 has one soft
+        row per stage however many soft slots it holds)."""
+        out, n = [], 8
+        while n < self.config.n_hard:
+            out.append(n)
+            n *= 2
+        return tuple(out)
 
     def defer_builds(self, background: bool = True) -> None:
         """From now on :meth:`solve` builds nothing while a built instance has room: a capacity
@@ -396,6 +416,10 @@ class NmpcSolver:
             self.deferred, self.background = True, background
         if background:
             self._start_worker()
+
+    def built_sizes(self) -> tuple[tuple[str, int, int], ...]:
+        """(solver, n_hard, n_soft) of every instance built so far."""
+        return tuple(self._variants)
 
     @property
     def pending_builds(self) -> tuple[tuple[str, int, int], ...]:

@@ -18,7 +18,7 @@ import numpy as np
 
 from stlfleet.planner.cbf import CbfParams
 from stlfleet.planner.commands import CommandDefaults
-from stlfleet.planner.nmpc import NmpcConfig
+from stlfleet.planner.nmpc import HPIPM_MODES, NmpcConfig
 from stlfleet.planner.prediction import PREDICTORS, PredictorParams
 from stlfleet.planner.priority import PriorityWeights
 from stlfleet.planner.safety import METHOD_MODES, MethodConfig
@@ -507,6 +507,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
     if nmpc.solver not in ("fatrop", "ipopt"):
         raise ScenarioError(
             "nmpc.solver", f"must be 'fatrop' or 'ipopt', got {nmpc.solver!r}", source
+        )
+    if nmpc.hpipm_mode not in HPIPM_MODES:
+        raise ScenarioError(
+            "nmpc.hpipm_mode",
+            f"must be one of {', '.join(HPIPM_MODES)}, got {nmpc.hpipm_mode!r}",
+            source,
         )
     mt = root.table("method")
     mode = mt.string("mode", "safe", choices=METHOD_MODES)

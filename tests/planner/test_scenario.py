@@ -374,3 +374,9 @@ def test_human_path_time_must_be_finite(bad_t):
 def test_unknown_nmpc_solver_is_a_scenario_error():
     e = mutate(lambda d: d.update(nmpc={"solver": "snopt"}))
     assert e.field == "nmpc.solver"
+
+
+def test_unknown_hpipm_mode_is_a_scenario_error():
+    e = mutate(lambda d: d.update(nmpc={"hpipm_mode": "fastest"}))
+    assert e.field == "nmpc.hpipm_mode"
+    assert "speed_abs" in str(e)
