@@ -197,6 +197,7 @@ class AgentDriver:
         self._flush_events()
         if self._asking:
             self._ask_ledgers()
+        self.node.awaiting_ledgers = frozenset(self._asking)
 
     def _ask_ledgers(self) -> None:
         """Ask the ledger of each appeared neighbour that has not answered yet, when due."""

@@ -38,8 +38,9 @@ agent hears every command and every ack), and serves that memory as a
 :class:`~protocol.messages.CommandLedger` (:meth:`ledger`; the driver answers queries on
 ``<fleet>/agent/<id>/ledger`` with it). A robot computer that reboots has lost its memory, so
 when a neighbour appears the driver asks it for its ledger (:meth:`receive` takes the reply)
-and at the next step the node re-applies, in their original order and at their original t_h,
-the commands this agent had accepted (:meth:`_recover`): the tasks come back with their original
+and at the next step after every neighbour asked has answered (at most :data:`LEDGER_WAIT` s of
+mission time after the first answer) the node re-applies, in their original order and at their
+original t_h, the commands this agent had accepted (:meth:`_recover`): the tasks come back with their original
 mission-time windows (the rules of section IV replayed on the scenario's sets give the same
 shifts), the soft part only where it still holds it (an "n agents" command re-allocated while
 it was away stays with its new winners, and the Algorithm 1 state comes back for later
@@ -169,6 +170,11 @@ class Readiness:
         return ", ".join(parts)
 
 
+LEDGER_WAIT = 1.0
+"""Mission seconds a restarted agent waits, after the first ledger it took in, for the others
+it asked before it recovers from those it has."""
+
+
 def _recent(track: deque[tuple[float, float, float]], window: float) -> np.ndarray:
     """The samples (t, x, y) of ``track`` in its last ``window`` seconds, oldest first, as the
     predictors of ``planner.prediction`` select them (the last sample always)."""
@@ -253,6 +259,10 @@ class AgentNode:
         self.acks: dict[str, dict[int, Ack]] = {}
         self.ledger_version = 0
         self.ledgers_in: list[CommandLedger] = []
+        # the neighbours asked for their ledgers that have not answered yet (the driver's), and
+        # the step time the first answer was taken in at
+        self.awaiting_ledgers: frozenset[int] = frozenset()
+        self._ledgers_since: float | None = None
 
     # -- events ------------------------------------------------------------------------------
     def emit(self, event: NodeEvent) -> None:
@@ -742,7 +752,13 @@ class AgentNode:
             self.my_m, self.my_terms = math.inf, {}
             pos = np.array([math.nan, math.nan])
         if self.ledgers_in:
-            self._recover(t)
+            # recover from every witness asked: the soft part comes back only if all of them
+            # agree, so one that answers a step later could have vetoed it
+            if self._ledgers_since is None:
+                self._ledgers_since = t
+            if not self.awaiting_ledgers or t - self._ledgers_since >= LEDGER_WAIT:
+                self._recover(t)
+                self._ledgers_since = None
         out += self._take_commands(t, self.my_m if math.isfinite(self.my_m) else 1e9)
         if math.isfinite(pos[0]):
             out.insert(

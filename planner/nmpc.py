@@ -320,13 +320,19 @@ class NmpcSolver:
 
     @staticmethod
     def bucket(n: int, cap: int) -> int:
-        """Slot capacity used for ``n`` needed slots: the next of 0, 2, 4, 8, 12, 16, … (≤ cap)."""
+        """Slot capacity used for ``n`` needed slots: the next of 0, 2, 4, 8, 12, 16, 24, 32,
+        48, 64, … (≤ cap). Beyond 16 the sizes grow by half and a third in turn: a fleet of
+        many neighbours needs fewer sizes built (each is a build off the step in real time),
+        and an input padded to its size carries at most half as many inactive rows again."""
         if n > cap:
             raise ValueError(f"{n} slots needed but the solver has room for {cap}")
-        for b in (0, 2, 4, 8):
+        for b in (0, 2, 4, 8, 12, 16):
             if n <= b:
                 return min(b, cap)
-        return min(cap, 4 * -(-n // 4))
+        b = 16
+        while b < n:
+            b = b * 3 // 2 if b & (b - 1) == 0 else b * 4 // 3
+        return min(cap, b)
 
     def variant(self, n_hard: int, n_soft: int, solver: str | None = None) -> _Variant:
         """The P3 instance with room for ``n_hard`` hard and ``n_soft`` soft slots, built now if

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from stlfleet.agents.driver import AgentDriver
-from stlfleet.agents.node import AgentNode
+from stlfleet.agents.node import LEDGER_WAIT, AgentNode
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.bus import MemoryBus
 from stlfleet.protocol.codec import decode, encode
@@ -216,3 +216,41 @@ def test_a_neighbour_is_asked_again_until_it_answers_then_given_up(scenario, cap
     two._asking[1] = (0.0, ASK_TRIES)
     two.pump()
     assert 1 not in two._asking and "agent 1 never answered for its ledger" in caplog.text
+
+
+def test_a_restarted_agent_waits_for_every_witness_it_asked(scenario) -> None:
+    """Agent 1 answers first, agent 3 a step later: the tasks come back once both ledgers are
+    in, so that agent 3, which took over the follow-me, keeps its soft part (from agent 1's
+    ledger alone the follow-me would look as if agent 2 still held it)."""
+    nodes = fleet_at_45(scenario)
+    for i in (1, 3):
+        nodes[i].set_live(2, False, 47.0)
+        nodes[i].take_events()
+    fresh = restarted(scenario)
+    fresh.awaiting_ledgers = frozenset({1, 3})
+    fresh.receive(nodes[1].ledger(47.2))
+    fresh.awaiting_ledgers = frozenset({3})
+    feed_poses(fresh, 47.2, START)
+    fresh.begin_step(472, 47.2)
+    assert not [e for e in fresh.take_events() if isinstance(e, TasksRecovered)]
+    assert not any(k.uid.startswith("hc") for k in fresh.planner.tasks.all())
+    fresh.receive(nodes[3].ledger(47.3))
+    fresh.awaiting_ledgers = frozenset()
+    feed_poses(fresh, 47.3, START)
+    fresh.begin_step(473, 47.3)
+    (event,) = [e for e in fresh.take_events() if isinstance(e, TasksRecovered)]
+    assert event.witnesses == (1, 3) and event.took == ("hc1",)
+    assert not any(k.uid.startswith("hc2:s:") for k in fresh.planner.tasks.soft)
+
+
+def test_a_witness_that_never_answers_is_waited_for_a_second_at_most(scenario) -> None:
+    nodes = fleet_at_45(scenario)
+    fresh = restarted(scenario)
+    fresh.receive(nodes[1].ledger(47.2))
+    fresh.awaiting_ledgers = frozenset({3})  # asked, silent
+    for k, t in enumerate((47.2, 47.7, 48.3)):
+        feed_poses(fresh, t, START)
+        fresh.begin_step(472 + k, t)
+        recovered = [e for e in fresh.take_events() if isinstance(e, TasksRecovered)]
+        assert bool(recovered) == (t - 47.2 >= LEDGER_WAIT), t
+    assert recovered[0].witnesses == (1,)

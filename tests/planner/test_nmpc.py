@@ -347,3 +347,11 @@ def test_variable_bounds_per_stage(uni_solver):
     # a second call with other bounds does not leak into the first result
     lb2, _ = uni_solver._bounds(make_input([0.0, 0.0, 0.0], lo=(-1, -1), hi=(1, 1)))
     assert lb[s : s + 2] == pytest.approx(lo[0]) and lb2[s : s + 2] == pytest.approx([-1, -1])
+
+
+def test_slot_capacities_grow_by_half_and_a_third_beyond_16():
+    sizes = [NmpcSolver.bucket(n, 100) for n in (0, 1, 3, 5, 9, 13, 16, 17, 25, 33, 49, 65)]
+    assert sizes == [0, 2, 4, 8, 12, 16, 16, 24, 32, 48, 64, 96]
+    assert NmpcSolver.bucket(17, 18) == 18  # never past the configured room
+    with pytest.raises(ValueError):
+        NmpcSolver.bucket(19, 18)
