@@ -32,27 +32,26 @@ Late and lost messages:
 * a robot that mocap still sees but whose agent is not a live neighbour (it died, is cut off, or
   was never started) is avoided as the same growing disc around its tracked position.
 
-Restart and rejoin — every agent is a witness of the fleet's human commands: it keeps each
-command it took in (with its t_h) and every agent's :class:`~protocol.messages.Ack` of it (every
-agent hears every command and every ack), and serves that memory as a
-:class:`~protocol.messages.CommandLedger` (:meth:`ledger`; the driver answers queries on
-``<fleet>/agent/<id>/ledger`` with it). A robot computer that reboots has lost its memory, so
-when a neighbour appears the driver asks it for its ledger (:meth:`receive` takes the reply)
-and at the next step after every neighbour asked has answered (at most :data:`LEDGER_WAIT` s of
-mission time after the first answer) the node re-applies, in their original order and at their
-original t_h, the commands this agent had accepted (:meth:`_recover`): the tasks come back with their original
-mission-time windows (the rules of section IV replayed on the scenario's sets give the same
-shifts), the soft part only where it still holds it (an "n agents" command re-allocated while
-it was away stays with its new winners, and the Algorithm 1 state comes back for later
-re-allocations), tasks whose window has closed are left out, and a command already taken in is
-never applied twice. A ``tasks_recovered`` event says what came back. There is no single point
-of failure: any live agent remembers, the restarted one becomes a witness again from the
-ledgers, and the console, which keeps nothing, re-sends nothing. When several witnesses answer
-at once, the soft part comes back only if every witness that saw this agent accept agrees that
-it still holds it (a duplicate is worse than a task left to the console). An on-disk journal
-would not survive a replaced computer and adds a file to keep consistent; the witnesses already
-hold everything. A command issued while the agent was down was never accepted by it and is not
-applied (its witnesses' ledgers keep it for the record).
+Restart and rejoin — every agent is a witness of the fleet's human commands: it keeps each command
+it took in (with its t_h) and every agent's :class:`~protocol.messages.Ack` of it (every agent hears
+every command and every ack), and serves that memory as a :class:`~protocol.messages.CommandLedger`
+(:meth:`ledger`; the driver answers queries on ``<fleet>/agent/<id>/ledger`` with it). A robot
+computer that reboots has lost its memory, so when a neighbour appears the driver asks it for its
+ledger (:meth:`receive` takes the reply) and at the next step after every neighbour asked has
+answered (at most :data:`LEDGER_WAIT` s of mission time after the first answer) the node re-applies,
+in their original order and at their original t_h, the commands this agent had accepted
+(:meth:`_recover`): the tasks come back with their original mission-time windows (the rules of
+section IV replayed on the scenario's sets give the same shifts), the soft part only where it still
+holds it (an "n agents" command re-allocated while it was away stays with its new winners, and the
+Algorithm 1 state comes back for later re-allocations), tasks whose window has closed are left out,
+and a command already taken in is never applied twice. A ``tasks_recovered`` event says what came
+back. There is no single point of failure: any live agent remembers, the restarted one becomes a
+witness again from the ledgers, and the console, which keeps nothing, re-sends nothing. When several
+witnesses answer at once, the soft part comes back only if every witness that saw this agent accept
+agrees that it still holds it (a duplicate is worse than a task left to the console). An on-disk
+journal would not survive a replaced computer and adds a file to keep consistent; the witnesses
+already hold everything. A command issued while the agent was down was never accepted by it and is
+not applied (its witnesses' ledgers keep it for the record).
 
 A fleet stop (:class:`~protocol.messages.FleetStop`) bypasses everything else: from the first
 step that starts after it arrived until a resume, the agent commands zero, shares a plan of
