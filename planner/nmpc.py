@@ -563,6 +563,7 @@ class NmpcSolver:
             fn = ca.nlpsol(f"p3c_{key[0]}_{key[1]}_{key[2]}", var.plugin, str(lib), var.opts)
         except RuntimeError:
             return
+        self._calls.pop(id(var.solver), None)  # the interpreted solver's buffers go with it
         self._variants[key] = replace(var, solver=fn, compiled=True)
 
     def wait_compiled(self, timeout: float | None = None) -> bool:
