@@ -136,6 +136,9 @@ class AgentDriver:
         self._ledger_version = -1
         self._asking: dict[int, tuple[float, int]] = {}  # neighbour → (next ask, asks so far)
         self.lead = LeadEstimate()
+        # after finish() until the next clock: neighbours leaving then are held (pump)
+        self._between_steps = False
+        self._held_losses: set[int] = set()
 
     # -- wiring ----------------------------------------------------------------------------------
     def start(self) -> None:
@@ -174,7 +177,11 @@ class AgentDriver:
     def pump(self) -> None:
         """Feed everything that arrived to the node: presence first, then messages in order.
         Once the mission is over (a clock of step −1, also in this batch) agents leaving is
-        the end of the run, not a fault: presence is no longer fed (no re-allocations then)."""
+        the end of the run, not a fault: presence is no longer fed (no re-allocations then).
+        A neighbour that leaves after this agent finished its step and before the next clock
+        came may have left because it had that clock, the end of the mission (presence and
+        the clock travel apart): its loss is held until the next clock, and dropped if that
+        one ends the mission."""
         presence = self.presence.drain()
         msgs = [
             m
@@ -184,9 +191,15 @@ class AgentDriver:
         over = any(isinstance(m, Clock) and m.step < 0 for m in msgs) or (
             self.clock is not None and self.clock.step < 0
         )
+        if over:
+            self._held_losses.clear()
         for key, alive in presence if not over else ():
             j = self.keys.agent_id(key)
             if j is not None and j in self.scenario.agent_ids:
+                if not alive and self._between_steps:
+                    self._held_losses.add(j)
+                    continue
+                self._held_losses.discard(j)
                 if alive and j != self.agent_id and j not in self.node.live:
                     self._asking[j] = (0.0, 0)  # a neighbour appeared: ask what it remembers
                 self.node.set_live(j, alive, self.t)
@@ -296,6 +309,10 @@ class AgentDriver:
                 self.deadline_misses += clock.step - last.step - 1
         self.current, self.t = clock, clock.t
         self._spent = 0.0
+        self._between_steps = False
+        for j in sorted(self._held_losses):  # a new step: they did not leave for the end
+            self.node.set_live(j, False, self.t)
+        self._held_losses.clear()
         if not clock.lockstep:  # builds off the step; never in lockstep (reproducible results)
             self.node.planner.solver.defer_builds()
 
@@ -350,6 +367,7 @@ class AgentDriver:
                 self._publish(msg)
             self._snapshot_ledger()
         self.steps_done += 1
+        self._between_steps = True
 
     def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:
         """Pump until ``done()`` or ``timeout`` s pass, blocking on the inbox in between; True

@@ -13,7 +13,7 @@ from stlfleet.agents.driver import AgentDriver, AgentTiming, LeadEstimate
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.bus import MemoryBus
 from stlfleet.protocol.codec import decode
-from stlfleet.protocol.events import NeighbourJoined, RunEvent
+from stlfleet.protocol.events import NeighbourJoined, NeighbourLost, RunEvent
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, CmdVel, MValue, Plan, Pose, TaskList, Telemetry
 from stlfleet.protocol.transport import Inbox
@@ -182,3 +182,54 @@ def test_only_a_real_time_clock_defers_solver_builds(scenario) -> None:
     assert not drv.node.planner.solver.deferred
     drv.start_step(Clock(0.1, 1, 0.1, lockstep=False))
     assert drv.node.planner.solver.deferred
+
+
+def neighbours_lost(driver: AgentDriver) -> list:
+    events = []
+    driver.on_event = events.append
+    return events
+
+
+def two_agents_after_step(scenario) -> tuple[MemoryBus, list[AgentDriver]]:
+    """Agents 1 and 2 through step 0, both finished: waiting for the next clock."""
+    sim = MemoryBus()
+    drivers = [AgentDriver(scenario, i, sim.peer(), KEYS) for i in (1, 2)]
+    for d in drivers:
+        d.start()
+    sim_step(sim, 0)
+    for d in drivers:
+        d.pump()
+        d.start_step(d.next_clock())
+    for d in drivers:
+        d.begin()
+    for d in drivers:
+        d.pump()
+        d.finish()
+    return sim, drivers
+
+
+def test_a_neighbour_leaving_for_the_end_of_the_mission_is_not_lost(scenario) -> None:
+    """Agent 2 got the end-of-mission clock first and left: agent 1, between its steps, holds
+    the loss until its own next clock, which ends the mission, and re-allocates nothing."""
+    sim, (one, _two) = two_agents_after_step(scenario)
+    seen = neighbours_lost(one)
+    one._on_presence(KEYS.alive_agent(2), False)
+    one.pump()
+    assert 2 in one.node.live
+    sim.publish(KEYS.clock(), Clock(0.1, -1, 0.1))
+    one.pump()
+    assert not [e for e in seen if isinstance(e, NeighbourLost)]
+
+
+def test_a_neighbour_that_died_between_steps_is_lost_when_the_next_step_starts(scenario) -> None:
+    sim, (one, _two) = two_agents_after_step(scenario)
+    seen = neighbours_lost(one)
+    one._on_presence(KEYS.alive_agent(2), False)
+    one.pump()
+    sim_step(sim, 1)
+    one.pump()
+    one.start_step(one.next_clock())
+    assert 2 not in one.node.live
+    assert not one.readiness().mvalues_missing  # the step does not wait for it
+    one.begin()
+    assert [e.neighbour for e in seen if isinstance(e, NeighbourLost)] == [2]
