@@ -30,7 +30,7 @@ from stlfleet.planner.scenario import OPEN_ENDED_DURATION, Scenario
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.security import SecureProfile
 from stlfleet.protocol.transport import TransportOptions, ZenohBus
-from stlfleet.runlog.write import RunRecorder
+from stlfleet.runlog.write import RunRecorder, write_atomic
 from stlfleet.runtime import PARENT_ENV
 
 log = logging.getLogger("stlfleet.run")
@@ -402,5 +402,5 @@ def run_fleet(
         summary["pass"] = False
         summary["failure"] = failed
     if lost or failed:
-        (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        write_atomic(out / "summary.json", json.dumps(summary, indent=1, default=str).encode())
     return summary

@@ -22,7 +22,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-import shutil
+import os
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict
@@ -46,12 +46,21 @@ from stlfleet.protocol.records import json_value as _jsonable
 from stlfleet.runlog.summary import AgentSummary, Percentiles, RunSummary
 from stlfleet.runlog.tasks import record_of
 
-__all__ = ["RunRecorder", "write_json"]
+__all__ = ["RunRecorder", "write_atomic", "write_json"]
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Replace ``path`` with ``data`` in one step (a temporary file beside it, then a rename):
+    a run killed while it writes a checkpoint leaves the previous file whole, never half of
+    the new one."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
 
 
 def write_json(path: Path, obj: Any) -> None:
-    """``obj`` as the indented JSON of ``tasks.json`` and ``summary.json``."""
-    path.write_text(json.dumps(_jsonable(obj), indent=1))
+    """``obj`` as the indented JSON of ``tasks.json`` and ``summary.json``, written atomically."""
+    write_atomic(path, json.dumps(_jsonable(obj), indent=1).encode())
 
 
 class RunRecorder:
@@ -226,7 +235,8 @@ class RunRecorder:
             and src.is_file()
             and src.resolve() != (self.out / "scenario.toml").resolve()
         ):
-            shutil.copyfile(src, self.out / "scenario.toml")  # the run's own copy, for reports
+            # the run's own copy, for reports
+            write_atomic(self.out / "scenario.toml", src.read_bytes())
         summary = self.summary.to_json()
         if checkpoint:
             summary["checkpoint"] = True

@@ -152,3 +152,15 @@ def test_a_centralized_run_adds_the_joint_solve_block(scenario: Scenario, tmp_pa
     assert back.centralized is not None and back.centralized.max == 19.0
     assert RunSummary.from_json(plain).centralized is None
     assert back.to_json()["centralized"] == written["centralized"]
+
+
+def test_a_checkpoint_file_is_replaced_whole(tmp_path):
+    """``write_atomic`` writes beside the file and renames: the old content stays whole until
+    the new one is complete, and no temporary file is left behind."""
+    from stlfleet.runlog.write import write_atomic
+
+    target = tmp_path / "summary.json"
+    write_atomic(target, b'{"a": 1}')
+    write_atomic(target, b'{"a": 2}')
+    assert target.read_bytes() == b'{"a": 2}'
+    assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]
