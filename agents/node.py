@@ -218,9 +218,7 @@ class AgentNode:
         self._own_plan: Any = None  # the last plan shared: the track error is measured from it
         self.top_speed = {a.id: make_dynamics(a.dynamics, a.u_max).max_speed for a in sc.agents}
         self.tracks: dict[str, deque[tuple[float, float, float]]] = {}
-        # what is derived from a track or a plan, kept until the track or the plan changes
-        self._velocities: dict[str, tuple[float, np.ndarray]] = {}
-        self._persons: dict[str, tuple[float, PersonPrediction]] = {}
+        # a neighbour's plan as a path, kept until its next plan (read twice per step)
         self._paths: dict[int, tuple[Plan, PredictedPath]] = {}
         self._violating = False
         self._braking = False
@@ -388,12 +386,9 @@ class AgentNode:
         track = self.tracks.get(human.body) if human is not None else None
         if human is None or not track or t - track[-1][0] > 2.0:
             return None
-        cached = self._persons.get(human.body)
-        if cached is not None and cached[0] == track[-1][0]:
-            return cached[1]  # from the same samples (a track only grows forward in time)
         arr = _recent(track, human.prediction.window)  # all that the predictors read of it
         model = human.predictor if self.scenario.method.predict_person else "constant_position"
-        pred = predict_person(
+        return predict_person(
             human.body,
             arr[:, 0],
             arr[:, 1:],
@@ -402,20 +397,6 @@ class AgentNode:
             self.scenario.nmpc.dt,
             human.prediction,
         )
-        self._persons[human.body] = (track[-1][0], pred)
-        return pred
-
-    def _velocity(self, body: str) -> np.ndarray:
-        """``body``'s velocity from its track (``planner.prediction.track_velocity``)."""
-        track = self.tracks[body]
-        cached = self._velocities.get(body)
-        if cached is not None and cached[0] == track[-1][0]:
-            return cached[1]
-        window = PredictorParams().window
-        arr = _recent(track, window)
-        v = track_velocity(arr[:, 0], arr[:, 1:], window)
-        self._velocities[body] = (track[-1][0], v)
-        return v
 
     def measured_robots(self, t: float) -> list[MeasuredBody]:
         """Every other robot motion capture sees now, for the last safety layer: a live
@@ -426,7 +407,9 @@ class AgentNode:
             pose = self.poses.get(a.body)
             if a.id == self.agent_id or pose is None or t - pose.t > self.timing.pose_max_age:
                 continue
-            v = self._velocity(a.body)
+            window = PredictorParams().window
+            track = _recent(self.tracks[a.body], window)
+            v = track_velocity(track[:, 0], track[:, 1:], window)
             out.append(MeasuredBody(a.body, (pose.x, pose.y), (v[0], v[1]), a.id in nb))
         return out
 
