@@ -33,6 +33,8 @@ from stlfleet.runlog.write import RunRecorder
 
 log = logging.getLogger("stlfleet.recorder")
 
+_AGENT_EVENTS = frozenset(AGENT_EVENTS)
+
 CHECKPOINT_EVERY = 5.0
 """Mission seconds between the summaries of the run so far (``RunRecorder.checkpoint``): a
 launcher killed outright still leaves a ``summary.json`` and ``tasks.json`` of a prefix."""
@@ -52,10 +54,16 @@ class FleetRecorder:
         rrd: Path | None = None,
     ) -> None:
         self.scenario, self.bus, self.keys, self.rec = scenario, bus, keys, recorder
-        self.inbox = Inbox(maxsize=200_000)
+        self.inbox: Inbox[tuple[str, bytes, float]] = Inbox(maxsize=200_000)
         self.drops = DropCounter()
         self.tasks: dict[int, tuple[TaskRecord, ...]] = {}
         self.clock: Clock | None = None
+        """The last clock recorded, in order with the rest of the fleet's messages."""
+        self._live: tuple[str, bytes] | None = None
+        self._live_decoded: tuple[str, bytes] | None = None
+        self._live_clock: Clock | None = None
+        self.lag = 0.0
+        """The most mission time (s) the recording fell behind the fleet clock."""
         self.last_pose_t: dict[str, float] = {}
         self.next_checkpoint = CHECKPOINT_EVERY
         for expr in (
@@ -66,10 +74,10 @@ class FleetRecorder:
             keys.all_tasks(),
             keys.human_command(),
             keys.stop(),
-            keys.clock(),
             *((keys.plans(), keys.bids()) if rrd is not None else ()),
         ):
-            bus.subscribe(expr, self.inbox.handler)
+            bus.subscribe(expr, self._queue)
+        bus.subscribe(keys.clock(), self._clock_arrived)
         self.rerun: Any = None
         if rrd is not None:
             from stlfleet.viewer import (
@@ -85,17 +93,43 @@ class FleetRecorder:
             rate = view_rate(len(scenario.agents), scenario.dt)
             self.rerun = FleetLogger(scenario, rec, max_rate=rate)
 
+    def _queue(self, key: str, payload: bytes) -> None:
+        """Zenoh thread: queue a sample with its arrival time (events are stamped with it)."""
+        self.inbox.put((key, payload, time.time()))
+
+    def _clock_arrived(self, key: str, payload: bytes) -> None:
+        """Zenoh thread: keep the newest clock for :meth:`live_clock`, and queue it in order."""
+        self._live = (key, payload)
+        self._queue(key, payload)
+
+    def live_clock(self) -> Clock | None:
+        """The newest fleet clock received, even while the recording is behind: what the
+        supervisor starts processes and shows progress by."""
+        raw = self._live
+        if raw is not None and raw is not self._live_decoded:
+            self._live_decoded = raw
+            # a bad clock is counted and logged once, by pump()
+            msg = accept(self.keys, *raw, DropCounter(), expected=Clock)
+            if msg is not None:
+                self._live_clock = msg
+        return self._live_clock
+
     def pump(self) -> None:
-        for key, payload in self.inbox.drain():
+        for key, payload, wall in self.inbox.drain():
             msg = accept(self.keys, key, payload, self.drops, log=log)
             if msg is None:
                 continue
             if self.rerun is not None:
                 self.rerun.log(msg)
+            if type(msg) in _AGENT_EVENTS:
+                self._on_event(msg, wall)
+                continue
             handler = self._RECORD.get(type(msg))
             if handler is not None:
                 handler(self, msg)
-        c = self.clock
+        c, live = self.clock, self.live_clock()
+        if c is not None and live is not None and c.step >= 0 and live.step >= 0:
+            self.lag = max(self.lag, live.t - c.t)
         if c is not None and c.step >= 0 and c.t >= self.next_checkpoint:
             self.next_checkpoint = c.t + CHECKPOINT_EVERY
             self.rec.checkpoint(self.scenario, self._final_tasks())
@@ -108,9 +142,9 @@ class FleetRecorder:
     def _on_telemetry(self, msg: Telemetry) -> None:
         self.rec.telemetry(msg)
 
-    def _on_event(self, msg: RunEvent) -> None:
-        # stamped with when the recorder got it (±50 ms), for fault timing
-        self.rec.event(replace(msg, wall=time.time()))
+    def _on_event(self, msg: RunEvent, wall: float) -> None:
+        # stamped with when the launcher received it, for fault timing
+        self.rec.event(replace(msg, wall=wall))
 
     def _on_ack(self, msg: Ack) -> None:
         self.rec.event(AckSeen.of(msg, self.clock.t if self.clock else 0.0))
@@ -135,12 +169,13 @@ class FleetRecorder:
         HumanCommand: _on_command,
         FleetStop: _on_stop,
         Clock: _on_clock,
-        **dict.fromkeys(AGENT_EVENTS, _on_event),
     }
     """What each recorded message type does (plans and bids only go to the Rerun recording)."""
 
     def finish(self) -> dict[str, Any]:
         self.pump()
+        if self.lag > 1.0:
+            log.info("the recording fell behind the fleet by up to %.1f s (mission)", self.lag)
         if self.rerun is not None:
             self.rerun.rec.flush()
             self.rerun.rec.disconnect()

@@ -298,9 +298,10 @@ class _Supervisor:
         (why): a vital process died, or no fleet clock within ``startup_timeout`` s."""
         started = time.monotonic()
         while not stop.is_set():
-            self.start_due(rec.clock.t if rec.clock is not None else 0.0)
+            live = rec.live_clock()
+            self.start_due(live.t if live is not None and live.step >= 0 else 0.0)
             rec.pump()
-            c = rec.clock
+            c = rec.live_clock()
             if c is not None and c.step < 0:
                 return None
             if progress and c is not None:

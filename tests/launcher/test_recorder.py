@@ -85,3 +85,39 @@ def test_the_recorder_writes_what_the_fleet_says(tmp_path: Path) -> None:
         ("wrong_sender", keys.event(2)): 1,
         ("wrong_type", keys.event(2)): 1,
     }
+
+
+def test_the_live_clock_runs_ahead_of_a_recording_that_is_behind(tmp_path: Path) -> None:
+    """The supervisor starts processes and shows progress by the newest clock received, not by
+    the last one the recording reached; a malformed clock is dropped and counted once."""
+    sc = load_scenario(ROOT / "scenarios" / "vineyard.toml")
+    keys = fresh_keys()
+    endpoint = free_endpoint()
+    with ZenohBus(loopback(listen=endpoint)) as fleet, ZenohBus(loopback(connect=endpoint)) as bus:
+        assert bus.wait_for_peers(1, timeout=5.0)
+        recorder = FleetRecorder(sc, bus, keys, RunRecorder(tmp_path))
+        deadline = time.monotonic() + 5.0
+        while recorder.live_clock() is None and time.monotonic() < deadline:
+            fleet.publish(keys.clock(), Clock(0.0, 0, 0.1))
+            time.sleep(0.05)
+        recorder.pump()
+        assert recorder.clock is not None and recorder.clock.step == 0
+        for k in range(1, 31):  # three seconds of mission, none of it recorded yet
+            fleet.publish(keys.clock(), Clock(round(k * 0.1, 1), k, 0.1))
+        deadline = time.monotonic() + 3.0
+        while (c := recorder.live_clock()) is not None and c.step < 30:
+            assert time.monotonic() < deadline, c
+            time.sleep(0.01)
+        assert recorder.clock.step == 0  # the recording has not caught up
+        bad = msgpack.packb({"v": SCHEMA_VERSION, "type": "Clock", "body": {"t": "soon"}})
+        fleet.publish_bytes(keys.clock(), bad)
+        time.sleep(0.3)
+        assert recorder.live_clock().step == 30  # the bad one did not replace it
+        recorder.pump()
+        assert recorder.clock.step == 30
+        assert recorder.lag == pytest.approx(0.0)
+        assert sum(recorder.drops.counts().values()) == 1
+        for a in sc.agents:  # a run with one pose per robot, so that it can be summed up
+            fleet.publish(keys.pose(a.body), Pose(a.body, 3.0, *a.start))
+        time.sleep(0.3)
+        recorder.finish()
