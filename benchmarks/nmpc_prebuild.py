@@ -62,11 +62,6 @@ from nmpc_solve import recorded  # the same recorder as the solver comparison
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def capacity(s: NmpcSolver, inp: NmpcInput) -> tuple[int, int]:
-    c = s.config
-    return s.bucket(inp.hard.radius.size, c.n_hard), s.bucket(inp.soft.radius.size, c.n_soft)
-
-
 def builds(rec: dict, cfg: NmpcConfig) -> list[dict]:
     dyn = rec["agents"][0][0]
     out = []
@@ -97,7 +92,7 @@ def first_need(rec: dict, cfg: NmpcConfig, deferred: bool, period: float) -> dic
         seen: set[tuple[int, int]] = set()
         due = time.perf_counter()
         for inp in seq:
-            key = capacity(s, inp)
+            key = s.capacity(inp)
             busy = bool(getattr(s, "pending_builds", ()))
             t = time.perf_counter()
             s.solve(inp)
@@ -140,7 +135,7 @@ def padded_vs_exact(rec: dict, cfg: NmpcConfig) -> dict:
     du, dx, fail = [], [], {"exact": 0, "padded": 0}
     for dyn, seq in rec["agents"]:
         exact, padded = NmpcSolver(dyn, cfg), NmpcSolver(dyn, cfg)
-        exact.prepare(sorted({capacity(exact, inp) for inp in seq}))
+        exact.prepare(sorted({exact.capacity(inp) for inp in seq}))
         padded.prepare()
         padded.defer_builds(background=False)  # never built: every input padded
         for inp in seq:
@@ -169,7 +164,7 @@ def concurrent(rec: dict, cfg: NmpcConfig) -> dict:
     dyn, seq = rec["agents"][0]
     inp = max(seq, key=lambda i: i.hard.radius.size)
     s = NmpcSolver(dyn, cfg)
-    s.variant(*capacity(s, inp))
+    s.variant(*s.capacity(inp))
     for _ in range(20):
         s.solve(inp)
 
@@ -183,7 +178,7 @@ def concurrent(rec: dict, cfg: NmpcConfig) -> dict:
             ms.append(1e3 * (time.perf_counter() - t))
         return ms
 
-    out: dict = {"instance_capacity": capacity(s, inp)}
+    out: dict = {"instance_capacity": s.capacity(inp)}
     for mode in ("niced", "normal"):  # the builder is niced (NmpcSolver.defer_builds)
         other = NmpcSolver(dyn, cfg)
 
@@ -217,7 +212,7 @@ def fleet(path: Path, deferred: bool, steps: int | None) -> dict:
     def timed(self: NmpcSolver, inp: NmpcInput):
         t = time.perf_counter()
         sol = real(self, inp)
-        calls.append((owner[id(self)], capacity(self, inp), 1e3 * (time.perf_counter() - t)))
+        calls.append((owner[id(self)], self.capacity(inp), 1e3 * (time.perf_counter() - t)))
         return sol
 
     NmpcSolver.solve = timed  # type: ignore[method-assign]

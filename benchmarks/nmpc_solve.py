@@ -19,7 +19,8 @@ fatrop, fatrop-mu2 / fatrop-mu3 (mu_init 1e-2, the default, / 1e-3), nlp (the sc
 without RTI), rti (one QP per step, no guard), rti-guard (fatrop refines when the violation
 exceeds 1e-4), rti-guard-x1 (one more SQP step before fatrop), rti-soft (rti-guard that also
 refines when the soft slack exceeds 0.05), rti-speed / rti-balance (rti-soft with hpipm's
-speed or balance mode instead of speed_abs), and ``<name>+c`` for any of them with the
+speed or balance mode instead of speed_abs), soft-fit / soft-full (the shipped setup with each
+soft-slot room, ``NmpcConfig.soft_room``), and ``<name>+c`` for any of them with the
 functions compiled to C (``planner.codegen``, -O1; the first build per problem shape compiles,
 the cache under ~/.cache/stlfleet is reused after that).
 """
@@ -72,6 +73,8 @@ def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
         # rti-soft with hpipm's other modes (the shipped default is speed_abs)
         "rti-speed": {"rti": True, "rti_soft_guard": SOFT_GUARD, "hpipm_mode": "speed"},
         "rti-balance": {"rti": True, "rti_soft_guard": SOFT_GUARD, "hpipm_mode": "balance"},
+        "soft-fit": {"soft_room": "fit"},
+        "soft-full": {"soft_room": "full"},
     }
     if base not in table:
         raise SystemExit(f"unknown variant {name!r}; known: {', '.join(table)} (+c compiled)")
@@ -111,10 +114,6 @@ def record(scenario_path: Path, steps: int | None) -> dict:
     }
 
 
-def shape(s: NmpcSolver, inp: NmpcInput, cfg: NmpcConfig) -> tuple[int, int]:
-    return s.bucket(inp.hard.radius.size, cfg.n_hard), s.bucket(inp.soft.radius.size, cfg.n_soft)
-
-
 class Variant:
     """One variant's solvers (one per agent) and what they measured."""
 
@@ -132,7 +131,7 @@ class Variant:
             shared = self.solvers[0].codegen
             for s, (_, seq) in zip(self.solvers, rec["agents"], strict=True):
                 s.codegen = shared
-                for key in {shape(s, inp, self.cfg) for inp in seq}:
+                for key in {s.capacity(inp) for inp in seq}:
                     for solver in (self.cfg.solver, "rti") if self.cfg.rti else (self.cfg.solver,):
                         s.variant(*key, solver=solver)
             for s in self.solvers:
@@ -150,7 +149,7 @@ class Variant:
         if not sol.ok:
             self.failures += 1
             return np.full(s.dynamics.nu, np.nan)
-        var = s.variant(*shape(s, inp, self.cfg))
+        var = s.variant(*s.capacity(inp))
         lbw, ubw = s._bounds(inp)
         self.viols.append(s.violation(var, s._warm[0], s._param_vector(inp, var), lbw, ubw))
         return sol.U[0]

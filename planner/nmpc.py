@@ -97,6 +97,11 @@ class NmpcConfig:
     # and skips the residual checks; balance and robust check residuals at ~2× the time. The
     # RTI guard judges the NLP's own constraint violation either way.
     hpipm_mode: str = "speed_abs"
+    # the soft-slot room of the instance a step is solved in: "fit" — the bucket of the step's
+    # own slots (``NmpcSolver.bucket``), "full" — always ``n_soft``. P3 has one soft row per
+    # stage however many soft slots it holds, so a fuller room costs a few terms of that row's
+    # smooth minimum and saves a solver build per soft size met
+    soft_room: str = "fit"
     # the solvers' functions as generated C, compiled once per problem shape in the background
     # and cached (planner.codegen); the interpreted solver runs until the library is ready
     codegen: bool = False
@@ -187,6 +192,7 @@ class _Variant:
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
+SOFT_ROOMS = ("fit", "full")
 
 
 class _BufferedCall:
@@ -277,6 +283,8 @@ class NmpcSolver:
                 raise ValueError(f"unknown NMPC solver {name!r}; use 'ipopt' or 'fatrop'")
         if c.hpipm_mode not in HPIPM_MODES:
             raise ValueError(f"unknown hpipm_mode {c.hpipm_mode!r}; use {', '.join(HPIPM_MODES)}")
+        if c.soft_room not in SOFT_ROOMS:
+            raise ValueError(f"unknown soft_room {c.soft_room!r}; use {', '.join(SOFT_ROOMS)}")
         # stage-wise layout (what fatrop's structure detection needs, and fine for IPOPT):
         # z_k = (x_k, u_{k-1}, ε_H,k, ε_S,k) for k = 0..N and v_k = (u_k, ε_H,k+1, ε_S,k+1)
         # for k = 0..N-1; the previous input and the slacks are carried as states so that the
@@ -333,6 +341,16 @@ class NmpcSolver:
         while b < n:
             b = b * 3 // 2 if b & (b - 1) == 0 else b * 4 // 3
         return min(cap, b)
+
+    def capacity(self, inp: NmpcInput) -> tuple[int, int]:
+        """(n_hard, n_soft) room of the instance that solves ``inp``: the buckets of its slots,
+        with the full soft room when ``soft_room`` is "full"; ValueError when they do not fit
+        the configured room."""
+        c = self.config
+        n_soft = self.bucket(inp.soft.radius.size, c.n_soft)
+        if c.soft_room == "full":
+            n_soft = c.n_soft
+        return self.bucket(inp.hard.radius.size, c.n_hard), n_soft
 
     def variant(self, n_hard: int, n_soft: int, solver: str | None = None) -> _Variant:
         """The P3 instance with room for ``n_hard`` hard and ``n_soft`` soft slots, built now if
@@ -913,10 +931,7 @@ class NmpcSolver:
     def solve(self, inp: NmpcInput) -> NmpcSolution:
         """Solve P3 for ``inp``; never raises for numeric trouble — check ``ok``."""
         c = self.config
-        key = (
-            self.bucket(inp.hard.radius.size, c.n_hard),
-            self.bucket(inp.soft.radius.size, c.n_soft),
-        )
+        key = self.capacity(inp)
         self._take_built()
         # the instance of the first solver called (RTI when on), the NLP's once it is needed
         head = self._pick("rti" if c.rti else c.solver, key)

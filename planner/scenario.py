@@ -18,7 +18,7 @@ import numpy as np
 
 from stlfleet.planner.cbf import CbfParams
 from stlfleet.planner.commands import CommandDefaults
-from stlfleet.planner.nmpc import HPIPM_MODES, NmpcConfig
+from stlfleet.planner.nmpc import HPIPM_MODES, SOFT_ROOMS, NmpcConfig
 from stlfleet.planner.prediction import PREDICTORS, PredictorParams
 from stlfleet.planner.priority import PriorityWeights
 from stlfleet.planner.safety import METHOD_MODES, MethodConfig
@@ -512,6 +512,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
         raise ScenarioError(
             "nmpc.hpipm_mode",
             f"must be one of {', '.join(HPIPM_MODES)}, got {nmpc.hpipm_mode!r}",
+            source,
+        )
+    if nmpc.soft_room not in SOFT_ROOMS:
+        raise ScenarioError(
+            "nmpc.soft_room",
+            f"must be one of {', '.join(SOFT_ROOMS)}, got {nmpc.soft_room!r}",
             source,
         )
     mt = root.table("method")

@@ -15,7 +15,9 @@ missing); mission time t = 0 starts then.
   at the start of the step (and still live) has sent a CmdVel with ``step == k``, or
   ``step_timeout`` wall seconds passed (late agents are logged; their robots keep their previous
   command, subject to ``command_timeout`` of mission time); apply the commands; integrate over
-  [t_k, t_k + Δt]. An agent that joins mid-step is waited for from the next step.
+  [t_k, t_k + Δt]. An agent that joins mid-step is waited for from the next step. With
+  ``max_speed`` k, mission time runs at most k times as fast as the wall clock (to watch a run
+  live, or to give a process restarted mid-run the wall time it needs to start).
 * ``realtime``: a monotonic schedule from a fixed start (no drift): every Δt a Clock tick, raw
   poses at ``mocap_rate`` Hz; commands apply as they arrive, stamped with the time of the step
   they were computed for, and a robot whose command is older than ``command_timeout`` s stops (a
@@ -165,6 +167,7 @@ class SimProcess:
         wait_gateway: float = 0.0,
         step_timeout: float = 10.0,
         command_timeout: float = COMMAND_HOLD,
+        max_speed: float = math.inf,
         clock: Callable[[], float] = time.monotonic,
         twist_keys: Mapping[int, str] | None = None,
     ) -> None:
@@ -198,6 +201,13 @@ class SimProcess:
         self.gateway_live = threading.Event()
         self.step_timeout = _positive("step_timeout", step_timeout)
         self.command_timeout = _nonneg("command_timeout", command_timeout)
+        if (
+            isinstance(max_speed, bool)
+            or not isinstance(max_speed, (int, float))
+            or not (max_speed > 0)
+        ):
+            raise ValueError(f"max_speed must be > 0 (inf: no limit), got {max_speed!r}")
+        self.max_speed = float(max_speed)
         self.rng = rng
         self.publish = publish
         """Where messages go: ``publish(key, payload_bytes)`` (e.g. ``ZenohBus.publish_bytes``)."""
@@ -447,8 +457,13 @@ class SimProcess:
             self._cmd_inbox.wait(min(left, _POLL))
 
     def _run_lockstep(self, stop: threading.Event) -> None:
+        start = self._clock()
         while self.step < self.steps and not stop.is_set():
             k = self.step
+            # at most max_speed × real time: step k starts no earlier than k·Δt / max_speed
+            ahead = start + k * self.dt / self.max_speed - self._clock()
+            if ahead > 0 and stop.wait(ahead):
+                break
             t = k * self.dt
             self._current_step = k
             self._step_cmds = {}
@@ -609,6 +624,7 @@ def sim_main(
     wait_gateway: float = 0.0,
     step_timeout: float = 10.0,
     command_timeout: float = COMMAND_HOLD,
+    max_speed: float = math.inf,
     stop: threading.Event | None = None,
     heading_noise_std: float | None = None,
     twist_keys: Mapping[int, str] | None = None,
@@ -621,7 +637,8 @@ def sim_main(
     (default 1/Δt; realtime only, lockstep samples once per step), ``noise_std`` m,
     ``heading_noise_std`` rad (default ``noise_std / MARKER_ARM``), ``dropout`` probability,
     ``latency`` s of mission time; ``seed`` seeds the noise and dropouts. ``wait_agents``,
-    ``step_timeout``: wall seconds; ``command_timeout``: mission seconds a command is held.
+    ``step_timeout``: wall seconds; ``command_timeout``: mission seconds a command is held;
+    ``max_speed``: lockstep at most this many times real time.
     ``twist_keys``: agent → key whose Twist CDR drives that robot (realtime only).
     """
     keys = Keys(fleet)
@@ -646,6 +663,7 @@ def sim_main(
         wait_gateway=wait_gateway,
         step_timeout=step_timeout,
         command_timeout=command_timeout,
+        max_speed=max_speed,
         twist_keys=twist_keys,
     )
     with stop_on_signals(stop, name="sim"), ZenohBus(transport) as bus:

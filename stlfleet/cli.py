@@ -6,6 +6,7 @@ import functools
 import inspect
 import json
 import logging
+import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -485,6 +486,13 @@ def sim(
             "the step it was computed for; 1.5 steps at 10 Hz)."
         ),
     ] = COMMAND_HOLD,
+    max_speed: Annotated[
+        float,
+        typer.Option(
+            help="Lockstep: run mission time at most this many times as fast as real time "
+            "(default: as fast as the agents answer)."
+        ),
+    ] = math.inf,
     deployment: DeploymentOpt = None,
     net: Network = Network(),
 ) -> None:
@@ -515,6 +523,7 @@ def sim(
             wait_gateway=wait_gateway,
             step_timeout=step_timeout,
             command_timeout=command_timeout,
+            max_speed=max_speed,
             twist_keys={r.agent: r.cmd_vel_key for r in robots},
         )
     )

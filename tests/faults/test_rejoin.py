@@ -29,6 +29,9 @@ VINEYARD = ROOT / "scenarios" / "vineyard.toml"
 pytestmark = [pytest.mark.network, pytest.mark.scenario]
 
 KILL_AT, RESTART_AT, STEPS = 470, 472, 640  # ≥ 150 steps for the restart (~4 s)
+# lockstep at most twice real time: a restarted process takes 1–2 s of wall time to come up,
+# and the named task it takes back must still be reachable within its window [45, 60] s
+MAX_SPEED = "2"
 
 
 def test_a_dead_winner_is_replaced_and_the_restarted_agent_rejoins(tmp_path: Path) -> None:
@@ -57,6 +60,7 @@ def test_a_dead_winner_is_replaced_and_the_restarted_agent_rejoins(tmp_path: Pat
         record=False,
         progress=progress,
         on_start=lambda kids: handles.update({k.name: k for k in kids}),
+        extra_args={"sim": ["--max-speed", MAX_SPEED]},
     )
     assert "start" in done, "agent 2 was not restarted"
     assert "failure" not in summary, summary.get("failure")

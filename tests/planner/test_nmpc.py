@@ -355,3 +355,31 @@ def test_slot_capacities_grow_by_half_and_a_third_beyond_16():
     assert NmpcSolver.bucket(17, 18) == 18  # never past the configured room
     with pytest.raises(ValueError):
         NmpcSolver.bucket(19, 18)
+
+
+def test_a_full_soft_room_solves_in_one_instance_per_hard_size_and_to_the_same_plan():
+    """``soft_room = "full"``: every step is solved with room for all soft slots, so one
+    instance per hard capacity serves inputs with 0, 1 or 3 soft slots alike (P3 has one soft
+    row per stage); the inactive soft slots change the plan by no more than solver tolerance."""
+    fit = NmpcSolver(Unicycle(), NmpcConfig(horizon=N, n_hard=2, n_soft=6))
+    full = NmpcSolver(Unicycle(), NmpcConfig(horizon=N, n_hard=2, n_soft=6, soft_room="full"))
+    goals = [GOAL, ((2.0, 0.5), 0.05, 0.2, 1.0), ((2.0, -0.5), 0.05, 0.2, 1.0)]
+    for n in (1, 0, 3):
+        inp = NmpcInput(
+            np.array([0.0, 0.0, 0.1]),
+            np.zeros(2),
+            slots([POLE]),
+            slots(goals[:n], n=n),
+            np.tile([-FAR, -FAR], (N, 1)),
+            np.tile([FAR, FAR], (N, 1)),
+        )
+        assert fit.capacity(inp) == (2, NmpcSolver.bucket(n, 6))
+        assert full.capacity(inp) == (2, 6)
+        fit.reset(), full.reset()
+        a, b = fit.solve(inp), full.solve(inp)
+        assert a.ok and b.ok, (a.status, b.status)
+        assert np.max(np.abs(a.U - b.U)) < 1e-3, (n, a.U[0], b.U[0])
+    assert {k[1:] for k in full.built_sizes()} == {(2, 6)}
+    assert {k[1:] for k in fit.built_sizes()} == {(2, 2), (2, 0), (2, 4)}
+    with pytest.raises(ValueError, match="soft_room"):
+        NmpcSolver(Unicycle(), NmpcConfig(soft_room="all"))

@@ -380,3 +380,9 @@ def test_unknown_hpipm_mode_is_a_scenario_error():
     e = mutate(lambda d: d.update(nmpc={"hpipm_mode": "fastest"}))
     assert e.field == "nmpc.hpipm_mode"
     assert "speed_abs" in str(e)
+
+
+def test_unknown_soft_room_is_a_scenario_error():
+    e = mutate(lambda d: d.update(nmpc={"soft_room": "roomy"}))
+    assert e.field == "nmpc.soft_room"
+    assert "full" in str(e)

@@ -260,6 +260,25 @@ def test_inprocess_lockstep_integrates_commands_and_delays_samples_by_latency() 
     assert sim.late.total() == 0 and sim.drops.total == 0
 
 
+def test_lockstep_at_a_max_speed_paces_the_steps_and_changes_nothing_else() -> None:
+    """``max_speed`` 5: step k starts no earlier than k·Δt / 5 of wall time (10 steps of 0.1 s
+    take at least 0.18 s), and what is published is what an unpaced run publishes."""
+    fast, fast_rec = inprocess_sim(u=(0.5, 0.0), steps=10)
+    fast.run(threading.Event())
+    paced, paced_rec = inprocess_sim(u=(0.5, 0.0), steps=10, max_speed=5.0)
+    began = time.monotonic()
+    paced.run(threading.Event())
+    assert time.monotonic() - began >= 9 * 0.1 / 5.0
+    assert repr(paced_rec.out) == repr(fast_rec.out)
+    stop = threading.Event()
+    slow, slow_rec = inprocess_sim(steps=10, max_speed=0.01)  # step 1 would start after 10 s
+    threading.Timer(0.3, stop.set).start()  # a stop during the pause ends the run at once
+    began = time.monotonic()
+    slow.run(stop)
+    assert time.monotonic() - began < 2.0
+    assert [m.step for k, m in slow_rec.out if k == slow.keys.clock()] == [0, MISSION_OVER]
+
+
 def test_inprocess_noise_and_dropouts_are_repeatable_with_the_rng() -> None:
     def samples(seed: int) -> list[Any]:
         sim, rec = inprocess_sim(
@@ -280,7 +299,14 @@ def test_bad_arguments_raise_before_running() -> None:
     sc = load_scenario(SCENARIO)
     keys = Keys("inproc")
     rng = np.random.default_rng(0)
-    for bad in ({"dropout": 1.5}, {"mode": "fast"}, {"step_timeout": 0.0}, {"noise_std": -1.0}):
+    for bad in (
+        {"dropout": 1.5},
+        {"mode": "fast"},
+        {"step_timeout": 0.0},
+        {"noise_std": -1.0},
+        {"max_speed": 0.0},
+        {"max_speed": math.nan},
+    ):
         with pytest.raises(ValueError):
             SimProcess(sc, keys, lambda k, p: None, rng=rng, **bad)
 
