@@ -93,6 +93,11 @@ class NmpcConfig:
     # a plan that no longer fits (a new task, a neighbour in the way) keeps the slack where
     # the NLP would drive it down, and the robot makes no progress (∞: off)
     rti_soft_guard: float = 0.05
+    # ... unless the NLP confirmed that slack: after a refinement the NLP's ε_S is the floor,
+    # and for the next ``rti_soft_confirm`` solves an RTI point within ``rti_soft_guard`` of
+    # it is accepted (a task that cannot be met in time needs slack whatever the solver, and
+    # refining it every step changed ε_S by under 2 % in 90 % of such steps at ten robots)
+    rti_soft_confirm: int = 10
     # hpipm's interior-point mode: speed_abs (the default) stops on the absolute complementarity
     # and skips the residual checks; balance and robust check residuals at ~2× the time. The
     # RTI guard judges the NLP's own constraint violation either way.
@@ -283,6 +288,10 @@ class NmpcSolver:
                 raise ValueError(f"unknown NMPC solver {name!r}; use 'ipopt' or 'fatrop'")
         if c.hpipm_mode not in HPIPM_MODES:
             raise ValueError(f"unknown hpipm_mode {c.hpipm_mode!r}; use {', '.join(HPIPM_MODES)}")
+        if isinstance(c.rti_soft_confirm, bool) or not isinstance(c.rti_soft_confirm, int):
+            raise ValueError(f"rti_soft_confirm must be an int, got {c.rti_soft_confirm!r}")
+        if c.rti_soft_confirm < 0:
+            raise ValueError(f"rti_soft_confirm must be >= 0, got {c.rti_soft_confirm}")
         if c.soft_room not in SOFT_ROOMS:
             raise ValueError(f"unknown soft_room {c.soft_room!r}; use {', '.join(SOFT_ROOMS)}")
         # stage-wise layout (what fatrop's structure detection needs, and fine for IPOPT):
@@ -299,6 +308,7 @@ class NmpcSolver:
         self._warm_key: tuple[int, int] | None = None
         self._warm_size: tuple[int, int] | None = None  # room of the instance that gave _warm
         self._warm_t0: float | None = None  # the start time of the plan in _warm
+        self._soft_floor = (0.0, 0)  # (ε_S the NLP last confirmed, solves it still holds for)
         self._pending: dict[tuple[str, int, int], Pending] = {}
         # deferred builds (defer_builds): keys queued, built ones waiting to be taken in on
         # the solving thread, the worker thread while it runs; _lock guards the three
@@ -927,6 +937,7 @@ class NmpcSolver:
         self._warm_key = None
         self._warm_size = None
         self._warm_t0 = None
+        self._soft_floor = (0.0, 0)
 
     def solve(self, inp: NmpcInput) -> NmpcSolution:
         """Solve P3 for ``inp``; never raises for numeric trouble — check ``ok``."""
@@ -976,12 +987,16 @@ class NmpcSolver:
                 w_rti = step[1]
                 qps += 1
             # an RTI point that leans on the hard slack is refined too: one QP from the last
-            # plan need not find the slack-free solution that the NLP finds
+            # plan need not find the slack-free solution that the NLP finds; so is one that
+            # leans on the soft slack beyond what the NLP last confirmed (rti_soft_confirm)
+            floor, holds = self._soft_floor
+            self._soft_floor = (floor, holds - 1) if holds > 1 else (0.0, 0)
             if (
                 step[0]
                 and viol <= c.rti_guard
                 and float(np.max(step[-1].eps_h)) <= c.tol
-                and float(np.max(step[-1].eps_s)) <= c.rti_soft_guard
+                and float(np.max(step[-1].eps_s))
+                <= (floor if holds > 0 else 0.0) + c.rti_soft_guard
             ):
                 sol = step[-1]
                 step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
@@ -995,6 +1010,8 @@ class NmpcSolver:
                 args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
         var = self._pick(c.solver, key) if c.rti else head
         first = self._run(var, self._args_for(var, args, self._param_vector(inp, var), lam_g))
+        if c.rti and first[0]:
+            self._soft_floor = (float(np.max(first[-1].eps_s)), c.rti_soft_confirm)
         if first[0] or not c.retry_solver or c.retry_solver == c.solver:
             return self._finish(first, key, var, spent, before, t0=inp.t0)
         # the fallback chain starts with a second solver on the same problem and initial guess:

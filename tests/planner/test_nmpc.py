@@ -199,7 +199,9 @@ def test_warm_start_needs_no_more_iterations(solver):
     second = solver.solve(inp)
     assert first.ok and second.ok
     assert second.iterations <= first.iterations
-    assert second.X[1:] == pytest.approx(first.X[1:], abs=1e-3)
+    # the first was refined by the NLP solver; the second, one RTI step from the shifted plan
+    # that leans on no more soft slack than the NLP confirmed (rti_soft_confirm), is within 1 cm
+    assert second.X[1:] == pytest.approx(first.X[1:], abs=1e-2)
 
 
 def test_reset_forgets_the_warm_start(solver):

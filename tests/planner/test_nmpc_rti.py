@@ -178,12 +178,28 @@ def test_an_rti_plan_leaning_on_soft_slack_is_refined_when_asked():
     for _ in range(3):
         sol = off.solve(make_input(x0, soft=[GOAL]))
     assert sol.status == "rti" and sol.eps_s.max() > 0.05
-    on = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_soft_guard=0.05))
+    on = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_soft_guard=0.05, rti_soft_confirm=0))
     for _ in range(3):
         sol = on.solve(make_input(x0, soft=[GOAL]))
     assert sol.ok and "after rti violation" in sol.status and "ε_S" in sol.status
     assert sol.iterations > 1
     assert_finite(sol)
+
+
+def test_soft_slack_the_nlp_confirmed_is_accepted_for_a_few_solves():
+    """``rti_soft_confirm``: once the NLP solver, refining, also needed the slack (the goal is
+    out of reach within the horizon), an RTI point within ``rti_soft_guard`` of that slack is
+    accepted for the next 3 solves; the 4th is refined again, and a reset forgets it."""
+    x0 = [0.0, 0.0, 0.0]
+    cfg = dataclasses.replace(RTI, rti_soft_guard=0.05, rti_soft_confirm=3)
+    s = NmpcSolver(Unicycle(), cfg)
+    sols = [s.solve(make_input(x0, soft=[GOAL])) for _ in range(9)]
+    assert all(sol.ok for sol in sols)
+    refined = ["after rti" in sol.status for sol in sols]
+    assert refined == [True, False, False, False, True, False, False, False, True], refined
+    assert min(sol.eps_s.max() for sol in sols) > 0.05  # every one of them needs the slack
+    s.reset()
+    assert "after rti" in s.solve(make_input(x0, soft=[GOAL])).status
 
 
 def test_an_rti_point_meets_its_soft_rows_by_raising_the_soft_slack():
