@@ -103,10 +103,11 @@ class NmpcConfig:
     # RTI guard judges the NLP's own constraint violation either way.
     hpipm_mode: str = "speed_abs"
     # the soft-slot room of the instance a step is solved in: "fit" — the bucket of the step's
-    # own slots (``NmpcSolver.bucket``), "full" — always ``n_soft``. P3 has one soft row per
-    # stage however many soft slots it holds, so a fuller room costs a few terms of that row's
-    # smooth minimum and saves a solver build per soft size met
-    soft_room: str = "fit"
+    # own slots (``NmpcSolver.bucket``), "full" — always ``n_soft``, "auto" — full once builds
+    # are deferred (real time), else fit. P3 has one soft row per stage however many soft
+    # slots it holds, so the full room costs a few terms of that row's smooth minimum (~6 % of
+    # the solve time) and leaves one instance per hard size, all of them built by ``prepare``
+    soft_room: str = "auto"
     # the solvers' functions as generated C, compiled once per problem shape in the background
     # and cached (planner.codegen); the interpreted solver runs until the library is ready
     codegen: bool = False
@@ -197,7 +198,7 @@ class _Variant:
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
-SOFT_ROOMS = ("fit", "full")
+SOFT_ROOMS = ("auto", "fit", "full")
 
 
 class _BufferedCall:
@@ -354,11 +355,11 @@ class NmpcSolver:
 
     def capacity(self, inp: NmpcInput) -> tuple[int, int]:
         """(n_hard, n_soft) room of the instance that solves ``inp``: the buckets of its slots,
-        with the full soft room when ``soft_room`` is "full"; ValueError when they do not fit
-        the configured room."""
+        with the full soft room when ``soft_room`` is "full", or "auto" and builds are deferred;
+        ValueError when they do not fit the configured room."""
         c = self.config
         n_soft = self.bucket(inp.soft.radius.size, c.n_soft)
-        if c.soft_room == "full":
+        if c.soft_room == "full" or (c.soft_room == "auto" and self.deferred):
             n_soft = c.n_soft
         return self.bucket(inp.hard.radius.size, c.n_hard), n_soft
 
@@ -419,9 +420,11 @@ class NmpcSolver:
                     self.variant(n_hard, n_soft, solver=name)
                     built += 1
         if sizes is None and c.rti:
-            # and a ladder of smaller RTI instances to pad into while a step's own size is
-            # built: a fleet of many neighbours has a large capacity (50 hard slots for ten
-            # robots), and a QP padded to all of it costs several times one of its own size
+            # and the RTI instance of every smaller hard capacity, with the full soft room: the
+            # exact instance of every real-time step (soft_room "auto"), so that none is solved
+            # padded or built during the mission (a fleet of many neighbours has a large
+            # capacity, 50 hard slots for ten robots, and a QP padded to all of it costs several
+            # times one of its own size)
             for n_hard in self.ladder():
                 if ("rti", n_hard, c.n_soft) not in self._variants:
                     self.variant(n_hard, c.n_soft, solver="rti")
@@ -430,13 +433,10 @@ class NmpcSolver:
 
     def ladder(self) -> tuple[int, ...]:
         """The hard-slot room of the RTI instances :meth:`prepare` builds besides the full
-        capacity: 8, 16, 32, … below it (the soft room is always the full one: P3 has one soft
-        row per stage however many soft slots it holds)."""
-        out, n = [], 8
-        while n < self.config.n_hard:
-            out.append(n)
-            n *= 2
-        return tuple(out)
+        capacity: every :meth:`bucket` below it (0, 2, 4, 8, 12, 16, 24, …), each with the full
+        soft room."""
+        cap = self.config.n_hard
+        return tuple(sorted({self.bucket(n, cap) for n in range(cap + 1)} - {cap}))
 
     def defer_builds(self, background: bool = True) -> None:
         """From now on :meth:`solve` builds nothing while a built instance has room: a capacity

@@ -21,12 +21,13 @@ import numpy as np
 import pytest
 
 from stlfleet.planner.dynamics import Unicycle
-from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver
+from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver, Slots
 
 from .test_nmpc import GOAL, POLE, make_input
 
 CONFIG = NmpcConfig(horizon=10, n_hard=4, n_soft=2, tol=1e-6)
 ALL = {(name, 4, 2) for name in ("rti", "fatrop", "ipopt")}
+FULL = [(CONFIG.n_hard, CONFIG.n_soft)]  # only the full capacity: every smaller input padded
 
 
 def needs_2_2(x) -> NmpcInput:
@@ -79,8 +80,9 @@ def spy_builds(s: NmpcSolver, monkeypatch) -> list[tuple[str, int, int, bool]]:
 def test_prepare_builds_the_full_capacity_for_every_solver_of_the_chain():
     s = NmpcSolver(Unicycle(), CONFIG)
     assert s.chain() == ("rti", "fatrop", "ipopt")
-    assert s.prepare() == 3
-    assert set(s._variants) == ALL
+    assert s.ladder() == (0, 2)
+    assert s.prepare() == 5  # and RTI at every smaller hard capacity, with the full soft room
+    assert set(s._variants) == ALL | {("rti", 0, 2), ("rti", 2, 2)}
     assert s.prepare() == 0  # already built
     with pytest.raises(ValueError, match="exceeds the configured"):
         s.prepare([(8, 2)])
@@ -97,7 +99,7 @@ def test_expressions_are_formulated_once_per_capacity(monkeypatch):
 
 def test_unbuilt_capacity_is_solved_padded_with_the_exact_solution(exact_run, monkeypatch):
     s = NmpcSolver(Unicycle(), CONFIG)
-    s.prepare()
+    s.prepare(FULL)
     s.defer_builds(background=False)
     builds = spy_builds(s, monkeypatch)
     run = closed_loop(s, 4)
@@ -161,7 +163,7 @@ def test_with_rti_only_the_rti_instance_is_built_to_size(exact_run, monkeypatch)
     """The refining NLP solvers run on a few steps in a hundred: they keep solving padded in
     the prepared capacity, and only RTI, the solver of every step, gets its exact size."""
     s = NmpcSolver(Unicycle(), CONFIG)
-    s.prepare()
+    s.prepare(FULL)
     s.defer_builds(background=False)
     builds = spy_builds(s, monkeypatch)
     run = closed_loop(s, 4, between=lambda k: s.build_pending(limit=5))
@@ -173,12 +175,40 @@ def test_with_rti_only_the_rti_instance_is_built_to_size(exact_run, monkeypatch)
 
 def test_without_deferral_each_capacity_is_built_on_first_use(monkeypatch):
     s = NmpcSolver(Unicycle(), CONFIG)
-    s.prepare()  # changes no result: the exact capacity is still built and used
+    s.prepare(FULL)  # changes no result: the exact capacity is still built and used
     builds = spy_builds(s, monkeypatch)
     sol = s.solve(needs_2_2(np.zeros(3)))
     assert sol.capacity == (2, 2)
     assert ("rti", 2, 2, True) in builds
     assert s.builds_in_solve >= 1 and s.padded_solves == 0
+
+
+def test_a_prepared_real_time_step_is_solved_in_its_own_rti_instance(monkeypatch):
+    """Deferred (real time), the soft room is the full one ("auto"): ``prepare`` built the RTI
+    instance of every hard capacity with it, so no step is padded and nothing is built."""
+    s = NmpcSolver(Unicycle(), CONFIG)
+    s.prepare()
+
+    def step_input(x, k: int) -> NmpcInput:  # no soft slot at first, then the goal
+        inp = make_input(x, hard=[POLE], soft=[GOAL])
+        return inp if k else replace(inp, soft=Slots.empty(0, CONFIG.horizon))
+
+    assert s.capacity(step_input(np.zeros(3), 0)) == (2, 0)  # fit, in lockstep
+    s.defer_builds(background=False)
+    assert s.capacity(step_input(np.zeros(3), 0)) == (2, 2)
+    builds = spy_builds(s, monkeypatch)
+    x, refined = np.zeros(3), 0
+    for k in range(4):
+        sol = s.solve(step_input(x, k))
+        assert sol.ok, sol.status
+        if sol.status == "rti":
+            assert sol.capacity == (2, 2)
+        else:  # refined by the NLP solver, which keeps solving in the prepared full capacity
+            assert "after rti" in sol.status and sol.capacity == (4, 2)
+            refined += 1
+        x = sol.X[1]
+    assert refined < 4
+    assert builds == [] and s.padded_solves == refined and s.pending_builds == ()
 
 
 def test_deferred_but_unprepared_builds_what_it_needs():
@@ -209,7 +239,7 @@ def test_multipliers_move_between_capacities():
 
 def test_a_build_that_fails_leaves_the_input_padded(monkeypatch):
     s = NmpcSolver(Unicycle(), CONFIG)
-    s.prepare()
+    s.prepare(FULL)
     s.defer_builds(background=False)
     real_build = s._build
 
