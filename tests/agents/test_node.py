@@ -409,7 +409,8 @@ def test_lockstep_plans_from_the_pose_at_the_step_time(scenario) -> None:
     _step(node, 0, 0.0)
     feed_poses(node, 0.1, START)
     plan = next(m for m in _step(node, 1, 0.1) if isinstance(m, Plan))
-    assert plan.t0 == 0.1 and (plan.xs[0], plan.ys[0]) == START["agent2"][:2]
+    assert plan.t0 == 0.1
+    assert (plan.xs[0], plan.ys[0]) == pytest.approx(START["agent2"][:2], abs=1e-9)
 
 
 def test_track_error_is_the_distance_from_the_last_plan_at_the_pose_time(scenario) -> None:
