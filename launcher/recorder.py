@@ -81,6 +81,7 @@ class FleetRecorder:
         self.rerun: Any = None
         if rrd is not None:
             from stlfleet.viewer import (
+                SCALAR_BATCH,
                 FleetLogger,
                 attach_sinks,
                 make_recording,
@@ -91,7 +92,7 @@ class FleetRecorder:
             rec = make_recording(keys.fleet, batcher_config=save_batcher_config())
             attach_sinks(rec, scenario, spawn=False, serve=False, save=str(rrd), grpc_port=0)
             rate = view_rate(len(scenario.agents), scenario.dt)
-            self.rerun = FleetLogger(scenario, rec, max_rate=rate)
+            self.rerun = FleetLogger(scenario, rec, max_rate=rate, scalar_batch=SCALAR_BATCH)
 
     def _queue(self, key: str, payload: bytes) -> None:
         """Zenoh thread: queue a sample with its arrival time (events are stamped with it)."""
@@ -177,6 +178,7 @@ class FleetRecorder:
         if self.lag > 1.0:
             log.info("the recording fell behind the fleet by up to %.1f s (mission)", self.lag)
         if self.rerun is not None:
+            self.rerun.flush()
             self.rerun.rec.flush()
             self.rerun.rec.disconnect()
         return self.rec.finish(self.scenario, self._final_tasks())

@@ -5,6 +5,7 @@ and a replay of a finished run's artefacts into an ``.rrd`` file."""
 from stlfleet.viewer.blueprint import fleet_blueprint
 from stlfleet.viewer.from_artefacts import rrd_from_artefacts
 from stlfleet.viewer.live import (
+    SCALAR_BATCH,
     FleetLogger,
     attach_sinks,
     classify_task,
@@ -16,6 +17,7 @@ from stlfleet.viewer.live import (
 )
 
 __all__ = [
+    "SCALAR_BATCH",
     "FleetLogger",
     "attach_sinks",
     "classify_task",

@@ -36,7 +36,7 @@ from stlfleet.protocol.messages import Clock, Pose, TaskList, Telemetry
 from stlfleet.protocol.records import TaskRecord
 from stlfleet.runlog.read import read_events, read_tasks, read_telemetry, read_trajectories
 from stlfleet.viewer.blueprint import fleet_blueprint
-from stlfleet.viewer.live import FleetLogger, make_recording
+from stlfleet.viewer.live import SCALAR_BATCH, FleetLogger, make_recording
 
 __all__ = ["read_task_lists", "rrd_from_artefacts"]
 
@@ -158,12 +158,13 @@ def rrd_from_artefacts(
     blueprint = fleet_blueprint(sc)
     rec.save(out, default_blueprint=blueprint)
     rec.send_blueprint(blueprint, make_active=True, make_default=True)
-    logger = FleetLogger(sc, rec, wall_clock=False)
+    logger = FleetLogger(sc, rec, wall_clock=False, scalar_batch=SCALAR_BATCH)
     try:
         for _t, _rank, _seq, fn in items:
             fn(logger)
         logger.log(Clock(max(t_end, 0.0), -1, sc.dt))
     finally:
+        logger.flush()
         rec.flush()
         rec.disconnect()
     return {

@@ -185,7 +185,11 @@ class FleetLogger:
 
     ``wall_clock``: also stamp the ``wall`` timeline with the reception time (off for replays).
     ``trail_seconds``: mission seconds of path kept in the trails. ``tunnel_stride``: draw a
-    d_safe circle around every n-th plan point (and the last).
+    d_safe circle around every n-th plan point (and the last). ``scalar_batch``: send each
+    plotted series (CBF values, solver statistics) in columns of that many points, which costs
+    about a sixth of logging them one by one (a telemetry message carries one CBF value per
+    pole, ~75 µs each); for recordings to a file, where no one waits for the plot. Call
+    :meth:`flush` before the recording is closed.
     """
 
     def __init__(
@@ -199,9 +203,14 @@ class FleetLogger:
         tunnel_stride: int = 3,
         log_scene: bool = True,
         max_rate: float | None = None,
+        scalar_batch: int = 1,
     ) -> None:
         self.scenario = scenario
         self.max_rate = max_rate
+        self.scalar_batch = max(1, int(scalar_batch))
+        self._now: tuple[float, int, float | None] = (0.0, 0, None)  # the timelines set last
+        # path → (mission times, steps, wall times, values) not sent yet (scalar_batch > 1)
+        self._series: dict[tuple[str, ...], tuple[list, list, list, list]] = {}
         self._drawn: dict[tuple[str, Any], float] = {}  # (kind, body or agent) → mission time
         self.thinned: collections.Counter[str] = collections.Counter()
         self.rec = rec
@@ -233,8 +242,11 @@ class FleetLogger:
         self.step = max(self.step, step)
         self.rec.set_time("mission", duration=t)
         self.rec.set_time("step", sequence=int(step))
+        stamp = None
         if self.wall_clock:
-            self.rec.set_time("wall", timestamp=time.time() if wall is None else wall)
+            stamp = time.time() if wall is None else wall
+            self.rec.set_time("wall", timestamp=stamp)
+        self._now = (t, int(step), stamp)
 
     # -- static scene ---------------------------------------------------------------------------
     def log_scene(self) -> None:
@@ -405,7 +417,36 @@ class FleetLogger:
         self, path: Sequence[str], value: float, colour: Any, name: str, width: float = 1.5
     ) -> None:
         self._style(path, colour, name, width)
-        self.rec.log(list(path), rr.Scalars(float(value)))
+        if self.scalar_batch <= 1:
+            self.rec.log(list(path), rr.Scalars(float(value)))
+            return
+        key = tuple(path)
+        series = self._series.setdefault(key, ([], [], [], []))
+        t, step, wall = self._now
+        for column, x in zip(series, (t, step, wall, float(value)), strict=True):
+            column.append(x)
+        if len(series[0]) >= self.scalar_batch:
+            self._send(key)
+
+    def _send(self, key: tuple[str, ...]) -> None:
+        """Send the points of one series kept so far, as columns on the three timelines."""
+        ts, steps, walls, values = self._series.pop(key)
+        indexes = [
+            rr.TimeColumn("mission", duration=np.asarray(ts)),
+            rr.TimeColumn("step", sequence=np.asarray(steps, dtype=np.int64)),
+        ]
+        if self.wall_clock and all(w is not None for w in walls):
+            indexes.append(rr.TimeColumn("wall", timestamp=np.asarray(walls, dtype=float)))
+        self.rec.send_columns(
+            rr.new_entity_path(list(key)),
+            indexes=indexes,
+            columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)),
+        )
+
+    def flush(self) -> None:
+        """Send every plotted point still kept back (``scalar_batch``)."""
+        for key in list(self._series):
+            self._send(key)
 
     # -- bodies -----------------------------------------------------------------------------------
     def _agent_of_body(self, body: str) -> int | None:
@@ -769,6 +810,10 @@ class FleetLogger:
 
 # -- recordings and sinks -----------------------------------------------------------------------
 
+
+SCALAR_BATCH = 20
+"""Points per column of a plotted series in a recording written to a file (the launcher's
+``run.rrd``, a replay): ``FleetLogger(scalar_batch=...)``."""
 
 VIEW_LOGS_PER_S = 40.0
 """Poses, plans and telemetry drawn per mission second over the whole fleet, per kind, when a
