@@ -95,9 +95,8 @@ class NmpcConfig:
     rti_soft_guard: float = 0.05
     # ... unless the NLP confirmed that slack: after a refinement the NLP's ε_S is the floor,
     # and for the next ``rti_soft_confirm`` solves an RTI point within ``rti_soft_guard`` of
-    # it (plus ``SOFT_DRIFT``) is accepted (a task that cannot be met in time needs slack
-    # whatever the solver; refining it every step changed ε_S by under 2 % in 90 % of such
-    # steps at ten robots)
+    # it is accepted (a task that cannot be met in time needs slack whatever the solver, and
+    # refining it every step changed ε_S by under 2 % in 90 % of such steps at ten robots)
     rti_soft_confirm: int = 10
     # hpipm's interior-point mode: speed_abs (the default) stops on the absolute complementarity
     # and skips the residual checks; balance and robust check residuals at ~2× the time. The
@@ -200,10 +199,6 @@ class _Variant:
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 SOFT_ROOMS = ("auto", "fit", "full")
-SOFT_DRIFT = 0.25
-"""How far (relative) an RTI point's soft slack may grow past the ε_S the NLP last confirmed
-before it is refined again (``NmpcConfig.rti_soft_confirm``): a deadline that cannot be met
-raises the slack a little every step, and refining it gave the same slack to ±4 %."""
 
 
 class _BufferedCall:
@@ -1001,7 +996,7 @@ class NmpcSolver:
                 and viol <= c.rti_guard
                 and float(np.max(step[-1].eps_h)) <= c.tol
                 and float(np.max(step[-1].eps_s))
-                <= (floor * (1.0 + SOFT_DRIFT) if holds > 0 else 0.0) + c.rti_soft_guard
+                <= (floor if holds > 0 else 0.0) + c.rti_soft_guard
             ):
                 sol = step[-1]
                 step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
