@@ -129,6 +129,21 @@ def _positive(name: str, value: float) -> float:
     return float(value)
 
 
+def _steps(value: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"steps must be an int, got {value!r}")
+    if value < 0:
+        raise ValueError(f"steps must be >= 0, got {value}")
+    return value
+
+
+def _max_speed(value: float) -> float:
+    """Lockstep's limit, in times real time: > 0, inf for none."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ValueError(f"max_speed must be > 0 (inf: no limit), got {value!r}")
+    return float(value)
+
+
 def _twist_keys(scenario: Scenario, mode: str, keys: Mapping[int, str] | None) -> dict[int, str]:
     out = dict(keys or {})
     if out and mode != "realtime":
@@ -174,15 +189,11 @@ class SimProcess:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
         self.twist_keys = _twist_keys(scenario, mode, twist_keys)  # agent → key of its Twist
-        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int)):
-            raise ValueError(f"steps must be an int, got {steps!r}")
-        if steps is not None and steps < 0:
-            raise ValueError(f"steps must be >= 0, got {steps}")
         self.scenario = scenario
         self.keys = keys
         self.mode: Mode = mode
         self.dt = scenario.dt
-        self.steps = scenario.steps if steps is None else steps
+        self.steps = scenario.steps if steps is None else _steps(steps)
         self.mocap_rate = (
             1.0 / self.dt if mocap_rate is None else _positive("mocap_rate", mocap_rate)
         )
@@ -201,13 +212,7 @@ class SimProcess:
         self.gateway_live = threading.Event()
         self.step_timeout = _positive("step_timeout", step_timeout)
         self.command_timeout = _nonneg("command_timeout", command_timeout)
-        if (
-            isinstance(max_speed, bool)
-            or not isinstance(max_speed, (int, float))
-            or not (max_speed > 0)
-        ):
-            raise ValueError(f"max_speed must be > 0 (inf: no limit), got {max_speed!r}")
-        self.max_speed = float(max_speed)
+        self.max_speed = _max_speed(max_speed)
         self.rng = rng
         self.publish = publish
         """Where messages go: ``publish(key, payload_bytes)`` (e.g. ``ZenohBus.publish_bytes``)."""
