@@ -19,8 +19,9 @@ fatrop, fatrop-mu2 / fatrop-mu3 (mu_init 1e-2, the default, / 1e-3), nlp (the sc
 without RTI), rti (one QP per step, no guard), rti-guard (fatrop refines when the violation
 exceeds 1e-4), rti-guard-x1 (one more SQP step before fatrop), rti-soft (rti-guard that also
 refines when the soft slack exceeds 0.05), rti-speed / rti-balance (rti-soft with hpipm's
-speed or balance mode instead of speed_abs), soft-fit / soft-full (the shipped setup with each
-soft-slot room, ``NmpcConfig.soft_room``), and ``<name>+c`` for any of them with the
+speed or balance mode instead of speed_abs), soft-unconfirmed (the soft guard without the
+floor the NLP confirmed, ``rti_soft_confirm`` 0), soft-fit / soft-full (the shipped setup with
+each soft-slot room, ``NmpcConfig.soft_room``), and ``<name>+c`` for any of them with the
 functions compiled to C (``planner.codegen``, -O1; the first build per problem shape compiles,
 the cache under ~/.cache/stlfleet is reused after that).
 """
@@ -73,6 +74,7 @@ def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
         # rti-soft with hpipm's other modes (the shipped default is speed_abs)
         "rti-speed": {"rti": True, "rti_soft_guard": SOFT_GUARD, "hpipm_mode": "speed"},
         "rti-balance": {"rti": True, "rti_soft_guard": SOFT_GUARD, "hpipm_mode": "balance"},
+        "soft-unconfirmed": {"rti_soft_confirm": 0},
         "soft-fit": {"soft_room": "fit"},
         "soft-full": {"soft_room": "full"},
     }
