@@ -177,9 +177,11 @@ def plan_children(
     scripted: bool = True,
     secure: Path | None = None,
     deployment: Path | None = None,
+    wait_agents: float = 30.0,
 ) -> list[Child]:
     """The processes of a run; each listens on its own port and dials the launcher (``hub``).
-    ``scripted``: a console process sends the scenario's scripted commands. With ``secure`` (a
+    ``scripted``: a console process sends the scenario's scripted commands; ``wait_agents``: s
+    the simulator waits for every agent before mission time starts. With ``secure`` (a
     certificate directory) the endpoints are TLS and every process gets ``--secure``. With a
     ``deployment`` file, every robot on the ros2 driver gets a ``driver`` process and the
     simulator takes that robot's Twist from the driver's key."""
@@ -232,6 +234,7 @@ def plan_children(
     if live_view:  # the recording itself is written by the launcher, from the first step
         kids.append(child("viewer", ["view", *sc, "--spawn"]))
     sim = ["sim", *sc, "--mode", "realtime" if realtime else "lockstep", "--wait-gateway", "30"]
+    sim += ["--wait-agents", f"{wait_agents:g}"]
     sim += dep
     if steps is not None:
         sim += ["--steps", str(steps)]
@@ -325,6 +328,13 @@ def _hub_options(ip: str, port: int, fleet: str, secure: Path | None) -> Transpo
     return TransportOptions(listen=(f"tls/{ip}:{port}",), multicast_scouting=False, secure=profile)
 
 
+def startup_wait(n_agents: int) -> float:
+    """s a run waits for its first fleet clock: every agent builds its NMPC instances before it
+    joins (``AgentDriver.prepare``), all at once on the same cores, which took 35–37 s for 16
+    agents on two cores; 60 s plus 5 s per agent."""
+    return 60.0 + 5.0 * max(0, n_agents)
+
+
 def run_fleet(
     scenario_path: Path,
     scenario: Scenario,
@@ -335,7 +345,7 @@ def run_fleet(
     fleet: str | None = None,
     progress: Callable[[int, int], None] | None = None,
     stop: threading.Event | None = None,
-    startup_timeout: float = 60.0,
+    startup_timeout: float | None = None,
     grace: float = 5.0,
     hub_ip: str = "127.0.0.1",
     placements: dict[str, Placement] | None = None,
@@ -365,6 +375,7 @@ def run_fleet(
     ``hub_port``: the launcher's port (default a free one); ``scripted``: send the scripted
     commands; ``on_ready`` gets the :class:`JoinInfo` before any process starts;
     ``open_ended``: until ``stop`` (scenario of :func:`open_ended_scenario`).
+    ``startup_timeout``: s to the first clock (:func:`startup_wait`; the sim waits 5 s less).
     """
     out.mkdir(parents=True, exist_ok=True)
     fleet = fleet or f"stlfleet-run-{os.getpid()}-{free_port()}"
@@ -376,7 +387,9 @@ def run_fleet(
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
     where = (fleet, (hub_ip, hub))
     what = (realtime, steps, placements, record, live_view, scripted, secure, deployment)
-    kids = plan_children(scenario_path, scenario, out, *where, *what)
+    startup_timeout = startup_timeout or startup_wait(len(scenario.agents))
+    wait = max(1.0, startup_timeout - 5.0)  # (an --wait-agents of extra_args comes later, wins)
+    kids = plan_children(scenario_path, scenario, out, *where, *what, wait_agents=wait)
     for kid in kids:
         kid.argv += (extra_args or {}).get(kid.name, [])
     with ZenohBus(opts) as bus:
@@ -396,7 +409,14 @@ def run_fleet(
             for kid in reversed(kids):
                 kid.stop(grace)
         summary = rec.finish()
-    lost = sorted(watch.reported)
+    return _with_faults(summary, sorted(watch.reported), failed, out)
+
+
+def _with_faults(
+    summary: dict[str, Any], lost: list[str], failed: str | None, out: Path
+) -> dict[str, Any]:
+    """The summary with the processes that ended early and the run's failure, if any (then
+    ``summary.json`` is written again)."""
     if lost:
         summary["ended_early"] = lost
     if failed:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from stlfleet.launcher.run import Placement, plan_children
+from stlfleet.launcher.run import Placement, plan_children, startup_wait
 from stlfleet.planner.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -60,3 +60,17 @@ def test_free_ports_are_never_handed_out_twice() -> None:
 
     ports = [free_port() for _ in range(300)]
     assert len(set(ports)) == len(ports)
+
+
+def test_the_simulator_waits_for_agents_as_long_as_a_fleet_needs_to_get_ready(
+    tmp_path: Path,
+) -> None:
+    """Every agent builds its NMPC instances before it joins, all at once on the same cores: the
+    start-up wait grows with the fleet, and the simulator waits that long for the agents."""
+    sc = load_scenario(VINEYARD)
+    assert startup_wait(3) == 75.0 and startup_wait(16) == 140.0
+    kids = plan_children(
+        VINEYARD, sc, tmp_path, "fl", ("127.0.0.1", 7447), True, 10, wait_agents=70
+    )
+    sim = next(k.argv for k in kids if k.name == "sim")
+    assert sim[sim.index("--wait-agents") + 1] == "70"
