@@ -4,8 +4,10 @@ and a misrouted or malformed event is dropped and counted, not written."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -13,7 +15,7 @@ import msgpack
 import pytest
 
 from stlfleet.launcher.recorder import FleetRecorder
-from stlfleet.planner.scenario import load_scenario
+from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.protocol.events import (
     AckSeen,
     CommandSent,
@@ -23,6 +25,7 @@ from stlfleet.protocol.events import (
     Stopped,
     from_record,
 )
+from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import SCHEMA_VERSION, Ack, Clock, HumanCommand, Pose
 from stlfleet.protocol.transport import ZenohBus
 from stlfleet.runlog.write import RunRecorder
@@ -32,13 +35,19 @@ ROOT = Path(__file__).resolve().parents[2]
 pytestmark = [pytest.mark.network, pytest.mark.timeout(30)]
 
 
-def test_the_recorder_writes_what_the_fleet_says(tmp_path: Path) -> None:
+@contextlib.contextmanager
+def recording(tmp_path: Path) -> Iterator[tuple[Scenario, Keys, ZenohBus, FleetRecorder]]:
+    """The vineyard, its keys, a fleet-side session and a recorder on a session linked to it."""
     sc = load_scenario(ROOT / "scenarios" / "vineyard.toml")
     keys = fresh_keys()
     endpoint = free_endpoint()
     with ZenohBus(loopback(listen=endpoint)) as fleet, ZenohBus(loopback(connect=endpoint)) as bus:
         assert bus.wait_for_peers(1, timeout=5.0)
-        recorder = FleetRecorder(sc, bus, keys, RunRecorder(tmp_path))
+        yield sc, keys, fleet, FleetRecorder(sc, bus, keys, RunRecorder(tmp_path))
+
+
+def test_the_recorder_writes_what_the_fleet_says(tmp_path: Path) -> None:
+    with recording(tmp_path) as (sc, keys, fleet, recorder):
         deadline = time.monotonic() + 5.0
         while recorder.clock is None and time.monotonic() < deadline:  # subscriptions are up
             fleet.publish(keys.clock(), Clock(4.4, 44, 0.1))
@@ -90,12 +99,7 @@ def test_the_recorder_writes_what_the_fleet_says(tmp_path: Path) -> None:
 def test_the_live_clock_runs_ahead_of_a_recording_that_is_behind(tmp_path: Path) -> None:
     """The supervisor starts processes and shows progress by the newest clock received, not by
     the last one the recording reached; a malformed clock is dropped and counted once."""
-    sc = load_scenario(ROOT / "scenarios" / "vineyard.toml")
-    keys = fresh_keys()
-    endpoint = free_endpoint()
-    with ZenohBus(loopback(listen=endpoint)) as fleet, ZenohBus(loopback(connect=endpoint)) as bus:
-        assert bus.wait_for_peers(1, timeout=5.0)
-        recorder = FleetRecorder(sc, bus, keys, RunRecorder(tmp_path))
+    with recording(tmp_path) as (sc, keys, fleet, recorder):
         deadline = time.monotonic() + 5.0
         while recorder.live_clock() is None and time.monotonic() < deadline:
             fleet.publish(keys.clock(), Clock(0.0, 0, 0.1))
