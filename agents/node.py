@@ -402,12 +402,12 @@ class AgentNode:
         """Every other robot motion capture sees now, for the last safety layer: a live
         neighbour runs the same filter (cooperative), any other robot is extrapolated."""
         nb = set(self.neighbours())
+        window = PredictorParams().window
         out = []
         for a in self.scenario.agents:
             pose = self.poses.get(a.body)
             if a.id == self.agent_id or pose is None or t - pose.t > self.timing.pose_max_age:
                 continue
-            window = PredictorParams().window
             track = _recent(self.tracks[a.body], window)
             v = track_velocity(track[:, 0], track[:, 1:], window)
             out.append(MeasuredBody(a.body, (pose.x, pose.y), (v[0], v[1]), a.id in nb))
