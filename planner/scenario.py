@@ -508,18 +508,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
         raise ScenarioError(
             "nmpc.solver", f"must be 'fatrop' or 'ipopt', got {nmpc.solver!r}", source
         )
-    if nmpc.hpipm_mode not in HPIPM_MODES:
-        raise ScenarioError(
-            "nmpc.hpipm_mode",
-            f"must be one of {', '.join(HPIPM_MODES)}, got {nmpc.hpipm_mode!r}",
-            source,
-        )
-    if nmpc.soft_room not in SOFT_ROOMS:
-        raise ScenarioError(
-            "nmpc.soft_room",
-            f"must be one of {', '.join(SOFT_ROOMS)}, got {nmpc.soft_room!r}",
-            source,
-        )
+    for setting, choices in (("hpipm_mode", HPIPM_MODES), ("soft_room", SOFT_ROOMS)):
+        value = getattr(nmpc, setting)
+        if value not in choices:
+            raise ScenarioError(
+                f"nmpc.{setting}", f"must be one of {', '.join(choices)}, got {value!r}", source
+            )
     mt = root.table("method")
     mode = mt.string("mode", "safe", choices=METHOD_MODES)
     overrides: dict[str, Any] = {}
