@@ -368,7 +368,7 @@ class AgentPlanner:
         for body in [b for b in self._person_discs if b not in persons]:
             del self._person_discs[body]
         discs = self.obstacles + tuple(self._person_discs[b] for b in sorted(self._person_discs))
-        return roadmap_for(self.arena_inner, discs)
+        return roadmap_for(self.arena_inner, discs, base=self.obstacles)
 
     def _guide(
         self,

@@ -105,6 +105,8 @@ class RoadMap:
     ``margin`` (m) inflates the discs for the graph's own nodes and edges, so paths between
     nodes keep that much extra clearance; ``vertices`` is the polygon size per disc (the polygon
     path is at most 1/cos(π / vertices) − 1 longer than the smooth one: 2 % for 16).
+    ``base``: the map of a subset of these discs with the same bounds, margin and polygon,
+    whose edges are reused (:meth:`_build_edges_from`); any other map is ignored.
     """
 
     def __init__(
@@ -114,6 +116,7 @@ class RoadMap:
         *,
         margin: float = 0.02,
         vertices: int = 16,
+        base: RoadMap | None = None,
     ) -> None:
         x0, y0, x1, y1 = (float(v) for v in bounds)
         if not (x0 < x1 and y0 < y1):
@@ -138,16 +141,18 @@ class RoadMap:
         self._r2 = self._radii**2
         self._thr2 = np.maximum(self._radii - EPS, 0.0) ** 2  # true radius, tangency allowed
         self._thr2_inflated = np.maximum(self._radii + self.margin - EPS, 0.0) ** 2
-        self.nodes = self._build_nodes()
+        self.nodes, self._origin = self._build_nodes()
         self.nodes.flags.writeable = False
-        self._weights = self._build_edges()
+        usable = base is not None and self._extends(base)
+        self._weights = self._build_edges_from(base) if usable else self._build_edges()
         self._goals: OrderedDict[tuple[float, float, float], _GoalField] = OrderedDict()
 
     # -- construction ---------------------------------------------------------------------------
 
-    def _build_nodes(self) -> np.ndarray:
+    def _build_nodes(self) -> tuple[np.ndarray, list[tuple[tuple[float, float, float], int]]]:
+        """The graph's nodes, and where each comes from: (its disc's centre and radius, vertex)."""
         if not self.discs:
-            return np.zeros((0, 2))
+            return np.zeros((0, 2)), []
         ang = 2.0 * math.pi * np.arange(self.vertices) / self.vertices
         ring = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (V, 2)
         rho = (self._radii + self.margin) / math.cos(math.pi / self.vertices)  # (K,)
@@ -155,7 +160,10 @@ class RoadMap:
         inside = np.all((nodes >= self._lo - EPS) & (nodes <= self._hi + EPS), axis=1)
         diff = nodes[:, None, :] - self._centres[None, :, :]
         free = np.all(np.einsum("mki,mki->mk", diff, diff) >= self._thr2_inflated, axis=1)
-        return np.ascontiguousarray(nodes[inside & free])
+        kept = np.flatnonzero(inside & free)
+        discs = [(*d.centre, d.radius) for d in self.discs]
+        origin = [(discs[n // self.vertices], n % self.vertices) for n in kept.tolist()]
+        return np.ascontiguousarray(nodes[kept]), origin
 
     def _build_edges(self) -> np.ndarray:
         """Dense (M, M) edge lengths, inf where two nodes do not see each other."""
@@ -164,14 +172,69 @@ class RoadMap:
         if m < 2:
             return w
         i, j = np.triu_indices(m, 1)
-        block = max(1, _PAIR_BLOCK // max(1, len(self.discs)))
+        self._connect(w, i, j, self._centres, self._thr2_inflated)
+        return w
+
+    def _connect(
+        self, w: np.ndarray, i: np.ndarray, j: np.ndarray, centres: np.ndarray, thr2: np.ndarray
+    ) -> None:
+        """Set the edge lengths of the node pairs (i, j) whose segment clears ``centres``."""
+        block = max(1, _PAIR_BLOCK // max(1, len(centres)))
         for s in range(0, i.size, block):
             a, b = self.nodes[i[s : s + block]], self.nodes[j[s : s + block]]
-            ok = _segments_clear(a, b, self._centres, self._thr2_inflated)
+            ok = _segments_clear(a, b, centres, thr2)
             ii, jj = i[s : s + block][ok], j[s : s + block][ok]
             length = np.hypot(*(self.nodes[jj] - self.nodes[ii]).T)
             w[ii, jj] = length
             w[jj, ii] = length
+
+    def _extends(self, base: RoadMap) -> bool:
+        """Whether this map is ``base`` with discs added (same bounds, margin and polygon)."""
+        mine = {(*d.centre, d.radius) for d in self.discs}
+        theirs = {(*d.centre, d.radius) for d in base.discs}
+        return (
+            len(mine) == len(self.discs)  # a disc given twice: build from scratch
+            and len(theirs) == len(base.discs)
+            and base.bounds == self.bounds
+            and base.margin == self.margin
+            and base.vertices == self.vertices
+            and theirs <= mine
+        )
+
+    def _build_edges_from(self, base: RoadMap) -> np.ndarray:
+        """:meth:`_build_edges` for ``base`` plus a few discs (a standing person), from the
+        edges of ``base``: a pair of nodes that both are nodes of ``base`` is an edge here when
+        it is one there and its segment also clears the added discs; only the pairs with a new
+        node are tested against every disc. Every test is the one :meth:`_build_edges` makes,
+        so the matrix is the same, bit for bit, at a small part of the cost."""
+        m = len(self.nodes)
+        w = np.full((m, m), np.inf)
+        if m < 2:
+            return w
+        where = {o: k for k, o in enumerate(base._origin)}
+        old = np.array([where.get(o, -1) for o in self._origin], dtype=np.int64)
+        kept = np.flatnonzero(old >= 0)  # this map's nodes that are nodes of base
+        sub = base._weights[np.ix_(old[kept], old[kept])]
+        a, b = np.nonzero(np.triu(np.isfinite(sub), 1))
+        base_discs = {(*d.centre, d.radius) for d in base.discs}
+        added = np.array([(*d.centre, d.radius) not in base_discs for d in self.discs])
+        if added.any():
+            keep = _segments_clear(
+                self.nodes[kept[a]],
+                self.nodes[kept[b]],
+                self._centres[added],
+                self._thr2_inflated[added],
+            )
+            a, b = a[keep], b[keep]
+        w[kept[a], kept[b]] = sub[a, b]
+        w[kept[b], kept[a]] = sub[a, b]
+        new = np.flatnonzero(old < 0)
+        if new.size:
+            i, j = np.meshgrid(new, np.arange(m), indexing="ij")
+            i, j = i.ravel(), j.ravel()
+            pairs = (j > i) | ~np.isin(j, new)  # each pair with a new node once
+            i, j = i[pairs], j[pairs]
+            self._connect(w, np.minimum(i, j), np.maximum(i, j), self._centres, self._thr2_inflated)
         return w
 
     @property
@@ -399,8 +462,13 @@ def roadmap_for(
     *,
     margin: float = 0.02,
     vertices: int = 16,
+    base: Sequence[Disc] | None = None,
 ) -> RoadMap:
     """The RoadMap of this obstacle set, built on first use and then reused (LRU of 16).
+
+    ``base``: a subset of ``discs`` that stays (the static obstacles): a new map is then built
+    from the cached map of ``base`` (:meth:`RoadMap._build_edges_from`, the same map at a small
+    part of the cost), so a person who stops somewhere new costs milliseconds, not a rebuild.
 
     Bounds, centres and radii are rounded to 1 mm for the key and the map is built from the
     rounded values, so the same set always gives the same object, whatever the disc order.
@@ -419,11 +487,15 @@ def roadmap_for(
     if rm is not None:
         _roadmaps.move_to_end(key)
         return rm
+    under = None
+    if base is not None and len(base) < len(discs):
+        under = roadmap_for(bounds, base, margin=margin, vertices=vertices)
     rm = RoadMap(
         key[0],
         [Disc((g[0], g[1]), g[2], name) for g, name in rounded],
         margin=margin,
         vertices=vertices,
+        base=under,
     )
     _roadmaps[key] = rm
     if len(_roadmaps) > ROADMAPS:

@@ -292,6 +292,52 @@ def test_roadmap_for_reuses_the_map_of_the_same_obstacles():
     assert roadmap_for(BOUNDS, [*POLES, PERSON]) is a
 
 
+@settings(max_examples=25, deadline=None)
+@given(
+    people=st.lists(
+        st.tuples(st.floats(0.1, 3.7), st.floats(0.1, 4.5), st.floats(0.1, 0.6)),
+        min_size=1,
+        max_size=3,
+    )
+)
+def test_a_map_built_from_its_static_part_is_the_map_built_from_scratch(people):
+    """Standing people added to the poles' map: the same nodes and edge lengths, bit for bit,
+    as building the whole map again, wherever they stand (on a pole, at a wall, on a node)."""
+    extra = [Disc((round(x, 3), round(y, 3)), round(r, 3), "person") for x, y, r in people]
+    discs = sorted([*POLES, *extra], key=lambda d: (d.centre, d.radius))
+    base = RoadMap(BOUNDS, POLES)
+    full = RoadMap(BOUNDS, discs)
+    reused = RoadMap(BOUNDS, discs, base=base)
+    assert np.array_equal(reused.nodes, full.nodes)
+    assert np.array_equal(reused._weights, full._weights)
+    for goal in SHELVES[:4]:
+        start = (0.3, 0.3)
+        assert reused.waypoint(start, goal, SHELF_R) == full.waypoint(start, goal, SHELF_R)
+
+
+def test_a_base_map_that_does_not_fit_is_not_used():
+    """A base with other bounds or margin, with a disc the map lacks, or a disc given twice:
+    the map is built from scratch and is the same as without a base."""
+    full = RoadMap(BOUNDS, (*POLES, PERSON))
+    for base in (
+        RoadMap((0.1, 0.1, 3.6, 4.5), POLES),
+        RoadMap(BOUNDS, POLES, margin=0.05),
+        RoadMap(BOUNDS, (*POLES, Disc((0.5, 0.5), 0.2))),
+        RoadMap(BOUNDS, (*POLES, POLES[0])),
+    ):
+        assert not full._extends(base) or base.discs == full.discs
+        assert np.array_equal(RoadMap(BOUNDS, (*POLES, PERSON), base=base)._weights, full._weights)
+
+
+def test_roadmap_for_builds_a_person_map_on_the_cached_static_map():
+    roadmap_cache_clear()
+    static = roadmap_for(BOUNDS, POLES)
+    with_person = roadmap_for(BOUNDS, [*POLES, PERSON], base=POLES)
+    assert roadmap_for(BOUNDS, POLES) is static  # the base stayed cached
+    assert np.array_equal(with_person._weights, RoadMap(BOUNDS, with_person.discs)._weights)
+    assert roadmap_for(BOUNDS, [*POLES, PERSON]) is with_person  # the key is the discs alone
+
+
 def test_roadmap_for_forgets_the_oldest_maps():
     roadmap_cache_clear()
     first = roadmap_for(BOUNDS, [Disc((1.0, 1.0), 0.3)])
