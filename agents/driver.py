@@ -68,7 +68,7 @@ ASK_EVERY = 0.5
 ASK_TRIES = 8
 """Asks of one appearing neighbour's ledger before giving up (it is logged)."""
 
-_POLL = 0.01  # s: longest a wait blocks on the inbox before it looks at presence again
+_IDLE = 0.25  # s: longest a wait blocks with nothing arriving (to see a stop, a due ledger ask)
 
 
 @dataclass(frozen=True)
@@ -112,8 +112,9 @@ class AgentDriver:
         self.node.planner.solver.timer = time.perf_counter
         self.on_event = on_event
         self.log_level = log_level
-        self.inbox = Inbox()
-        self.presence: Inbox[tuple[str, bool]] = Inbox()
+        self.inbox: Inbox[tuple[str, bytes | bool]] = Inbox()
+        """Messages ``(key, payload)`` and presence changes ``(key, alive)`` in one queue, so
+        that a wait wakes for either and never polls."""
         self.drops = DropCounter()
         self.clock: Clock | None = None
         """The newest fleet clock received."""
@@ -171,7 +172,7 @@ class AgentDriver:
         )
 
     def _on_presence(self, key: str, alive: bool) -> None:
-        self.presence.put((key, alive))
+        self.inbox.put((key, alive))
 
     # -- inputs ----------------------------------------------------------------------------------
     def pump(self) -> None:
@@ -182,12 +183,13 @@ class AgentDriver:
         came may have left because it had that clock, the end of the mission (presence and
         the clock travel apart): its loss is held until the next clock, and dropped if that
         one ends the mission."""
-        presence = self.presence.drain()
-        msgs = [
-            m
-            for key, payload in self.inbox.drain()
-            if (m := accept(self.keys, key, payload, self.drops, log=log)) is not None
-        ]
+        presence: list[tuple[str, bool]] = []
+        msgs = []
+        for key, payload in self.inbox.drain():
+            if isinstance(payload, bool):
+                presence.append((key, payload))
+            elif (m := accept(self.keys, key, payload, self.drops, log=log)) is not None:
+                msgs.append(m)
         over = any(isinstance(m, Clock) and m.step < 0 for m in msgs) or (
             self.clock is not None and self.clock.step < 0
         )
@@ -381,7 +383,7 @@ class AgentDriver:
                 remaining = until - time.monotonic()
                 if remaining <= 0:
                     return False
-                self.inbox.wait(min(remaining, _POLL))
+                self.inbox.wait(min(remaining, _IDLE))
 
     def run_step(self, clock: Clock) -> None:
         """One whole step on its own: wait (bounded) for the own pose, step 1, wait (bounded)
@@ -421,7 +423,7 @@ class AgentDriver:
             if time.monotonic() - last_log > self.timing.idle_log:
                 log.info("waiting for the fleet clock on %s", self.keys.clock())
                 last_log = time.monotonic()
-            self.inbox.wait(_POLL)
+            self.inbox.wait(_IDLE)
         if self.drops.total:
             log.info("dropped messages: %s", self.drops.counts())
         return 0
