@@ -5,7 +5,14 @@ Times the RoadMap build, the first query per shelf (which builds that goal's dis
 without and with a standing person closing the right lane at (3.45, 2.3). Also counts direct
 answers and start points from which a shelf is unreachable.
 
-    python benchmarks/guidance_step.py [--points 5000] [--seed 0] [--out FILE]
+A person who stops somewhere new changes the map. On the site of a generated ``--site-agents``
+robot scenario (``stlfleet generate``), the map with a person standing at each of ``--stops``
+random places is built from scratch and from the cached map of the poles
+(``RoadMap(..., base=...)``), in one run: build time p50/p99 of both, their ratio, and whether the
+two maps are the same (nodes and edge lengths).
+
+    python benchmarks/guidance_step.py [--points 5000] [--seed 0] [--site-agents 16]
+        [--stops 20] [--out FILE]
 """
 
 from __future__ import annotations
@@ -21,7 +28,10 @@ from rich.console import Console
 from rich.table import Table
 
 from stlfleet.planner.evaluation import percentiles
+from stlfleet.planner.generate import generate
 from stlfleet.planner.guidance import Disc, RoadMap
+from stlfleet.planner.scenario import parse_scenario
+from stlfleet.planner.validation import obstacle_discs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -82,6 +92,40 @@ def run_layout(name: str, discs: tuple[Disc, ...], points: int, seed: int, build
     }
 
 
+def person_stops(n_agents: int, stops: int, seed: int) -> dict:
+    """Person maps on a generated site, from scratch and from the poles' map (same run)."""
+    sc = parse_scenario(generate(n_agents, seed))
+    bounds, poles = sc.arena.inner, obstacle_discs(sc)
+    base = RoadMap(bounds, poles)
+    radius = sc.human.safe_distance if sc.human is not None else 0.35
+    rng = np.random.default_rng(seed)
+    scratch_ms: list[float] = []
+    reused_ms: list[float] = []
+    same = True
+    for p in free_points(base, stops, rng):
+        person = Disc((round(float(p[0]), 3), round(float(p[1]), 3)), radius, "person")
+        discs = tuple(sorted((*poles, person), key=lambda d: (d.centre, d.radius)))
+        t0 = time.perf_counter()
+        full = RoadMap(bounds, discs)
+        t1 = time.perf_counter()
+        reused = RoadMap(bounds, discs, base=base)
+        t2 = time.perf_counter()
+        scratch_ms.append((t1 - t0) * 1e3)
+        reused_ms.append((t2 - t1) * 1e3)
+        same = same and np.array_equal(full._weights, reused._weights)
+    scratch, reused_p = percentiles(scratch_ms), percentiles(reused_ms)
+    return {
+        "site": sc.name,
+        "poles": len(poles),
+        "nodes": len(base.nodes),
+        "stops": stops,
+        "scratch_ms": scratch,
+        "from_base_ms": reused_p,
+        "ratio_p50": scratch["p50"] / reused_p["p50"],
+        "same_maps": same,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -89,6 +133,8 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=5000, help="random free start points")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--builds", type=int, default=20, help="RoadMap builds timed per layout")
+    ap.add_argument("--site-agents", type=int, default=16, help="robots of the generated site")
+    ap.add_argument("--stops", type=int, default=20, help="places a person stops on that site")
     ap.add_argument(
         "--out",
         "--json",
@@ -131,6 +177,14 @@ def main() -> None:
             str(r["unreachable"]),
         )
     Console().print(table)
+    stops = person_stops(args.site_agents, args.stops, args.seed)
+    print(
+        f"person map on {stops['site']} ({stops['poles']} poles, {stops['nodes']} nodes), "
+        f"{stops['stops']} stops: from scratch p50/p99 {stops['scratch_ms']['p50']:.1f}/"
+        f"{stops['scratch_ms']['p99']:.1f} ms, from the poles' map "
+        f"{stops['from_base_ms']['p50']:.1f}/{stops['from_base_ms']['p99']:.1f} ms "
+        f"({stops['ratio_p50']:.1f}× faster); same maps: {stops['same_maps']}"
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     doc = {
         "machine": platform.platform(),
@@ -139,6 +193,7 @@ def main() -> None:
         "points": args.points,
         "seed": args.seed,
         "results": results,
+        "person_stops": stops,
     }
     args.out.write_text(json.dumps(doc, indent=1))
     print(f"wrote {args.out}")
