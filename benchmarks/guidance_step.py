@@ -21,6 +21,7 @@ import argparse
 import json
 import platform
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -94,7 +95,7 @@ def run_layout(name: str, discs: tuple[Disc, ...], points: int, seed: int, build
 
 def person_stops(n_agents: int, stops: int, seed: int) -> dict:
     """Person maps on a generated site, from scratch and from the poles' map (same run)."""
-    sc = parse_scenario(generate(n_agents, seed))
+    sc = parse_scenario(tomllib.loads(generate(n_agents, seed)), "generated")
     bounds, poles = sc.arena.inner, obstacle_discs(sc)
     base = RoadMap(bounds, poles)
     radius = sc.human.safe_distance if sc.human is not None else 0.35
