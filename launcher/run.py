@@ -163,6 +163,19 @@ class Placement:
         return name, Placement(netns, ip)
 
 
+def _links(name: str, kind: str, where: Placement, hub: str, secure: bool) -> list[str]:
+    """The Zenoh link options of process ``name`` (a ``kind`` such as ``agent``) placed
+    ``where``, which dials the launcher at ``hub`` (see :func:`plan_children`)."""
+    if where.via is not None:
+        if kind != "agent":
+            raise ValueError(f"placement of {name}: only an agent can dial a 'via' endpoint")
+        return ["--connect", where.via, "--zenoh-mode", "client"]
+    if kind == "agent" and not secure:
+        return ["--connect", hub, "--zenoh-mode", "client"]
+    proto = hub.split("/", 1)[0]
+    return ["--listen", f"{proto}/{where.ip}:{free_port()}", "--connect", hub]
+
+
 def plan_children(
     scenario_path: Path,
     scenario: Scenario,
@@ -179,7 +192,14 @@ def plan_children(
     deployment: Path | None = None,
     wait_agents: float = 30.0,
 ) -> list[Child]:
-    """The processes of a run; each listens on its own port and dials the launcher (``hub``).
+    """The processes of a run; each dials the launcher (``hub``). An agent joins as a Zenoh
+    client of the launcher, which routes for it: every message it sends or gets then crosses
+    one link, where in a mesh of peers it would cross one per process (an M-value went out on
+    about 20 links at 16 robots, and each arrived on its own; the agents then took 1.5× the CPU
+    per step). The other processes, and every agent of a secure run, listen on their own port
+    as peers: in the secure profile each process checks each sender's certificate on a direct
+    link (``protocol.security``), and a message routed by the launcher would carry the
+    launcher's.
     ``scripted``: a console process sends the scenario's scripted commands; ``wait_agents``: s
     the simulator waits for every agent before mission time starts. With ``secure`` (a
     certificate directory) the endpoints are TLS and every process gets ``--secure``. With a
@@ -194,12 +214,7 @@ def plan_children(
 
     def child(name: str, args: list[str]) -> Child:
         where = placements.get(name, Placement(ip=hub_ip))
-        links = ["--listen", f"{proto}/{where.ip}:{free_port()}"]
-        links += ["--connect", f"{proto}/{hub_ip}:{hub[1]}"]
-        if where.via is not None:
-            if args[0] != "agent":
-                raise ValueError(f"placement of {name}: only an agent can dial a 'via' endpoint")
-            links = ["--connect", where.via, "--zenoh-mode", "client"]
+        links = _links(name, args[0], where, f"{proto}/{hub_ip}:{hub[1]}", secure is not None)
         argv = [
             sys.executable,
             "-m",

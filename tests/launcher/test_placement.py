@@ -1,5 +1,6 @@
-"""Where the launcher puts a process and which links it gives it: an agent placed ``via`` an
-endpoint (a relay in front of the launcher) dials only that one, as a Zenoh client."""
+"""Where the launcher puts a process and which links it gives it: an agent is a Zenoh client
+of the launcher, or, placed ``via`` an endpoint (a relay in front of the launcher), of that one;
+the other processes are peers."""
 
 from __future__ import annotations
 
@@ -27,7 +28,10 @@ def test_an_agent_placed_via_a_relay_dials_only_the_relay_as_a_client(tmp_path: 
     assert a1[:4] == ["ip", "netns", "exec", "ns1"]
     assert a1[a1.index("--connect") + 1] == "tcp/10.0.0.1:9000" and a1.count("--connect") == 1
     assert a1[a1.index("--zenoh-mode") + 1] == "client" and "--listen" not in a1
-    for name in ("agent2", "sim", "gateway"):  # the others as before: peers of the launcher
+    a2 = kids["agent2"]  # the other agent: a client of the launcher
+    assert a2[a2.index("--connect") + 1] == "tcp/10.0.0.1:7447" and a2.count("--connect") == 1
+    assert a2[a2.index("--zenoh-mode") + 1] == "client" and "--listen" not in a2
+    for name in ("sim", "gateway", "console"):  # the others: peers of the launcher
         argv = kids[name]
         assert argv[argv.index("--connect") + 1] == "tcp/10.0.0.1:7447", name
         assert "--listen" in argv and "--zenoh-mode" not in argv, name
