@@ -13,8 +13,6 @@ token goes the first zero arrives.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import queue
 import subprocess
 import sys
@@ -22,6 +20,8 @@ import tempfile
 import time
 import uuid
 from pathlib import Path
+
+from record import write_json  # benchmarks/record.py
 
 from stlfleet.planner.evaluation import percentiles
 from stlfleet.protocol.keys import Keys
@@ -120,9 +120,7 @@ def main() -> None:
         f"({r['commands']} commands); zero {r['zero_after_agent_gone_ms']:.1f} ms after the "
         "agent's token went"
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"machine": platform.platform(), **r}, indent=1))
-    print(f"wrote {args.out}")
+    write_json(args.out, r)
 
 
 if __name__ == "__main__":

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
 
+from record import write_json  # benchmarks/record.py
 from rich.console import Console
 from rich.table import Table
 
@@ -102,9 +102,7 @@ def main() -> None:
         f"steps/s: distributed {results['steps_per_s']['distributed']:.1f}, "
         f"in-process {results['steps_per_s']['in_process']:.1f}"
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"machine": platform.platform(), **results}, indent=1))
-    print(f"wrote {args.out}")
+    write_json(args.out, results)
 
 
 if __name__ == "__main__":

@@ -18,13 +18,12 @@ two maps are the same (nodes and edge lengths).
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
 import tomllib
 from pathlib import Path
 
 import numpy as np
+from record import write_json  # benchmarks/record.py
 from rich.console import Console
 from rich.table import Table
 
@@ -186,18 +185,14 @@ def main() -> None:
         f"{stops['from_base_ms']['p50']:.1f}/{stops['from_base_ms']['p99']:.1f} ms "
         f"({stops['ratio_p50']:.1f}× faster); same maps: {stops['same_maps']}"
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     doc = {
-        "machine": platform.platform(),
-        "processor": platform.processor(),
         "numpy": np.__version__,
         "points": args.points,
         "seed": args.seed,
         "results": results,
         "person_stops": stops,
     }
-    args.out.write_text(json.dumps(doc, indent=1))
-    print(f"wrote {args.out}")
+    write_json(args.out, doc)
 
 
 if __name__ == "__main__":

@@ -18,13 +18,12 @@ message is the difference divided by M − 1. Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from record import write_json  # benchmarks/record.py
 from rich.console import Console
 from rich.table import Table
 
@@ -152,18 +151,14 @@ def main() -> None:
     Console().print(table)
     ratio = cases["spread"]["cpu_us_per_message"] / max(cases["burst"]["cpu_us_per_message"], 1e-9)
     print(f"a spread message costs {ratio:.1f}× a message of a burst")
-    args.json.parent.mkdir(parents=True, exist_ok=True)
     doc = {
-        "machine": platform.platform(),
-        "processor": platform.processor(),
         "messages": args.messages,
         "gap_ms": args.gap,
         "seconds": args.seconds,
         "cases": cases,
         "spread_over_burst": ratio,
     }
-    args.json.write_text(json.dumps(doc, indent=1))
-    print(f"wrote {args.json}")
+    write_json(args.json, doc)
 
 
 if __name__ == "__main__":

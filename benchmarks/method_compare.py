@@ -13,12 +13,12 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import platform
 import tempfile
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+from record import write_json  # benchmarks/record.py
 from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
@@ -135,9 +135,7 @@ def main() -> None:
             f"{r['solve_ms']['p50']:.1f}/{r['solve_ms']['p99']:.1f}",
         )
     Console().print(table)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"machine": platform.platform(), "results": results}, indent=1))
-    print(f"wrote {args.json}")
+    write_json(args.json, {"results": results})
 
 
 if __name__ == "__main__":

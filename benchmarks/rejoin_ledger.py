@@ -12,12 +12,12 @@ times by another (query → reply, ms), and a fresh agent 2 re-applies it at its
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import queue
 import socket
 import time
 from pathlib import Path
+
+from record import write_json  # benchmarks/record.py
 
 from stlfleet.agents.node import AgentNode
 from stlfleet.planner.evaluation import percentiles
@@ -107,9 +107,7 @@ def main() -> None:
             f"trip p50 {r['query_ms']['p50']:.3f} ms, p99 {r['query_ms']['p99']:.3f} ms; "
             f"re-applied in {recover_ms:.1f} ms ({back} tasks back)"
         )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"machine": platform.platform(), **results}, indent=1))
-    print(f"wrote {args.out}")
+    write_json(args.out, results)
 
 
 if __name__ == "__main__":
