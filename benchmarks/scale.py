@@ -195,7 +195,7 @@ def plot(entries: list[dict[str, Any]], png: Path) -> None:
         if e_set:
             ax.plot([e["agents"] for e in e_set], [e["exchange_ms"]["p99"] for e in e_set], "^:",
                     label=f"exchange p99 ({label})")  # fmt: skip
-    ax.axhline(1e3 * entries[0]["dt_s"], color="grey", lw=0.8, label="Δt")
+    ax.axhline(1e3 * (entries or netns)[0]["dt_s"], color="grey", lw=0.8, label="Δt")
     ax.set_yscale("log")
     ax.set_xlabel("agents N")
     ax.set_ylabel("ms per planning step")
