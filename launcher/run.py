@@ -141,7 +141,8 @@ class JoinInfo:
 @dataclass(frozen=True)
 class Placement:
     """Where a process runs: a Linux network namespace (None: the launcher's) and the address
-    it listens on there. Namespaces let one machine stand in for several hosts.
+    it listens on there (a peer's; an agent is a client with no listener unless the run is
+    secure, see :func:`plan_children`). Namespaces let one machine stand in for several hosts.
 
     ``via`` (agents only): an endpoint the agent dials instead of the launcher's, such as a
     relay in front of it. The agent then joins as a Zenoh client of that one link, with no
