@@ -48,6 +48,7 @@ EPS = 1e-9  # m: a segment that touches an inflated disc tangentially counts as 
 GOAL_FIELDS = 64  # distance fields kept per RoadMap (LRU)
 ROADMAPS = 16  # road maps kept by roadmap_for (LRU)
 _PAIR_BLOCK = 1 << 20  # (pair, disc) entries per vectorised block while building edges
+_NEAR_FIRST = 8  # discs nearest an added one, tested first for the added nodes' pairs
 
 
 @dataclass(frozen=True)
@@ -176,9 +177,22 @@ class RoadMap:
         return w
 
     def _connect(
-        self, w: np.ndarray, i: np.ndarray, j: np.ndarray, centres: np.ndarray, thr2: np.ndarray
+        self,
+        w: np.ndarray,
+        i: np.ndarray,
+        j: np.ndarray,
+        centres: np.ndarray,
+        thr2: np.ndarray,
+        first: np.ndarray | None = None,
     ) -> None:
-        """Set the edge lengths of the node pairs (i, j) whose segment clears ``centres``."""
+        """Set the edge lengths of the node pairs (i, j) whose segment clears ``centres``;
+        ``first``: indices of the discs to test every pair against first, and only the pairs
+        that clear them against the others (the same per-disc tests, fewer of them)."""
+        if first is not None and 0 < first.size < len(centres):
+            rest = np.setdiff1d(np.arange(len(centres)), first)
+            ok = _segments_clear(self.nodes[i], self.nodes[j], centres[first], thr2[first])
+            i, j = i[ok], j[ok]
+            centres, thr2 = centres[rest], thr2[rest]
         block = max(1, _PAIR_BLOCK // max(1, len(centres)))
         for s in range(0, i.size, block):
             a, b = self.nodes[i[s : s + block]], self.nodes[j[s : s + block]]
@@ -234,7 +248,16 @@ class RoadMap:
             i, j = i.ravel(), j.ravel()
             pairs = (j > i) | ~np.isin(j, new)  # each pair with a new node once
             i, j = i[pairs], j[pairs]
-            self._connect(w, np.minimum(i, j), np.maximum(i, j), self._centres, self._thr2_inflated)
+            # the discs next to the added ones block most segments from the added nodes
+            gap = np.min(
+                np.hypot(
+                    *(self._centres[:, None, :] - self._centres[added][None]).transpose(2, 0, 1)
+                ),
+                axis=1,
+            )
+            near = np.argsort(gap, kind="stable")[:_NEAR_FIRST]
+            lo, hi = np.minimum(i, j), np.maximum(i, j)
+            self._connect(w, lo, hi, self._centres, self._thr2_inflated, first=near)
         return w
 
     @property
