@@ -142,6 +142,8 @@ class RoadMap:
         self._r2 = self._radii**2
         self._thr2 = np.maximum(self._radii - EPS, 0.0) ** 2  # true radius, tangency allowed
         self._thr2_inflated = np.maximum(self._radii + self.margin - EPS, 0.0) ** 2
+        # each disc as (x, y, radius): what identifies it to a map built on this one
+        self._disc_keys = tuple((*d.centre, d.radius) for d in self.discs)
         self.nodes, self._origin = self._build_nodes()
         self.nodes.flags.writeable = False
         usable = base is not None and self._extends(base)
@@ -162,8 +164,8 @@ class RoadMap:
         diff = nodes[:, None, :] - self._centres[None, :, :]
         free = np.all(np.einsum("mki,mki->mk", diff, diff) >= self._thr2_inflated, axis=1)
         kept = np.flatnonzero(inside & free)
-        discs = [(*d.centre, d.radius) for d in self.discs]
-        origin = [(discs[n // self.vertices], n % self.vertices) for n in kept.tolist()]
+        keys = self._disc_keys
+        origin = [(keys[n // self.vertices], n % self.vertices) for n in kept.tolist()]
         return np.ascontiguousarray(nodes[kept]), origin
 
     def _build_edges(self) -> np.ndarray:
@@ -204,8 +206,7 @@ class RoadMap:
 
     def _extends(self, base: RoadMap) -> bool:
         """Whether this map is ``base`` with discs added (same bounds, margin and polygon)."""
-        mine = {(*d.centre, d.radius) for d in self.discs}
-        theirs = {(*d.centre, d.radius) for d in base.discs}
+        mine, theirs = set(self._disc_keys), set(base._disc_keys)
         return (
             len(mine) == len(self.discs)  # a disc given twice: build from scratch
             and len(theirs) == len(base.discs)
@@ -230,8 +231,8 @@ class RoadMap:
         kept = np.flatnonzero(old >= 0)  # this map's nodes that are nodes of base
         sub = base._weights[np.ix_(old[kept], old[kept])]
         a, b = np.nonzero(np.triu(np.isfinite(sub), 1))
-        base_discs = {(*d.centre, d.radius) for d in base.discs}
-        added = np.array([(*d.centre, d.radius) not in base_discs for d in self.discs])
+        base_discs = set(base._disc_keys)
+        added = np.array([k not in base_discs for k in self._disc_keys])
         if added.any():
             keep = _segments_clear(
                 self.nodes[kept[a]],
@@ -249,13 +250,8 @@ class RoadMap:
             pairs = (j > i) | ~np.isin(j, new)  # each pair with a new node once
             i, j = i[pairs], j[pairs]
             # the discs next to the added ones block most segments from the added nodes
-            gap = np.min(
-                np.hypot(
-                    *(self._centres[:, None, :] - self._centres[added][None]).transpose(2, 0, 1)
-                ),
-                axis=1,
-            )
-            near = np.argsort(gap, kind="stable")[:_NEAR_FIRST]
+            gap = np.linalg.norm(self._centres[:, None] - self._centres[added][None], axis=-1)
+            near = np.argsort(gap.min(axis=1), kind="stable")[:_NEAR_FIRST]
             lo, hi = np.minimum(i, j), np.maximum(i, j)
             self._connect(w, lo, hi, self._centres, self._thr2_inflated, first=near)
         return w
