@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import tempfile
 import time
 from collections import defaultdict
@@ -27,6 +26,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from record import write_json  # benchmarks/record.py
 from rich.console import Console
 from rich.table import Table
 
@@ -136,7 +136,6 @@ def main() -> None:
         f"runs passed: distributed {passed['distributed']}, centralized {passed['centralized']}"
     )
     doc = {
-        "machine": platform.platform(),
         "scenario": sc.name,
         "steps": steps,
         "agents": len(sc.agents),
@@ -146,9 +145,8 @@ def main() -> None:
         "wall_s": wall,
         "passed": passed,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=1))
-    console.print(f"wrote {args.png} and {args.out}")
+    console.print(f"wrote {args.png}")
+    write_json(args.out, doc)
 
 
 if __name__ == "__main__":

@@ -39,7 +39,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import sys
 import tempfile
 import threading
@@ -47,6 +46,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from record import write_json  # benchmarks/record.py
 from rich.console import Console
 from rich.table import Table
 
@@ -393,7 +393,6 @@ def main() -> None:
         rec["agents"] = [(dyn, seq[: args.limit]) for dyn, seq in rec["agents"]]
     cfg = rec["config"]
     doc = {
-        "machine": platform.platform(),
         "scenario": rec["scenario"],
         "period": args.period,
         "config": {"rti": cfg.rti, "solver": cfg.solver, "retry": cfg.retry_solver},
@@ -417,9 +416,7 @@ def main() -> None:
         con.print("the scenario in process …")
         doc["fleet"] = [fleet(args.scenario, d, args.steps) for d in (False, True)]
     show(con, doc)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=1))
-    con.print(f"wrote {args.out}")
+    write_json(args.out, doc)
 
 
 if __name__ == "__main__":

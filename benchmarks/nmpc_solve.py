@@ -29,16 +29,15 @@ the cache under ~/.cache/stlfleet is reused after that).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import pickle
-import platform
 import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from record import write_json  # benchmarks/record.py
 from rich.console import Console
 from rich.table import Table
 
@@ -251,16 +250,12 @@ def main() -> None:
             f"{r['build_s']:.1f}",
         )
     con.print(table)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     doc = {
-        "machine": platform.platform(),
-        "processor": platform.processor(),
         "scenario": rec["scenario"],
         "recorded_run_pass": rec["pass"],
         "results": results,
     }
-    args.out.write_text(json.dumps(doc, indent=1))
-    con.print(f"wrote {args.out}")
+    write_json(args.out, doc)
 
 
 if __name__ == "__main__":

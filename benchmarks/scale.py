@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -40,6 +39,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from record import write_json  # benchmarks/record.py
 from rich.console import Console
 from rich.table import Table
 
@@ -308,16 +308,14 @@ def main() -> None:
     sizes_b = message_sizes(load_scenario(ROOT / "scenarios" / "vineyard.toml").nmpc.horizon)
     console.print("message sizes (bytes): " + ", ".join(f"{k} {v}" for k, v in sizes_b.items()))
     doc = {
-        "machine": platform.platform(),
         "message_bytes": sizes_b,
         "cores": len(os.sched_getaffinity(0)),
         "seed": args.seed,
         "largest_realtime_n": largest,
         "entries": entries,
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(doc, indent=1))
-    console.print(f"wrote {args.json} and {args.png}")
+    console.print(f"wrote {args.png}")
+    write_json(args.json, doc)
 
 
 if __name__ == "__main__":

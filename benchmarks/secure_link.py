@@ -12,14 +12,14 @@ the access rules allow those roles), so under TLS every message also passes the 
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import queue
 import socket
 import tempfile
 import threading
 import time
 from pathlib import Path
+
+from record import write_json  # benchmarks/record.py
 
 from stlfleet.planner.evaluation import percentiles
 from stlfleet.protocol.certs import write_fleet_certs
@@ -128,14 +128,7 @@ def main() -> None:
             f"p99 {r['rtt_ms']['p99']:.3f} ms"
         )
     print(f"certificates for a 1-agent fleet: {certs_ms:.0f} ms")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
-        json.dumps(
-            {"machine": platform.platform(), "size": args.size, "certs_ms": certs_ms, **results},
-            indent=1,
-        )
-    )
-    print(f"wrote {args.out}")
+    write_json(args.out, {"size": args.size, "certs_ms": certs_ms, **results})
 
 
 if __name__ == "__main__":
