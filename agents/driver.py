@@ -41,7 +41,7 @@ import statistics
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -371,9 +371,16 @@ class AgentDriver:
         self.steps_done += 1
         self._between_steps = True
 
-    def wait_until(self, done: Callable[[], bool], timeout: float) -> bool:
+    def wait_until(
+        self,
+        done: Callable[[], bool],
+        timeout: float,
+        awaited: Callable[[], Collection[str]] | None = None,
+    ) -> bool:
         """Pump until ``done()`` or ``timeout`` s pass, blocking on the inbox in between; True
-        if ``done``. With a timeout of 0 it pumps once and never blocks."""
+        if ``done``. With a timeout of 0 it pumps once and never blocks. ``awaited`` gives the
+        keys of the samples ``done`` still needs (empty: any may do): the wait then wakes once
+        they are all in, not for each sample (:meth:`Inbox.wait`)."""
         with self._timed():
             until = time.monotonic() + timeout
             while True:
@@ -383,19 +390,34 @@ class AgentDriver:
                 remaining = until - time.monotonic()
                 if remaining <= 0:
                     return False
-                self.inbox.wait(min(remaining, _IDLE))
+                keys = awaited() if awaited is not None else None
+                self.inbox.wait(min(remaining, _IDLE), keys=keys)
+
+    def _pose_key(self) -> tuple[str, ...]:
+        return (self.keys.pose(self.node.body),)
+
+    def _exchange_keys(self) -> frozenset[str]:
+        """The keys of the M-values and plans the current step still waits for; empty (wake
+        for anything) while bids are missing, since a bid wait is per command, not per key."""
+        r = self.readiness()
+        if r.bids_missing:
+            return frozenset()
+        k = self.keys
+        return frozenset(
+            [*(k.mvalue(j) for j in r.mvalues_missing), *(k.plan(j) for j in r.plans_missing)]
+        )
 
     def run_step(self, clock: Clock) -> None:
         """One whole step on its own: wait (bounded) for the own pose, step 1, wait (bounded)
         for the exchange, step 2. In real time the exchange gets a share of Δt."""
         self.start_step(clock)
-        self.wait_until(lambda: self.node.has_pose(clock.t), self.timing.pose_wait)
+        self.wait_until(lambda: self.node.has_pose(clock.t), self.timing.pose_wait, self._pose_key)
         self.begin()
         if clock.lockstep:
             wait = self.timing.exchange_wait
         else:
             wait = self.timing.realtime_share * clock.dt
-        self.wait_until(lambda: self.readiness().exchanged, wait)
+        self.wait_until(lambda: self.readiness().exchanged, wait, self._exchange_keys)
         self.finish()
 
     def run(self, stop: threading.Event) -> int:
@@ -423,7 +445,8 @@ class AgentDriver:
             if time.monotonic() - last_log > self.timing.idle_log:
                 log.info("waiting for the fleet clock on %s", self.keys.clock())
                 last_log = time.monotonic()
-            self.inbox.wait(_IDLE)
+            # what else arrives between steps is taken in with the clock (one wake-up)
+            self.inbox.wait(_IDLE, keys=(self.keys.clock(),))
         if self.drops.total:
             log.info("dropped messages: %s", self.drops.counts())
         return 0

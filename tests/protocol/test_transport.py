@@ -239,6 +239,49 @@ def test_inbox_take_wakes_a_waiting_taker() -> None:
     assert time.monotonic() - t0 < 1.0
 
 
+def _waiter(
+    inbox: Inbox, keys: tuple[str, ...], timeout: float = 5.0
+) -> tuple[threading.Thread, list]:
+    out: list = []
+    thread = threading.Thread(target=lambda: out.append(inbox.wait(timeout, keys=keys)))
+    thread.start()
+    time.sleep(0.05)  # the waiter is blocked on the inbox
+    return thread, out
+
+
+def test_inbox_keyed_wait_wakes_when_the_last_key_is_in() -> None:
+    inbox = Inbox()
+    thread, out = _waiter(inbox, ("m/1", "m/2"))
+    for key in ("other", "m/1", "m/1", "other"):
+        inbox.handler(key, b"x")
+    thread.join(0.2)
+    assert thread.is_alive(), "woke before every awaited key was in"
+    inbox.handler("m/2", b"x")
+    thread.join(2.0)
+    assert out == [True]
+    assert [k for k, _ in inbox.drain()] == ["other", "m/1", "m/1", "other", "m/2"]
+
+
+def test_inbox_keyed_wait_counts_what_is_queued_and_wakes_for_presence() -> None:
+    inbox = Inbox()
+    inbox.handler("m/1", b"x")
+    assert inbox.wait(0.0, keys=("m/1",)) is True  # already queued: no blocking
+    thread, out = _waiter(inbox, ("m/1", "m/2"))
+    inbox.put(("alive/agent/2", False))  # not a sample: the waiter must look at it
+    thread.join(2.0)
+    assert out == [True]
+    inbox.drain()
+    start = time.monotonic()
+    assert inbox.wait(0.05, keys=("m/3",)) is False
+    assert time.monotonic() - start >= 0.04
+    inbox.handler("m/4", b"x")
+    assert inbox.wait(0.0, keys=()) is True  # no keys: any item wakes, as without keys
+    # after a keyed wait every item wakes a plain waiter again
+    inbox.drain()
+    threading.Timer(0.05, inbox.handler, args=("m/9", b"x")).start()
+    assert inbox.wait(2.0) is True
+
+
 # --------------------------------------------------------------------------------------------
 # real sessions in this process
 
