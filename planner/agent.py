@@ -131,6 +131,7 @@ class AgentPlanner:
         self.u_prev = np.zeros(self.dynamics.nu)
         self._last: tuple[float, NmpcSolution] | None = None  # (t of solve, solution)
         self._person_discs: dict[str, Disc] = {}
+        self._map: tuple[tuple[Disc, ...], RoadMap] | None = None  # (person discs, their map)
 
     # -- priority --------------------------------------------------------------------------
     def m_value(self, t: float, x: np.ndarray) -> tuple[float, dict[str, float]]:
@@ -143,11 +144,18 @@ class AgentPlanner:
     def _h_now(
         self, tasks: Sequence[Task], p: np.ndarray, bodies: Mapping[str, PredictedPath], t: float
     ) -> np.ndarray:
-        out = np.empty(len(tasks))
+        """h_k(p) now of each task (Predicate.h, all at once); 1e3 for a body not known."""
+        n = len(tasks)
+        centres, radius, sign = np.empty((n, 2)), np.empty(n), np.empty(n)
+        known = np.ones(n, dtype=bool)
         for k, task in enumerate(tasks):
-            c = self._centre_now(task.predicate, bodies, t)
-            out[k] = task.predicate.h(p, c) if c is not None else 1e3
-        return out
+            pred = task.predicate
+            c = self._centre_now(pred, bodies, t)
+            if c is None:
+                known[k], c = False, p
+            centres[k], radius[k], sign[k] = c, pred.radius, pred.sign
+        d = np.sqrt(np.add.reduce((p - centres) ** 2, axis=-1))  # ‖p − c‖ as Predicate.h
+        return np.where(known, sign * (radius - d), 1e3)
 
     @staticmethod
     def _centre_now(
@@ -176,14 +184,15 @@ class AgentPlanner:
         (b = ‖p − c‖ − r − γ, so a larger γ is a larger safe radius)."""
         slots = []
         for k, (task, g) in enumerate(zip(tasks, gammas, strict=True)):
-            if np.all(g <= INACTIVE):
+            if g.max() <= INACTIVE:
                 continue
             pred = task.predicate
             radius = pred.radius
             if guided and k in guided:
                 centres, g, radius = self._carrot(guided[k], pred.radius, g)
             elif pred.body is None:
-                centres = np.tile(np.asarray(pred.center, float), (times.size, 1))
+                centres = np.empty((times.size, 2))
+                centres[:] = pred.center
             elif pred.body in bodies:
                 centres = bodies[pred.body].at(times)
                 person = (persons or {}).get(pred.body)
@@ -255,6 +264,12 @@ class AgentPlanner:
         # (:meth:`_binding`) and is not worth its two slots (a growing one's γ is raised: kept)
         far = radius + self.cbf.gamma_inf_avoid + self.dynamics.max_speed * N * dt + 0.05
         slots = []
+        if not paths:
+            return slots
+        # the γ ramp of an avoid task over the horizon, engaged now (its disc does not matter)
+        probe = Task(
+            "G", Predicate("avoid", (0.0, 0.0), self.agent_safe), t, t + N * dt, hard=True, added=t
+        )
         for path in paths:
             stage = tunnel_stage_centres(path, t, dt, N)  # (N, 2, 2)
             rel = stage.reshape(-1, 2) - p
@@ -262,14 +277,6 @@ class AgentPlanner:
                 continue
             grow_now = float(path.extra_radius(t)[0])
             h0 = float(np.linalg.norm(p - path.at(t)[0]) - self.agent_safe) - grow_now
-            probe = Task(
-                "G",
-                Predicate("avoid", (0.0, 0.0), self.agent_safe),
-                t,
-                t + N * dt,
-                hard=True,
-                added=t,
-            )
             gamma = design_gamma(probe, h0, t, self.cbf)
             g = gamma(times)
             if path.growth > 0:
@@ -341,7 +348,9 @@ class AgentPlanner:
         # drift further out: the bound relaxes to its position, not beyond
         lo = np.minimum(np.array([x0, y0]), p - 1e-4)
         hi = np.maximum(np.array([x1, y1]), p + 1e-4)
-        return np.tile(lo, (N, 1)), np.tile(hi, (N, 1))
+        rows_lo, rows_hi = np.empty((N, 2)), np.empty((N, 2))
+        rows_lo[:], rows_hi[:] = lo, hi
+        return rows_lo, rows_hi
 
     # -- guidance beyond the horizon ------------------------------------------------------------
     def roadmap(self, persons: Mapping[str, PersonPrediction]) -> RoadMap:
@@ -367,8 +376,11 @@ class AgentPlanner:
                     self._person_discs[body] = Disc((float(c[0]), float(c[1])), radius, body)
         for body in [b for b in self._person_discs if b not in persons]:
             del self._person_discs[body]
-        discs = self.obstacles + tuple(self._person_discs[b] for b in sorted(self._person_discs))
-        return roadmap_for(self.arena_inner, discs, base=self.obstacles)
+        people = tuple(self._person_discs[b] for b in sorted(self._person_discs))
+        if self._map is None or self._map[0] != people:  # else the same map as last step
+            rm = roadmap_for(self.arena_inner, self.obstacles + people, base=self.obstacles)
+            self._map = (people, rm)
+        return self._map[1]
 
     def _guide(
         self,

@@ -177,11 +177,16 @@ class CbfSchedule:
         where o_k = 0 (eq. 8) or the task is not engaged yet. ``h_now[k]`` is h_k(x(t_now)).
         Tasks are assumed to form one set (Φ_H or Φ_S) for the switch functions."""
         times = np.asarray(times, dtype=float)
-        out = np.full((len(tasks), times.size), INACTIVE)
+        n = len(tasks)
         if not tasks:
-            return out
+            return np.full((0, times.size), INACTIVE)
         last = max(t.b for t in tasks)
         live_keys = set()
+        # each task's ramp (t0, γ0, t*, γ∞), engagement time, deadline and whether it holds
+        # the set's last deadline (o_k = 1 throughout, eq. 8); then every γ_k(t) at once
+        ramp = np.empty((4, n))
+        engaged, deadline = np.empty(n), np.empty(n)
+        last_one = np.empty(n, dtype=bool)
         for k, task in enumerate(tasks):
             key = (task.uid or repr(task), task.a, task.b)
             live_keys.add(key)
@@ -193,12 +198,19 @@ class CbfSchedule:
                     self._anchors[key] = gamma
                 else:  # provisional ramp for stage times after engagement, from today's state
                     gamma = design_gamma(task, float(h_now[k]), e, self.params)
-            active = switch_on(task, times, last) & (times >= e - 1e-9)
-            out[k] = np.where(active, gamma(times), INACTIVE)
+            ramp[:, k] = (gamma.t0, gamma.gamma0, gamma.t_star, gamma.gamma_inf)
+            engaged[k], deadline[k], last_one[k] = e, task.b, task.b >= last
         for key in list(self._anchors):
             if key not in live_keys:
                 del self._anchors[key]
-        return out
+        t0, g0, t_star, g_inf = (r[:, None] for r in ramp)
+        flat = t_star <= t0  # Gamma.__call__: γ∞ throughout
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.clip((times - t0) / (t_star - t0), 0.0, 1.0)
+        values = np.where(flat, g_inf, g0 + (g_inf - g0) * frac)
+        on = last_one[:, None] | (times <= deadline[:, None])  # switch_on
+        active = on & (times >= engaged[:, None] - 1e-9)
+        return np.where(active, values, INACTIVE)
 
     def anchored(self, task: Task) -> Gamma | None:
         return self._anchors.get((task.uid or repr(task), task.a, task.b))

@@ -95,6 +95,9 @@ class _GoalField:
     next_hop: np.ndarray  # (M,) next node toward the goal, −1 where the node sees the goal
 
 
+_VISIBLE_CHUNK = 16  # nodes whose segments from p are tested first (RoadMap._best_visible)
+
+
 def _key(x: float) -> float:
     """A length rounded to 1 mm, as a cache key."""
     return round(float(x), 3) + 0.0  # + 0.0 folds −0.0 into 0.0
@@ -385,11 +388,9 @@ class RoadMap:
         field = self._field((cx, cy), r)
         if field.index.size == 0:
             return None
-        vis = self._visible(px, py, field.x, field.y)
         through = np.hypot(field.x - px, field.y - py) + field.dist
-        total = np.where(vis, through, np.inf)
-        k = int(total.argmin())
-        if not math.isfinite(total[k]):
+        k = self._best_visible(px, py, field, through)
+        if k < 0:
             return None
         # the field was built for the goal rounded to 1 mm: lengthen D by the rounding offset so
         # that D(w) ≥ ‖w − c‖ holds for the exact centre as well
@@ -402,7 +403,24 @@ class RoadMap:
             path.append((float(self.nodes[hop, 0]), float(self.nodes[hop, 1])))
             hop = int(field.next_hop[hop])
         path.append((cx, cy))
-        return Waypoint(w, r - d_w, float(total[k]) + offset, False, tuple(path))
+        return Waypoint(w, r - d_w, float(through[k]) + offset, False, tuple(path))
+
+    def _best_visible(self, px: float, py: float, field: _GoalField, through: np.ndarray) -> int:
+        """The field node that p sees with the smallest ``through`` (the lowest index among
+        equals), −1 if p sees none: the argmin of ``through`` over the visible nodes, found by
+        testing the nodes in ascending order of ``through``, a few at a time, so that the
+        segments to most nodes are never tested (the nearest visible one is usually among the
+        first)."""
+        order = np.argsort(through, kind="stable")
+        chunk = _VISIBLE_CHUNK
+        for start in range(0, order.size, chunk):
+            idx = order[start : start + chunk]
+            vis = self._visible(px, py, field.x[idx], field.y[idx])
+            if vis.any():
+                k = int(idx[int(vis.argmax())])
+                return k if math.isfinite(through[k]) else -1
+            chunk *= 4  # few nodes at first, then the rest quickly
+        return -1
 
     def distance(
         self, p: Sequence[float], goal_centre: Sequence[float], goal_radius: float
