@@ -1018,7 +1018,7 @@ class AgentNode:
         if (pp := self.person_prediction(t)) is not None:
             persons[pp.path.body] = pp
         for j in self.live:
-            if (pj := self.neighbour_path(j, t)) is not None:
+            if (pj := paths[j] if j in paths else self.neighbour_path(j, t)) is not None:
                 bodies[pj.body] = pj
         if self.scenario.method.deadlock:
             self._deadlock(t, ranking, persons)

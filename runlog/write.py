@@ -25,7 +25,7 @@ import math
 import os
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict
+from dataclasses import fields
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -123,7 +123,10 @@ class RunRecorder:
         self.deadline_misses[msg.agent] = max(self.deadline_misses[msg.agent], msg.deadline_misses)
         if msg.status != "halted":
             self.track_err_mm[msg.agent].append(1e3 * msg.track_err)
-        self._telemetry.write(json.dumps(_jsonable(asdict(msg)), sort_keys=True) + "\n")
+        # its fields are flat but for the cbf map of floats: no deep copy (dataclasses.asdict
+        # copied every value, a third of this method's time for a fleet of 16)
+        row = {f.name: getattr(msg, f.name) for f in fields(msg)}
+        self._telemetry.write(json.dumps(_jsonable(row), sort_keys=True) + "\n")
 
     def step_stats(
         self,
