@@ -271,6 +271,8 @@ class AgentPlanner:
             "G", Predicate("avoid", (0.0, 0.0), self.agent_safe), t, t + N * dt, hard=True, added=t
         )
         for path in paths:
+            if path.growth <= 0 and path.farther_than(p, far):  # the test below, cheaper
+                continue
             stage = tunnel_stage_centres(path, t, dt, N)  # (N, 2, 2)
             rel = stage.reshape(-1, 2) - p
             if path.growth <= 0 and float(np.min(np.hypot(rel[:, 0], rel[:, 1]))) > far:

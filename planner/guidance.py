@@ -473,20 +473,29 @@ def _segments_clear(
 
 
 def _dijkstra(weights: np.ndarray, d0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Dense multi-source Dijkstra: D = min(d0, min over edges of w + D), and each next hop."""
+    """Dense multi-source Dijkstra: D = min(d0, min over edges of w + D), and each next hop.
+
+    The node settled next is the unsettled one of least D (the lowest index among equals). A
+    settled node is never relaxed again without testing for it: its D is at most that of the
+    node being settled, and an edge length is ≥ 0. Every array is written in place: this is the
+    loop a person's new map pays once per goal (a few hundred nodes, one pass each)."""
+    n = d0.size
     dist = d0.astype(float).copy()
-    next_hop = np.full(dist.size, -1, dtype=np.int64)
-    done = np.zeros(dist.size, dtype=bool)
-    for _ in range(dist.size):
-        masked = np.where(done, np.inf, dist)
-        u = int(np.argmin(masked))
-        if not math.isfinite(masked[u]):
+    next_hop = np.full(n, -1, dtype=np.int64)
+    todo = dist.copy()  # D of the unsettled nodes, ∞ for the settled ones
+    cand = np.empty(n)
+    better = np.empty(n, dtype=bool)
+    for _ in range(n):
+        u = int(todo.argmin())
+        du = todo[u]
+        if not math.isfinite(du):
             break
-        done[u] = True
-        cand = weights[u] + dist[u]
-        better = (cand < dist) & ~done
-        dist[better] = cand[better]
-        next_hop[better] = u
+        todo[u] = np.inf
+        np.add(weights[u], du, out=cand)
+        np.less(cand, dist, out=better)
+        np.copyto(dist, cand, where=better)
+        np.copyto(todo, cand, where=better)
+        np.copyto(next_hop, u, where=better)
     return dist, next_hop
 
 

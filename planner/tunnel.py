@@ -56,6 +56,22 @@ class PredictedPath:
     def _grid(self) -> np.ndarray:
         return self.t0 + self.dt * np.arange(self.positions.shape[0])
 
+    @cached_property
+    def longest_step(self) -> float:
+        """The longest distance (m) between consecutive positions (0 for one position)."""
+        if self.positions.shape[0] < 2:
+            return 0.0
+        d = np.diff(self.positions, axis=0)
+        return float(np.hypot(d[:, 0], d[:, 1]).max())
+
+    def farther_than(self, p: np.ndarray, distance: float) -> bool:
+        """True if every point of the path, its positions and whatever :meth:`at` interpolates
+        between them, is more than ``distance`` (m) from ``p``: a point between two positions is
+        within half a step of one of them. False says nothing (the path may still be far)."""
+        rel = self.positions - p
+        nearest = float(np.hypot(rel[:, 0], rel[:, 1]).min())
+        return nearest - 0.5 * self.longest_step > distance + 1e-9
+
     def at(self, times: np.ndarray | float) -> np.ndarray:
         """Positions at absolute ``times``, linearly interpolated, held before/after the ends."""
         t = np.atleast_1d(np.asarray(times, dtype=float))

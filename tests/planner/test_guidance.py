@@ -379,3 +379,37 @@ def test_nodes_from_reach_every_node_from_a_robot_inside_the_graph_margin():
     assert len(nodes) == len(rm.nodes)
     straight = np.hypot(*(nodes - np.array([0.55, 2.51])).T)
     assert np.all(dist >= straight - 1e-9)
+
+
+def _dijkstra_reference(weights: np.ndarray, d0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Textbook dense Dijkstra: settle the unsettled node of least D (lowest index among
+    equals), relax the strictly shorter paths to the unsettled nodes."""
+    dist, hop = d0.astype(float).copy(), np.full(d0.size, -1)
+    done = np.zeros(d0.size, dtype=bool)
+    while True:
+        masked = np.where(done, np.inf, dist)
+        u = int(np.argmin(masked))
+        if not math.isfinite(masked[u]):
+            return dist, hop
+        done[u] = True
+        for v in range(d0.size):
+            if not done[v] and weights[u, v] + dist[u] < dist[v]:
+                dist[v], hop[v] = weights[u, v] + dist[u], u
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(2, 14), st.integers(0, 2**32 - 1))
+def test_dijkstra_matches_the_textbook_one_ties_included(n: int, seed: int) -> None:
+    """Small integer lengths make many equally short paths: the distances and every next hop
+    are those of the textbook algorithm, so a symmetric site gets the same waypoints."""
+    from stlfleet.planner.guidance import _dijkstra
+
+    rng = np.random.default_rng(seed)
+    w = np.where(rng.random((n, n)) < 0.5, rng.integers(0, 3, (n, n)).astype(float), np.inf)
+    w = np.minimum(w, w.T)
+    np.fill_diagonal(w, np.inf)
+    d0 = np.where(rng.random(n) < 0.3, rng.integers(0, 3, n).astype(float), np.inf)
+    dist, hop = _dijkstra(w, d0)
+    ref_dist, ref_hop = _dijkstra_reference(w, d0)
+    assert np.array_equal(dist, ref_dist)
+    assert np.array_equal(hop, ref_hop)

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from stlfleet.planner.tunnel import (
     PredictedPath,
@@ -28,6 +30,37 @@ def test_t_end_and_positions_reshaped():
     flat = PredictedPath("h", 0.0, 1.0, np.array([1.0, 2.0, 3.0, 4.0]))
     assert flat.positions.shape == (2, 2)
     assert flat.positions.tolist() == [[1.0, 2.0], [3.0, 4.0]]
+
+
+_coord = st.floats(-20.0, 20.0, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(st.tuples(_coord, _coord), min_size=1, max_size=8),
+    st.tuples(_coord, _coord),
+    st.floats(0.0, 30.0),
+)
+def test_farther_than_never_claims_a_path_that_comes_near(points, p, distance):
+    """farther_than is a cheap test for "no point of the path comes within distance": it may
+    say False for a far path, never True for one whose interpolated points come near."""
+    path = PredictedPath("agent2", 5.0, 0.1, np.array(points, float))
+    here = np.array(p, float)
+    dense = path.at(5.0 + np.linspace(-0.1, path.t_end - 5.0 + 0.1, 400))
+    nearest = float(np.min(np.hypot(*(dense - here).T)))
+    if path.farther_than(here, distance):
+        assert nearest > distance
+    if len(points) == 1:  # one position: the test is exact
+        assert path.farther_than(here, distance) == (nearest > distance + 1e-9)
+
+
+def test_farther_than_allows_for_half_a_step():
+    # positions 2 m apart on the x axis; p 0.9 m above the midpoint of the first step: the
+    # positions are 1.35 m away but the path passes 0.9 m from p
+    path = PredictedPath("agent2", 0.0, 0.1, np.array([[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]]))
+    assert path.longest_step == pytest.approx(2.0)
+    assert not path.farther_than(np.array([1.0, 0.9]), 0.5)
+    assert path.farther_than(np.array([1.0, 2.5]), 1.4)
 
 
 def test_at_interpolates_linearly():
