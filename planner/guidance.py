@@ -37,6 +37,8 @@ control step; per-goal distance fields are cached inside the map.
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -48,7 +50,8 @@ EPS = 1e-9  # m: a segment that touches an inflated disc tangentially counts as 
 GOAL_FIELDS = 64  # distance fields kept per RoadMap (LRU)
 ROADMAPS = 16  # road maps kept by roadmap_for (LRU)
 _PAIR_BLOCK = 1 << 20  # (pair, disc) entries per vectorised block while building edges
-_NEAR_FIRST = 8  # discs nearest an added one, tested first for the added nodes' pairs
+_NEAR_FIRST = 20  # discs nearest an added one, tested first for the added nodes' pairs...
+_NEAR_GROUPS = (2, 8)  # ...in groups: the 2 nearest, the next 6, the next 12; then the others
 
 
 @dataclass(frozen=True)
@@ -194,9 +197,15 @@ class RoadMap:
         ``first``: indices of the discs to test every pair against first, and only the pairs
         that clear them against the others (the same per-disc tests, fewer of them)."""
         if first is not None and 0 < first.size < len(centres):
-            rest = np.setdiff1d(np.arange(len(centres)), first)
-            ok = _segments_clear(self.nodes[i], self.nodes[j], centres[first], thr2[first])
-            i, j = i[ok], j[ok]
+            # in groups, nearest first: each group tests only the pairs that cleared the ones
+            # before it, and the last group is every other disc
+            rest = np.ones(len(centres), dtype=bool)
+            rest[first] = False
+            for lo, hi in itertools.pairwise((0, *_NEAR_GROUPS, first.size)):
+                group = first[lo:hi]
+                if group.size:
+                    ok = _segments_clear(self.nodes[i], self.nodes[j], centres[group], thr2[group])
+                    i, j = i[ok], j[ok]
             centres, thr2 = centres[rest], thr2[rest]
         block = max(1, _PAIR_BLOCK // max(1, len(centres)))
         for s in range(0, i.size, block):
@@ -206,6 +215,12 @@ class RoadMap:
             length = np.hypot(*(self.nodes[jj] - self.nodes[ii]).T)
             w[ii, jj] = length
             w[jj, ii] = length
+
+    @functools.cached_property
+    def _edge_list(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every edge once, (i, j, length) with i < j: what a map built on this one reuses."""
+        i, j = np.nonzero(np.triu(np.isfinite(self._weights), 1))
+        return i, j, self._weights[i, j]
 
     def _extends(self, base: RoadMap) -> bool:
         """Whether this map is ``base`` with discs added (same bounds, margin and polygon)."""
@@ -231,21 +246,21 @@ class RoadMap:
             return w
         where = {o: k for k, o in enumerate(base._origin)}
         old = np.array([where.get(o, -1) for o in self._origin], dtype=np.int64)
-        kept = np.flatnonzero(old >= 0)  # this map's nodes that are nodes of base
-        sub = base._weights[np.ix_(old[kept], old[kept])]
-        a, b = np.nonzero(np.triu(np.isfinite(sub), 1))
+        here = np.full(len(base.nodes), -1, dtype=np.int64)  # base node → this map's node
+        here[old[old >= 0]] = np.flatnonzero(old >= 0)
+        ea, eb, length = base._edge_list
+        a, b = here[ea], here[eb]
+        both = (a >= 0) & (b >= 0)  # base edges whose two nodes are nodes here
+        a, b, length = a[both], b[both], length[both]
         base_discs = set(base._disc_keys)
         added = np.array([k not in base_discs for k in self._disc_keys])
         if added.any():
             keep = _segments_clear(
-                self.nodes[kept[a]],
-                self.nodes[kept[b]],
-                self._centres[added],
-                self._thr2_inflated[added],
+                self.nodes[a], self.nodes[b], self._centres[added], self._thr2_inflated[added]
             )
-            a, b = a[keep], b[keep]
-        w[kept[a], kept[b]] = sub[a, b]
-        w[kept[b], kept[a]] = sub[a, b]
+            a, b, length = a[keep], b[keep], length[keep]
+        w[a, b] = length
+        w[b, a] = length
         new = np.flatnonzero(old < 0)
         if new.size:
             i, j = np.meshgrid(new, np.arange(m), indexing="ij")
