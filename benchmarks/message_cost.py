@@ -9,7 +9,10 @@ process that sends M messages every 100 ms, either in one burst or one every ``-
 
 The receiver's CPU time (``time.process_time``: all its threads, Zenoh's included) per 100 ms
 period is measured for M = 1 and M = ``--messages`` of each kind, in one run; the CPU of one
-message is the difference divided by M − 1. Prints a table and writes JSON.
+message is the difference divided by M − 1. Spread messages are received twice: with a main
+thread woken for each message (``Inbox.wait()``), and woken once all M of a period are in
+(``Inbox.wait(keys=...)``, as an agent waits for its neighbours' M-values). Prints a table and
+writes JSON.
 
     python benchmarks/message_cost.py [--messages 15] [--gap 2] [--seconds 8]
         [--json benchmarks/results/message_cost.json]
@@ -61,8 +64,9 @@ def publish(port: int, messages: int, gap_s: float, seconds: float) -> None:
             time.sleep(max(0.0, start + k * PERIOD - time.monotonic()))
 
 
-def receive(messages: int, gap_ms: float, seconds: float) -> dict[str, float]:
-    """Start a publisher child and receive from it for ``seconds`` after a 2 s settle."""
+def receive(messages: int, gap_ms: float, seconds: float, keyed: bool = False) -> dict[str, float]:
+    """Start a publisher child and receive from it for ``seconds`` after a 2 s settle; ``keyed``:
+    the main thread waits for the keys of all ``messages`` senders, not for any message."""
     port = free_port()
     child = subprocess.Popen(
         [
@@ -86,9 +90,10 @@ def receive(messages: int, gap_ms: float, seconds: float) -> dict[str, float]:
             bus.subscribe(KEYS.mvalues(), inbox.handler)
             time.sleep(3.0)
             inbox.drain()
+            keys = [KEYS.mvalue(j) for j in range(1, messages + 1)] if keyed else None
             cpu0, wall0 = time.process_time(), time.monotonic()
             while time.monotonic() - wall0 < seconds:
-                inbox.wait(0.25)
+                inbox.wait(0.25, keys=keys)
                 for key, payload in inbox.drain():
                     if accept(KEYS, key, payload, drops) is not None:
                         got += 1
@@ -100,6 +105,7 @@ def receive(messages: int, gap_ms: float, seconds: float) -> dict[str, float]:
     return {
         "messages": messages,
         "gap_ms": gap_ms,
+        "keyed": keyed,
         "received": got,
         "expected": round(periods * messages),
         "cpu_ms_per_period": cpu * 1e3 / periods,
@@ -125,9 +131,13 @@ def main() -> None:
     if args.messages < 2:
         ap.error("--messages must be at least 2")
     cases = {}
-    for kind, gap in (("burst", 0.0), ("spread", args.gap)):
-        one = receive(1, gap, args.seconds)
-        many = receive(args.messages, gap, args.seconds)
+    for kind, gap, keyed in (
+        ("burst", 0.0, False),
+        ("spread", args.gap, False),
+        ("spread_keyed", args.gap, True),
+    ):
+        one = receive(1, gap, args.seconds, keyed)
+        many = receive(args.messages, gap, args.seconds, keyed)
         per_us = (many["cpu_ms_per_period"] - one["cpu_ms_per_period"]) * 1e3 / (args.messages - 1)
         cases[kind] = {"one": one, "many": many, "cpu_us_per_message": per_us}
     table = Table(title=f"Receiver CPU, {args.messages} messages per 100 ms vs 1 (loopback)")
@@ -140,7 +150,11 @@ def main() -> None:
     ):
         table.add_column(col, justify="right")
     for kind, c in cases.items():
-        gap = f"spread ({args.gap:g} ms apart)" if kind == "spread" else "one burst"
+        gap = {
+            "burst": "one burst",
+            "spread": f"spread ({args.gap:g} ms apart), a wake-up each",
+            "spread_keyed": f"spread ({args.gap:g} ms apart), one wake-up for all",
+        }[kind]
         table.add_row(
             gap,
             f"{c['one']['cpu_ms_per_period']:.2f}",
@@ -150,13 +164,18 @@ def main() -> None:
         )
     Console().print(table)
     ratio = cases["spread"]["cpu_us_per_message"] / max(cases["burst"]["cpu_us_per_message"], 1e-9)
+    keyed = cases["spread_keyed"]["cpu_us_per_message"] / max(
+        cases["spread"]["cpu_us_per_message"], 1e-9
+    )
     print(f"a spread message costs {ratio:.1f}× a message of a burst")
+    print(f"waking once for all of them costs {keyed:.2f}× waking for each")
     doc = {
         "messages": args.messages,
         "gap_ms": args.gap,
         "seconds": args.seconds,
         "cases": cases,
         "spread_over_burst": ratio,
+        "keyed_over_spread": keyed,
     }
     write_json(args.json, doc)
 
