@@ -176,6 +176,11 @@ class Formula:
         i = trace.index_at(t)
         if i is None:
             return -math.inf
+        return float(self.signal_at(trace, i))
+
+    def signal_at(self, trace: Trace, i: int) -> float:
+        """ρ(φ, x, t_i) at the one sample i: ``signal(trace)[i]``, which a temporal operator
+        computes without the rest of its signal (a task's score needs ρ at t = 0 only)."""
         return float(self.signal(trace)[i])
 
 
@@ -230,6 +235,18 @@ def _windowed(
     return out
 
 
+def _window_at(
+    sig: np.ndarray, times: np.ndarray, i: int, a: float, b: float, reduce_max: bool
+) -> float:
+    """:func:`_windowed` at the one sample i (the same window bounds, the same value)."""
+    lo = int(np.searchsorted(times, times[i] + a - _EPS_TIME, side="left"))
+    hi = int(np.searchsorted(times, times[i] + b + _EPS_TIME, side="right"))
+    seg = sig[lo:hi]
+    if seg.size == 0:
+        return -math.inf if reduce_max else math.inf
+    return float(seg.max() if reduce_max else seg.min())
+
+
 @dataclass(frozen=True)
 class Always(Formula):
     """G_[a,b] φ: ρ = min over [t+a, t+b] (Table I)."""
@@ -240,6 +257,9 @@ class Always(Formula):
 
     def signal(self, trace: Trace) -> np.ndarray:
         return _windowed(self.inner.signal(trace), trace.times, self.a, self.b, reduce_max=False)
+
+    def signal_at(self, trace: Trace, i: int) -> float:
+        return _window_at(self.inner.signal(trace), trace.times, i, self.a, self.b, False)
 
 
 @dataclass(frozen=True)
@@ -252,6 +272,9 @@ class Eventually(Formula):
 
     def signal(self, trace: Trace) -> np.ndarray:
         return _windowed(self.inner.signal(trace), trace.times, self.a, self.b, reduce_max=True)
+
+    def signal_at(self, trace: Trace, i: int) -> float:
+        return _window_at(self.inner.signal(trace), trace.times, i, self.a, self.b, True)
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from stlfleet.planner.stl import (
     Always,
@@ -108,3 +110,28 @@ def test_conjunction_is_min_and_empty_is_true():
 def test_window_beyond_trace_is_violated_for_f():
     tr = line_trace()
     assert Task("F", Predicate("reach", (5, 0), 0.5), 20, 30).robustness(tr) == -math.inf
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.integers(1, 40),
+    st.floats(0.0, 2.0),
+    st.floats(0.0, 2.0),
+    st.sampled_from(["G", "F"]),
+    st.integers(0, 2**32 - 1),
+)
+def test_signal_at_one_sample_is_the_signal_there(n, a, width, op, seed):
+    """A temporal operator's ρ at one sample, as a task's score uses it, is its signal there."""
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0.05, 0.2, n))
+    trace = Trace(t, rng.uniform(-2.0, 2.0, (n, 2)))
+    atom = Atom(Predicate("reach", (0.3, -0.2), 1.0))
+    inner = Eventually(0.0, 0.3, atom) if seed % 2 else atom
+    formula = Always(a, a + width, inner) if op == "G" else Eventually(a, a + width, inner)
+    full = formula.signal(trace)
+    for i in range(n):
+        assert formula.signal_at(trace, i) == full[i]
+    task = Task(op, Predicate("avoid", (0.5, 0.5), 0.4), a, a + width)
+    i0 = trace.index_at(0.0)
+    expected = -math.inf if i0 is None else float(task.formula().signal(trace)[i0])
+    assert task.robustness(trace) == expected
