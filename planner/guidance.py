@@ -50,7 +50,7 @@ EPS = 1e-9  # m: a segment that touches an inflated disc tangentially counts as 
 GOAL_FIELDS = 64  # distance fields kept per RoadMap (LRU)
 ROADMAPS = 16  # road maps kept by roadmap_for (LRU)
 _PAIR_BLOCK = 1 << 20  # (pair, disc) entries per vectorised block while building edges
-_NEAR_FIRST = 20  # discs nearest an added one, tested first for the added nodes' pairs...
+_NEAR_FIRST = 20  # discs nearest a segment end tested first (an added disc, a goal)...
 _NEAR_GROUPS = (2, 8)  # ...in groups: the 2 nearest, the next 6, the next 12; then the others
 
 
@@ -197,16 +197,15 @@ class RoadMap:
         ``first``: indices of the discs to test every pair against first, and only the pairs
         that clear them against the others (the same per-disc tests, fewer of them)."""
         if first is not None and 0 < first.size < len(centres):
-            # in groups, nearest first: each group tests only the pairs that cleared the ones
-            # before it, and the last group is every other disc
             rest = np.ones(len(centres), dtype=bool)
             rest[first] = False
-            for lo, hi in itertools.pairwise((0, *_NEAR_GROUPS, first.size)):
-                group = first[lo:hi]
-                if group.size:
-                    ok = _segments_clear(self.nodes[i], self.nodes[j], centres[group], thr2[group])
-                    i, j = i[ok], j[ok]
-            centres, thr2 = centres[rest], thr2[rest]
+            order = np.concatenate([first, np.flatnonzero(rest)])
+            ok = _clear_in_groups(self.nodes[i], self.nodes[j], centres, thr2, order)
+            i, j = i[ok], j[ok]
+            length = np.hypot(*(self.nodes[j] - self.nodes[i]).T)
+            w[i, j] = length
+            w[j, i] = length
+            return
         block = max(1, _PAIR_BLOCK // max(1, len(centres)))
         for s in range(0, i.size, block):
             a, b = self.nodes[i[s : s + block]], self.nodes[j[s : s + block]]
@@ -317,7 +316,10 @@ class RoadMap:
             return within
         n = self.nodes[out]
         q = c + r * (n - c) / dist_c[out, None]
-        ok = self._entry_ok(q) & _segments_clear(n, q, self._centres, self._thr2_inflated)
+        # the discs next to the goal block most segments into it: they are tested first
+        order = np.argsort(np.hypot(*(self._centres - c).T), kind="stable")
+        clear = _clear_in_groups(n, q, self._centres, self._thr2_inflated, order)
+        ok = self._entry_ok(q) & clear
         sees = within.copy()
         sees[out] = ok
         return sees
@@ -485,6 +487,27 @@ def _segments_clear(
     t = np.clip(np.einsum("ski,si->sk", f, d) / np.maximum(dd, 1e-300)[:, None], 0.0, 1.0)
     g = f - t[:, :, None] * d[:, None, :]
     return np.all(np.einsum("ski,ski->sk", g, g) >= thr2[None, :], axis=1)
+
+
+def _clear_in_groups(
+    a: np.ndarray, b: np.ndarray, centres: np.ndarray, thr2: np.ndarray, order: np.ndarray
+) -> np.ndarray:
+    """:func:`_segments_clear` against every disc, the discs taken in ``order`` in groups (the
+    first 2, the next 6, the next 12, then the rest): each group tests only the segments that
+    cleared the groups before it. The same per-disc tests, so the same answer, and with the
+    discs nearest the segments' common end first, most segments are out after a few discs."""
+    ok = np.ones(len(a), dtype=bool)
+    if len(centres) == 0:
+        return ok
+    live = np.arange(len(a))
+    for lo, hi in itertools.pairwise((0, *_NEAR_GROUPS, _NEAR_FIRST, len(order))):
+        group = order[lo:hi]
+        if group.size == 0 or live.size == 0:
+            continue
+        keep = _segments_clear(a[live], b[live], centres[group], thr2[group])
+        ok[live[~keep]] = False
+        live = live[keep]
+    return ok
 
 
 def _dijkstra(weights: np.ndarray, d0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
