@@ -50,8 +50,9 @@ EPS = 1e-9  # m: a segment that touches an inflated disc tangentially counts as 
 GOAL_FIELDS = 64  # distance fields kept per RoadMap (LRU)
 ROADMAPS = 16  # road maps kept by roadmap_for (LRU)
 _PAIR_BLOCK = 1 << 20  # (pair, disc) entries per vectorised block while building edges
-_NEAR_FIRST = 20  # discs nearest a segment end tested first (an added disc, a goal)...
-_NEAR_GROUPS = (2, 8)  # ...in groups: the 2 nearest, the next 6, the next 12; then the others
+# where the groups of discs a segment is tested against end (_clear_in_groups): the first 2 in
+# test order (the nearest a segment end: an added disc, a goal), the next 6, the next 12, the rest
+_GROUP_ENDS = (2, 8, 20)
 
 
 @dataclass(frozen=True)
@@ -191,26 +192,17 @@ class RoadMap:
         j: np.ndarray,
         centres: np.ndarray,
         thr2: np.ndarray,
-        first: np.ndarray | None = None,
+        order: np.ndarray | None = None,
     ) -> None:
-        """Set the edge lengths of the node pairs (i, j) whose segment clears ``centres``;
-        ``first``: indices of the discs to test every pair against first, and only the pairs
-        that clear them against the others (the same per-disc tests, fewer of them)."""
-        if first is not None and 0 < first.size < len(centres):
-            rest = np.ones(len(centres), dtype=bool)
-            rest[first] = False
-            order = np.concatenate([first, np.flatnonzero(rest)])
-            ok = _clear_in_groups(self.nodes[i], self.nodes[j], centres, thr2, order)
-            i, j = i[ok], j[ok]
-            length = np.hypot(*(self.nodes[j] - self.nodes[i]).T)
-            w[i, j] = length
-            w[j, i] = length
-            return
+        """Set the edge lengths of the node pairs (i, j) whose segment clears ``centres``, the
+        discs tested group by group in ``order`` (default: as given; :func:`_clear_in_groups`)."""
+        if order is None:
+            order = np.arange(len(centres))
         block = max(1, _PAIR_BLOCK // max(1, len(centres)))
         for s in range(0, i.size, block):
-            a, b = self.nodes[i[s : s + block]], self.nodes[j[s : s + block]]
-            ok = _segments_clear(a, b, centres, thr2)
-            ii, jj = i[s : s + block][ok], j[s : s + block][ok]
+            ii, jj = i[s : s + block], j[s : s + block]
+            ok = _clear_in_groups(self.nodes[ii], self.nodes[jj], centres, thr2, order)
+            ii, jj = ii[ok], jj[ok]
             length = np.hypot(*(self.nodes[jj] - self.nodes[ii]).T)
             w[ii, jj] = length
             w[jj, ii] = length
@@ -268,9 +260,9 @@ class RoadMap:
             i, j = i[pairs], j[pairs]
             # the discs next to the added ones block most segments from the added nodes
             gap = np.linalg.norm(self._centres[:, None] - self._centres[added][None], axis=-1)
-            near = np.argsort(gap.min(axis=1), kind="stable")[:_NEAR_FIRST]
+            near = np.argsort(gap.min(axis=1), kind="stable")
             lo, hi = np.minimum(i, j), np.maximum(i, j)
-            self._connect(w, lo, hi, self._centres, self._thr2_inflated, first=near)
+            self._connect(w, lo, hi, self._centres, self._thr2_inflated, order=near)
         return w
 
     @property
@@ -429,14 +421,14 @@ class RoadMap:
         segments to most nodes are never tested (the nearest visible one is usually among the
         first)."""
         order = np.argsort(through, kind="stable")
-        chunk = _VISIBLE_CHUNK
-        for start in range(0, order.size, chunk):
+        start, chunk = 0, _VISIBLE_CHUNK
+        while start < order.size:
             idx = order[start : start + chunk]
             vis = self._visible(px, py, field.x[idx], field.y[idx])
             if vis.any():
                 k = int(idx[int(vis.argmax())])
                 return k if math.isfinite(through[k]) else -1
-            chunk *= 4  # few nodes at first, then the rest quickly
+            start, chunk = start + chunk, 4 * chunk  # few nodes at first, then the rest quickly
         return -1
 
     def distance(
@@ -500,7 +492,7 @@ def _clear_in_groups(
     if len(centres) == 0:
         return ok
     live = np.arange(len(a))
-    for lo, hi in itertools.pairwise((0, *_NEAR_GROUPS, _NEAR_FIRST, len(order))):
+    for lo, hi in itertools.pairwise((0, *_GROUP_ENDS, len(order))):
         group = order[lo:hi]
         if group.size == 0 or live.size == 0:
             continue
