@@ -154,7 +154,7 @@ class AgentPlanner:
             if c is None:
                 known[k], c = False, p
             centres[k], radius[k], sign[k] = c, pred.radius, pred.sign
-        d = np.sqrt(np.add.reduce((p - centres) ** 2, axis=-1))  # ‖p − c‖ as Predicate.h
+        d = np.linalg.norm(p - centres, axis=-1)  # ‖p − c‖ as Predicate.h takes it
         return np.where(known, sign * (radius - d), 1e3)
 
     @staticmethod

@@ -109,9 +109,13 @@ def design_gamma(task: Task, h0: float, t0: float, params: CbfParams) -> Gamma:
 def switch_on(task: Task, t: np.ndarray | float, last_deadline: float) -> np.ndarray:
     """o_k(t) of eq. 8: 0 after the task's deadline unless it has the set's last deadline."""
     t = np.asarray(t, dtype=float)
-    if task.b >= last_deadline:
-        return np.ones(t.shape, dtype=bool)
-    return t <= task.b
+    return switch_functions(np.array([task.b]), t.reshape(-1), last_deadline)[0].reshape(t.shape)
+
+
+def switch_functions(deadlines: np.ndarray, t: np.ndarray, last_deadline: float) -> np.ndarray:
+    """o_k(t) of eq. 8 of the tasks with these deadlines b_k at the times t: (len(b), len(t))."""
+    b = np.asarray(deadlines, dtype=float)[:, None]
+    return (b >= last_deadline) | (np.asarray(t, dtype=float) <= b)
 
 
 def next_switch(t: float, deadlines: Sequence[float]) -> float:
@@ -182,11 +186,10 @@ class CbfSchedule:
             return np.full((0, times.size), INACTIVE)
         last = max(t.b for t in tasks)
         live_keys = set()
-        # each task's ramp (t0, γ0, t*, γ∞), engagement time, deadline and whether it holds
-        # the set's last deadline (o_k = 1 throughout, eq. 8); then every γ_k(t) at once
+        # each task's ramp (t0, γ0, t*, γ∞), engagement time and deadline; then every γ_k(t)
+        # at once
         ramp = np.empty((4, n))
         engaged, deadline = np.empty(n), np.empty(n)
-        last_one = np.empty(n, dtype=bool)
         for k, task in enumerate(tasks):
             key = (task.uid or repr(task), task.a, task.b)
             live_keys.add(key)
@@ -199,7 +202,7 @@ class CbfSchedule:
                 else:  # provisional ramp for stage times after engagement, from today's state
                     gamma = design_gamma(task, float(h_now[k]), e, self.params)
             ramp[:, k] = (gamma.t0, gamma.gamma0, gamma.t_star, gamma.gamma_inf)
-            engaged[k], deadline[k], last_one[k] = e, task.b, task.b >= last
+            engaged[k], deadline[k] = e, task.b
         for key in list(self._anchors):
             if key not in live_keys:
                 del self._anchors[key]
@@ -208,8 +211,7 @@ class CbfSchedule:
         with np.errstate(divide="ignore", invalid="ignore"):
             frac = np.clip((times - t0) / (t_star - t0), 0.0, 1.0)
         values = np.where(flat, g_inf, g0 + (g_inf - g0) * frac)
-        on = last_one[:, None] | (times <= deadline[:, None])  # switch_on
-        active = on & (times >= engaged[:, None] - 1e-9)
+        active = switch_functions(deadline, times, last) & (times >= engaged[:, None] - 1e-9)
         return np.where(active, values, INACTIVE)
 
     def anchored(self, task: Task) -> Gamma | None:

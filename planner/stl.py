@@ -226,8 +226,7 @@ def _windowed(
 ) -> np.ndarray:
     """max/min of ``sig`` over [t+a, t+b] for every sample t; empty windows give ∓∞."""
     out = np.empty_like(sig)
-    lo = np.searchsorted(times, times + a - _EPS_TIME, side="left")
-    hi = np.searchsorted(times, times + b + _EPS_TIME, side="right")
+    lo, hi = _window_bounds(times, times, a, b)
     empty = -math.inf if reduce_max else math.inf
     for i in range(times.size):
         seg = sig[lo[i] : hi[i]]
@@ -235,13 +234,21 @@ def _windowed(
     return out
 
 
+def _window_bounds(
+    times: np.ndarray, t: np.ndarray | float, a: float, b: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The samples [lo, hi) of ``times`` within [t + a, t + b] (a sample time, or each)."""
+    lo = np.searchsorted(times, t + a - _EPS_TIME, side="left")
+    hi = np.searchsorted(times, t + b + _EPS_TIME, side="right")
+    return lo, hi
+
+
 def _window_at(
     sig: np.ndarray, times: np.ndarray, i: int, a: float, b: float, reduce_max: bool
 ) -> float:
     """:func:`_windowed` at the one sample i (the same window bounds, the same value)."""
-    lo = int(np.searchsorted(times, times[i] + a - _EPS_TIME, side="left"))
-    hi = int(np.searchsorted(times, times[i] + b + _EPS_TIME, side="right"))
-    seg = sig[lo:hi]
+    lo, hi = _window_bounds(times, times[i], a, b)
+    seg = sig[int(lo) : int(hi)]
     if seg.size == 0:
         return -math.inf if reduce_max else math.inf
     return float(seg.max() if reduce_max else seg.min())
