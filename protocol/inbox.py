@@ -122,7 +122,7 @@ class Inbox(Generic[T]):
             finally:
                 self._awaiting = None
 
-    def take(self, timeout: float | None = None, *, keys: Collection[str] | None = None) -> list[T]:
-        """:meth:`wait` up to ``timeout`` seconds (for ``keys``, if given), then :meth:`drain`."""
-        self.wait(timeout, keys=keys)
+    def take(self, timeout: float | None = None) -> list[T]:
+        """:meth:`wait` up to ``timeout`` seconds, then :meth:`drain`."""
+        self.wait(timeout)
         return self.drain()
