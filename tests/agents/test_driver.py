@@ -235,37 +235,38 @@ def test_a_neighbour_that_died_between_steps_is_lost_when_the_next_step_starts(s
     assert [e.neighbour for e in seen if isinstance(e, NeighbourLost)] == [2]
 
 
-def test_agents_on_their_own_threads_wake_when_the_exchange_is_in(scenario) -> None:
-    """Three agents, each running its clock loop on a thread of its own, wait for the others'
-    M-values by key: each wakes when the last one it needs is in, not at a re-check or when the
-    exchange wait (5 s here) runs out, and every step of every agent gets done."""
+def test_an_agent_on_its_own_thread_wakes_when_the_last_m_value_is_in(scenario) -> None:
+    """An agent running its clock loop on a thread of its own waits for its neighbours'
+    M-values by key: it wakes when the last one it needs is in, not at a re-check or when the
+    exchange wait (5 s here) runs out. The test plays the two neighbours (one process runs one
+    agent's NMPC at a time: the solver is not for concurrent threads)."""
     sim = MemoryBus()
     out = listen(sim)
-    timing = AgentTiming(exchange_wait=5.0)
-    drivers = [AgentDriver(scenario, i, sim.peer(), KEYS, timing=timing) for i in (1, 2, 3)]
-    for d in drivers:
-        d.start()
+    driver = AgentDriver(scenario, 1, sim.peer(), KEYS, timing=AgentTiming(exchange_wait=5.0))
+    driver.start()
+    others = sim.peer()
+    for j in (2, 3):
+        others.declare_token(KEYS.alive_agent(j))
     stop = threading.Event()
-    threads = [threading.Thread(target=d.run, args=(stop,), daemon=True) for d in drivers]
-    for thread in threads:
-        thread.start()
+    thread = threading.Thread(target=driver.run, args=(stop,), daemon=True)
+    thread.start()
     try:
         for k in range(3):
             sim_step(sim, k)
+            for j in (2, 3):  # one after the other, while agent 1 waits for both
+                time.sleep(0.03)
+                others.publish(KEYS.mvalue(j), MValue(j, k, 0.1 * k, 1.0, 0.5, 0.9))
             deadline = time.monotonic() + 60
-            while min(d.steps_done for d in drivers) <= k and time.monotonic() < deadline:
+            while driver.steps_done <= k and time.monotonic() < deadline:
                 time.sleep(0.01)
-            assert [d.steps_done for d in drivers] == [k + 1] * 3
+            assert driver.steps_done == k + 1
         sim.publish(KEYS.clock(), Clock(0.3, -1, 0.1))  # mission over
     finally:
         stop.set()
-        for thread in threads:
-            thread.join(10)
+        thread.join(10)
     telemetry = [m for m in (decode(p) for _k, p in out.drain()) if isinstance(m, Telemetry)]
-    assert sorted((m.agent, m.step) for m in telemetry) == [
-        (i, k) for i in (1, 2, 3) for k in (0, 1, 2)
-    ]
-    assert all(not d.readiness().mvalues_missing for d in drivers)
+    assert [(m.agent, m.step) for m in telemetry] == [(1, 0), (1, 1), (1, 2)]
     # a wait that slept through its wake-up would see the M-values only at its next re-check
-    # (0.25 s) or at the 5 s timeout; woken by the last one, the exchange takes a few ms here
+    # (0.25 s) or at the 5 s timeout; woken by the last one, the exchange takes the ~60 ms the
+    # neighbours take to send theirs
     assert max(m.exchange_ms for m in telemetry) < 200.0
