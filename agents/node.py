@@ -400,7 +400,9 @@ class AgentNode:
 
     def measured_robots(self, t: float) -> list[MeasuredBody]:
         """Every other robot motion capture sees now, for the last safety layer: a live
-        neighbour runs the same filter (cooperative), any other robot is extrapolated."""
+        neighbour runs the same filter (cooperative), any other robot is extrapolated. Only the
+        extrapolated ones need a velocity (``AgentPlanner`` ignores a cooperative one's), so
+        only theirs is estimated from the track."""
         nb = set(self.neighbours())
         window = PredictorParams().window
         out = []
@@ -408,9 +410,12 @@ class AgentNode:
             pose = self.poses.get(a.body)
             if a.id == self.agent_id or pose is None or t - pose.t > self.timing.pose_max_age:
                 continue
+            if a.id in nb:
+                out.append(MeasuredBody(a.body, (pose.x, pose.y)))
+                continue
             track = _recent(self.tracks[a.body], window)
             v = track_velocity(track[:, 0], track[:, 1:], window)
-            out.append(MeasuredBody(a.body, (pose.x, pose.y), (v[0], v[1]), a.id in nb))
+            out.append(MeasuredBody(a.body, (pose.x, pose.y), (v[0], v[1]), cooperative=False))
         return out
 
     def neighbour_path(self, j: int, t: float) -> PredictedPath | None:

@@ -65,7 +65,8 @@ _PERSON_MOVED = 0.05  # m: a standing person's disc in the road map follows them
 class MeasuredBody:
     """Another robot as motion capture sees it at the current time: position (m), velocity
     (m/s), and whether it runs the same safety filter (a live agent, which takes half of every
-    shared decrease) or not (a silent robot, whose motion is extrapolated)."""
+    shared decrease) or not (a silent robot, whose motion is extrapolated with the velocity; a
+    cooperative robot's velocity is not used)."""
 
     body: str
     position: tuple[float, float]

@@ -12,6 +12,7 @@ per-agent topic of another type; ``wrong_sender`` for a message of one agent on 
 from __future__ import annotations
 
 import logging
+from functools import lru_cache
 from typing import Any, NamedTuple
 
 from stlfleet.protocol.codec import DecodeError, DropCounter, decode
@@ -55,16 +56,24 @@ class Refusal(NamedTuple):
     detail: str
 
 
+@lru_cache(maxsize=4096)
+def _parsed(keys: Keys, key: str) -> tuple[str | None, int | None, str | None]:
+    """(topic, agent id, body) of ``key``, parsed once: a fleet's keys recur every step. The
+    cache is bounded, since keys come from the network."""
+    return keys.topic(key), keys.agent_id(key), keys.body(key)
+
+
 def misrouted(keys: Keys, key: str, msg: Any) -> Refusal | None:
     """Why ``msg`` must not be accepted from ``key``, or None when it belongs there."""
     if isinstance(msg, Clock):
         return None if key == keys.clock() else Refusal("wrong_key", "clock message on another key")
+    topic, sender, body = _parsed(keys, key) if isinstance(key, str) else (None, None, None)
     if isinstance(msg, Pose):
-        if keys.body(key) == msg.body and key == keys.pose(msg.body):
+        if body == msg.body and key == keys.pose(msg.body):
             return None
         return Refusal("wrong_key", f"pose of {msg.body!r} on {key}")
     if isinstance(msg, RawPose):
-        if keys.body(key) == msg.body and key == keys.mocap_raw(msg.body):
+        if body == msg.body and key == keys.mocap_raw(msg.body):
             return None
         return Refusal("wrong_key", f"raw pose of {msg.body!r} on {key}")
     if isinstance(msg, HumanCommand):
@@ -73,11 +82,9 @@ def misrouted(keys: Keys, key: str, msg: Any) -> Refusal | None:
         return Refusal("wrong_key", "human command on another key")
     if isinstance(msg, FleetStop):
         return None if key == keys.stop() else Refusal("wrong_key", "fleet stop on another key")
-    topic = keys.topic(key)
     expected = AGENT_TOPIC_TYPES.get(topic or "")
     if expected is None or not isinstance(msg, expected):
         return Refusal("wrong_type", f"{type(msg).__name__} on a {topic} key")
-    sender = keys.agent_id(key)
     if getattr(msg, "agent", None) != sender:
         return Refusal("wrong_sender", f"message of agent {msg.agent} on agent {sender}'s key")
     return None

@@ -168,6 +168,17 @@ def test_silent_robots_are_avoided_where_mocap_sees_them(scenario) -> None:
     assert silent[0].growth == pytest.approx(0.5)  # it may drive off at its top speed
 
 
+def test_measured_robots_extrapolate_only_the_silent_ones(scenario) -> None:
+    node = node_at(scenario)
+    for k in range(4):  # agent 3 drives along x at 0.2 m/s, agent 1 stands
+        feed_poses(node, 0.1 * k, {"agent1": (0.5, 2.3, 0.0), "agent3": (0.9 + 0.02 * k, 1.25, 0)})
+    node.set_live(3, False, 0.3)
+    robots = {r.body: r for r in node.measured_robots(0.3)}
+    assert robots["agent1"].cooperative and robots["agent1"].velocity == (0.0, 0.0)  # not used
+    assert not robots["agent3"].cooperative
+    assert robots["agent3"].velocity == pytest.approx((0.2, 0.0))
+
+
 def test_command_time_uses_the_console_stamp_within_tolerance() -> None:
     assert command_time(45.0, 45.1) == 45.0  # arrived a step late: placed where it was issued
     assert command_time(50.0, 45.1) == 45.1  # stamped in the future: the agent's own time
