@@ -14,7 +14,9 @@ waits for (:meth:`AgentNode.readiness`):
    out (step 1);
 2. :meth:`~AgentDriver.finish` — once every live neighbour's M-value of the step and their plans
    of the previous step are in (or the caller's deadline passed): the NMPC, then plan, telemetry,
-   acks and finally ``cmd_vel`` out (the simulator starts the next step once it has every command).
+   acks and finally ``cmd_vel`` out (the simulator starts the next step once it has every command);
+   after that, in the time until the next clock, the road map of a person's new stop
+   (:meth:`AgentPlanner.prepare_guidance <stlfleet.planner.agent.AgentPlanner.prepare_guidance>`).
 
 :meth:`~AgentDriver.run_step` puts the phases together with bounded waits for a process on its own
 (Zenoh); an in-process fleet calls the phases of all its agents in turn and delivers in between,
@@ -368,6 +370,12 @@ class AgentDriver:
                     )
                 self._publish(msg)
             self._snapshot_ledger()
+            # the command is out: what the next step would otherwise build first (a person's
+            # new stop in the road map) is built now, in the time until the next clock
+            t0 = time.perf_counter()
+            if self.node.planner.prepare_guidance():
+                ms = 1e3 * (time.perf_counter() - t0)
+                log.debug("road map built between steps in %.1f ms", ms)
         self.steps_done += 1
         self._between_steps = True
 

@@ -133,6 +133,8 @@ class AgentPlanner:
         self._last: tuple[float, NmpcSolution] | None = None  # (t of solve, solution)
         self._person_discs: dict[str, Disc] = {}
         self._map: tuple[tuple[Disc, ...], RoadMap] | None = None  # (person discs, their map)
+        self._pending: tuple[Disc, ...] | None = None  # person discs whose map is not built yet
+        self._queries: tuple[tuple[tuple[float, float], tuple[float, float], float], ...] = ()
 
     # -- priority --------------------------------------------------------------------------
     def m_value(self, t: float, x: np.ndarray) -> tuple[float, dict[str, float]]:
@@ -359,7 +361,41 @@ class AgentPlanner:
     def roadmap(self, persons: Mapping[str, PersonPrediction]) -> RoadMap:
         """The road map of the static obstacles and every standing person (a walking person is
         a moving obstacle, avoided through the prediction instead). A standing person's disc only
-        moves when they do by more than 5 cm, so motion-capture noise does not rebuild it."""
+        moves when they do by more than 5 cm, so motion-capture noise does not rebuild it.
+
+        When the standing persons change, this call still returns the map of the persons as
+        they were, and the new map is built by :meth:`prepare_guidance` between steps, or else
+        by the next call: a person's new stop reaches the guidance one call later, whoever
+        builds it, so results do not depend on when the shell has time. (Safety does not wait:
+        the person's hard CBF and the safety filter use the prediction of every step.)"""
+        people = self._standing_people(persons)
+        if self._map is None or self._pending == people:
+            self._build_map(people)
+        elif self._map[0] != people:
+            self._pending = people
+        else:
+            self._pending = None
+        assert self._map is not None
+        return self._map[1]
+
+    def prepare_guidance(self) -> bool:
+        """Between steps, after the command is out: build the road map that the last
+        :meth:`roadmap` call left for later, and the distance fields of the goals the last
+        guidance asked it for, so that the next step does not pay for them. True if it built."""
+        if self._pending is None:
+            return False
+        rm = self._build_map(self._pending)
+        for p, centre, radius in self._queries:
+            rm.waypoint(p, centre, radius)
+        return True
+
+    def _build_map(self, people: tuple[Disc, ...]) -> RoadMap:
+        rm = roadmap_for(self.arena_inner, self.obstacles + people, base=self.obstacles)
+        self._map, self._pending = (people, rm), None
+        return rm
+
+    def _standing_people(self, persons: Mapping[str, PersonPrediction]) -> tuple[Disc, ...]:
+        """The road-map discs of the standing persons, each moved only past 5 cm."""
         for body, pp in persons.items():
             if not pp.standing:
                 self._person_discs.pop(body, None)
@@ -379,11 +415,7 @@ class AgentPlanner:
                     self._person_discs[body] = Disc((float(c[0]), float(c[1])), radius, body)
         for body in [b for b in self._person_discs if b not in persons]:
             del self._person_discs[body]
-        people = tuple(self._person_discs[b] for b in sorted(self._person_discs))
-        if self._map is None or self._map[0] != people:  # else the same map as last step
-            rm = roadmap_for(self.arena_inner, self.obstacles + people, base=self.obstacles)
-            self._map = (people, rm)
-        return self._map[1]
+        return tuple(self._person_discs[b] for b in sorted(self._person_discs))
 
     def _guide(
         self,
@@ -417,6 +449,8 @@ class AgentPlanner:
             wp = seen[key]
             if wp is not None and not wp.direct:
                 out[k] = wp
+        here = (float(p[0]), float(p[1]))
+        self._queries = tuple((here, c, r) for (c, r), wp in seen.items() if wp and not wp.direct)
         return out
 
     @staticmethod

@@ -312,3 +312,56 @@ def test_a_neighbour_out_of_reach_all_horizon_gets_no_tunnel_unless_its_disc_gro
     assert len(ap._tunnel_slots(p, t, times, [near])) == 2
     grown = PredictedPath.reachable("agent2", 1.0, (1.6, 1.0), 0.5)  # may be anywhere nearer
     assert len(ap._tunnel_slots(p, t, times, [grown])) == 2
+
+
+def _standing(x: float, y: float):
+    from stlfleet.planner.prediction import PersonPrediction
+
+    path = PredictedPath("human", 0.0, DT, np.array([[x, y]]))
+    return {"human": PersonPrediction(path, (0.0, 0.0), 0.0, 0.0, standing=True)}
+
+
+PERSON = Task("G", Predicate("avoid", (0.0, 0.0), 0.35, body="human"), 0.0, 100.0, hard=True)
+
+
+def _person_discs(rm):
+    return [d.centre for d in rm.discs if d.name == "human"]
+
+
+def test_a_persons_new_stop_reaches_the_road_map_one_call_later_whoever_builds_it():
+    first, second = _standing(2.0, 3.0), _standing(2.0, 1.0)
+    built_between, built_next = planner(hard=(POLE, PERSON)), planner(hard=(POLE, PERSON))
+    for ap in (built_between, built_next):
+        assert _person_discs(ap.roadmap(first)) == [(2.0, 3.0)]  # no map yet: built at once
+        assert not ap.prepare_guidance()  # nothing left for later
+        # the person stops elsewhere: this call keeps the map of where they stood
+        assert _person_discs(ap.roadmap(second)) == [(2.0, 3.0)]
+    assert built_between.prepare_guidance()  # between steps
+    assert not built_between.prepare_guidance()
+    # the next call has the new stop, built between steps or by that call
+    for ap in (built_between, built_next):
+        assert _person_discs(ap.roadmap(second)) == [(2.0, 1.0)]
+        assert not ap.prepare_guidance()
+    assert built_between.roadmap(second) is built_next.roadmap(second)  # the same cached map
+
+
+def test_preparing_guidance_builds_the_goal_fields_the_last_step_asked_for():
+    from stlfleet.planner.guidance import Disc
+
+    goal = Task("F", Predicate("reach", (1.2, 2.2), 0.2), 5.0, 10.0, uid="goal")
+    config = NmpcConfig(horizon=N, dt=DT, n_hard=4, n_soft=2)
+    ap = AgentPlanner(
+        1,
+        SingleIntegrator(),
+        TaskSets((POLE, PERSON), (goal,)),
+        ARENA,
+        nmpc=config,
+        obstacles=(Disc(POLE.predicate.center, POLE.predicate.radius, "pole"),),
+    )
+    p, tasks = np.array([1.2, 0.3]), [goal]
+    assert ap._guide(tasks, p, 0.0, _standing(3.0, 4.0))  # a waypoint: the pole hides the goal
+    ap._guide(tasks, p, 0.1, _standing(2.5, 1.0))  # the person stops somewhere new
+    assert ap.prepare_guidance()
+    rm = ap.roadmap(_standing(2.5, 1.0))
+    assert _person_discs(rm) == [(2.5, 1.0)]
+    assert len(rm._goals) == 1  # the goal's distance field is there before the next step asks
