@@ -87,6 +87,25 @@ def test_one_step_publishes_on_the_agents_keys_and_drops_bad_input(scenario) -> 
     assert driver.drops.total == 4
 
 
+def test_the_road_map_is_prepared_after_the_command_is_out(scenario, monkeypatch) -> None:
+    sim = MemoryBus()
+    out = listen(sim)
+    driver = AgentDriver(scenario, 2, sim.peer(), KEYS)
+    driver.start()
+    sent_before: list[bool] = []
+
+    def prepare() -> bool:  # what was on the bus when the driver asked for it
+        sent_before.append(any(k == KEYS.cmd_vel(2) for k, _p in out.drain()))
+        return False
+
+    monkeypatch.setattr(driver.node.planner, "prepare_guidance", prepare)
+    for k in range(2):
+        clock = sim_step(sim, k)
+        driver.pump()
+        driver.run_step(driver.next_clock() or clock)
+    assert sent_before == [True, True]  # once per step, each time after cmd_vel
+
+
 def test_events_go_out_on_the_bus_and_to_the_sink(scenario) -> None:
     sim = MemoryBus()
     out = listen(sim)
