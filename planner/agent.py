@@ -450,7 +450,7 @@ class AgentPlanner:
             if wp is not None and not wp.direct:
                 out[k] = wp
         here = (float(p[0]), float(p[1]))
-        self._queries = tuple((here, c, r) for (c, r), wp in seen.items() if wp and not wp.direct)
+        self._queries = tuple((here, c, r) for c, r in seen)  # a direct one may not be, next map
         return out
 
     @staticmethod
