@@ -34,6 +34,19 @@ def fleet_processes(launcher_pid: int) -> list[int]:
     return out
 
 
+def _described(pids: list[int]) -> list[str]:
+    """Each process's id, state and command line, to tell which kind did not stop."""
+    out = []
+    for pid in pids:
+        try:
+            cmd = (Path("/proc") / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ")
+            state = (Path("/proc") / str(pid) / "status").read_text().split("State:")[1]
+            out.append(f"{pid} ({state.split()[0]}): {cmd.decode(errors='replace')[:200]}")
+        except (OSError, IndexError):
+            out.append(f"{pid} (gone)")
+    return out
+
+
 def test_a_killed_run_leaves_a_valid_prefix_that_report_reads(tmp_path: Path) -> None:
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "stlfleet", "run", str(VINEYARD), "--out", str(out), "-q"]
@@ -62,7 +75,7 @@ def test_a_killed_run_leaves_a_valid_prefix_that_report_reads(tmp_path: Path) ->
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert not left, f"processes outlived the killed launcher: {left}"
+    assert not left, f"processes outlived the killed launcher by 10 s: {_described(left)}"
     # every stream is whole lines, read strictly
     events = read_events(out / "events.jsonl")
     telemetry = read_telemetry(out / "telemetry.jsonl")
