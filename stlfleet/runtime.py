@@ -2,7 +2,8 @@
 
 :func:`stop_on_signals` is the one way a process turns SIGINT/SIGTERM (and SIGHUP, as a closed
 terminal or ``systemctl`` sends it) into a clean stop: inside the ``with`` block each signal sets a
-:class:`threading.Event` that the process's loop watches, so the loop ends at its next check,
+:class:`threading.Event` that the process's loop watches (from a watcher thread, a moment after
+the signal: a handler that took a lock could deadlock), so the loop ends at its next check,
 commands its robots to zero and writes its artefacts, instead of dying wherever the signal hit.
 
 :func:`stop_with_parent` covers the one signal no handler sees: a process that ``stlfleet run``
@@ -16,6 +17,7 @@ import contextlib
 import ctypes
 import logging
 import os
+import queue
 import signal
 import sys
 import threading
@@ -39,17 +41,32 @@ def stop_on_signals(
     if threading.current_thread() is not threading.main_thread():
         yield stop
         return
+    # A handler runs in the main thread between two of its bytecodes: possibly inside a lock
+    # that logging or Event.set holds, when a second signal arrives while the first is handled
+    # (a launcher's death brings more than one). Taking that lock again there deadlocks, so the
+    # handler only puts the signal in a SimpleQueue (reentrant by design), and a watcher thread
+    # logs it and sets ``stop``.
+    arrived: queue.SimpleQueue[int | None] = queue.SimpleQueue()
+
+    def watch() -> None:
+        while (signum := arrived.get()) is not None:
+            if not stop.is_set():
+                log.info("%s: %s received, stopping", name, signal.Signals(signum).name)
+            stop.set()
 
     def handler(signum: int, _frame: object) -> None:
-        log.info("%s: %s received, stopping", name, signal.Signals(signum).name)
-        stop.set()
+        arrived.put(signum)
 
+    watcher = threading.Thread(target=watch, name=f"{name}-signals", daemon=True)
+    watcher.start()
     previous = {s: signal.signal(s, handler) for s in signals}
     try:
         yield stop
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+        arrived.put(None)
+        watcher.join(timeout=5.0)
 
 
 PARENT_ENV = "STLFLEET_PARENT_PID"
