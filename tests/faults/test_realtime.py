@@ -63,7 +63,10 @@ def test_an_overrun_is_counted_and_the_loop_does_not_drift(tmp_path: Path) -> No
     assert max(r["deadline_misses"] for r in rows) == misses["2"]
     steps = [r["step"] for r in rows]
     gaps = [b - a for a, b in itertools.pairwise(steps) if b - a > 1]
-    assert gaps and max(gaps) >= 6, steps  # it skipped to the current step, no backlog
+    # it skipped to the current step, with no backlog: at most one step in between, whose clock
+    # came in while the later ones were still on their way (the pause stopped its network
+    # threads too)
+    assert gaps and len(gaps) <= 2 and sum(g - 1 for g in gaps) >= 6, steps
     assert steps[-1] >= STEPS - 2  # and ended with the fleet: no drift
     # the fleet clock kept to the wall clock through the pause (the launcher sees it late by
     # its polling period at most)
