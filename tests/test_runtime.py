@@ -8,8 +8,10 @@ import textwrap
 
 CHILD = textwrap.dedent(
     """
-    import os, signal, threading
+    import logging, os, signal, threading
     from stlfleet.runtime import stop_on_signals
+
+    logging.basicConfig(level=logging.INFO)
 
     stop = threading.Event()
     with stop_on_signals(stop, name="child"):
@@ -27,4 +29,5 @@ def test_signals_that_arrive_inside_the_events_lock_still_stop_the_process() -> 
     r = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, timeout=20)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip() == "stopped"
-    assert r.stderr.count("received, stopping") <= 1  # logged once, however many came
+    assert r.stderr.count("SIGTERM received, stopping") == 1  # logged once, however many came
+    assert "SIGHUP" not in r.stderr
