@@ -437,6 +437,7 @@ class AgentPlanner:
             and (task.b >= t or task.b >= last)
         ]
         if not wanted:
+            self._queries = ()  # nothing for prepare_guidance to build fields for
             return {}
         rm = self.roadmap(persons)
         out: dict[int, Waypoint] = {}
