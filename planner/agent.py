@@ -149,14 +149,21 @@ class AgentPlanner:
     ) -> np.ndarray:
         """h_k(p) now of each task (Predicate.h, all at once); 1e3 for a body not known."""
         n = len(tasks)
-        centres, radius, sign = np.empty((n, 2)), np.empty(n), np.empty(n)
-        known = np.ones(n, dtype=bool)
-        for k, task in enumerate(tasks):
-            pred = task.predicate
-            c = self._centre_now(pred, bodies, t)
-            if c is None:
-                known[k], c = False, p
-            centres[k], radius[k], sign[k] = c, pred.radius, pred.sign
+        if n == 0:
+            return np.empty(0)
+        preds = [task.predicate for task in tasks]
+        centres = np.array(
+            [
+                pred.center
+                if pred.body is None
+                else (c if (c := self._centre_now(pred, bodies, t)) is not None else p)
+                for pred in preds
+            ],
+            dtype=float,
+        )
+        radius = np.array([pred.radius for pred in preds])
+        sign = np.array([pred.sign for pred in preds], dtype=float)
+        known = np.array([pred.body is None or pred.body in bodies for pred in preds])
         d = np.linalg.norm(p - centres, axis=-1)  # ‖p − c‖ as Predicate.h takes it
         return np.where(known, sign * (radius - d), 1e3)
 
@@ -186,8 +193,9 @@ class AgentPlanner:
         avoid task tracking a walking person has its γ raised by the predictor's radius growth
         (b = ‖p − c‖ − r − γ, so a larger γ is a larger safe radius)."""
         slots = []
+        engaged = gammas.max(axis=1, initial=INACTIVE) > INACTIVE if len(tasks) else ()
         for k, (task, g) in enumerate(zip(tasks, gammas, strict=True)):
-            if g.max() <= INACTIVE:
+            if not engaged[k]:
                 continue
             pred = task.predicate
             radius = pred.radius
@@ -553,14 +561,17 @@ class AgentPlanner:
         hard task, and ‖p − p_j‖ − d_safe − γ∞ against every other robot as mocap sees it — and
         what it is."""
         worst, what = float("inf"), ""
-        for task, h, g in zip(hard_tasks, h_hard, g_now, strict=True):
-            # a recovery ramp (γ < 0) keeps b ≥ 0 inside the set: the predicate itself counts too
-            b = min(h - g, h)
-            if g > INACTIVE and h < 1e3 and b < worst:
-                worst, what = (
-                    float(b),
-                    f"{task.label or task.uid}: h = {h:+.4f} m, b = {h - g:+.4f}",
-                )
+        # a recovery ramp (γ < 0) keeps b ≥ 0 inside the set: the predicate itself counts too
+        b_all = np.where(
+            (g_now > INACTIVE) & (h_hard < 1e3), np.minimum(h_hard - g_now, h_hard), np.inf
+        )
+        if b_all.size and b_all.min() < worst:
+            k = int(np.argmin(b_all))  # the first of equal ones, as a scan keeps it
+            task, h, g = hard_tasks[k], h_hard[k], g_now[k]
+            worst, what = (
+                float(b_all[k]),
+                f"{task.label or task.uid}: h = {h:+.4f} m, b = {h - g:+.4f}",
+            )
         g_inf = self.cbf.gamma_inf_avoid
         for r in robots:
             d = float(np.hypot(p[0] - r.position[0], p[1] - r.position[1]))
@@ -662,9 +673,9 @@ class AgentPlanner:
 
         cbf_now = {}
         for tasks, h, g in ((hard_tasks, h_hard, g_hard_all), (soft_tasks, h_soft, g_soft_all)):
-            for task, hk, gk in zip(tasks, h, g, strict=True):
-                if gk[0] > INACTIVE and hk < 1e3:
-                    cbf_now[task.uid or task.label] = float(hk - gk[0])
+            b_now = (h - g[:, 0]).tolist()
+            for k in np.flatnonzero((g[:, 0] > INACTIVE) & (h < 1e3)).tolist():
+                cbf_now[tasks[k].uid or tasks[k].label] = b_now[k]
         b_hard, worst = self._measured_hard(p, hard_tasks, h_hard, g_hard_all[:, 0], robots)
         goal = None
         cur = current_task(soft_tasks, t)

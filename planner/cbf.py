@@ -181,15 +181,14 @@ class CbfSchedule:
         where o_k = 0 (eq. 8) or the task is not engaged yet. ``h_now[k]`` is h_k(x(t_now)).
         Tasks are assumed to form one set (Φ_H or Φ_S) for the switch functions."""
         times = np.asarray(times, dtype=float)
-        n = len(tasks)
         if not tasks:
             return np.full((0, times.size), INACTIVE)
         last = max(t.b for t in tasks)
         live_keys = set()
         # each task's ramp (t0, γ0, t*, γ∞), engagement time and deadline; then every γ_k(t)
         # at once
-        ramp = np.empty((4, n))
-        engaged, deadline = np.empty(n), np.empty(n)
+        ramp: list[tuple[float, float, float, float]] = []
+        engaged: list[float] = []
         for k, task in enumerate(tasks):
             key = (task.uid or repr(task), task.a, task.b)
             live_keys.add(key)
@@ -201,17 +200,18 @@ class CbfSchedule:
                     self._anchors[key] = gamma
                 else:  # provisional ramp for stage times after engagement, from today's state
                     gamma = design_gamma(task, float(h_now[k]), e, self.params)
-            ramp[:, k] = (gamma.t0, gamma.gamma0, gamma.t_star, gamma.gamma_inf)
-            engaged[k], deadline[k] = e, task.b
-        for key in list(self._anchors):
-            if key not in live_keys:
-                del self._anchors[key]
-        t0, g0, t_star, g_inf = (r[:, None] for r in ramp)
+            ramp.append((gamma.t0, gamma.gamma0, gamma.t_star, gamma.gamma_inf))
+            engaged.append(e)
+        for key in [key for key in self._anchors if key not in live_keys]:
+            del self._anchors[key]
+        t0, g0, t_star, g_inf = np.array(ramp, dtype=float).T[:, :, None]
+        deadline = np.array([task.b for task in tasks], dtype=float)
+        engaged_at = np.array(engaged, dtype=float)
         flat = t_star <= t0  # Gamma.__call__: γ∞ throughout
         with np.errstate(divide="ignore", invalid="ignore"):
             frac = np.clip((times - t0) / (t_star - t0), 0.0, 1.0)
         values = np.where(flat, g_inf, g0 + (g_inf - g0) * frac)
-        active = switch_functions(deadline, times, last) & (times >= engaged[:, None] - 1e-9)
+        active = switch_functions(deadline, times, last) & (times >= engaged_at[:, None] - 1e-9)
         return np.where(active, values, INACTIVE)
 
     def anchored(self, task: Task) -> Gamma | None:

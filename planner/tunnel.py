@@ -40,7 +40,7 @@ class PredictedPath:
 
     def __post_init__(self) -> None:
         p = np.asarray(self.positions, dtype=float).reshape(-1, 2)
-        if p.shape[0] == 0 or not np.all(np.isfinite(p)):
+        if p.shape[0] == 0 or not np.isfinite(p).all():
             raise ValueError(f"predicted path of {self.body} needs ≥ 1 finite position")
         if not self.dt > 0:
             raise ValueError(f"predicted path of {self.body} needs dt > 0, not {self.dt}")

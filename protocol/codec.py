@@ -148,6 +148,8 @@ _Check = Callable[[Any], Any]
 
 
 def _check_float(value: Any) -> float:
+    if type(value) is float and math.isfinite(value):  # the common case, first
+        return value
     if isinstance(value, float):
         if not math.isfinite(value):
             raise _FieldError(NonFinite, f"non-finite float {value!r}")
@@ -175,6 +177,9 @@ def _check_bool(value: Any) -> bool:
     raise _FieldError(WrongType, f"expected bool, got {_tname(value)} {_short(value)}")
 
 
+_FLOAT_ONLY = frozenset({float})
+_STR_ONLY = frozenset({str})
+
 _SCALARS: dict[Any, _Check] = {
     float: _check_float,
     int: _check_int,
@@ -193,7 +198,7 @@ def _var_tuple(elem: _Check, elem_name: str) -> _Check:
         if (
             floats
             and isinstance(value, list | tuple)
-            and all(type(v) is float for v in value)
+            and set(map(type, value)) <= _FLOAT_ONLY
             and math.isfinite(sum(value))
         ):
             return tuple(value)
@@ -236,7 +241,19 @@ def _fixed_tuple(elems: tuple[_Check, ...]) -> _Check:
 
 
 def _mapping(key: _Check, val: _Check) -> _Check:
+    str_to_float = key is _check_str and val is _check_float
+
     def check(value: Any) -> dict[Any, Any]:
+        # a map of names to finite floats (an M-value's terms, a telemetry's CBF values): one
+        # pass over keys and values, as for a float array above
+        if (
+            str_to_float
+            and type(value) is dict
+            and set(map(type, value)) <= _STR_ONLY
+            and set(map(type, value.values())) <= _FLOAT_ONLY
+            and math.isfinite(sum(value.values()))
+        ):
+            return dict(value)
         if not isinstance(value, Mapping):
             raise _FieldError(WrongType, f"expected map, got {_tname(value)} {_short(value)}")
         out = {}
@@ -335,6 +352,28 @@ class _Spec:
     cls: type
     checks: dict[str, _Check]
     required: frozenset[str]
+    names: frozenset[str]
+    defaults: dict[str, Any]  # field → default value
+    factories: dict[str, Callable[[], Any]]  # field → default factory
+    direct: bool  # instances may be made by :meth:`make` without calling ``__init__``
+
+    def make(self, kwargs: dict[str, Any]) -> Any:
+        """``cls(**kwargs)`` for validated ``kwargs``. For a frozen dataclass whose generated
+        ``__init__`` only stores its fields (no ``__post_init__``, every field an init field,
+        no ``__slots__``), the instance is made directly with the same attributes: that
+        ``__init__`` stores each field through ``object.__setattr__``, a third of a small
+        message's decoding."""
+        if not self.direct:
+            return self.cls(**kwargs)
+        obj = object.__new__(self.cls)
+        attrs = obj.__dict__
+        if len(kwargs) < len(self.checks):
+            attrs.update(self.defaults)
+            for name, factory in self.factories.items():
+                if name not in kwargs:
+                    attrs[name] = factory()
+        attrs.update(kwargs)
+        return obj
 
 
 @functools.cache
@@ -342,11 +381,24 @@ def _spec(cls: type) -> _Spec:
     hints = typing.get_type_hints(cls)
     checks: dict[str, _Check] = {}
     required = set()
-    for f in dataclasses.fields(cls):
+    defaults: dict[str, Any] = {}
+    factories: dict[str, Callable[[], Any]] = {}
+    fields = dataclasses.fields(cls)
+    for f in fields:
         checks[f.name] = _build(hints[f.name])
-        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+        if f.default is not dataclasses.MISSING:
+            defaults[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            factories[f.name] = f.default_factory
+        else:
             required.add(f.name)
-    return _Spec(cls, checks, frozenset(required))
+    direct = (
+        not hasattr(cls, "__post_init__")
+        and not hasattr(cls, "__slots__")
+        and all(f.init for f in fields)
+        and cls.__dataclass_params__.init  # type: ignore[attr-defined]
+    )
+    return _Spec(cls, checks, frozenset(required), frozenset(checks), defaults, factories, direct)
 
 
 # Build every validator at import: a message type the codec cannot carry fails here, not on the
@@ -361,6 +413,16 @@ def _invalid_to_error(exc: _FieldError, type_name: str, field: str) -> DecodeErr
 
 
 def _validate_body(spec: _Spec, type_name: str, body: Mapping[Any, Any]) -> dict[str, Any]:
+    keys = body.keys()
+    if keys <= spec.names and spec.required <= keys:  # no unknown and no missing field
+        kwargs: dict[str, Any] = {}
+        try:
+            for name, check in spec.checks.items():
+                if name in body:
+                    kwargs[name] = check(body[name])
+        except _FieldError as exc:
+            raise _invalid_to_error(exc, type_name, name) from None
+        return kwargs
     for name in body:
         if name not in spec.checks:
             raise UnknownField(
@@ -373,14 +435,7 @@ def _validate_body(spec: _Spec, type_name: str, body: Mapping[Any, Any]) -> dict
             raise MissingField(
                 f"{type_name}.{name}: missing required field", type_name=type_name, field=name
             )
-    kwargs: dict[str, Any] = {}
-    for name, check in spec.checks.items():
-        if name in body:
-            try:
-                kwargs[name] = check(body[name])
-            except _FieldError as exc:
-                raise _invalid_to_error(exc, type_name, name) from None
-    return kwargs
+    raise AssertionError("unreachable: a field is unknown or missing")  # pragma: no cover
 
 
 # --------------------------------------------------------------------------------------------
@@ -412,6 +467,9 @@ def encode(msg: Any) -> bytes:
     return data
 
 
+_ENVELOPE_KEYS = frozenset({"v", "type", "body"})
+
+
 def _pairs_to_dict(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
     out = dict(pairs)
     if len(out) != len(pairs):
@@ -419,6 +477,7 @@ def _pairs_to_dict(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
     return out
 
 
+@functools.lru_cache(maxsize=256)
 def _expected_names(expected: type | tuple[type, ...] | None) -> frozenset[str] | None:
     if expected is None:
         return None
@@ -469,7 +528,7 @@ def decode(data: bytes, expected: type | tuple[type, ...] | None = None) -> Any:
 
     if not isinstance(envelope, dict):
         raise Malformed(f"envelope must be a map, got {_tname(envelope)}")
-    if envelope.keys() != {"v", "type", "body"}:
+    if envelope.keys() != _ENVELOPE_KEYS:
         keys = sorted(_short(k) for k in envelope)
         raise Malformed(f"envelope keys must be v, type, body; got {', '.join(keys) or 'none'}")
     version = envelope["v"]
@@ -491,7 +550,7 @@ def decode(data: bytes, expected: type | tuple[type, ...] | None = None) -> Any:
     spec = _SPECS[type_name]
     kwargs = _validate_body(spec, type_name, body)
     try:
-        return spec.cls(**kwargs)
+        return spec.make(kwargs)
     except Exception as exc:  # a future __post_init__ check; keep the "only DecodeError" promise
         raise Malformed(f"{type_name}: {exc}", type_name=type_name) from None
 

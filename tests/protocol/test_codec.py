@@ -127,6 +127,7 @@ def body_of(msg: Any) -> dict[str, Any]:
 
 
 POSE = Pose(body="agent1", t=1.5, x=0.5, y=2.3, theta=0.0, frame=7)
+MVALUE = MValue(agent=1, step=2, t=0.2, m=3.0, x=0.5, y=0.5, terms={"m11": 3.0})
 RAW = RawPose(body="human", t=0.0, position=(3.5, 4.4, 1.7), quaternion=(1.0, 0.0, 0.0, 0.0))
 PLAN = Plan(agent=2, step=10, t0=1.0, dt=0.1, xs=(0.0, 0.1, 0.2), ys=(1.0, 1.1, 1.2))
 TELEMETRY = Telemetry(
@@ -192,6 +193,36 @@ def test_fields_with_defaults_may_be_omitted() -> None:
         agent=1, command_id="c", accepted=False
     )
     assert decode(raw("HumanCommand", {"command_id": "c", "t": 0.0, "text": "x"})).human is None
+
+
+def test_decoded_messages_are_whole_instances_with_their_own_defaults() -> None:
+    """Messages are made without their generated ``__init__``: they must still equal, hash and
+    print like constructed ones, and a default factory gives each message its own value."""
+    body = body_of(MVALUE)
+    del body["terms"]
+    a, b = decode(raw("MValue", body)), decode(raw("MValue", body))
+    assert a == b == dataclasses.replace(MVALUE, terms={})
+    assert a.terms == {} and a.terms is not b.terms
+    assert repr(decode(encode(POSE))) == repr(POSE)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.m = 2.0  # type: ignore[misc]
+
+
+def test_a_class_that_checks_itself_is_still_built_through_init() -> None:
+    @dataclasses.dataclass(frozen=True)
+    class Checked:
+        n: int
+
+        def __post_init__(self) -> None:
+            if self.n < 0:
+                raise ValueError("negative")
+
+    spec = codec._spec(Checked)
+    assert not spec.direct
+    assert spec.make({"n": 1}) == Checked(1)
+    with pytest.raises(ValueError, match="negative"):
+        spec.make({"n": -1})
+    assert all(codec._spec(cls).direct for cls in MESSAGE_TYPES.values())
 
 
 def test_optional_tuple_accepts_none_and_pair() -> None:
