@@ -20,8 +20,9 @@ waits for (:meth:`AgentNode.readiness`):
 
 :meth:`~AgentDriver.run_step` puts the phases together with bounded waits for a process on its own
 (Zenoh); an in-process fleet calls the phases of all its agents in turn and delivers in between,
-so nothing waits. Telemetry carries ``exchange_ms`` (step start → NMPC start) and ``step_ms``
-(step start → command out), counting only this agent's own waits and work.
+so nothing waits. Telemetry carries ``exchange_ms`` (step start → NMPC start; ``pose_ms`` of it
+until step 1 began), what the exchange still missed at its deadline, and ``step_ms`` (step start
+→ command out), counting only this agent's own waits and work.
 
 Presence is the liveliness token ``<fleet>/alive/agent/<id>``; neighbours appear and disappear
 with theirs. Every agent serves its memory of the fleet's accepted human commands
@@ -131,6 +132,7 @@ class AgentDriver:
         self._tasks_of: object = None
         self._tasks_sent: tuple[TaskRecord, ...] | None = None
         self._spent = 0.0  # s of this agent's own waiting and work in the current step
+        self._pose_ms = 0.0  # of that, ms until step 1 began (the wait for the own pose)
         self.deadline_misses = 0
         """Real time: steps whose command went out more than Δt after they began, plus clock
         steps skipped (each in telemetry as the running count)."""
@@ -313,6 +315,7 @@ class AgentDriver:
                 self.deadline_misses += clock.step - last.step - 1
         self.current, self.t = clock, clock.t
         self._spent = 0.0
+        self._pose_ms = 0.0
         self._between_steps = False
         for j in sorted(self._held_losses):  # a new step: they did not leave for the end
             self.node.set_live(j, False, self.t)
@@ -328,6 +331,7 @@ class AgentDriver:
     def begin(self) -> None:
         """Step 1 of Fig. 2: compute and publish M_i, bids and acks of the current step."""
         assert self.current is not None, "no step started"
+        self._pose_ms = self._elapsed_ms()  # the wait for the own pose, if there was one
         with self._timed():
             out = self.node.begin_step(self.current.step, self.current.t)
             self._flush_events()
@@ -365,6 +369,9 @@ class AgentDriver:
                         msg,
                         step_ms=step_ms,
                         exchange_ms=exchange_ms,
+                        pose_ms=self._pose_ms,
+                        late_mvalues=len(missing.mvalues_missing),
+                        late_plans=len(missing.plans_missing),
                         deadline_misses=self.deadline_misses,
                         lead_ms=1e3 * lead,
                     )

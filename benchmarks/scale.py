@@ -6,7 +6,10 @@ fleet of processes over Zenoh on loopback in real time (``stlfleet run --realtim
 simulator ticks the clock every Δt whether the agents are done or not). Every agent's
 ``telemetry.jsonl`` row gives its ``solve_ms`` (the NMPC), ``step_ms`` (its own time from the
 clock to ``cmd_vel``) and ``exchange_ms`` (clock to the NMPC start: pose wait and the two-step
-M-value/plan exchange). A fleet step *misses its deadline* when an agent that had already
+M-value/plan exchange), ``pose_ms`` (the pose wait alone: the motion-capture path through the
+gateway) and whether the exchange was complete by its deadline (``late_mvalues``,
+``late_plans``); ``exchange_late_rate`` is the fraction of agent steps that planned with an
+M-value or a plan still missing. A fleet step *misses its deadline* when an agent that had already
 joined produced no command for it (it was still busy with an earlier step, so it skipped this
 one) or took longer than Δt; ``deadline_miss_rate`` is the missed fraction of the fleet steps
 after every agent's first step, ``steady_deadline_miss_rate`` the same after ``--warmup`` s of
@@ -136,6 +139,12 @@ def run_distributed(
         "solve_ms": percentiles(col("solve_ms")),
         "step_ms": percentiles(col("step_ms")),
         "exchange_ms": percentiles(col("exchange_ms")),
+        "pose_ms": percentiles(col("pose_ms")),
+        "exchange_late_rate": (
+            sum(r["late_mvalues"] > 0 or r["late_plans"] > 0 for r in rows) / len(rows)
+            if rows
+            else 0.0
+        ),
         "fleet_steps": counted,
         "deadline_misses": missed,
         "deadline_miss_rate": missed / counted if counted else 1.0,
@@ -221,6 +230,8 @@ def table(entries: list[dict[str, Any]]) -> Table:
         "solve p50/p99",
         "step p50/p99",
         "exchange p99",
+        "pose wait p99",
+        "exchange late",
         "fleet steps",
         "missed",
         "missed after warm-up",
@@ -237,6 +248,8 @@ def table(entries: list[dict[str, Any]]) -> Table:
             f"{e['solve_ms']['p50']:.2f}/{e['solve_ms']['p99']:.2f}",
             f"{e['step_ms']['p50']:.2f}/{e['step_ms']['p99']:.2f}",
             f"{e['exchange_ms']['p99']:.2f}",
+            f"{e['pose_ms']['p99']:.2f}",
+            f"{100 * e['exchange_late_rate']:.1f} %",
             str(e["fleet_steps"]),
             f"{e['deadline_misses']} ({100 * e['deadline_miss_rate']:.1f} %)",
             f"{e['steady_deadline_misses']} ({100 * e['steady_deadline_miss_rate']:.1f} %)",

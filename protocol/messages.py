@@ -188,6 +188,11 @@ class Telemetry:
     empty otherwise. ``yielding`` names the agent this one makes way for in a deadlock (0: none).
     ``deadline_misses`` counts, in real time, the agent's steps so far whose command went out
     later than Δt after the step began, plus the clock steps it skipped (0 in lockstep).
+    ``exchange_ms`` is the time from the step's start (its clock taken in) to the NMPC start, of
+    which ``pose_ms`` went to waiting for the agent's own pose (the motion-capture path) and the
+    rest to step 1 and the two-step exchange; ``late_mvalues`` and ``late_plans`` count the
+    neighbours whose M-value of this step, or plan of the previous one, was still missing when
+    the exchange deadline passed (an agent without its M-value was ranked above this one).
     ``lead_ms`` is how long after the step's time the agent expected its command to act (it
     planned from its state predicted to then, ``planner.latency``; 0 in lockstep), and
     ``track_err`` (m) how far the measured position of this step was from where the agent's
@@ -209,6 +214,9 @@ class Telemetry:
     b_hard: float = 0.0
     step_ms: float = 0.0
     exchange_ms: float = 0.0
+    pose_ms: float = 0.0
+    late_mvalues: int = 0
+    late_plans: int = 0
     violation: str = ""
     safety: str = ""
     yielding: int = 0

@@ -289,3 +289,36 @@ def test_an_agent_on_its_own_thread_wakes_when_the_last_m_value_is_in(scenario) 
     # (0.25 s) or at the 5 s timeout; woken by the last one, the exchange takes the ~60 ms the
     # neighbours take to send theirs
     assert max(m.exchange_ms for m in telemetry) < 200.0
+
+
+def test_telemetry_splits_the_exchange_and_counts_what_it_missed(scenario) -> None:
+    """The clock comes before the agent's own pose (as it can through the gateway) and one of
+    its two neighbours never sends its M-value: the step's telemetry says how long the pose
+    took, that the exchange waited out its deadline, and for how many M-values."""
+    sim = MemoryBus()
+    out = listen(sim)
+    timing = AgentTiming(pose_wait=2.0, exchange_wait=0.3)
+    driver = AgentDriver(scenario, 1, sim.peer(), KEYS, timing=timing)
+    driver.start()
+    others = sim.peer()
+    for j in (2, 3):
+        others.declare_token(KEYS.alive_agent(j))
+    stop = threading.Event()
+    thread = threading.Thread(target=driver.run, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        sim.publish(KEYS.clock(), Clock(0.0, 0, 0.1))
+        time.sleep(0.1)
+        sim_step(sim, 0)  # the poses, and the same clock again
+        others.publish(KEYS.mvalue(2), MValue(2, 0, 0.0, 1.0, 0.5, 0.9))
+        deadline = time.monotonic() + 60
+        while driver.steps_done < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert driver.steps_done == 1
+    finally:
+        stop.set()
+        thread.join(10)
+    (tel,) = [m for m in (decode(p) for _k, p in out.drain()) if isinstance(m, Telemetry)]
+    assert tel.late_mvalues == 1 and tel.late_plans == 0
+    assert 90.0 <= tel.pose_ms < tel.exchange_ms
+    assert tel.exchange_ms - tel.pose_ms >= 290.0  # the exchange waited its 0.3 s out
