@@ -1,12 +1,14 @@
 """``summary.json``: what a finished run scored, per agent and for the whole run.
 
 Per agent: tasks met of the total, the closest approaches to a pole, another agent and the human
-(centre to centre), the smallest hard CBF value of its telemetry, NMPC solve-time, step-time and
-iteration percentiles, NMPC failures and the fallbacks that answered them, and the steps that
-broke a hard CBF, needed a hard slack, had their command filtered or replaced by a brake, or
-yielded in a deadlock, (``deadline_misses``) its real-time steps that overran Δt or were
-skipped, and (``track_err_mm``) how far its measured positions were from where its own previous
-plan put them (telemetry ``track_err``). For the run: the scenario, the mission time reached,
+(centre to centre), the smallest hard CBF value of its telemetry, NMPC solve-time, step-time,
+exchange-time (clock to NMPC start) and iteration percentiles, the steps planned with a
+neighbour's M-value or plan missing at the exchange deadline (``late_exchanges``), NMPC
+failures and the fallbacks that answered them, and the steps that broke a hard CBF, needed a
+hard slack, had their command filtered or replaced by a brake, or yielded in a deadlock,
+(``deadline_misses``) its real-time steps that overran Δt or were skipped, and
+(``track_err_mm``) how far its measured positions were from where its own previous plan put
+them (telemetry ``track_err``). For the run: the scenario, the mission time reached,
 the total of hard violations and ``pass``; a centrally planned run (``simulate --planner
 centralized``) adds ``centralized: {solve_ms: {p50, p90, p99, max}}``, the joint P3 solve per step.
 
@@ -88,6 +90,11 @@ class AgentSummary:
     min_hard_cbf: float = math.nan
     solve_ms: Percentiles = field(default_factory=Percentiles)
     step_ms: Percentiles = field(default_factory=Percentiles)
+    exchange_ms: Percentiles = field(default_factory=Percentiles)
+    """From the step's clock to the NMPC start (the own pose and the two-step exchange)."""
+    late_exchanges: int | None = None
+    """Steps planned with a neighbour's M-value or plan still missing at the exchange deadline
+    (None: read from a summary written before it existed)."""
     iterations: Percentiles = field(default_factory=Percentiles)
     solver_failures: int = 0
     fallbacks: int = 0
@@ -119,6 +126,8 @@ class AgentSummary:
             "min_hard_cbf": self.min_hard_cbf,
             "solve_ms": self.solve_ms.to_json(),
             "step_ms": self.step_ms.to_json(),
+            "exchange_ms": self.exchange_ms.to_json(),
+            **({} if self.late_exchanges is None else {"late_exchanges": self.late_exchanges}),
             "iterations": self.iterations.to_json(),
             "solver_failures": self.solver_failures,
             "fallbacks": self.fallbacks,
@@ -151,6 +160,10 @@ class AgentSummary:
                 json_field(a, "solve_ms", where, name), where, f"{name}.solve_ms"
             ),
             step_ms=Percentiles.from_json(a.get("step_ms", {}), where, f"{name}.step_ms"),
+            exchange_ms=Percentiles.from_json(
+                a.get("exchange_ms", {}), where, f"{name}.exchange_ms"
+            ),
+            late_exchanges=count("late_exchanges", None),
             iterations=Percentiles.from_json(a.get("iterations", {}), where, f"{name}.iterations"),
             solver_failures=count("solver_failures", 0) or 0,
             fallbacks=count("fallbacks", None, required=True),

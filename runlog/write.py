@@ -83,6 +83,8 @@ class RunRecorder:
         self.times: list[float] = []
         self.solve_ms: dict[int, list[float]] = defaultdict(list)
         self.step_ms: dict[int, list[float]] = defaultdict(list)
+        self.exchange_ms: dict[int, list[float]] = defaultdict(list)
+        self.late_exchanges: dict[int, int] = defaultdict(int)
         self.track_err_mm: dict[int, list[float]] = defaultdict(list)
         self.iterations: dict[int, list[int]] = defaultdict(list)
         self.failures: dict[int, int] = defaultdict(int)
@@ -123,6 +125,9 @@ class RunRecorder:
         self.deadline_misses[msg.agent] = max(self.deadline_misses[msg.agent], msg.deadline_misses)
         if msg.status != "halted":
             self.track_err_mm[msg.agent].append(1e3 * msg.track_err)
+            self.exchange_ms[msg.agent].append(msg.exchange_ms)
+        if msg.late_mvalues or msg.late_plans:
+            self.late_exchanges[msg.agent] += 1
         # its fields are flat but for the cbf map of floats: no deep copy (dataclasses.asdict
         # copied every value, a third of this method's time for a fleet of 16)
         row = {f.name: getattr(msg, f.name) for f in fields(msg)}
@@ -269,6 +274,8 @@ class RunRecorder:
             min_hard_cbf=self.min_b_hard.get(aid, math.inf),
             solve_ms=Percentiles.of(percentiles(self.solve_ms.get(aid, []))),
             step_ms=Percentiles.of(percentiles(self.step_ms.get(aid, []))),
+            exchange_ms=Percentiles.of(percentiles(self.exchange_ms.get(aid, []))),
+            late_exchanges=self.late_exchanges.get(aid, 0),
             iterations=Percentiles.of(
                 percentiles([float(i) for i in self.iterations.get(aid, [])])
             ),

@@ -12,6 +12,7 @@ import pytest
 from stlfleet.planner.scenario import Scenario, load_scenario
 from stlfleet.protocol.events import Stopped, from_record, to_record
 from stlfleet.protocol.messages import Telemetry
+from stlfleet.runlog.summary import AgentSummary
 from stlfleet.runlog.write import RunRecorder
 from tests.protocol.test_events import SAMPLES
 
@@ -115,6 +116,25 @@ def test_a_hard_violation_is_counted_and_fails_the_run(scenario: Scenario, tmp_p
     ]
     assert [r["safety"] for r in bad] == ["", "brake"]
     assert sum(r["yielding"] == 2 for r in rows) == 2
+
+
+def test_the_exchange_of_each_agent_is_summed_up(scenario: Scenario, tmp_path: Path) -> None:
+    """exchange_ms percentiles, and the steps planned with an M-value or a plan missing; a
+    summary read back keeps both, and one written before them reads with the count unknown."""
+    special: dict[tuple[int, int], dict[str, object]] = {
+        (2, k): {"exchange_ms": 40.0 + k, "late_mvalues": 1 if k < 3 else 0} for k in range(STEPS)
+    }
+    special[(2, 7)] = {"exchange_ms": 47.0, "late_plans": 2}
+    summary = record(scenario, tmp_path, special)
+    a1, a2 = summary["agents"]["1"], summary["agents"]["2"]
+    assert (a1["late_exchanges"], a2["late_exchanges"]) == (0, 4)
+    assert a1["exchange_ms"]["max"] == 0.0
+    assert a2["exchange_ms"]["p50"] == pytest.approx(44.5)
+    assert a2["exchange_ms"]["max"] == pytest.approx(49.0)
+    back = AgentSummary.from_json(a2, "summary.json", "agents.2")
+    assert back.late_exchanges == 4 and back.exchange_ms.max == pytest.approx(49.0)
+    old = {k: v for k, v in a2.items() if k not in ("late_exchanges", "exchange_ms")}
+    assert AgentSummary.from_json(old, "summary.json", "agents.2").late_exchanges is None
 
 
 def test_events_are_written_as_their_records(scenario: Scenario, tmp_path: Path) -> None:
