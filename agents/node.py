@@ -772,11 +772,21 @@ class AgentNode:
     def readiness(self, step: int, t: float) -> Readiness:
         """What step ``step`` at time ``t`` still waits for: the own pose (before
         :meth:`begin_step`), every live neighbour's M-value of this step, the previous step's
-        plan of every neighbour that has sent plans, and the bids of pending allocations."""
+        plan of every neighbour that has sent plans, and the bids of pending allocations.
+
+        A neighbour sends its plan of a step before its M-value of the next, on the same link:
+        once its M-value of this step is in without its plan of the previous one, it did not
+        plan that step (it was busy and skipped it, in real time), and that plan is not waited
+        for; the newest plan it sent is used (``planner.tunnel``)."""
         nb = self.neighbours()
         mvalues = tuple(j for j in nb if j not in self.mvalues or self.mvalues[j].step < step)
         plans = tuple(
-            j for j in nb if step > 0 and j in self.plans and self.plans[j].step < step - 1
+            j
+            for j in nb
+            if step > 0
+            and j in self.plans
+            and self.plans[j].step < step - 1
+            and (j not in self.mvalues or self.mvalues[j].step < step)
         )
         bids = tuple(
             cid

@@ -361,7 +361,7 @@ class _Spec:
         """``cls(**kwargs)`` for validated ``kwargs``. For a frozen dataclass whose generated
         ``__init__`` only stores its fields (no ``__post_init__``, every field an init field,
         no ``__slots__``), the instance is made directly with the same attributes: that
-        ``__init__`` stores each field through ``object.__setattr__``, a third of a small
+        ``__init__`` stores each field through ``object.__setattr__``, about a fifth of a small
         message's decoding."""
         if not self.direct:
             return self.cls(**kwargs)

@@ -254,14 +254,12 @@ def test_a_neighbour_that_died_between_steps_is_lost_when_the_next_step_starts(s
     assert [e.neighbour for e in seen if isinstance(e, NeighbourLost)] == [2]
 
 
-def test_an_agent_on_its_own_thread_wakes_when_the_last_m_value_is_in(scenario) -> None:
-    """An agent running its clock loop on a thread of its own waits for its neighbours'
-    M-values by key: it wakes when the last one it needs is in, not at a re-check or when the
-    exchange wait (5 s here) runs out. The test plays the two neighbours (one process runs one
-    agent's NMPC at a time: the solver is not for concurrent threads)."""
+def agent_1_on_its_thread(scenario, timing: AgentTiming):
+    """Agent 1 running its clock loop on a thread, with neighbours 2 and 3 present (played by
+    ``others``): (sim bus, everything it sent, its driver, others, the stop event, its thread)."""
     sim = MemoryBus()
     out = listen(sim)
-    driver = AgentDriver(scenario, 1, sim.peer(), KEYS, timing=AgentTiming(exchange_wait=5.0))
+    driver = AgentDriver(scenario, 1, sim.peer(), KEYS, timing=timing)
     driver.start()
     others = sim.peer()
     for j in (2, 3):
@@ -269,6 +267,17 @@ def test_an_agent_on_its_own_thread_wakes_when_the_last_m_value_is_in(scenario) 
     stop = threading.Event()
     thread = threading.Thread(target=driver.run, args=(stop,), daemon=True)
     thread.start()
+    return sim, out, driver, others, stop, thread
+
+
+def test_an_agent_on_its_own_thread_wakes_when_the_last_m_value_is_in(scenario) -> None:
+    """An agent running its clock loop on a thread of its own waits for its neighbours'
+    M-values by key: it wakes when the last one it needs is in, not at a re-check or when the
+    exchange wait (5 s here) runs out. The test plays the two neighbours (one process runs one
+    agent's NMPC at a time: the solver is not for concurrent threads)."""
+    sim, out, driver, others, stop, thread = agent_1_on_its_thread(
+        scenario, AgentTiming(exchange_wait=5.0)
+    )
     try:
         for k in range(3):
             sim_step(sim, k)
@@ -295,17 +304,9 @@ def test_telemetry_splits_the_exchange_and_counts_what_it_missed(scenario) -> No
     """The clock comes before the agent's own pose (as it can through the gateway) and one of
     its two neighbours never sends its M-value: the step's telemetry says how long the pose
     took, that the exchange waited out its deadline, and for how many M-values."""
-    sim = MemoryBus()
-    out = listen(sim)
-    timing = AgentTiming(pose_wait=2.0, exchange_wait=0.3)
-    driver = AgentDriver(scenario, 1, sim.peer(), KEYS, timing=timing)
-    driver.start()
-    others = sim.peer()
-    for j in (2, 3):
-        others.declare_token(KEYS.alive_agent(j))
-    stop = threading.Event()
-    thread = threading.Thread(target=driver.run, args=(stop,), daemon=True)
-    thread.start()
+    sim, out, driver, others, stop, thread = agent_1_on_its_thread(
+        scenario, AgentTiming(pose_wait=2.0, exchange_wait=0.3)
+    )
     try:
         sim.publish(KEYS.clock(), Clock(0.0, 0, 0.1))
         time.sleep(0.1)

@@ -247,11 +247,21 @@ def test_readiness_waits_for_own_pose_m_values_and_previous_plans(scenario) -> N
     # step 5: agent 1 sent plans, its last one is two steps old; agent 3 never sent one
     xs = ys = tuple(1.0 for _ in range(31))
     node.receive(Plan(1, 3, 0.3, 0.1, xs, ys))
-    for j in (1, 3):
-        node.receive(MValue(j, 5, 0.5, 500.0, 0.5, 2.3))
+    node.receive(MValue(3, 5, 0.5, 500.0, 0.5, 2.3))
     assert node.readiness(5, 0.5).plans_missing == (1,)
-    node.receive(Plan(1, 4, 0.4, 0.1, xs, ys))
+    assert node.readiness(5, 0.5).mvalues_missing == (1,)
+    node.receive(Plan(1, 4, 0.4, 0.1, xs, ys))  # its plan of step 4, then its M-value of 5
+    node.receive(MValue(1, 5, 0.5, 500.0, 0.5, 2.3))
     assert node.readiness(5, 0.5).exchanged
+
+    # step 7: agent 1's M-value of step 7 came after its plan of step 5: it skipped step 6 (busy,
+    # in real time), so no plan of step 6 will come and none is waited for
+    for j in (1, 3):
+        node.receive(MValue(j, 7, 0.7, 500.0, 0.5, 2.3))
+    node.receive(Plan(1, 5, 0.5, 0.1, xs, ys))
+    assert node.readiness(7, 0.7).exchanged
+    # while its M-value of step 8 is not in, its plan of step 7 is still waited for
+    assert node.readiness(8, 0.8).plans_missing == (1,)
 
 
 def test_readiness_ignores_neighbours_that_left(scenario) -> None:
