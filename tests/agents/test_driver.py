@@ -323,3 +323,39 @@ def test_telemetry_splits_the_exchange_and_counts_what_it_missed(scenario) -> No
     assert tel.late_mvalues == 1 and tel.late_plans == 0
     assert 90.0 <= tel.pose_ms < tel.exchange_ms
     assert tel.exchange_ms - tel.pose_ms >= 290.0  # the exchange waited its 0.3 s out
+
+
+def test_a_neighbour_that_skipped_a_step_does_not_hold_the_exchange(scenario) -> None:
+    """Agent 2 skipped step 1 (busy, in real time): it sends no plan of step 1 and then its
+    M-value of step 2. Agent 1 wakes when that M-value is in and plans with agent 2's plan of
+    step 0, instead of sleeping until a re-check (0.25 s) or its 5 s exchange wait for a plan
+    that never comes."""
+    sim, out, driver, others, stop, thread = agent_1_on_its_thread(
+        scenario, AgentTiming(exchange_wait=5.0)
+    )
+
+    def plan(j: int, k: int) -> Plan:
+        x, y, _ = START[f"agent{j}"]
+        return Plan(j, k, 0.1 * k, 0.1, (x,) * 31, (y,) * 31)
+
+    try:
+        for k in range(3):
+            sim_step(sim, k)
+            time.sleep(0.03)
+            if k > 0:
+                others.publish(KEYS.plan(3), plan(3, k - 1))
+                if k == 1:
+                    others.publish(KEYS.plan(2), plan(2, 0))
+            for j in (2, 3):
+                others.publish(KEYS.mvalue(j), MValue(j, k, 0.1 * k, 1.0, 0.5, 0.9))
+            deadline = time.monotonic() + 60
+            while driver.steps_done <= k and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert driver.steps_done == k + 1
+    finally:
+        stop.set()
+        thread.join(10)
+    telemetry = [m for m in (decode(p) for _k, p in out.drain()) if isinstance(m, Telemetry)]
+    last = telemetry[-1]
+    assert last.step == 2 and (last.late_mvalues, last.late_plans) == (0, 0)
+    assert last.exchange_ms < 200.0
