@@ -16,7 +16,7 @@ import math
 import threading
 import types
 import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from typing import Any, TypeVar, overload
 
 import msgpack
@@ -180,6 +180,13 @@ def _check_bool(value: Any) -> bool:
 _FLOAT_ONLY = frozenset({float})
 _STR_ONLY = frozenset({str})
 
+
+def _finite_floats(values: Collection[Any]) -> bool:
+    """True if every value is a float and all are finite, in one pass over their types (the sum
+    of finite floats is finite unless it overflows; then the caller checks them one by one)."""
+    return set(map(type, values)) <= _FLOAT_ONLY and math.isfinite(sum(values))
+
+
 _SCALARS: dict[Any, _Check] = {
     float: _check_float,
     int: _check_int,
@@ -192,15 +199,9 @@ def _var_tuple(elem: _Check, elem_name: str) -> _Check:
     floats = elem is _check_float
 
     def check(value: Any) -> tuple[Any, ...]:
-        # an array of finite floats (a plan's xs and ys): one pass, not a call per item; the
-        # sum of finite floats is finite unless it overflows, and then the items are checked
-        # one by one as for any other array
-        if (
-            floats
-            and isinstance(value, list | tuple)
-            and set(map(type, value)) <= _FLOAT_ONLY
-            and math.isfinite(sum(value))
-        ):
+        # an array of finite floats (a plan's xs and ys): one pass, not a call per item; else
+        # the items are checked one by one as for any other array
+        if floats and isinstance(value, list | tuple) and _finite_floats(value):
             return tuple(value)
         if not isinstance(value, list | tuple):
             raise _FieldError(
@@ -250,8 +251,7 @@ def _mapping(key: _Check, val: _Check) -> _Check:
             str_to_float
             and type(value) is dict
             and set(map(type, value)) <= _STR_ONLY
-            and set(map(type, value.values())) <= _FLOAT_ONLY
-            and math.isfinite(sum(value.values()))
+            and _finite_floats(value.values())
         ):
             return dict(value)
         if not isinstance(value, Mapping):
@@ -352,7 +352,6 @@ class _Spec:
     cls: type
     checks: dict[str, _Check]
     required: frozenset[str]
-    names: frozenset[str]
     defaults: dict[str, Any]  # field → default value
     factories: dict[str, Callable[[], Any]]  # field → default factory
     direct: bool  # instances may be made by :meth:`make` without calling ``__init__``
@@ -398,7 +397,7 @@ def _spec(cls: type) -> _Spec:
         and all(f.init for f in fields)
         and cls.__dataclass_params__.init  # type: ignore[attr-defined]
     )
-    return _Spec(cls, checks, frozenset(required), frozenset(checks), defaults, factories, direct)
+    return _Spec(cls, checks, frozenset(required), defaults, factories, direct)
 
 
 # Build every validator at import: a message type the codec cannot carry fails here, not on the
@@ -414,28 +413,27 @@ def _invalid_to_error(exc: _FieldError, type_name: str, field: str) -> DecodeErr
 
 def _validate_body(spec: _Spec, type_name: str, body: Mapping[Any, Any]) -> dict[str, Any]:
     keys = body.keys()
-    if keys <= spec.names and spec.required <= keys:  # no unknown and no missing field
-        kwargs: dict[str, Any] = {}
-        try:
-            for name, check in spec.checks.items():
-                if name in body:
-                    kwargs[name] = check(body[name])
-        except _FieldError as exc:
-            raise _invalid_to_error(exc, type_name, name) from None
-        return kwargs
-    for name in body:
-        if name not in spec.checks:
-            raise UnknownField(
-                f"{type_name}: unknown field {_short(name)}",
-                type_name=type_name,
-                field=name if isinstance(name, str) else None,
-            )
-    for name in spec.required:
-        if name not in body:
-            raise MissingField(
-                f"{type_name}.{name}: missing required field", type_name=type_name, field=name
-            )
-    raise AssertionError("unreachable: a field is unknown or missing")  # pragma: no cover
+    if not (keys <= spec.checks.keys() and spec.required <= keys):  # which field, then
+        for name in body:
+            if name not in spec.checks:
+                raise UnknownField(
+                    f"{type_name}: unknown field {_short(name)}",
+                    type_name=type_name,
+                    field=name if isinstance(name, str) else None,
+                )
+        for name in spec.required:
+            if name not in body:
+                raise MissingField(
+                    f"{type_name}.{name}: missing required field", type_name=type_name, field=name
+                )
+    kwargs: dict[str, Any] = {}
+    try:
+        for name, check in spec.checks.items():
+            if name in body:
+                kwargs[name] = check(body[name])
+    except _FieldError as exc:
+        raise _invalid_to_error(exc, type_name, name) from None
+    return kwargs
 
 
 # --------------------------------------------------------------------------------------------
