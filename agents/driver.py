@@ -414,19 +414,13 @@ class AgentDriver:
     def _exchange_keys(self) -> frozenset[str]:
         """The keys of the M-values and plans the current step still waits for; empty (wake
         for anything) while bids are missing, since a bid wait is per command, not per key.
-        A neighbour's plan of the previous step comes before its M-value of this one, so for a
-        neighbour missing both the M-value is the key: once it is in, the plan is in too, or
-        that step was skipped and its plan is no longer waited for (:meth:`AgentNode.readiness`)."""
+        Only M-value keys: a neighbour whose plan is still awaited is missing its M-value too
+        (:meth:`AgentNode.readiness`), and its plan of the previous step comes before that
+        M-value, so once the M-value is in the plan is in too, or that step was skipped."""
         r = self.readiness()
         if r.bids_missing:
             return frozenset()
-        k = self.keys
-        return frozenset(
-            [
-                *(k.mvalue(j) for j in r.mvalues_missing),
-                *(k.plan(j) for j in r.plans_missing if j not in r.mvalues_missing),
-            ]
-        )
+        return frozenset(self.keys.mvalue(j) for j in r.mvalues_missing)
 
     def run_step(self, clock: Clock) -> None:
         """One whole step on its own: wait (bounded) for the own pose, step 1, wait (bounded)
