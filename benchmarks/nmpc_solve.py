@@ -73,6 +73,12 @@ def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
         # rti-soft with hpipm's other modes (the shipped default is speed_abs)
         "rti-speed": {"rti": True, "rti_soft_guard": SOFT_GUARD, "hpipm_mode": "speed"},
         "rti-balance": {"rti": True, "rti_soft_guard": SOFT_GUARD, "hpipm_mode": "balance"},
+        # the shipped setup with hpipm stopping at complementarity 1e-8 (hpipm's default), 1e-6,
+        # 1e-5 or 1e-4 (``NmpcConfig.hpipm_res_m``)
+        "rti-qp8": {"hpipm_res_m": 1e-8},
+        "rti-qp6": {"hpipm_res_m": 1e-6},
+        "rti-qp5": {"hpipm_res_m": 1e-5},
+        "rti-qp4": {"hpipm_res_m": 1e-4},
         "soft-unconfirmed": {"rti_soft_confirm": 0},
         "soft-fit": {"soft_room": "fit"},
         "soft-full": {"soft_room": "full"},

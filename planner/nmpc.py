@@ -102,6 +102,13 @@ class NmpcConfig:
     # and skips the residual checks; balance and robust check residuals at ~2× the time. The
     # RTI guard judges the NLP's own constraint violation either way.
     hpipm_mode: str = "speed_abs"
+    # where hpipm stops: its largest complementarity residual (res_m_max; in speed_abs mode the
+    # only exit test). hpipm's own default, 1e-8, spends ~20 % of the solve time on iterations
+    # far below what the RTI guard judges (the NLP's violation, ``rti_guard`` 1e-4): on the
+    # recorded instances of vineyard, vineyard-tight and lane-swap, 1e-5 solved in 0.80–0.83×
+    # the time with no failure, no more refinements and first inputs within 0.002 (p99); 1e-4
+    # failed once on lane-swap (benchmarks/nmpc_solve.py, variants rti-qp8 … rti-qp4)
+    hpipm_res_m: float = 1e-5
     # the soft-slot room of the instance a step is solved in: "fit" — the bucket of the step's
     # own slots (``NmpcSolver.bucket``), "full" — always ``n_soft``, "auto" — full once builds
     # are deferred (real time), else fit. P3 has one soft row per stage however many soft
@@ -289,6 +296,8 @@ class NmpcSolver:
                 raise ValueError(f"unknown NMPC solver {name!r}; use 'ipopt' or 'fatrop'")
         if c.hpipm_mode not in HPIPM_MODES:
             raise ValueError(f"unknown hpipm_mode {c.hpipm_mode!r}; use {', '.join(HPIPM_MODES)}")
+        if not c.hpipm_res_m > 0:
+            raise ValueError(f"hpipm_res_m must be > 0, got {c.hpipm_res_m!r}")
         if isinstance(c.rti_soft_confirm, bool) or not isinstance(c.rti_soft_confirm, int):
             raise ValueError(f"rti_soft_confirm must be an int, got {c.rti_soft_confirm!r}")
         if c.rti_soft_confirm < 0:
@@ -721,7 +730,7 @@ class NmpcSolver:
                     "ng": [self._nz] + [nrow] * N,
                     "error_on_fail": False,
                     "print_time": False,
-                    "hpipm": {"mode": c.hpipm_mode, "iter_max": 50},
+                    "hpipm": {"mode": c.hpipm_mode, "iter_max": 50, "res_m_max": c.hpipm_res_m},
                 },
             }
             solver_plugin = "sqpmethod"

@@ -25,7 +25,9 @@ from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver, Slots
 
 from .test_nmpc import GOAL, POLE, make_input
 
-CONFIG = NmpcConfig(horizon=10, n_hard=4, n_soft=2, tol=1e-6)
+# padded and exact instances agree to the solvers' tolerances: tight ones (the NLP's and the
+# QP's) so that the comparisons below can be at 1e-4
+CONFIG = NmpcConfig(horizon=10, n_hard=4, n_soft=2, tol=1e-6, hpipm_res_m=1e-8)
 ALL = {(name, 4, 2) for name in ("rti", "fatrop", "ipopt")}
 FULL = [(CONFIG.n_hard, CONFIG.n_soft)]  # only the full capacity: every smaller input padded
 

@@ -250,3 +250,24 @@ def test_the_warm_start_moves_on_by_the_stages_that_passed():
     once = s._shifted_warm(dataclasses.replace(later, t0=None))[0]
     for k in range(1, N - 1):
         np.testing.assert_allclose(x_of(once, k), x_of(w, k + 1), atol=1e-12)
+
+
+def first_inputs(res_m: float, steps: int = 8) -> np.ndarray:
+    """The first input of each step of an unguarded RTI closed loop whose QPs stop at ``res_m``."""
+    s = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_guard=np.inf, hpipm_res_m=res_m))
+    _, sols = closed_loop(s, [0.0, -0.3, 0.0], steps, hard=[POLE], soft=[GOAL], nu=2)
+    return np.array([sol.U[0] for sol in sols])
+
+
+def test_hpipm_stops_at_the_complementarity_asked():
+    """The QP tolerance reaches hpipm: stopping at 1e-5 instead of hpipm's own 1e-8 leaves the
+    commands the same to a few µ, while stopping at 1e-1 (a few interior-point iterations)
+    visibly changes them."""
+    exact = first_inputs(1e-8)
+    assert np.abs(first_inputs(1e-5) - exact).max() < 1e-4
+    assert np.abs(first_inputs(1e-1) - exact).max() > 1e-2
+
+
+def test_a_qp_tolerance_that_is_not_positive_is_refused():
+    with pytest.raises(ValueError, match="hpipm_res_m"):
+        NmpcSolver(Unicycle(), dataclasses.replace(RTI, hpipm_res_m=0.0))
