@@ -79,6 +79,12 @@ def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
         "rti-qp6": {"hpipm_res_m": 1e-6},
         "rti-qp5": {"hpipm_res_m": 1e-5},
         "rti-qp4": {"hpipm_res_m": 1e-4},
+        # the shipped setup with hpipm's initial barrier parameter 1e1 (hpipm's default) … 1e4
+        # (``NmpcConfig.hpipm_mu0``)
+        "rti-mu1": {"hpipm_mu0": 1e1},
+        "rti-mu2": {"hpipm_mu0": 1e2},
+        "rti-mu3": {"hpipm_mu0": 1e3},
+        "rti-mu4": {"hpipm_mu0": 1e4},
         "soft-unconfirmed": {"rti_soft_confirm": 0},
         "soft-fit": {"soft_room": "fit"},
         "soft-full": {"soft_room": "full"},

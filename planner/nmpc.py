@@ -109,6 +109,11 @@ class NmpcConfig:
     # the time with no failure, no more refinements and first inputs within 0.002 (p99); 1e-4
     # failed once on lane-swap (benchmarks/nmpc_solve.py, variants rti-qp8 … rti-qp4)
     hpipm_res_m: float = 1e-5
+    # hpipm's initial barrier parameter (hpipm's default 1e1). 1e2 solved the recorded instances
+    # of vineyard, vineyard-tight and lane-swap in 0.86–0.89× the time with no failure
+    # (benchmarks/nmpc_solve.py, variants rti-mu1 … rti-mu4), but in closed loop the lane swap's
+    # agent 2 then met 10 of its 11 tasks
+    hpipm_mu0: float = 1e1
     # the soft-slot room of the instance a step is solved in: "fit" — the bucket of the step's
     # own slots (``NmpcSolver.bucket``), "full" — always ``n_soft``, "auto" — full once builds
     # are deferred (real time), else fit. P3 has one soft row per stage however many soft
@@ -296,8 +301,9 @@ class NmpcSolver:
                 raise ValueError(f"unknown NMPC solver {name!r}; use 'ipopt' or 'fatrop'")
         if c.hpipm_mode not in HPIPM_MODES:
             raise ValueError(f"unknown hpipm_mode {c.hpipm_mode!r}; use {', '.join(HPIPM_MODES)}")
-        if not c.hpipm_res_m > 0:
-            raise ValueError(f"hpipm_res_m must be > 0, got {c.hpipm_res_m!r}")
+        for name in ("hpipm_res_m", "hpipm_mu0"):
+            if not getattr(c, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(c, name)!r}")
         if isinstance(c.rti_soft_confirm, bool) or not isinstance(c.rti_soft_confirm, int):
             raise ValueError(f"rti_soft_confirm must be an int, got {c.rti_soft_confirm!r}")
         if c.rti_soft_confirm < 0:
@@ -730,7 +736,12 @@ class NmpcSolver:
                     "ng": [self._nz] + [nrow] * N,
                     "error_on_fail": False,
                     "print_time": False,
-                    "hpipm": {"mode": c.hpipm_mode, "iter_max": 50, "res_m_max": c.hpipm_res_m},
+                    "hpipm": {
+                        "mode": c.hpipm_mode,
+                        "iter_max": 50,
+                        "res_m_max": c.hpipm_res_m,
+                        "mu0": c.hpipm_mu0,
+                    },
                 },
             }
             solver_plugin = "sqpmethod"

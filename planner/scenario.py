@@ -508,8 +508,10 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
         raise ScenarioError(
             "nmpc.solver", f"must be 'fatrop' or 'ipopt', got {nmpc.solver!r}", source
         )
-    if not nmpc.hpipm_res_m > 0:
-        raise ScenarioError("nmpc.hpipm_res_m", f"must be > 0, got {nmpc.hpipm_res_m!r}", source)
+    for setting in ("hpipm_res_m", "hpipm_mu0"):
+        if not getattr(nmpc, setting) > 0:
+            value = getattr(nmpc, setting)
+            raise ScenarioError(f"nmpc.{setting}", f"must be > 0, got {value!r}", source)
     for setting, choices in (("hpipm_mode", HPIPM_MODES), ("soft_room", SOFT_ROOMS)):
         value = getattr(nmpc, setting)
         if value not in choices:

@@ -268,6 +268,13 @@ def test_hpipm_stops_at_the_complementarity_asked():
     assert np.abs(first_inputs(1e-1) - exact).max() > 1e-2
 
 
-def test_a_qp_tolerance_that_is_not_positive_is_refused():
-    with pytest.raises(ValueError, match="hpipm_res_m"):
-        NmpcSolver(Unicycle(), dataclasses.replace(RTI, hpipm_res_m=0.0))
+@pytest.mark.parametrize("setting", ["hpipm_res_m", "hpipm_mu0"])
+def test_hpipm_settings_that_are_not_positive_are_refused(setting):
+    with pytest.raises(ValueError, match=setting):
+        NmpcSolver(Unicycle(), dataclasses.replace(RTI, **{setting: 0.0}))
+
+
+def test_hpipm_gets_its_settings():
+    s = NmpcSolver(Unicycle(), dataclasses.replace(RTI, hpipm_res_m=1e-6, hpipm_mu0=1e3))
+    hpipm = s.variant(2, 2, solver="rti").opts["qpsol_options"]["hpipm"]
+    assert (hpipm["res_m_max"], hpipm["mu0"]) == (1e-6, 1e3)

@@ -382,10 +382,11 @@ def test_unknown_hpipm_mode_is_a_scenario_error():
     assert "speed_abs" in str(e)
 
 
+@pytest.mark.parametrize("setting", ["hpipm_res_m", "hpipm_mu0"])
 @pytest.mark.parametrize("bad", [0.0, -1e-5])
-def test_a_qp_tolerance_that_is_not_positive_is_a_scenario_error(bad):
-    e = mutate(lambda d: d.update(nmpc={"hpipm_res_m": bad}))
-    assert e.field == "nmpc.hpipm_res_m"
+def test_hpipm_settings_that_are_not_positive_are_scenario_errors(setting, bad):
+    e = mutate(lambda d: d.update(nmpc={setting: bad}))
+    assert e.field == f"nmpc.{setting}"
 
 
 def test_unknown_soft_room_is_a_scenario_error():
