@@ -103,12 +103,13 @@ class NmpcConfig:
     # RTI guard judges the NLP's own constraint violation either way.
     hpipm_mode: str = "speed_abs"
     # where hpipm stops: its largest complementarity residual (res_m_max; in speed_abs mode the
-    # only exit test). hpipm's own default, 1e-8, spends ~20 % of the solve time on iterations
-    # far below what the RTI guard judges (the NLP's violation, ``rti_guard`` 1e-4): on the
-    # recorded instances of vineyard, vineyard-tight and lane-swap, 1e-5 solved in 0.80–0.83×
-    # the time with no failure, no more refinements and first inputs within 0.002 (p99); 1e-4
-    # failed once on lane-swap (benchmarks/nmpc_solve.py, variants rti-qp8 … rti-qp4)
-    hpipm_res_m: float = 1e-5
+    # only exit test), hpipm's own 1e-8 by default. 1e-5 solved the recorded instances of
+    # vineyard, vineyard-tight and lane-swap in 0.80–0.83× the time with no failure and first
+    # inputs within 0.002 (p99), and passes the three vineyards in closed loop; but it moves
+    # the lane swap's deadlock onto another course: agent 2 reaches the west end at 73.5 s
+    # instead of 66.9 s (deadline 75 s), and in one fleet run of eleven at 76.7 s, a missed
+    # task (benchmarks/nmpc_solve.py, variants rti-qp8 … rti-qp4; 1e-4 failed once there)
+    hpipm_res_m: float = 1e-8
     # hpipm's initial barrier parameter (hpipm's default 1e1). 1e2 solved the recorded instances
     # of vineyard, vineyard-tight and lane-swap in 0.86–0.89× the time with no failure
     # (benchmarks/nmpc_solve.py, variants rti-mu1 … rti-mu4), but in closed loop the lane swap's
