@@ -21,7 +21,9 @@ exceeds 1e-4), rti-guard-x1 (one more SQP step before fatrop), rti-soft (rti-gua
 refines when the soft slack exceeds 0.05), rti-speed / rti-balance (rti-soft with hpipm's
 speed or balance mode instead of speed_abs), soft-unconfirmed (the soft guard without the
 floor the NLP confirmed, ``rti_soft_confirm`` 0), soft-fit / soft-full (the shipped setup with
-each soft-slot room, ``NmpcConfig.soft_room``), and ``<name>+c`` for any of them with the
+each soft-slot room, ``NmpcConfig.soft_room``), rti-qp8 / 6 / 5 / 4 (hpipm stopping at
+complementarity 1e-8 … 1e-4, ``hpipm_res_m``), rti-mu1 … rti-mu4 (hpipm's initial barrier
+parameter 1e1 … 1e4, ``hpipm_mu0``), and ``<name>+c`` for any of them with the
 functions compiled to C (``planner.codegen``, -O1; the first build per problem shape compiles,
 the cache under ~/.cache/stlfleet is reused after that).
 """

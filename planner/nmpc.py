@@ -110,10 +110,10 @@ class NmpcConfig:
     # instead of 66.9 s (deadline 75 s), and in one fleet run of eleven at 76.7 s, a missed
     # task (benchmarks/nmpc_solve.py, variants rti-qp8 … rti-qp4; 1e-4 failed once there)
     hpipm_res_m: float = 1e-8
-    # hpipm's initial barrier parameter (hpipm's default 1e1). 1e2 solved the recorded instances
-    # of vineyard, vineyard-tight and lane-swap in 0.86–0.89× the time with no failure
-    # (benchmarks/nmpc_solve.py, variants rti-mu1 … rti-mu4), but in closed loop the lane swap's
-    # agent 2 then met 10 of its 11 tasks
+    # hpipm's initial barrier parameter (hpipm's default 1e1). With ``hpipm_res_m`` 1e-5, 1e2
+    # solved the recorded instances of vineyard, vineyard-tight and lane-swap in 0.86–0.89× the
+    # time with no failure (benchmarks/nmpc_solve.py, variants rti-mu1 … rti-mu4), but in closed
+    # loop the lane swap's agent 2 then met 10 of its 11 tasks
     hpipm_mu0: float = 1e1
     # the soft-slot room of the instance a step is solved in: "fit" — the bucket of the step's
     # own slots (``NmpcSolver.bucket``), "full" — always ``n_soft``, "auto" — full once builds
