@@ -261,8 +261,8 @@ def first_inputs(res_m: float, steps: int = 8) -> np.ndarray:
 
 def test_hpipm_stops_at_the_complementarity_asked():
     """The QP tolerance reaches hpipm: stopping at 1e-5 instead of hpipm's own 1e-8 leaves the
-    commands the same to a few µ, while stopping at 1e-1 (a few interior-point iterations)
-    visibly changes them."""
+    commands the same to within 1e-4, while stopping at 1e-1 (a few interior-point iterations)
+    changes them by more than 1e-2."""
     exact = first_inputs(1e-8)
     assert np.abs(first_inputs(1e-5) - exact).max() < 1e-4
     assert np.abs(first_inputs(1e-1) - exact).max() > 1e-2
