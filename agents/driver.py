@@ -412,9 +412,9 @@ class AgentDriver:
         return (self.keys.pose(self.node.body),)
 
     def _exchange_keys(self) -> frozenset[str]:
-        """The keys of the M-values and plans the current step still waits for; empty (wake
-        for anything) while bids are missing, since a bid wait is per command, not per key.
-        Only M-value keys: a neighbour whose plan is still awaited is missing its M-value too
+        """The keys of the M-values the current step still waits for; empty (wake for
+        anything) while bids are missing, since a bid wait is per command, not per key.
+        No plan keys: a neighbour whose plan is still awaited is missing its M-value too
         (:meth:`AgentNode.readiness`), and its plan of the previous step comes before that
         M-value, so once the M-value is in the plan is in too, or that step was skipped."""
         r = self.readiness()

@@ -781,12 +781,7 @@ class AgentNode:
         nb = self.neighbours()
         mvalues = tuple(j for j in nb if j not in self.mvalues or self.mvalues[j].step < step)
         plans = tuple(
-            j
-            for j in nb
-            if step > 0
-            and j in self.plans
-            and self.plans[j].step < step - 1
-            and (j not in self.mvalues or self.mvalues[j].step < step)
+            j for j in mvalues if step > 0 and j in self.plans and self.plans[j].step < step - 1
         )
         bids = tuple(
             cid
