@@ -126,8 +126,8 @@ class RunRecorder:
         if msg.status != "halted":
             self.track_err_mm[msg.agent].append(1e3 * msg.track_err)
             self.exchange_ms[msg.agent].append(msg.exchange_ms)
-        if msg.late_mvalues or msg.late_plans:
-            self.late_exchanges[msg.agent] += 1
+            if msg.late_mvalues or msg.late_plans:  # a halted step plans nothing
+                self.late_exchanges[msg.agent] += 1
         # its fields are flat but for the cbf map of floats: no deep copy (dataclasses.asdict
         # copied every value, a third of this method's time for a fleet of 16)
         row = {f.name: getattr(msg, f.name) for f in fields(msg)}

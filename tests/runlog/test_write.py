@@ -119,12 +119,14 @@ def test_a_hard_violation_is_counted_and_fails_the_run(scenario: Scenario, tmp_p
 
 
 def test_the_exchange_of_each_agent_is_summed_up(scenario: Scenario, tmp_path: Path) -> None:
-    """exchange_ms percentiles, and the steps planned with an M-value or a plan missing; a
-    summary read back keeps both, and one written before them reads with the count unknown."""
+    """exchange_ms percentiles, and the steps planned with an M-value or a plan missing (a
+    halted step plans nothing and is not counted); a summary read back keeps both, and one
+    written before them reads with the count unknown."""
     special: dict[tuple[int, int], dict[str, object]] = {
         (2, k): {"exchange_ms": 40.0 + k, "late_mvalues": 1 if k < 3 else 0} for k in range(STEPS)
     }
     special[(2, 7)] = {"exchange_ms": 47.0, "late_plans": 2}
+    special[(1, 5)] = {"status": "halted", "late_mvalues": 1}  # a fleet stop: nothing planned
     summary = record(scenario, tmp_path, special)
     a1, a2 = summary["agents"]["1"], summary["agents"]["2"]
     assert (a1["late_exchanges"], a2["late_exchanges"]) == (0, 4)
