@@ -23,7 +23,8 @@ speed or balance mode instead of speed_abs), soft-unconfirmed (the soft guard wi
 floor the NLP confirmed, ``rti_soft_confirm`` 0), soft-fit / soft-full (the shipped setup with
 each soft-slot room, ``NmpcConfig.soft_room``), rti-qp8 / 6 / 5 / 4 (hpipm stopping at
 complementarity 1e-8 … 1e-4, ``hpipm_res_m``), rti-mu1 … rti-mu4 (hpipm's initial barrier
-parameter 1e1 … 1e4, ``hpipm_mu0``), and ``<name>+c`` for any of them with the
+parameter 1e1 … 1e4, ``hpipm_mu0``), slack-first (stage 1's hard rows with slack like the
+others', ``strict_first`` off), and ``<name>+c`` for any of them with the
 functions compiled to C (``planner.codegen``, -O1; the first build per problem shape compiles,
 the cache under ~/.cache/stlfleet is reused after that).
 """
@@ -87,6 +88,9 @@ def variant_config(name: str, shipped: NmpcConfig) -> NmpcConfig:
         "rti-mu2": {"hpipm_mu0": 1e2},
         "rti-mu3": {"hpipm_mu0": 1e3},
         "rti-mu4": {"hpipm_mu0": 1e4},
+        # the shipped setup with stage 1's hard rows slack like the others (w_εH,1 their only
+        # guard), as before ``NmpcConfig.strict_first``
+        "slack-first": {"strict_first": False},
         "soft-unconfirmed": {"rti_soft_confirm": 0},
         "soft-fit": {"soft_room": "fit"},
         "soft-full": {"soft_room": "full"},

@@ -3,7 +3,9 @@
 Multiple shooting over N_p stages of Δt (RK4, zero-order hold). Per stage k = 1..N_p:
 
 * hard CBFs (eq. 26): one constraint per hard slot, b_j(x_k, t_k) ≥ −ε_H,k — the exact min of
-  eq. 7 over Φ_H (obstacles, the human, tunnel tasks of eq. 24–25);
+  eq. 7 over Φ_H (obstacles, the human, tunnel tasks of eq. 24–25); at stage 1, the state the
+  applied input leads to, a row the robot keeps now has no slack (``strict_first``,
+  :func:`first_rows`);
 * soft CBF (eq. 27): smooth min (eq. 7, sharpness η) over the soft slots ≥ −ε_S,k;
 * state bounds (eq. 16, the arena) as variable bounds, and input bounds (eq. 17);
 * the terminal set (eq. 30) is the stage-N_p instance of the same constraints plus the arena
@@ -74,6 +76,12 @@ class NmpcConfig:
     w_eps_h: float = 1e6
     w_eps_s: float = 1e3
     w_eps_h_l1: float = 1e6
+    # stage 1's hard rows that the robot keeps now (standing still keeps them) without slack:
+    # the penalty w_εH,1 is exact only while it exceeds the rows' multipliers, and a robot far
+    # behind its γ ramp (ε_S of metres) has multipliers above 10⁶ — in the lane swap the NMPC
+    # then planned 2 mm into a post's clearance, step after step, and the safety filter held
+    # the robot there for 5 s. Rows the robot already misses keep ε_H (first_rows)
+    strict_first: bool = True
     eta: float = 10.0
     n_hard: int = 16
     n_soft: int = 6
@@ -108,7 +116,10 @@ class NmpcConfig:
     # inputs within 0.002 (p99), and passes the three vineyards in closed loop; but it moves
     # the lane swap's deadlock onto another course: agent 2 reaches the west end at 73.5 s
     # instead of 66.9 s (deadline 75 s), and in one fleet run of eleven at 76.7 s, a missed
-    # task (benchmarks/nmpc_solve.py, variants rti-qp8 … rti-qp4; 1e-4 failed once there)
+    # task (benchmarks/nmpc_solve.py, variants rti-qp8 … rti-qp4; 1e-4 failed once there).
+    # With ``strict_first`` that robot no longer stands pinned at the post, but in ten fleet
+    # runs at 1e-5 it still stood 4 s on a post's margin in five and arrived at 76–79 s
+    # (at 1e-8: 68.0–69.7 s in nine of ten)
     hpipm_res_m: float = 1e-8
     # hpipm's initial barrier parameter (hpipm's default 1e1). With ``hpipm_res_m`` 1e-5, 1e2
     # solved the recorded instances of vineyard, vineyard-tight and lane-swap in 0.86–0.89× the
@@ -211,6 +222,7 @@ class _Variant:
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
+KEPT = 1e-6  # m: a stage-1 hard row that standing still keeps to within this has no slack
 SOFT_ROOMS = ("auto", "fit", "full")
 
 
@@ -642,7 +654,10 @@ class NmpcSolver:
         p_sg = ca.SX.sym("soft_g", nS * N)
         p_sr = ca.SX.sym("soft_r", nS)
         p_ss = ca.SX.sym("soft_s", nS)
-        params = [p_x0, p_up, p_hc, p_hg, p_hr, p_hs, p_sc, p_sg, p_sr, p_ss]
+        # stage 1's hard rows (first_rows): which keep ε_H, and the offset of the others
+        p_hq = ca.SX.sym("hard_q", nH)
+        p_ha = ca.SX.sym("hard_a", nH)
+        params = [p_x0, p_up, p_hc, p_hg, p_hr, p_hs, p_sc, p_sg, p_sr, p_ss, p_hq, p_ha]
 
         zs = [ca.SX.sym(f"z{k}", self._nz) for k in range(N + 1)]
         vs = [ca.SX.sym(f"v{k}", self._nv) for k in range(N)]
@@ -680,7 +695,8 @@ class NmpcSolver:
             if nH:
                 cx, cy, gk = (a[k - 1, :].T for a in (hard_x, hard_y, hard_g))
                 h = p_hs * (p_hr - dist(p, cx, cy))
-                g.append(h - gk + eh)
+                strict = k == 1 and c.strict_first
+                g.append(h - gk + (p_hq * eh + p_ha if strict else eh))
                 g_kind.extend(["ge"] * nH)
             if nS:
                 cx, cy, gk = (a[k - 1, :].T for a in (soft_x, soft_y, soft_g))
@@ -794,6 +810,7 @@ class NmpcSolver:
                 [np.zeros(self.dynamics.nx + self.dynamics.nu)]
                 + [a.reshape(-1) for a in (pad_h.centers, pad_h.gamma, pad_h.radius, pad_h.sign)]
                 + [a.reshape(-1) for a in (pad_s.centers, pad_s.gamma, pad_s.radius, pad_s.sign)]
+                + [np.ones(nH), np.zeros(nH)]
             )
             self._pbuf[(nH, nS)] = buf
             self._pbuf_pad[(nH, nS)] = buf.copy()
@@ -814,6 +831,8 @@ class NmpcSolver:
             o += n
             buf[o : o + m] = s.sign
             o += n
+        m = inp.hard.radius.size
+        buf[o : o + m], buf[o + nH : o + nH + m] = first_rows(inp)
         return buf
 
     def _bounds(self, inp: NmpcInput) -> tuple[np.ndarray, np.ndarray]:
@@ -840,6 +859,13 @@ class NmpcSolver:
         lbw, ubw = lbw0.copy(), ubw0.copy()
         lbw[pos] = inp.pos_lo
         ubw[pos] = inp.pos_hi
+        if self.config.strict_first and inp.hard.radius.size:
+            # stage 1's ε_H (z_1's and v_0's copies) only serves rows the robot already misses:
+            # none of them goes deeper than the deepest that standing still leaves
+            deepest = float(first_allowance(inp).max())
+            if deepest > KEPT:
+                nx, nu, nz = self.dynamics.nx, self.dynamics.nu, self._nz
+                ubw[[self._stride + nx + nu, nz + nu]] = deepest
         return lbw, ubw
 
     def _split(self, w: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -1150,6 +1176,9 @@ class NmpcSolver:
         else:
             ok = finite and (bool(stats.get("success", False)) or status in _OK_STATUS)
         X, U, eh, es = self._split(w if finite else np.zeros_like(w))
+        if self.config.strict_first and var.n_hard and finite:
+            # stage 1's hard rows have no slack variable of their own: report what they miss
+            eh[0] = max(eh[0], self._first_miss(X[1], args["p"], var.n_hard))
         out = NmpcSolution(
             ok=ok,
             status=status,
@@ -1165,6 +1194,17 @@ class NmpcSolver:
         # reads it instead of evaluating g again)
         duals = {"lam_x": sol["lam_x"], "lam_g": sol["lam_g"], "g": sol["g"]} if ok else {}
         return ok, w, duals, out
+
+    def _first_miss(self, x1: np.ndarray, p: np.ndarray, nH: int) -> float:
+        """How far the hard rows of stage 1 fall below zero at x1, from the parameter vector
+        ``p`` of an instance with room for ``nH`` hard slots (layout: :meth:`_param_vector`)."""
+        N, o = self.config.horizon, self.dynamics.nx + self.dynamics.nu
+        centres = p[o : o + 2 * nH * N].reshape(nH, N, 2)[:, 0]
+        gamma = p[o + 2 * nH * N : o + 3 * nH * N].reshape(nH, N)[:, 0]
+        radius, sign = p[o + 3 * nH * N : o + 3 * nH * N + nH], p[o + 3 * nH * N + nH :][:nH]
+        d = centres - x1[:2]
+        b = sign * (radius - np.sqrt(np.einsum("ki,ki->k", d, d) + 1e-8)) - gamma
+        return float(max(0.0, -b.min()))
 
     def _finish(
         self,
@@ -1189,6 +1229,29 @@ class NmpcSolver:
             self.reset()
         status = f"{sol.status} (after {first_status})" if first_status else sol.status
         return replace(sol, status=status, solver_ms=sol.solver_ms + extra_ms, capacity=size)
+
+
+def first_allowance(inp: NmpcInput) -> np.ndarray:
+    """How far standing still leaves each hard row of stage 1 below zero (eq. 26):
+    max(0, γ_j,1 − h_j(p_0)) with slot j at stage 1 — zero for every row the robot keeps now;
+    h as in P3, whose distance carries the same 1e-8 under the root."""
+    s = inp.hard
+    if not s.radius.size:
+        return np.zeros(0)
+    d = s.centers[:, 0, :] - np.asarray(inp.x0[:2], float)
+    h = s.sign * (s.radius - np.sqrt(np.einsum("ki,ki->k", d, d) + 1e-8))
+    return np.maximum(0.0, s.gamma[:, 0] - h)
+
+
+def first_rows(inp: NmpcInput) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 1's hard rows under ``strict_first``, as (q, a) per slot: row j is
+    h_j − γ_j + q_j ε_H,1 + a_j ≥ 0. A row that standing still keeps (to within ``KEPT``) has
+    no slack (q_j = 0; a_j its allowance, ≤ ``KEPT``): the models are driftless (u = 0 keeps the
+    state), so standing still meets all of them at once and stage 1 stays feasible. A row the
+    robot already misses keeps ε_H (q_j = 1, a_j = 0), whose penalty drives it back out."""
+    allow = first_allowance(inp)
+    q = (allow > KEPT).astype(float)
+    return q, allow * (1.0 - q)
 
 
 def nlp_options(solver: str, c: NmpcConfig, equality: list[bool]) -> dict[str, Any]:
