@@ -60,8 +60,10 @@ standing where it is and keeps its tasks (events ``halted`` / ``resumed``).
 Safety and deadlocks (``docs/method.md``): every robot motion capture sees goes to the planner's
 last safety layer (a live neighbour as one that shares the avoidance, any other extrapolated
 from its track); the tracked person is predicted from their pose track; the order L^i keeps
-hysteresis over known M-values; and before the NMPC the rule of ``planner.deadlock`` decides
-whether this agent yields (its M-value message carries its ``blocked`` and ``yielding`` flags).
+hysteresis over known M-values, except for a pair that this agent and the neighbour ranked
+differently at their last steps (``planner.priority.settle_pairs``, from the order each M-value
+message carries); and before the NMPC the rule of ``planner.deadlock`` decides whether this
+agent yields (its M-value message carries its ``blocked`` and ``yielding`` flags).
 """
 
 from __future__ import annotations
@@ -87,7 +89,7 @@ from stlfleet.planner.prediction import (
     predict_person,
     track_velocity,
 )
-from stlfleet.planner.priority import Rank, higher_priority, rank_with_hysteresis
+from stlfleet.planner.priority import Rank, higher_priority, rank_with_hysteresis, settle_pairs
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Predicate, Task
 from stlfleet.planner.tunnel import PredictedPath, Sighting, last_known
@@ -760,6 +762,7 @@ class AgentNode:
                     dict(self.my_terms),
                     self.blocked,
                     self.yield_to,
+                    tuple(self._known_order),
                 ),
             )
         return out
@@ -809,7 +812,10 @@ class AgentNode:
         ordered = rank_with_hysteresis(
             known, self._known_order, self.scenario.method.rank_hysteresis
         )
-        self._known_order = [r.agent for r in ordered]
+        theirs = {j: self.mvalues[j].order for j in known if j in self.mvalues}
+        self._known_order = settle_pairs(
+            self.agent_id, [r.agent for r in ordered], known, self._known_order, theirs
+        )
         unknown = sorted(k for k in values if k not in known)
         return tuple(
             Rank(a, values[a] if a in known else -1e12, d)

@@ -142,6 +142,41 @@ def rank_with_hysteresis(
     return tuple(Rank(a, mvalues[a], d) for d, a in enumerate(order, start=1))
 
 
+def settle_pairs(
+    me: int,
+    order: Sequence[int],
+    mvalues: Mapping[int, float],
+    previous: Sequence[int],
+    theirs: Mapping[int, Sequence[int]],
+) -> list[int]:
+    """``order`` (this agent's hysteresis ranking of ``mvalues``' agents, ``me`` among them) with
+    every pair (me, j) that the two did not agree on at the last step placed by Definition 1.
+
+    Hysteresis keeps an order from the past, so two agents whose pasts differ — one ranked
+    before it heard of the other, as at a fleet's start — can each rank itself below (or above)
+    the other for as long as their M-values stay within the margin: both then yield, or neither
+    avoids the other. Each agent publishes its last ranking with its M-value (``theirs``: j's,
+    as j sent it this step); the pair was agreed if ``previous`` (this agent's last ranking) and
+    j's both hold the pair in the same order. Otherwise j is moved next to ``me`` on the side
+    of Definition 1's order of the two (M, then id). Both agents see the same two rankings and
+    the same M-values, so both settle the pair alike, in the same step."""
+    out = list(order)
+    for j, their in theirs.items():
+        if j == me or j not in mvalues or me not in mvalues:
+            continue
+        if me in their and j in their and me in previous and j in previous:
+            mine_ahead = previous.index(j) < previous.index(me)
+            if mine_ahead == (their.index(j) < their.index(me)):
+                continue
+        j_first = _key(mvalues[j], j) < _key(mvalues[me], me)
+        if (out.index(j) < out.index(me)) == j_first:
+            continue
+        out.remove(j)
+        at = out.index(me)
+        out.insert(at if j_first else at + 1, j)
+    return out
+
+
 def _value(m: float) -> float:
     return m if math.isfinite(m) else math.inf
 

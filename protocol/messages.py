@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from stlfleet.protocol.events import AGENT_EVENTS
 from stlfleet.protocol.records import TaskRecord
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,9 @@ class MValue:
     terms: dict[str, float] = field(default_factory=dict)
     blocked: bool = False  # no progress towards an unmet task (planner.deadlock)
     yielding: int = 0  # the agent this one makes way for (0: none)
+    # the sender's ranking at its last step, best first, of the agents whose M-values it knew
+    # (planner.priority.settle_pairs)
+    order: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

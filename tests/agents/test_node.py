@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from stlfleet.agents.node import AgentNode, command_time
+from stlfleet.planner.dynamics import Unicycle
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol.codec import decode, encode
 from stlfleet.protocol.events import (
@@ -447,3 +448,65 @@ def test_track_error_is_the_distance_from_the_last_plan_at_the_pose_time(scenari
     feed_poses(node, 0.2, dict(START, agent2=off))
     tel = next(m for m in _step(node, 2, 0.2) if isinstance(m, Telemetry))
     assert tel.track_err == pytest.approx(0.05, abs=1e-9)
+
+
+def test_a_pair_ranked_apart_is_settled_from_the_neighbours_published_order(scenario) -> None:
+    """Agent 2 ranked itself above agent 1 at step 0; at step 1 agent 1's M-value is better by
+    less than the hysteresis margin, and its message says it ranked only itself at its last
+    step (it had not heard of agent 2): the pair is settled by Definition 1, so agent 2 places
+    agent 1 above itself — the order agent 1 computes too — and says so in its next M-value."""
+    node = node_at(scenario)
+    feed_poses(node, 0.0, START)
+    out = node.begin_step(0, 0.0)
+    mine = next(m for m in out if isinstance(m, MValue))
+    assert mine.order == ()  # nothing ranked yet
+    node.receive(MValue(1, 0, 0.0, 900.0, 0.5, 2.3, order=(1,)))
+    node.receive(MValue(3, 0, 0.0, 950.0, 0.9, 1.25, order=(3,)))
+    node.finish_step(0, 0.0)
+    assert [r.agent for r in node.ranking] == [2, 1, 3]
+    feed_poses(node, 0.1, START)
+    out = node.begin_step(1, 0.1)
+    mine = next(m for m in out if isinstance(m, MValue))
+    assert mine.order == (2, 1, 3)
+    close = mine.m - 5.0  # within the margin (20) of agent 2's own M
+    node.receive(MValue(1, 1, 0.1, close, 0.5, 2.3, order=(1,)))
+    node.receive(MValue(3, 1, 0.1, 950.0, 0.9, 1.25, order=(2, 1, 3)))
+    node.finish_step(1, 0.1)
+    assert [r.agent for r in node.ranking] == [1, 2, 3]
+
+
+def test_two_agents_that_met_a_step_apart_rank_alike() -> None:
+    """The lane swap's start as one fleet run had it: agent 1 ranks step 0 before it hears of
+    agent 2; agent 2 ranks both (a tie of mirror images, agent 1 first). From step 1 agent 2's M
+    is the smaller by a hair. Agent 1 places the newcomer by Definition 1 (2 first), agent 2
+    keeps its order within the margin (1 first) — each ranked itself second for the rest of
+    that run. With the pair settled from the published orders they rank alike from step 1."""
+    sc = load_scenario(VINEYARD.with_name("lane-swap.toml"))
+    nodes = {i: AgentNode(sc, i) for i in (1, 2)}
+    nodes[2].set_live(1, True, 0.0)
+    state = {1: np.array([0.5, 1.0, 0.0]), 2: np.array([4.5, 1.0, math.pi])}
+    orders = []
+    for step in range(6):
+        t = round(0.1 * step, 10)
+        if step == 1:
+            nodes[1].set_live(2, True, t)  # agent 1 hears of agent 2 only now
+        for n in nodes.values():
+            for i, x in state.items():
+                n.receive(Pose(f"agent{i}", t, *x))
+        sent = {i: n.begin_step(step, t) for i, n in nodes.items()}
+        for i, out in sent.items():
+            for m in out:
+                if step > 0 or i == 1:
+                    nodes[3 - i].receive(m)
+        for i, n in nodes.items():
+            for m in n.finish_step(step, t):
+                nodes[3 - i].receive(m)
+                if isinstance(m, CmdVel):
+                    state[i] = Unicycle().step(state[i], np.asarray(m.u), sc.dt)
+        if step == 0:
+            state[2][0] -= 1e-9  # a nanometre nearer its goal: M_2 < M_1 from step 1
+        orders.append({i: [r.agent for r in n.ranking] for i, n in nodes.items()})
+    assert orders[0] == {1: [1], 2: [1, 2]}
+    assert nodes[2].my_m < nodes[1].my_m < nodes[2].my_m + sc.method.rank_hysteresis
+    for o in orders[1:]:
+        assert o[1] == o[2] == [2, 1]

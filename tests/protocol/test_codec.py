@@ -267,7 +267,19 @@ def test_non_bytes_input_is_malformed() -> None:
     assert decode(memoryview(encode(POSE))) == POSE
 
 
-@pytest.mark.parametrize("version", [0, 1, 3, -1, "2", 2.0, True, None])
+@pytest.mark.parametrize(
+    "version",
+    [
+        0,
+        SCHEMA_VERSION - 1,
+        SCHEMA_VERSION + 1,
+        -1,
+        str(SCHEMA_VERSION),
+        float(SCHEMA_VERSION),
+        True,
+        None,
+    ],
+)
 def test_unknown_version(version: Any) -> None:
     with pytest.raises(UnknownVersion, match="version"):
         decode(raw("Pose", body_of(POSE), v=version))
