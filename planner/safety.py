@@ -34,6 +34,7 @@ displacement carries an extra ``person_margin``.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -69,11 +70,17 @@ class Wall:
 @dataclass(frozen=True)
 class SafetyParams:
     """λ of the discrete CBF condition (1 allows reaching the boundary in one step) and the
-    tolerance below which the filter leaves the nominal command alone."""
+    tolerance (m) within which a step's end counts as on the boundary: the NMPC's own (its RTI
+    guard and solver tolerance, ``NmpcConfig.rti_guard`` and ``tol``, 1e-4). A plan that slides
+    along a pole's margin at full speed ends its first step a few µm inside it; held exactly,
+    the filter stopped that robot, and one of the lane swap stood 4 s on a post's margin
+    while its NMPC planned the same slide again and again. Within the tolerance the condition
+    is h(p′) ≥ (1 − λ) h(p) − tolerance: never more than ``tolerance`` deeper than the margin
+    γ∞ (10 mm) allows, however many steps."""
 
     decay: float = 1.0
     person_margin: float = 0.01
-    tolerance: float = 1e-9
+    tolerance: float = 1e-4
 
 
 METHOD_MODES = ("safe", "paper")
@@ -261,12 +268,14 @@ def _exact_speed(
     walls: Sequence[Wall],
     decay: float,
     relax: bool,
+    tol: float,
 ) -> tuple[float | None, tuple[str, ...]]:
     """The one-input case (a unicycle's v, Δp = v d): every disc a robot does not share is held
     exactly, ‖p + v d − (c + Δc)‖ ≥ R + (1 − λ) h — the complement of an open interval of v,
     found from a quadratic — instead of through its linear lower bound, which would stop a robot
     sliding along a pole's boundary. Shared discs and walls stay linear rows (F). ``relax`` lets
-    a broken constraint ask only for "not deeper". Returns the admissible v closest to v_nom."""
+    a broken constraint ask only for "not deeper"; otherwise a step may end ``tol`` short of a
+    constraint (``SafetyParams.tolerance``). Returns the admissible v closest to v_nom."""
     lo, hi = -lim, lim
     holes: list[tuple[float, float, str]] = []
     rows: list[tuple[float, float, str]] = []  # a v ≥ b
@@ -276,13 +285,12 @@ def _exact_speed(
         h = dist - hz.radius
         if hz.share < 1.0:
             n = rel / dist if dist > 1e-9 else np.array([1.0, 0.0])
-            b = -hz.share * decay * h
-            if relax and h < 0:
-                b = 0.0
+            b = 0.0 if relax and h < 0 else -hz.share * decay * h - tol
             rows.append((float(n @ d), b, hz.name))
             continue
         a = rel - np.asarray(hz.displacement, float)
-        need = hz.radius + (1.0 - decay) * h if h >= 0 or not relax else dist
+        # "not deeper" (relax) is held exactly: a tolerance there would add up step by step
+        need = hz.radius + (1.0 - decay) * h - tol if h >= 0 or not relax else dist
         dd, ad = float(d @ d), float(a @ d)
         disc = ad * ad - dd * (float(a @ a) - need * need)
         if dd > 1e-18 and disc > 0.0:
@@ -292,7 +300,7 @@ def _exact_speed(
             return None, (hz.name,)  # the hazard itself moves into the robot: nothing helps
     for w in walls:
         h = w.sign * (p[w.axis] - w.bound)
-        rows.append((w.sign * float(d[w.axis]), -decay * h, w.name))
+        rows.append((w.sign * float(d[w.axis]), -decay * h - tol, w.name))
     for coef, b, _ in rows:
         if abs(coef) <= 1e-12:
             if b > 1e-12:
@@ -341,13 +349,16 @@ def safety_filter(
     moving = np.flatnonzero(np.any(np.abs(D) > 1e-12, axis=0))
     if moving.size == 1:
         j = int(moving[0])
-        v, binding = _exact_speed(
-            p, D[:, j], float(u_nom[j]), float(lim[j]), hazards, walls, params.decay, False
+        one = functools.partial(
+            _exact_speed, p, D[:, j], float(u_nom[j]), float(lim[j]), hazards, walls, params.decay
         )
+        # a step that ends within the tolerance goes out as planned; any other is projected
+        # onto the constraints themselves
+        v, binding = one(False, params.tolerance)
+        if v is not None and abs(v - u_nom[j]) > 1e-12:
+            v, binding = one(False, 0.0)
         if v is None and np.any(hs < 0.0):
-            v, binding = _exact_speed(
-                p, D[:, j], float(u_nom[j]), float(lim[j]), hazards, walls, params.decay, True
-            )
+            v, binding = one(True, 0.0)
         if v is None:
             return FilterResult(np.zeros(dynamics.nu), "brake", binding, h_min, h_name)
         if abs(v - u_nom[j]) <= 1e-12:

@@ -12,9 +12,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stlfleet.planner.dynamics import SingleIntegrator, Unicycle
-from stlfleet.planner.safety import Hazard, MethodConfig, arena_walls, safety_filter
+from stlfleet.planner.safety import (
+    Hazard,
+    MethodConfig,
+    SafetyParams,
+    arena_walls,
+    safety_filter,
+)
 
 DT = 0.1
+TOL = SafetyParams().tolerance
 WALLS = arena_walls((0.0, 0.0, 4.0, 4.0))
 
 
@@ -119,8 +126,46 @@ def test_one_step_later_every_static_hazard_is_kept(px, py, th, v, w):
     x = np.array([px, py, th])
     r = safety_filter(dyn, x, [v, w], DT, hazards, [])
     x1 = dyn.step(x, r.u, DT)
-    for hz in hazards:
-        assert math.dist(x1[:2], hz.centre) >= hz.radius - 1e-6
+    for hz in hazards:  # within the tolerance the filter shares with the NMPC
+        assert math.dist(x1[:2], hz.centre) >= hz.radius - TOL - 1e-9
+
+
+def test_a_slide_along_the_margin_that_ends_within_the_tolerance_goes_out_unchanged():
+    """The lane swap's robot 2 on post S5's margin, reversing along it at full speed as its NMPC
+    planned (a fleet run's numbers): the step ends 2 µm inside the margin. Held exactly, the
+    filter set v = 0, and the robot stood there for 4 s while the NMPC planned the same slide
+    again."""
+    x = np.array([3.6746125229757927, 0.9209588478794218, -0.38072140143889494])
+    u = [-0.4999987611290497, 0.03591860223038549]
+    post = [Hazard("post S5", (3.5, 0.55), 0.41)]
+    r = safety_filter(Unicycle(), x, u, DT, post, [])
+    assert r.action == "nominal"
+    x1 = Unicycle().step(x, r.u, DT)
+    assert 0.41 - TOL < math.dist(x1[:2], (3.5, 0.55)) < 0.41
+    exact = safety_filter(Unicycle(), x, u, DT, post, [], SafetyParams(tolerance=0.0))
+    assert exact.action == "filtered" and exact.u[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_tolerance_does_not_add_up_along_a_pole():
+    """Chords around a pole, each aimed 0.3 × the tolerance deeper than the last: the steps that
+    end within the tolerance go out as planned, a deeper one is projected onto the margin
+    itself — never more than the tolerance inside, however many steps."""
+    dyn, R = Unicycle(), 0.41
+    pole = [Hazard("pole", (0.0, 0.0), R)]
+    x = np.array([0.0, -R, 0.0])
+    depths, kept = [], 0
+    for k in range(1, 30):
+        phi = math.atan2(x[1], x[0]) + 0.1
+        aim = (R - 0.3 * TOL * k) * np.array([math.cos(phi), math.sin(phi)])
+        chord = aim - x[:2]
+        x[2] = math.atan2(chord[1], chord[0])
+        r = safety_filter(dyn, x, [float(np.hypot(*chord)) / DT, 0.0], DT, pole, [])
+        kept += r.action == "nominal"
+        x = dyn.step(x, r.u, DT)
+        depths.append(R - math.dist(x[:2], (0.0, 0.0)))
+    assert max(depths) <= TOL + 1e-9
+    assert kept >= 3 and max(depths) > 0.5 * TOL  # steps inside the margin went out unchanged
+    assert kept < 29  # and the deeper ones were filtered
 
 
 def test_paper_mode_turns_every_addition_off():
