@@ -111,16 +111,14 @@ class NmpcConfig:
     # RTI guard judges the NLP's own constraint violation either way.
     hpipm_mode: str = "speed_abs"
     # where hpipm stops: its largest complementarity residual (res_m_max; in speed_abs mode the
-    # only exit test), hpipm's own 1e-8 by default. 1e-5 solved the recorded instances of
+    # only exit test; hpipm's own default is 1e-8). 1e-5 solved the recorded instances of
     # vineyard, vineyard-tight and lane-swap in 0.80–0.83× the time with no failure and first
-    # inputs within 0.002 (p99), and passes the three vineyards in closed loop; but it moves
-    # the lane swap's deadlock onto another course: agent 2 reaches the west end at 73.5 s
-    # instead of 66.9 s (deadline 75 s), and in one fleet run of eleven at 76.7 s, a missed
-    # task (benchmarks/nmpc_solve.py, variants rti-qp8 … rti-qp4; 1e-4 failed once there).
-    # With ``strict_first`` that robot no longer stands pinned at the post, but in ten fleet
-    # runs at 1e-5 it still stood 4 s on a post's margin in five and arrived at 76–79 s
-    # (at 1e-8: 68.0–69.7 s in nine of ten)
-    hpipm_res_m: float = 1e-8
+    # inputs within 0.002 (p99) (benchmarks/nmpc_solve.py, variants rti-qp8 … rti-qp4; 1e-4
+    # failed once there). It first moved the lane swap's deadlock onto another course, a robot
+    # pinned at a post until it backed off (arriving at 73.5–76.7 s against 66.9 s, deadline
+    # 75 s); with ``strict_first`` and the safety filter's tolerance that is gone: sixteen fleet
+    # runs, alternating 1e-5 and 1e-8, all arrived at 64.3–64.7 s
+    hpipm_res_m: float = 1e-5
     # hpipm's initial barrier parameter (hpipm's default 1e1). With ``hpipm_res_m`` 1e-5, 1e2
     # solved the recorded instances of vineyard, vineyard-tight and lane-swap in 0.86–0.89× the
     # time with no failure (benchmarks/nmpc_solve.py, variants rti-mu1 … rti-mu4), but in closed
