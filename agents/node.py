@@ -941,7 +941,9 @@ class AgentNode:
         track_err = self._track_error(pose)
         if t_act > t:
             x = self.history.predict(x, pose.t, t_act)
-        res = self._plan(t_act, x, ranking)
+        # real time: the robot holds the command until t + command_hold at most (planner.latency)
+        acts_for = t + self.timing.command_hold - t_act if t_act > t else None
+        res = self._plan(t_act, x, ranking, acts_for)
         self.history.record(t_act, t, res.u)
         self._own_plan = res.plan
         if self.yield_to or t < self.backoff_until:
@@ -1018,10 +1020,13 @@ class AgentNode:
         tel = Telemetry(self.agent_id, step, t, "halted", 0.0, 0, 0.0, 0.0, delta, m)
         return [zero, plan, tel]
 
-    def _plan(self, t: float, x: np.ndarray, ranking: tuple[Rank, ...]) -> Any:
+    def _plan(
+        self, t: float, x: np.ndarray, ranking: tuple[Rank, ...], acts_for: float | None = None
+    ) -> Any:
         """The planner's step with what this agent knows at ``t``: the plans of higher-priority
         neighbours (and robots that went silent) to avoid (eq. 24), lower ones for the two-way
-        tunnels, every body's predicted path, the person's prediction, and the deadlock state."""
+        tunnels, every body's predicted path, the person's prediction, and the deadlock state;
+        ``acts_for``: how long the command may drive the robot (``AgentPlanner.step``)."""
         above = higher_priority(self.agent_id, ranking)
         paths = {j: p for j in self.neighbours() if (p := self.neighbour_path(j, t))}
         # a neighbour without a fresh plan is avoided over the whole horizon, whatever its rank
@@ -1054,6 +1059,7 @@ class AgentNode:
             yield_clearance=self.deadlock.clearance,
             backoff=self.deadlock.backoff if t < self.backoff_until else 0.0,
             detour=self.detour if self.yield_to else None,
+            acts_for=acts_for,
         )
 
     def _report(self, t: float, res: Any) -> None:

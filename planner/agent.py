@@ -502,11 +502,12 @@ class AgentPlanner:
         bodies: Mapping[str, PredictedPath],
         persons: Mapping[str, PersonPrediction],
         robots: Sequence[MeasuredBody],
+        dt: float,
     ) -> list[Hazard]:
         """Every hard avoid constraint against measured positions (planner.safety): engaged hard
-        avoid tasks (obstacles, the person, avoid commands), and every other robot at d_safe."""
+        avoid tasks (obstacles, the person, avoid commands), and every other robot at d_safe;
+        moving ones displaced over ``dt`` (s), the longest the command may act."""
         margin = self.cbf.gamma_inf_avoid
-        dt = self.nmpc.dt
         out: list[Hazard] = []
         for task, on in zip(hard_tasks, active_now, strict=True):
             pred = task.predicate
@@ -608,6 +609,7 @@ class AgentPlanner:
         yield_clearance: float = 0.9,
         backoff: float = 0.0,
         detour: Task | None = None,
+        acts_for: float | None = None,
     ) -> StepResult:
         """Algorithm 1 lines 10–13 at mission time t: tunnels against the ``higher``-priority
         neighbours' predicted paths (and, two-way, the first stages of the ``lower``-priority
@@ -620,7 +622,10 @@ class AgentPlanner:
         ``yield_clearance`` metres from the robot ``yield_to`` and the soft reach task ``detour``
         leads to a place out of its way (:meth:`make_way_point`); backing off (``backoff`` > 0)
         they pause too and a soft task keeps ``backoff`` metres beyond the nearest obstacle
-        disc."""
+        disc. ``acts_for`` (s, real time): the longest the command may drive the robot — from
+        when it is expected to act until the robot stops holding it — if longer than Δt: the
+        safety filter keeps every constraint over all of it, so a late next command cannot
+        carry the robot past a margin."""
         bodies = dict(bodies or {})
         persons = dict(persons or {})
         for body, pp in persons.items():
@@ -701,10 +706,11 @@ class AgentPlanner:
         u = self.dynamics.clip_u(u)
         safety, binding = "", ()
         if self.method.safety_filter:
+            span = max(dt, acts_for or 0.0)
             hazards = self._hazards(
-                hard_tasks, g_hard_all[:, 0] > INACTIVE, t, bodies, persons, robots
+                hard_tasks, g_hard_all[:, 0] > INACTIVE, t, bodies, persons, robots, span
             )
-            fr = safety_filter(self.dynamics, x, u, dt, hazards, self._walls(p), self.safety)
+            fr = safety_filter(self.dynamics, x, u, span, hazards, self._walls(p), self.safety)
             if fr.action != "nominal":
                 safety, binding, u = fr.action, fr.binding, fr.u
                 if fr.action == "brake":  # the plan no longer says where the robot goes

@@ -510,3 +510,26 @@ def test_two_agents_that_met_a_step_apart_rank_alike() -> None:
     assert nodes[2].my_m < nodes[1].my_m < nodes[2].my_m + sc.method.rank_hysteresis
     for o in orders[1:]:
         assert o[1] == o[2] == [2, 1]
+
+
+def test_in_real_time_the_planner_is_told_how_long_the_command_may_act(scenario, monkeypatch):
+    """A command expected to act ``lead`` after its step is held by the robot until
+    ``command_hold`` after it at most: the planner's safety filter covers all of that."""
+    node = node_at(scenario)
+    seen = []
+    real = node.planner.step
+
+    def spy(*args, **kw):
+        seen.append(kw.get("acts_for"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(node.planner, "step", spy)
+    for step, lead in ((0, 0.0), (1, 0.02)):
+        t = 0.1 * step
+        feed_poses(node, t, START)
+        node.begin_step(step, t)
+        for j, (x, y, _) in ((1, START["agent1"]), (3, START["agent3"])):
+            node.receive(MValue(j, step, t, 900.0 + j, x, y))
+        node.finish_step(step, t, lead=lead)
+    assert seen[0] is None  # lockstep: the command acts exactly Δt
+    assert seen[1] == pytest.approx(node.timing.command_hold - 0.02)

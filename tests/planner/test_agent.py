@@ -365,3 +365,43 @@ def test_preparing_guidance_builds_the_goal_fields_the_last_step_asked_for():
     rm = ap.roadmap(_standing(2.5, 1.0))
     assert _person_discs(rm) == [(2.5, 1.0)]
     assert len(rm._goals) == 1  # the goal's distance field is there before the next step asks
+
+
+def ahead(nx: int, u0):
+    """A solver stand-in whose plan drives at ``u0`` for the whole horizon."""
+
+    def solve(inp):
+        return NmpcSolution(
+            ok=True,
+            status="stand-in",
+            X=np.repeat(np.asarray(inp.x0, float)[None], N + 1, axis=0),
+            U=np.tile(np.asarray(u0, float), (N, 1)),
+            eps_h=np.zeros(N),
+            eps_s=np.zeros(N),
+            iterations=1,
+            cost=0.0,
+        )
+
+    return solve
+
+
+def test_in_real_time_the_filter_keeps_the_margin_for_as_long_as_the_command_may_act(monkeypatch):
+    """A command may drive the robot until it stops holding it (``acts_for``), longer than Δt
+    when the next command comes late. Heading at the pole at full speed, 0.07 m from its margin:
+    over Δt = 0.1 s the step fits (nominal), but held for 0.15 s it would end 5 mm inside the
+    margin; with ``acts_for`` = 0.15 the filter slows it so that it fits 0.15 s."""
+    x = np.array([0.72, 1.0])  # 0.48 m from the pole, whose margin is 0.41 m
+    for acts_for, expect in ((None, 0.5), (0.15, 0.07 / 0.15)):
+        ap = planner(soft=())
+        monkeypatch.setattr(ap.solver, "solve", ahead(2, [0.5, 0.0]))
+        r = ap.step(0.0, x, acts_for=acts_for)
+        assert r.u[0] == pytest.approx(expect, abs=1e-6) and r.u[1] == pytest.approx(0.0)
+        held = np.linalg.norm(ap.dynamics.step(x, r.u, 0.15) - [1.2, 1.0])
+        if acts_for is None:
+            assert held == pytest.approx(0.405)  # the margin broken by a late next command
+        else:
+            assert held >= 0.41 - 1e-9
+    # shorter than Δt changes nothing: the command acts at least one step
+    ap = planner(soft=())
+    monkeypatch.setattr(ap.solver, "solve", ahead(2, [0.5, 0.0]))
+    assert ap.step(0.0, x, acts_for=0.05).u[0] == pytest.approx(0.5)
