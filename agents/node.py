@@ -939,10 +939,10 @@ class AgentNode:
             return out
         pose = self.poses[self.body]
         track_err = self._track_error(pose)
-        if t_act > t:
+        acts_for = None  # lockstep: the command acts exactly Δt
+        if t_act > t:  # real time: held until t + command_hold at most (planner.latency)
             x = self.history.predict(x, pose.t, t_act)
-        # real time: the robot holds the command until t + command_hold at most (planner.latency)
-        acts_for = t + self.timing.command_hold - t_act if t_act > t else None
+            acts_for = t + self.timing.command_hold - t_act
         res = self._plan(t_act, x, ranking, acts_for)
         self.history.record(t_act, t, res.u)
         self._own_plan = res.plan
@@ -955,17 +955,7 @@ class AgentNode:
         self._report(t, res)
         delta = next((r.delta for r in ranking if r.agent == self.agent_id), 0)
         out.append(CmdVel(self.agent_id, t, step, tuple(float(v) for v in res.u)))
-        pos = res.plan.positions
-        out.append(
-            Plan(
-                self.agent_id,
-                step,
-                res.plan.t0,
-                res.plan.dt,
-                tuple(map(float, pos[:, 0])),
-                tuple(map(float, pos[:, 1])),
-            )
-        )
+        out.append(self._plan_message(step, res.plan))
         out.append(
             Telemetry(
                 self.agent_id,
@@ -988,6 +978,18 @@ class AgentNode:
             )
         )
         return out
+
+    def _plan_message(self, step: int, plan: PredictedPath) -> Plan:
+        """Step 2 of the exchange: this step's predicted positions, for the neighbours."""
+        pos = plan.positions
+        return Plan(
+            self.agent_id,
+            step,
+            plan.t0,
+            plan.dt,
+            tuple(map(float, pos[:, 0])),
+            tuple(map(float, pos[:, 1])),
+        )
 
     def _track_error(self, pose: Pose) -> float:
         """m: the measured position's distance from where the last shared plan put it at the
