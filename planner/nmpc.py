@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import functools
 import os
 import threading
 from collections.abc import Callable, Iterable
@@ -161,6 +162,15 @@ class Slots:
             np.concatenate([self.sign, e.sign]),
         )
 
+    def first_values(self, position: np.ndarray) -> np.ndarray:
+        """h − γ of every slot at stage 1 for a robot at ``position`` (m), h as in P3, whose
+        distance carries the same 1e-8 under the root."""
+        if not self.radius.size:
+            return np.zeros(0)
+        d = self.centers[:, 0, :] - np.asarray(position[:2], float)
+        h = self.sign * (self.radius - np.sqrt(np.einsum("ki,ki->k", d, d) + 1e-8))
+        return h - self.gamma[:, 0]
+
     @staticmethod
     def empty(n: int, horizon: int) -> Slots:
         return Slots(
@@ -182,6 +192,13 @@ class NmpcInput:
     # the plan's start time (s): the warm start moves the last plan on by the stages that
     # passed since its own start (more than one after a skipped step); None: one stage
     t0: float | None = None
+
+    @functools.cached_property
+    def first_allowance(self) -> np.ndarray:
+        """How far standing still leaves each hard row of stage 1 below zero (eq. 26):
+        max(0, γ_j,1 − h_j(p_0)) — zero for every row the robot keeps now. Computed once per
+        input: the parameters and the bounds of every solver a step calls read it."""
+        return np.maximum(0.0, -self.hard.first_values(self.x0))
 
 
 @dataclass(frozen=True)
@@ -860,7 +877,7 @@ class NmpcSolver:
         if self.config.strict_first and inp.hard.radius.size:
             # stage 1's ε_H (z_1's and v_0's copies) only serves rows the robot already misses:
             # none of them goes deeper than the deepest that standing still leaves
-            deepest = float(first_allowance(inp).max())
+            deepest = float(inp.first_allowance.max())
             if deepest > KEPT:
                 nx, nu, nz = self.dynamics.nx, self.dynamics.nu, self._nz
                 ubw[[self._stride + nx + nu, nz + nu]] = deepest
@@ -1015,7 +1032,11 @@ class NmpcSolver:
         if c.rti:
             rti, p_rti = head, p
             step, viol = self._rti_point(
-                rti, self._run(rti, self._args_for(rti, args, p_rti, lam_g)), p_rti, lbw, ubw
+                rti,
+                self._run(rti, self._args_for(rti, args, p_rti, lam_g), inp.hard),
+                p_rti,
+                lbw,
+                ubw,
             )
             w_rti = step[1]
             qps = 1
@@ -1028,7 +1049,7 @@ class NmpcSolver:
                     "lam_x0": np.asarray(step[2]["lam_x"]).reshape(-1),
                     "lam_g0": np.asarray(step[2]["lam_g"]).reshape(-1),
                 }
-                step, viol = self._rti_point(rti, self._run(rti, again), p_rti, lbw, ubw)
+                step, viol = self._rti_point(rti, self._run(rti, again, inp.hard), p_rti, lbw, ubw)
                 w_rti = step[1]
                 qps += 1
             # an RTI point that leans on the hard slack is refined too: one QP from the last
@@ -1054,7 +1075,8 @@ class NmpcSolver:
             if w_rti.size and np.all(np.isfinite(w_rti)):
                 args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
         var = self._pick(c.solver, key) if c.rti else head
-        first = self._run(var, self._args_for(var, args, self._param_vector(inp, var), lam_g))
+        p_var = self._param_vector(inp, var)
+        first = self._run(var, self._args_for(var, args, p_var, lam_g), inp.hard)
         if c.rti and first[0]:
             self._soft_floor = (float(np.max(first[-1].eps_s)), c.rti_soft_confirm)
         if first[0] or not c.retry_solver or c.retry_solver == c.solver:
@@ -1062,7 +1084,8 @@ class NmpcSolver:
         # the fallback chain starts with a second solver on the same problem and initial guess:
         # interior-point solvers fail in different places (fatrop's iteration cap in tight turns)
         retry = self._pick(c.retry_solver, key)
-        second = self._run(retry, self._args_for(retry, args, self._param_vector(inp, retry)))
+        p_retry = self._param_vector(inp, retry)
+        second = self._run(retry, self._args_for(retry, args, p_retry), inp.hard)
         status = f"{first[-1].status}, after {before}" if before else first[-1].status
         return self._finish(second, key, retry, spent + first[-1].solver_ms, status, t0=inp.t0)
 
@@ -1151,7 +1174,10 @@ class NmpcSolver:
                 sol = replace(sol, eps_s=self._split(w)[3])
         return (ok, w, duals, sol), self._violation(var, g, w, lbw, ubw)
 
-    def _run(self, var: _Variant, args: dict) -> tuple[bool, np.ndarray, dict, NmpcSolution]:
+    def _run(
+        self, var: _Variant, args: dict, hard: Slots
+    ) -> tuple[bool, np.ndarray, dict, NmpcSolution]:
+        """One solver call; ``hard``: the input's hard slots, whose stage-1 miss is reported."""
         try:
             if var.rti and isinstance(var.solver, ca.Function):
                 call = self._calls.get(id(var.solver))
@@ -1174,9 +1200,9 @@ class NmpcSolver:
         else:
             ok = finite and (bool(stats.get("success", False)) or status in _OK_STATUS)
         X, U, eh, es = self._split(w if finite else np.zeros_like(w))
-        if self.config.strict_first and var.n_hard and finite:
+        if self.config.strict_first and hard.radius.size and finite:
             # stage 1's hard rows have no slack variable of their own: report what they miss
-            eh[0] = max(eh[0], self._first_miss(X[1], args["p"], var.n_hard))
+            eh[0] = max(eh[0], 0.0, float(-hard.first_values(X[1]).min()))
         out = NmpcSolution(
             ok=ok,
             status=status,
@@ -1192,17 +1218,6 @@ class NmpcSolver:
         # reads it instead of evaluating g again)
         duals = {"lam_x": sol["lam_x"], "lam_g": sol["lam_g"], "g": sol["g"]} if ok else {}
         return ok, w, duals, out
-
-    def _first_miss(self, x1: np.ndarray, p: np.ndarray, nH: int) -> float:
-        """How far the hard rows of stage 1 fall below zero at x1, from the parameter vector
-        ``p`` of an instance with room for ``nH`` hard slots (layout: :meth:`_param_vector`)."""
-        N, o = self.config.horizon, self.dynamics.nx + self.dynamics.nu
-        centres = p[o : o + 2 * nH * N].reshape(nH, N, 2)[:, 0]
-        gamma = p[o + 2 * nH * N : o + 3 * nH * N].reshape(nH, N)[:, 0]
-        radius, sign = p[o + 3 * nH * N : o + 3 * nH * N + nH], p[o + 3 * nH * N + nH :][:nH]
-        d = centres - x1[:2]
-        b = sign * (radius - np.sqrt(np.einsum("ki,ki->k", d, d) + 1e-8)) - gamma
-        return float(max(0.0, -b.min()))
 
     def _finish(
         self,
@@ -1229,25 +1244,13 @@ class NmpcSolver:
         return replace(sol, status=status, solver_ms=sol.solver_ms + extra_ms, capacity=size)
 
 
-def first_allowance(inp: NmpcInput) -> np.ndarray:
-    """How far standing still leaves each hard row of stage 1 below zero (eq. 26):
-    max(0, γ_j,1 − h_j(p_0)) with slot j at stage 1 — zero for every row the robot keeps now;
-    h as in P3, whose distance carries the same 1e-8 under the root."""
-    s = inp.hard
-    if not s.radius.size:
-        return np.zeros(0)
-    d = s.centers[:, 0, :] - np.asarray(inp.x0[:2], float)
-    h = s.sign * (s.radius - np.sqrt(np.einsum("ki,ki->k", d, d) + 1e-8))
-    return np.maximum(0.0, s.gamma[:, 0] - h)
-
-
 def first_rows(inp: NmpcInput) -> tuple[np.ndarray, np.ndarray]:
     """Stage 1's hard rows under ``strict_first``, as (q, a) per slot: row j is
     h_j − γ_j + q_j ε_H,1 + a_j ≥ 0. A row that standing still keeps (to within ``KEPT``) has
     no slack (q_j = 0; a_j its allowance, ≤ ``KEPT``): the models are driftless (u = 0 keeps the
     state), so standing still meets all of them at once and stage 1 stays feasible. A row the
     robot already misses keeps ε_H (q_j = 1, a_j = 0), whose penalty drives it back out."""
-    allow = first_allowance(inp)
+    allow = inp.first_allowance
     q = (allow > KEPT).astype(float)
     return q, allow * (1.0 - q)
 

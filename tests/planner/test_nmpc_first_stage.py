@@ -22,7 +22,6 @@ from stlfleet.planner.nmpc import (
     NmpcInput,
     NmpcSolver,
     Slots,
-    first_allowance,
     first_rows,
 )
 
@@ -85,7 +84,7 @@ def test_with_slack_at_the_first_stage_the_plan_cuts_into_the_post():
 def test_the_allowance_is_what_standing_still_leaves():
     inside = X0 + np.array([-0.01, 0.02, 0.0])  # 2 cm into the post's margin
     inp = lane_entrance(inside)
-    allow = first_allowance(inp)
+    allow = inp.first_allowance
     d = np.linalg.norm(inside[:2] - np.array(POSTS), axis=1)
     expected = np.maximum(0.0, MARGIN - (d - 0.4))
     assert allow == pytest.approx(expected, abs=1e-7)
@@ -100,7 +99,7 @@ def test_the_allowance_is_what_standing_still_leaves():
     off = dataclasses.replace(
         inp, hard=dataclasses.replace(inp.hard, gamma=np.full((len(POSTS), N), INACTIVE))
     )
-    assert np.all(first_allowance(off) == 0.0)
+    assert np.all(off.first_allowance == 0.0)
 
 
 def test_a_robot_inside_a_slot_gets_no_deeper_and_reports_the_slack():
@@ -110,11 +109,11 @@ def test_a_robot_inside_a_slot_gets_no_deeper_and_reports_the_slack():
     sol = NmpcSolver(Unicycle(), CONFIG).solve(inp)
     assert sol.ok
     rows = stage_rows(inp, sol.X)
-    assert rows[0] >= -first_allowance(inp)[0] - 1e-6
+    assert rows[0] >= -inp.first_allowance[0] - 1e-6
     assert np.all(rows[1:] >= -1e-6)
     # one step cannot take it out again (5 cm at most, nearly along the post's edge): the
     # plan is not reported as slack-free
-    assert CONFIG.tol < sol.eps_h[0] <= first_allowance(inp).max() + 1e-6
+    assert CONFIG.tol < sol.eps_h[0] <= inp.first_allowance.max() + 1e-6
 
 
 def test_a_single_integrator_stands_still_rather_than_cut_through_a_moving_slot():
@@ -129,7 +128,7 @@ def test_a_single_integrator_stands_still_rather_than_cut_through_a_moving_slot(
     inp = NmpcInput(np.zeros(2), np.zeros(2), hard, goal, -far, far)
     sol = si.solve(inp)
     assert sol.ok
-    allow = first_allowance(inp)
+    allow = inp.first_allowance
     assert allow[0] == pytest.approx(0.02, abs=1e-6)
     b1 = np.linalg.norm(sol.X[1] - centre[0]) - 0.6  # h − γ of the slot at stage 1
     assert b1 >= -allow[0] - 1e-6
