@@ -12,8 +12,9 @@ waits for (:meth:`AgentNode.readiness`):
 
 1. :meth:`~AgentDriver.begin` — once this robot's pose at the step time is in: M_i, bids and acks
    out (step 1);
-2. :meth:`~AgentDriver.finish` — once every live neighbour's M-value of the step and their plans
-   of the previous step are in (or the caller's deadline passed): the NMPC, then plan, telemetry,
+2. :meth:`~AgentDriver.finish` — once every live neighbour's M-value of the step, carrying its
+   plan of the previous step (``MValue.plan``), is in (or the caller's deadline passed): the NMPC,
+   then plan (for viewers and recorders; the next M-value takes it to the neighbours), telemetry,
    acks and finally ``cmd_vel`` out (the simulator starts the next step once it has every command);
    after that, in the time until the next clock, the road map of a person's new stop
    (:meth:`AgentPlanner.prepare_guidance <stlfleet.planner.agent.AgentPlanner.prepare_guidance>`).
@@ -149,7 +150,8 @@ class AgentDriver:
     def start(self) -> None:
         """Subscribe to the agent's inputs, watch presence, declare its token, publish its tasks."""
         k = self.keys
-        inputs = (k.poses(), k.mvalues(), k.plans(), k.bids(), k.human_command(), k.stop())
+        # no plans: each neighbour's comes inside its next M-value (one wake-up, not two)
+        inputs = (k.poses(), k.mvalues(), k.bids(), k.human_command(), k.stop())
         for expr in (*inputs, k.acks(), k.clock()):
             self.bus.subscribe(expr, self.inbox.handler)
         self._snapshot_ledger()
@@ -414,9 +416,9 @@ class AgentDriver:
     def _exchange_keys(self) -> frozenset[str]:
         """The keys of the M-values the current step still waits for; empty (wake for
         anything) while bids are missing, since a bid wait is per command, not per key.
-        No plan keys: a neighbour whose plan is still awaited is missing its M-value too
-        (:meth:`AgentNode.readiness`), and its plan of the previous step comes before that
-        M-value, so once the M-value is in the plan is in too, or that step was skipped."""
+        No plan keys: a neighbour's plan of the previous step comes inside its M-value of this
+        step (:meth:`AgentNode.readiness`), so once the M-value is in the plan is in too, or
+        that step was skipped."""
         r = self.readiness()
         if r.bids_missing:
             return frozenset()

@@ -237,6 +237,7 @@ class AgentNode:
         self.poses: dict[str, Pose] = {}
         self.mvalues: dict[int, MValue] = {}
         self.plans: dict[int, Plan] = {}
+        self.last_plan: Plan | None = None  # this agent's newest, sent with its next M-value
         self.commands: list[HumanCommand] = []
         self.pending: dict[str, _PendingAllocation] = {}
         # decided "n agents" commands: the allocation, its bids and its winners now
@@ -305,6 +306,8 @@ class AgentNode:
 
     def _on_mvalue(self, msg: MValue) -> None:
         if msg.agent != self.agent_id:
+            if msg.plan is not None:  # its plan of the step before: in before the M-value
+                self._on_plan(msg.plan)
             self.mvalues[msg.agent] = msg
 
     def _on_plan(self, msg: Plan) -> None:
@@ -763,6 +766,7 @@ class AgentNode:
                     self.blocked,
                     self.yield_to,
                     tuple(self._known_order),
+                    self.last_plan,
                 ),
             )
         return out
@@ -777,10 +781,10 @@ class AgentNode:
         :meth:`begin_step`), every live neighbour's M-value of this step, the previous step's
         plan of every neighbour that has sent plans, and the bids of pending allocations.
 
-        A neighbour sends its plan of a step before its M-value of the next, on the same link:
-        once its M-value of this step is in without its plan of the previous one, it did not
-        plan that step (it was busy and skipped it, in real time), and that plan is not waited
-        for; the newest plan it sent is used (``planner.tunnel``)."""
+        A neighbour's M-value of this step carries its newest plan (``MValue.plan``): once the
+        M-value is in without the plan of the previous step, the neighbour did not plan that
+        step (it was busy and skipped it, in real time), and that plan is not waited for; the
+        newest plan it sent is used (``planner.tunnel``)."""
         nb = self.neighbours()
         mvalues = tuple(j for j in nb if j not in self.mvalues or self.mvalues[j].step < step)
         plans = tuple(
@@ -955,7 +959,8 @@ class AgentNode:
         self._report(t, res)
         delta = next((r.delta for r in ranking if r.agent == self.agent_id), 0)
         out.append(CmdVel(self.agent_id, t, step, tuple(float(v) for v in res.u)))
-        out.append(self._plan_message(step, res.plan))
+        self.last_plan = self._plan_message(step, res.plan)
+        out.append(self.last_plan)
         out.append(
             Telemetry(
                 self.agent_id,

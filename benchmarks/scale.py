@@ -171,13 +171,18 @@ def run_centralized(path: Path, out: Path, steps: int, limit_s: float) -> dict[s
 
 def message_sizes(horizon: int) -> dict[str, int]:
     """Bytes on the wire of each message an agent sends or takes in every step, as the codec
-    packs them for a horizon of ``horizon`` stages (the M-value with the three terms of eq. 22)."""
+    packs them for a horizon of ``horizon`` stages: the M-value with the three terms of eq. 22,
+    a ranking of ten agents and the plan of the step before, which neighbours take from it (the
+    plan alone goes to viewers and recorders)."""
     xs = tuple(0.1 * k + 0.123456789 for k in range(horizon + 1))
+    plan = Plan(12, 122, 12.2, 0.1, xs, xs)
+    terms = {"M1": 1.5, "M2": 2.5, "M3": 0.5}
+    order = tuple(range(1, 11))
     samples = {
         "clock": Clock(12.3, 123, 0.1, False),
         "pose": Pose("agent12", 12.3, 1.23456789, 2.3456789, 0.3456789, 1234),
-        "mvalue": MValue(12, 123, 12.3, 4.56789, 1.2345, 2.3456, {"M1": 1.5, "M2": 2.5, "M3": 0.5}),
-        "plan": Plan(12, 123, 12.3, 0.1, xs, xs),
+        "mvalue": MValue(12, 123, 12.3, 4.56789, 1.2345, 2.3456, terms, order=order, plan=plan),
+        "plan": plan,
         "cmd_vel": CmdVel(12, 12.3, 123, (0.3456789, -0.1234567)),
     }
     return {k: len(codec.encode(m)) for k, m in samples.items()}

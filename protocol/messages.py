@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from stlfleet.protocol.events import AGENT_EVENTS
 from stlfleet.protocol.records import TaskRecord
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 
 @dataclass(frozen=True)
@@ -74,6 +74,21 @@ it, and agents predict their robot's motion with it (``planner.latency``)."""
 
 
 @dataclass(frozen=True)
+class Plan:
+    """Step 2 of the exchange: the predicted positions p_i(t0 + kΔt), k = 0..N_p (eq. 24).
+
+    Published on the agent's ``plan`` key for viewers and recorders; neighbours take it from the
+    sender's next :class:`MValue` (``MValue.plan``), which carries it."""
+
+    agent: int
+    step: int
+    t0: float
+    dt: float
+    xs: tuple[float, ...]
+    ys: tuple[float, ...]
+
+
+@dataclass(frozen=True)
 class MValue:
     """Step 1 of the exchange (Fig. 2): the ranking value M_i (eq. 22) of ``agent`` at ``step``,
     with its position (for radius communication graphs) and the terms that made it."""
@@ -90,18 +105,11 @@ class MValue:
     # the sender's ranking at its last step, best first, of the agents whose M-values it knew
     # (planner.priority.settle_pairs)
     order: tuple[int, ...] = ()
-
-
-@dataclass(frozen=True)
-class Plan:
-    """Step 2 of the exchange: the predicted positions p_i(t0 + kΔt), k = 0..N_p (eq. 24)."""
-
-    agent: int
-    step: int
-    t0: float
-    dt: float
-    xs: tuple[float, ...]
-    ys: tuple[float, ...]
+    # the sender's newest plan (of its last planned step, normally step − 1), which the
+    # neighbours need for this step's tunnels: carried here, a neighbour is woken once per step
+    # for both parts of the exchange, not twice (a spread message costs a process far more CPU
+    # than its bytes: benchmarks/message_cost.py)
+    plan: Plan | None = None
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ a message published on the wrong key, or claiming another sender than its key, i
 The reasons, as every process counts them: the codec's kinds (``malformed``, ``oversize``,
 ``unknown_version``, ...) for a payload that does not decode; ``wrong_key`` for a clock, pose,
 raw pose, human command or fleet stop on a key not its own; ``wrong_type`` for a message on a
-per-agent topic of another type; ``wrong_sender`` for a message of one agent on another agent's key;
+per-agent topic of another type; ``wrong_sender`` for a message of one agent on another agent's key
+(or an M-value carrying another agent's plan);
 ``unknown_agent`` (counted by the sim and the console) for an agent the scenario does not have.
 :func:`check` names the reason, :func:`accept` also counts and logs it.
 """
@@ -87,6 +88,9 @@ def misrouted(keys: Keys, key: str, msg: Any) -> Refusal | None:
         return Refusal("wrong_type", f"{type(msg).__name__} on a {topic} key")
     if getattr(msg, "agent", None) != sender:
         return Refusal("wrong_sender", f"message of agent {msg.agent} on agent {sender}'s key")
+    if isinstance(msg, MValue) and msg.plan is not None and msg.plan.agent != sender:
+        detail = f"plan of agent {msg.plan.agent} in agent {sender}'s M-value"
+        return Refusal("wrong_sender", detail)
     return None
 
 

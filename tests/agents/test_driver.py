@@ -58,7 +58,7 @@ def test_one_step_publishes_on_the_agents_keys_and_drops_bad_input(scenario) -> 
     # garbage, a sender that does not match its key, a type that does not fit its key
     sim.publish_bytes(KEYS.mvalue(1), b"\x00\xffnot msgpack")
     sim.publish(KEYS.mvalue(3), MValue(1, 0, 0.0, 1.0, 0.0, 0.0))
-    sim.publish(KEYS.plan(1), MValue(1, 0, 0.0, 1.0, 0.0, 0.0))
+    sim.publish(KEYS.bid(1), MValue(1, 0, 0.0, 1.0, 0.0, 0.0))
     sim.publish(KEYS.pose("agent1"), Pose("agent3", 0.0, 0.9, 1.25, 0.0))
     clock = sim_step(sim, 0)
     out.drain()
@@ -326,9 +326,9 @@ def test_telemetry_splits_the_exchange_and_counts_what_it_missed(scenario) -> No
 
 
 def test_a_neighbour_that_skipped_a_step_does_not_hold_the_exchange(scenario) -> None:
-    """Agent 2 skipped step 1 (busy, in real time): it sends no plan of step 1 and then its
-    M-value of step 2. Agent 1 wakes when that M-value is in and plans with agent 2's plan of
-    step 0, instead of sleeping until a re-check (0.25 s) or its 5 s exchange wait for a plan
+    """Agent 2 skipped step 1 (busy, in real time): it has no plan of step 1, and its M-value of
+    step 2 carries its plan of step 0. Agent 1 wakes when that M-value is in and plans with that
+    plan, instead of sleeping until a re-check (0.25 s) or its 5 s exchange wait for a plan
     that never comes."""
     sim, out, driver, others, stop, thread = agent_1_on_its_thread(
         scenario, AgentTiming(exchange_wait=5.0)
@@ -342,12 +342,11 @@ def test_a_neighbour_that_skipped_a_step_does_not_hold_the_exchange(scenario) ->
         for k in range(3):
             sim_step(sim, k)
             time.sleep(0.03)
-            if k > 0:
-                others.publish(KEYS.plan(3), plan(3, k - 1))
-                if k == 1:
-                    others.publish(KEYS.plan(2), plan(2, 0))
+            # each M-value carries its sender's newest plan: agent 2's is still of step 0
+            newest = {2: plan(2, 0) if k > 0 else None, 3: plan(3, k - 1) if k > 0 else None}
             for j in (2, 3):
-                others.publish(KEYS.mvalue(j), MValue(j, k, 0.1 * k, 1.0, 0.5, 0.9))
+                mv = MValue(j, k, 0.1 * k, 1.0, 0.5, 0.9, plan=newest[j])
+                others.publish(KEYS.mvalue(j), mv)
             deadline = time.monotonic() + 60
             while driver.steps_done <= k and time.monotonic() < deadline:
                 time.sleep(0.01)

@@ -247,22 +247,46 @@ def test_readiness_waits_for_own_pose_m_values_and_previous_plans(scenario) -> N
 
     # step 5: agent 1 sent plans, its last one is two steps old; agent 3 never sent one
     xs = ys = tuple(1.0 for _ in range(31))
-    node.receive(Plan(1, 3, 0.3, 0.1, xs, ys))
+    node.receive(MValue(1, 4, 0.4, 500.0, 0.5, 2.3, plan=Plan(1, 3, 0.3, 0.1, xs, ys)))
     node.receive(MValue(3, 5, 0.5, 500.0, 0.5, 2.3))
     assert node.readiness(5, 0.5).plans_missing == (1,)
     assert node.readiness(5, 0.5).mvalues_missing == (1,)
-    node.receive(Plan(1, 4, 0.4, 0.1, xs, ys))  # its plan of step 4, then its M-value of 5
-    node.receive(MValue(1, 5, 0.5, 500.0, 0.5, 2.3))
-    assert node.readiness(5, 0.5).exchanged
+    # its M-value of step 5 carries its plan of step 4
+    node.receive(MValue(1, 5, 0.5, 500.0, 0.5, 2.3, plan=Plan(1, 4, 0.4, 0.1, xs, ys)))
+    assert node.readiness(5, 0.5).exchanged and node.plans[1].step == 4
 
-    # step 7: agent 1's M-value of step 7 came after its plan of step 5: it skipped step 6 (busy,
+    # step 7: agent 1's M-value of step 7 carries its plan of step 5: it skipped step 6 (busy,
     # in real time), so no plan of step 6 will come and none is waited for
-    for j in (1, 3):
-        node.receive(MValue(j, 7, 0.7, 500.0, 0.5, 2.3))
-    node.receive(Plan(1, 5, 0.5, 0.1, xs, ys))
+    node.receive(MValue(3, 7, 0.7, 500.0, 0.5, 2.3))
+    node.receive(MValue(1, 7, 0.7, 500.0, 0.5, 2.3, plan=Plan(1, 5, 0.5, 0.1, xs, ys)))
     assert node.readiness(7, 0.7).exchanged
     # while its M-value of step 8 is not in, its plan of step 7 is still waited for
     assert node.readiness(8, 0.8).plans_missing == (1,)
+
+
+def test_the_m_value_carries_the_plan_of_the_step_before(scenario) -> None:
+    """Both parts of the exchange reach a neighbour in one message: agent 2's M-value of step 1
+    carries the plan it published at step 0, and agent 1, given only that M-value, plans step 1
+    with it."""
+    a1, a2 = node_at(scenario, 1), node_at(scenario, 2)
+    for node in (a1, a2):
+        feed_poses(node, 0.0, START)
+    first = [m for m in a2.begin_step(0, 0.0) if isinstance(m, MValue)]
+    assert first and first[0].plan is None  # nothing planned yet
+    (sent,) = [m for m in a2.finish_step(0, 0.0) if isinstance(m, Plan)]
+    for node in (a1, a2):
+        feed_poses(node, 0.1, START)
+    (mv,) = [m for m in a2.begin_step(1, 0.1) if isinstance(m, MValue)]
+    assert mv.plan == sent and mv.plan.step == 0
+    assert decode(encode(mv)) == mv  # and it travels
+    a1.begin_step(1, 0.1)
+    assert a1.readiness(1, 0.1).mvalues_missing == (2, 3)
+    a1.receive(mv)
+    a1.receive(MValue(3, 1, 0.1, 541.0, 0.9, 1.25))
+    assert a1.readiness(1, 0.1).exchanged and a1.plans[2] == sent
+    path = a1.neighbour_path(2, 0.1)
+    assert path is not None and path.growth == 0
+    assert np.allclose(path.positions[:, 0], sent.xs) and np.allclose(path.positions[:, 1], sent.ys)
 
 
 def test_readiness_ignores_neighbours_that_left(scenario) -> None:

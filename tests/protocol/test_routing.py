@@ -36,6 +36,10 @@ def test_wrong_key_type_or_sender_is_named() -> None:
     assert kind == "wrong_sender" and "agent 1" in detail and "agent 3" in detail
     plan = Plan(1, 0, 0.0, 0.1, (0.0,), (0.0,))
     assert misrouted(Keys("other"), K.plan(1), plan)[0] == "wrong_type"  # another fleet's key
+    # an M-value carries its sender's plan, never another agent's
+    assert misrouted(K, K.mvalue(1), MValue(1, 1, 0.1, 1.0, 0.0, 0.0, plan=plan)) is None
+    kind, detail = misrouted(K, K.mvalue(2), MValue(2, 1, 0.1, 1.0, 0.0, 0.0, plan=plan))
+    assert kind == "wrong_sender" and "plan of agent 1" in detail
 
 
 def test_accept_counts_undecodable_and_misrouted_payloads() -> None:
