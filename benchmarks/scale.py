@@ -25,13 +25,14 @@ benchmark creates and removes them; root), so the exchange crosses a real networ
 Prints a table, writes JSON with one entry per N and plots time against N (PNG).
 
     python benchmarks/scale.py [--agents 3,6,10,16,32] [--steps 250] [--warmup 5] [--seed 0]
-        [--network loopback[,netns]] [--json benchmarks/results/scale.json]
+        [--network loopback[,netns]] [--runs DIR] [--json benchmarks/results/scale.json]
         [--png benchmarks/results/scale.png]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -279,6 +280,12 @@ def main() -> None:
     ap.add_argument(
         "--network", default="loopback", help="comma-separated: loopback, netns (see above)"
     )
+    ap.add_argument(
+        "--runs",
+        type=Path,
+        default=None,
+        help="keep every run's artefacts and logs here (default: a temporary directory)",
+    )
     ap.add_argument("--json", type=Path, default=RESULTS / "scale.json")
     ap.add_argument("--png", type=Path, default=RESULTS / "scale.png")
     args = ap.parse_args()
@@ -288,7 +295,9 @@ def main() -> None:
         ap.error(f"--network takes loopback and/or netns, not {args.network!r}")
     entries = []
     console = Console()
-    with tempfile.TemporaryDirectory() as tmp:
+    if args.runs is not None:
+        args.runs.mkdir(parents=True, exist_ok=True)
+    with contextlib.nullcontext(args.runs) if args.runs else tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             path = Path(tmp) / f"gen-{n}.toml"
             path.write_text(generate(n, args.seed))
