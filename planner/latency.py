@@ -22,6 +22,7 @@ With no latency (lockstep: the simulator applies u_k exactly at t_k) nothing cha
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -84,11 +85,16 @@ class CommandHistory:
         when ``t1 <= t0``."""
         x = np.asarray(x, float)
         t = float(t0)
-        while t1 - t > 1e-9:
+        # to within a few units in the last place of t1, and each boundary taken exactly: a
+        # remainder of 1e-9 s left out, or a step of 1e-9 s past a boundary that rounding put
+        # a hair ahead, made predicting in one go and in two parts differ by ω·1e-9 rad
+        tiny = 8.0 * math.ulp(max(abs(t1), 1.0))
+        while t1 - t > tiny:
             u, until = self.acting(t)
             h = min(t1, until) - t
-            if h <= 1e-12:  # a boundary exactly at t: step past it
-                h = min(t1 - t, 1e-9)
+            if h <= tiny:  # at a boundary, up to rounding: go to it (or a little on)
+                t = until if until > t else t + max(min(t1 - t, 1e-9), tiny)
+                continue
             if np.any(u != 0.0):
                 x = self.dynamics.step(x, u, h)
             t += h
