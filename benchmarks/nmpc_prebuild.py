@@ -16,7 +16,8 @@ process with the scenario's own settings) this measures:
    (exact) and by one that only has the full capacity (every input padded), side by side
    instance by instance, each warm-started from its own solutions: solve time (CasADi's and the
    wall time of ``solve``) p50/p90/p99/max and how far the padded solution is from the exact
-   one (first input and the whole plan);
+   one (first input and the whole plan); with ``--refine SOLVER`` every instance is solved by
+   that NLP solver alone (no RTI, no retry), as the guard's refine solves it;
 4. **concurrent build** — one instance solved again and again (warm) while a background thread
    builds the full-capacity instance of every solver (niced like the builder of
    ``defer_builds``, and at normal priority), against the same loop with no build.
@@ -30,6 +31,7 @@ of 1. and 2. alone.
 
     python benchmarks/nmpc_prebuild.py [--scenario FILE] [--steps N] [--instances FILE.pkl]
         [--period S] [--agents 0,2] [--limit N] [--sections build,first,padded,concurrent,fleet]
+        [--refine fatrop|ipopt]
         [--out FILE.json]
 """
 
@@ -43,6 +45,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -374,6 +377,12 @@ def main() -> None:
     ap.add_argument("--agents", default="", help="agent indices to replay (e.g. 0,2; all)")
     ap.add_argument("--limit", type=int, default=0, help="instances per agent (0: all)")
     ap.add_argument(
+        "--refine",
+        default="",
+        choices=("", "fatrop", "ipopt"),
+        help="padded vs exact with this NLP solver alone, as the RTI guard's refine",
+    )
+    ap.add_argument(
         "--sections", default="build,first,padded,concurrent", help="which measurements"
     )
     ap.add_argument(
@@ -408,7 +417,9 @@ def main() -> None:
         doc["first_need"] = [first_need(rec, cfg, d, args.period) for d in modes]
     if "padded" in want:
         con.print("padded vs exact …")
-        doc["padded_vs_exact"] = padded_vs_exact(rec, cfg)
+        pcfg = replace(cfg, rti=False, solver=args.refine, retry_solver="") if args.refine else cfg
+        doc["padded_vs_exact"] = padded_vs_exact(rec, pcfg)
+        doc["padded_vs_exact"]["solver"] = args.refine or "the scenario's chain"
     if "concurrent" in want:
         con.print("concurrent build …")
         doc["concurrent"] = concurrent(rec, cfg)

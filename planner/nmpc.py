@@ -611,10 +611,13 @@ class NmpcSolver:
         if not roomy:  # not prepared: nothing to pad into
             self.builds_in_solve += 1
             return self.variant(*key, solver=name)
-        if name == self.chain()[0]:
-            # only the solver of every step gets its exact size; the refining ones (a few
-            # steps in a hundred) keep solving padded rather than cost a build per size
-            self._enqueue(exact)
+        # every solver gets its exact size, the refining ones too: they run on a few steps in
+        # a hundred, but padded to a fleet's capacity (53 hard slots for ten robots) a solve
+        # takes several times one of its own size (100 recorded instances of a ten-robot
+        # vineyard: fatrop p50 28 against 10 ms, ipopt p99 219 against 27 ms;
+        # benchmarks/nmpc_prebuild.py --refine), and refines of many iterations took seconds
+        # in real time; building one size takes 0.15-0.5 s, off the step
+        self._enqueue(exact)
         self.padded_solves += 1
         best = min(roomy, key=lambda k: (k[1] + k[2], k[1]))
         return self.variant(best[1], best[2], solver=name)

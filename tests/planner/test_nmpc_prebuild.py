@@ -161,16 +161,17 @@ def test_background_build_swaps_in_without_building_in_solve(exact_nlp_run, monk
     np.testing.assert_allclose(second.U, exact_nlp_run[1].U, atol=1e-4)
 
 
-def test_with_rti_only_the_rti_instance_is_built_to_size(exact_run, monkeypatch):
-    """The refining NLP solvers run on a few steps in a hundred: they keep solving padded in
-    the prepared capacity, and only RTI, the solver of every step, gets its exact size."""
+def test_with_rti_the_refining_solver_gets_its_exact_size_too(exact_run, monkeypatch):
+    """RTI, the solver of every step, and the NLP solver that refines it (a few steps in a
+    hundred, but padded into a fleet's capacity several times slower) are each built to the
+    input's size off the step, and used once built; the plans are those of exact instances."""
     s = NmpcSolver(Unicycle(), CONFIG)
     s.prepare(FULL)
     s.defer_builds(background=False)
     builds = spy_builds(s, monkeypatch)
     run = closed_loop(s, 4, between=lambda k: s.build_pending(limit=5))
-    assert {(name, h, n) for name, h, n, _ in builds} == {("rti", 2, 2)}
-    assert ("fatrop", 2, 2) not in s._variants
+    assert {(name, h, n) for name, h, n, _ in builds} == {("rti", 2, 2), ("fatrop", 2, 2)}
+    assert not any(inside for *_, inside in builds)  # none built inside a solve
     for got, exact in zip(run, exact_run, strict=True):
         np.testing.assert_allclose(got.U, exact.U, atol=1e-4)
 
@@ -205,12 +206,14 @@ def test_a_prepared_real_time_step_is_solved_in_its_own_rti_instance(monkeypatch
         assert sol.ok, sol.status
         if sol.status == "rti":
             assert sol.capacity == (2, 2)
-        else:  # refined by the NLP solver, which keeps solving in the prepared full capacity
+        else:  # refined by the NLP solver: padded into the prepared full capacity until
+            # its own size is built (queued, off the step)
             assert "after rti" in sol.status and sol.capacity == (4, 2)
             refined += 1
         x = sol.X[1]
     assert refined < 4
-    assert builds == [] and s.padded_solves == refined and s.pending_builds == ()
+    assert builds == [] and s.padded_solves == refined
+    assert s.pending_builds == ((("fatrop", 2, 2),) if refined else ())
 
 
 def test_deferred_but_unprepared_builds_what_it_needs():
