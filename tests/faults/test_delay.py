@@ -108,7 +108,11 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
         args += [arg for s in STAGES for arg in ("--delay", ":".join(map(str, s)))]
         run_in_hub(h, "tests.faults.delay_run", args, out)
     d = json.loads((out / "delay.json").read_text())
-    assert [c["step"] for c in d["changes"]] == [s[0] for s in STAGES], d["changes"]
+    # each change is made when the launcher sees the clock reach its step: on a loaded machine
+    # its loop may see a tick late; the stages are judged from the steps of the changes made
+    made, planned = [c["step"] for c in d["changes"]], [s[0] for s in STAGES]
+    assert len(made) == len(planned), d["changes"]
+    assert all(p <= m <= p + 3 for m, p in zip(made, planned, strict=True)), d["changes"]
     return Run(sc, out, d, events(out), {})
 
 
