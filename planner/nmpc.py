@@ -39,8 +39,8 @@ stops :meth:`NmpcSolver.solve` from building: a capacity not built yet is solved
 built instance with room, its extra slots INACTIVE (the same problem: an inactive hard row is
 slack by 10³, an inactive soft term adds e^{−η·10³} to the smooth min of eq. 7; the warm start's
 constraint multipliers are moved to the rows of whichever instance solves), and the exact one of
-the first solver of the chain (RTI; the refining NLP solvers run on a few steps in a hundred and
-stay padded) is built off the step (a background thread, or :meth:`NmpcSolver.build_pending` in
+the solver that needed it (RTI, or the NLP solver refining it: padded, a refine takes several
+times longer) is built off the step (a background thread, or :meth:`NmpcSolver.build_pending` in
 the caller's idle time) and used from the first solve after it is ready. Without
 ``defer_builds`` (``stlfleet simulate``, lockstep) every step uses its exact capacity, built on
 first use, so runs stay deterministic (``benchmarks/nmpc_prebuild.py`` measures both).

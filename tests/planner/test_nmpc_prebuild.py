@@ -115,8 +115,8 @@ def test_unbuilt_capacity_is_solved_padded_with_the_exact_solution(exact_run, mo
         np.testing.assert_allclose(padded.X, exact.X, atol=1e-4)
 
 
-# the swap-in of an exact instance, with the NLP solver as the chain's head: with RTI on, a step
-# the guard refines ends in the refining solver's instance, which stays padded
+# the swap-in of an exact instance, with the NLP solver as the chain's head (with RTI on, the
+# refining solver's own size is queued the same way)
 NLP_HEAD = replace(CONFIG, rti=False)
 
 
