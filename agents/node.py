@@ -1022,6 +1022,7 @@ class AgentNode:
         n = self.scenario.nmpc.horizon + 1
         dt = self.scenario.nmpc.dt
         plan = Plan(self.agent_id, step, t, dt, (float(pose.x),) * n, (float(pose.y),) * n)
+        self.last_plan = plan  # the neighbours take it from the next M-value
         m = float(self.my_m) if math.isfinite(self.my_m) else 1e12
         delta = next((r.delta for r in self.ranking if r.agent == self.agent_id), 0)
         tel = Telemetry(self.agent_id, step, t, "halted", 0.0, 0, 0.0, 0.0, delta, m)

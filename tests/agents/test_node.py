@@ -338,6 +338,10 @@ def test_fleet_stop_commands_zero_within_the_step_and_resume_plans_again(scenari
     assert cmd.u == (0.0, 0.0)
     assert set(plan.xs) == {START["agent1"][0]} and set(plan.ys) == {START["agent1"][1]}
     assert tel.status == "halted"
+    # the neighbours get that plan of standing with the next M-value, not the one before the stop
+    feed_poses(node, 0.2, START)
+    (mv,) = [m for m in node.begin_step(2, 0.2) if isinstance(m, MValue)]
+    assert mv.plan == plan
     halted = [e for e in node.take_events() if isinstance(e, Halted)]
     assert [(e.agent, e.command_id) for e in halted] == [(1, "s1")]
     for k in range(2, 5):  # a repeated stop changes nothing; zero every step until resumed
