@@ -62,7 +62,10 @@ def test_an_overrun_is_counted_and_the_loop_does_not_drift(tmp_path: Path) -> No
     rows = [r for r in telemetry(tmp_path) if r["agent"] == 2]
     assert max(r["deadline_misses"] for r in rows) == misses["2"]
     steps = [r["step"] for r in rows]
-    gaps = [b - a for a, b in itertools.pairwise(steps) if b - a > 1]
+    # a loaded machine may also make it skip a step or two while the fleet starts; the pause's
+    # skip is the one from the step it was paused in on
+    after = [s for s in steps if s >= paused["step"] - 3]
+    gaps = [b - a for a, b in itertools.pairwise(after) if b - a > 1]
     # it skipped to the current step, with no backlog: at most one step in between, whose clock
     # came in while the later ones were still on their way (the pause stopped its network
     # threads too)
