@@ -335,7 +335,7 @@ class AgentPlanner:
         p: np.ndarray,
         lead: np.ndarray,
     ) -> list[tuple[np.ndarray, np.ndarray, float, float]]:
-        """The hard slots that can constrain some stage, most critical (smallest margin h − γ at
+        """The slots that can constrain some stage, most critical (smallest margin h − γ at
         the current position) first, for when there are more than the solver has room for. An
         avoid slot whose margin exceeds, at every stage, the distance the robot can travel by
         then (v_max · kΔt) cannot bind and is left out of P3; reach slots always stay. All slots
@@ -359,8 +359,9 @@ class AgentPlanner:
         N = self.nmpc.horizon
         # a robot already past a wall margin (mocap noise, a push) may stay where it is but not
         # drift further out: the bound relaxes to its position, not beyond
-        lo = np.minimum(np.array([x0, y0]), p - 1e-4)
-        hi = np.maximum(np.array([x1, y1]), p + 1e-4)
+        # (exactly: any slack lets it creep out by as much at every step)
+        lo = np.minimum(np.array([x0, y0]), p)
+        hi = np.maximum(np.array([x1, y1]), p)
         rows_lo, rows_hi = np.empty((N, 2)), np.empty((N, 2))
         rows_lo[:], rows_hi[:] = lo, hi
         return rows_lo, rows_hi
@@ -660,7 +661,8 @@ class AgentPlanner:
         hard_slots = self._binding(tunnel + static, p, times - t)
         dropped_hard = max(0, len(hard_slots) - self.nmpc.n_hard)
         soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown, guided=guided)
-        soft_slots += self._reach_soft_slots(times, [*higher, *lower])
+        # a growing disc far away (a robot beyond a radius graph's reach) cannot bind: no slot
+        soft_slots += self._binding(self._reach_soft_slots(times, [*higher, *lower]), p, times - t)
         g_away = np.full(N, self.cbf.gamma_inf_avoid)
         if yield_to is not None and yield_to in bodies:
             soft_slots.append((bodies[yield_to].at(times), g_away, yield_clearance, -1.0))

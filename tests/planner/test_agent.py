@@ -314,6 +314,32 @@ def test_a_neighbour_out_of_reach_all_horizon_gets_no_tunnel_unless_its_disc_gro
     assert len(ap._tunnel_slots(p, t, times, [grown])) == 2
 
 
+def test_a_growing_disc_far_away_gets_no_soft_slot():
+    # robots beyond a radius graph's reach are avoided as the discs of what they can reach:
+    # 3–4 m away, growing at 0.5 m/s over the 1 s horizon, they cannot bind, so they take none
+    # of the solver's two soft slots
+    ap = planner(soft=())
+    x = np.array([0.3, 1.0])
+    far = [PredictedPath.reachable(f"agent{k}", 2.0, (3.3, 1.0 + k), 0.5) for k in range(2, 5)]
+    assert ap.step(2.0, x, far).dropped_soft == 0
+    near = [PredictedPath.reachable(f"agent{k}", 2.0, (1.3, 0.5 * k), 0.5) for k in range(2, 5)]
+    assert ap.step(2.0, x, near).dropped_soft == 1  # three that can bind: one has no room
+
+
+def test_a_robot_past_a_wall_margin_does_not_creep_further_out():
+    # 1 mm past the right wall (a push), backing along it on a heading slightly past π/2 towards
+    # a goal beyond the wall: each step's plan may keep x where it is, never move it outward
+    goal = Task("F", Predicate("reach", (4.2, 0.5), 0.2), 0.0, 10.0, uid="out")
+    ap = planner(Unicycle(), hard=(), soft=(goal,))
+    x = np.array([3.701, 3.0, math.pi / 2 + 0.004])
+    first = x[0]
+    for k in range(40):
+        r = ap.step(DT * k, x)
+        assert r.plan.positions[1:, 0].max() <= max(first, 3.7) + 1e-7, k
+        x = np.array([*r.plan.positions[1], x[2] + DT * r.u[1]])
+        first = x[0]
+
+
 def _standing(x: float, y: float):
     from stlfleet.planner.prediction import PersonPrediction
 
