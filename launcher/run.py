@@ -322,7 +322,9 @@ class _Supervisor:
             rec.pump()
             c = rec.live_clock()
             if c is not None and c.step < 0:
-                return None
+                # the pump may have taken in the rest of the mission at once (a recorder behind
+                # a loaded machine): a process that died in that stretch is reported all the same
+                return self.failure()
             if progress and c is not None:
                 progress(c.step, n_steps)
             failed = self.failure()
