@@ -25,6 +25,11 @@ so nothing waits. Telemetry carries ``exchange_ms`` (step start → NMPC start; 
 until step 1 began), what the exchange still missed at its deadline, and ``step_ms`` (step start
 → command out), counting only this agent's own waits and work.
 
+The M-values come on one subscription to every agent's key, or, for a radius graph, on one per
+robot within its reach (:meth:`AgentNode.listening <stlfleet.agents.node.AgentNode.listening>`,
+renewed at the end of each step before ``cmd_vel``): an agent is woken only by robots that can
+come near.
+
 Presence is the liveliness token ``<fleet>/alive/agent/<id>``; neighbours appear and disappear
 with theirs. Every agent serves its memory of the fleet's accepted human commands
 (:meth:`AgentNode.ledger`) on the queryable ``<fleet>/agent/<id>/ledger``, answered from a
@@ -51,7 +56,7 @@ from typing import Any
 
 from stlfleet.agents.node import AgentNode, NodeEvent, NodeTiming, Readiness
 from stlfleet.planner.scenario import Scenario
-from stlfleet.protocol.bus import Bus
+from stlfleet.protocol.bus import Bus, Subscription
 from stlfleet.protocol.codec import DropCounter, EncodeError, encode
 from stlfleet.protocol.keys import Keys
 from stlfleet.protocol.messages import Clock, CmdVel, CommandLedger, TaskList, Telemetry
@@ -145,15 +150,19 @@ class AgentDriver:
         # after finish() until the next clock: neighbours leaving then are held (pump)
         self._between_steps = False
         self._held_losses: set[int] = set()
+        # the M-value subscriptions: one on every agent's key, or one per agent listened to
+        self._mvalues_all: Subscription | None = None
+        self._mvalue_subs: dict[int, Subscription] = {}
 
     # -- wiring ----------------------------------------------------------------------------------
     def start(self) -> None:
         """Subscribe to the agent's inputs, watch presence, declare its token, publish its tasks."""
         k = self.keys
         # no plans: each neighbour's comes inside its next M-value (one wake-up, not two)
-        inputs = (k.poses(), k.mvalues(), k.bids(), k.human_command(), k.stop())
+        inputs = (k.poses(), k.bids(), k.human_command(), k.stop())
         for expr in (*inputs, k.acks(), k.clock()):
             self.bus.subscribe(expr, self.inbox.handler)
+        self._listen()
         self._snapshot_ledger()
         self.bus.declare_queryable(k.ledger(self.agent_id), lambda: self._ledger)
         self.bus.watch_liveliness(k.alive_agents(), self._on_presence)
@@ -166,6 +175,20 @@ class AgentDriver:
             k.fleet,
             len(self.scenario.agents) - 1,
         )
+
+    def _listen(self) -> None:
+        """Subscribe to the M-values the node listens to (:meth:`AgentNode.listening`): every
+        agent's key at once, or, for a radius graph, each robot's within reach (ending the
+        subscriptions of robots that went out of it)."""
+        wanted = self.node.listening()
+        if wanted is None:
+            if self._mvalues_all is None:
+                self._mvalues_all = self.bus.subscribe(self.keys.mvalues(), self.inbox.handler)
+            return
+        for j in sorted(set(self._mvalue_subs) - wanted):
+            self._mvalue_subs.pop(j).undeclare()
+        for j in sorted(wanted - set(self._mvalue_subs)):
+            self._mvalue_subs[j] = self.bus.subscribe(self.keys.mvalue(j), self.inbox.handler)
 
     def prepare(self) -> None:
         """Build the NMPC's instances of full slot capacity before the mission starts, so that a
@@ -365,6 +388,7 @@ class AgentDriver:
             # task sets (before the acks that changed them), plans and telemetry first: with
             # every cmd_vel in, the simulator starts the next step
             self._publish_tasks(clock.t, force=clock.step % TASKS_EVERY == 0)
+            self._listen()  # before cmd_vel: the next step's M-values must find the new ones
             for msg in sorted(out, key=lambda m: isinstance(m, CmdVel)):
                 if isinstance(msg, Telemetry):
                     msg = replace(

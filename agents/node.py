@@ -21,16 +21,24 @@ Late and lost messages:
 
 * a neighbour whose M-value for this step did not arrive is ranked with its last known value if it
   is at most ``mvalue_max_age`` old, else ranked *above* this agent (so this agent avoids it);
-* a bid for an "n agents" command is awaited up to ``bid_max_wait`` of mission time; a
-  neighbour whose bid is still missing then is left out of that allocation (and logged);
+* a bid for an "n agents" command is awaited up to ``bid_max_wait`` of mission time; an
+  agent whose bid is still missing then is left out of that allocation (and logged). Bids go to
+  the whole fleet whatever the graph (:meth:`~AgentNode.bidders`): "one agent" is one of the
+  fleet;
 * a neighbour's plan is used in absolute time; a plan older than ``plan_max_age`` (or none) is
   replaced by the disc of every point the neighbour can have reached since it was last known
   (the freshest of its plan, M-value and pose), growing at its top speed with the age of that
   data and over the horizon (``planner.tunnel``); it is avoided over the whole horizon whatever
   its rank, and the robot stops while that disc holds it;
 * a pose older than ``pose_max_age`` (or missing) stops the robot: zero command, logged reason;
-* a robot that mocap still sees but whose agent is not a live neighbour (it died, is cut off, or
-  was never started) is avoided as the same growing disc around its tracked position.
+* a robot that mocap still sees but whose agent is not a live neighbour (it died, is cut off, was
+  never started, or is beyond a radius graph's reach) is avoided as the same growing disc around
+  its tracked position.
+
+A radius graph (``planner.scenario.Communication``) links the robots within its radius at each
+step's start (``neighbour_link`` events); the driver subscribes to the M-values of the robots
+within the radius plus a margin only (:meth:`~AgentNode.listening`), so an agent is not woken
+by robots far away, and a robot that comes near has been heard for some steps when it links.
 
 Restart and rejoin — every agent is a witness of the fleet's human commands: it keeps each command
 it took in (with its t_h) and every agent's :class:`~protocol.messages.Ack` of it (every agent hears
@@ -233,6 +241,10 @@ class AgentNode:
         self.backoff_until = -math.inf
         self.detour: Task | None = None
         self.live: set[int] = set()
+        # radius graph: the robots linked now (updated at each step's start), and those whose
+        # M-values this agent listens to (None: all of them, the key's wildcard)
+        self.near: set[int] = set()
+        self.heard: frozenset[int] | None = None
         self.stale_since: dict[int, float] = {}  # neighbour → when its plans went stale
         self.poses: dict[str, Pose] = {}
         self.mvalues: dict[int, MValue] = {}
@@ -362,16 +374,71 @@ class AgentNode:
 
     # -- helpers -----------------------------------------------------------------------------
     def neighbours(self) -> list[int]:
-        """N^i: live agents linked to this one in the communication graph."""
+        """N^i: live agents linked to this one in the communication graph (a radius graph's
+        links are those of the step's start, :meth:`_update_links`)."""
+        comm = self.scenario.communication
+        if comm.kind == "radius":
+            return sorted(self.live & self.near)
+        return [j for j in sorted(self.live) if comm.linked(self.agent_id, j)]
+
+    def _position_of(self, j: int) -> tuple[float, float] | None:
+        seen = self.last_seen(j)
+        return (seen.x, seen.y) if seen is not None else None
+
+    def _own_position(self) -> tuple[float, float] | None:
         me = self.poses.get(self.body)
-        out = []
-        for j in sorted(self.live):
-            mj = self.mvalues.get(j)
-            pi = (me.x, me.y) if me else None
-            pj = (mj.x, mj.y) if mj else None
-            if self.scenario.communication.linked(self.agent_id, j, pi, pj):
-                out.append(j)
-        return out
+        return (me.x, me.y) if me is not None else None
+
+    def _update_links(self, t: float) -> None:
+        """Radius graph: link the robots within the radius (motion capture's poses, or the
+        freshest place known), unlink those that moved out of it plus its hysteresis. Only a
+        robot listened to links: its M-value of the step is on its way."""
+        comm = self.scenario.communication
+        if comm.kind != "radius":
+            return
+        me = self._own_position()
+        for a in self.scenario.agents:
+            j = a.id
+            if j == self.agent_id:
+                continue
+            pj = self._position_of(j)
+            linked = comm.linked(self.agent_id, j, me, pj, was=j in self.near) and (
+                self.heard is None or j in self.heard
+            )
+            if linked != (j in self.near):
+                (self.near.add if linked else self.near.discard)(j)
+                gap = math.dist(me, pj) if me is not None and pj is not None else -1.0
+                self.emit(ev.NeighbourLink(t, self.agent_id, j, linked, gap))
+
+    def listening(self) -> frozenset[int] | None:
+        """The agents whose M-values this agent wants from the next step on (None: every
+        agent's, for a complete or an explicit graph). A radius graph listens to every robot
+        within ``radius + listen_margin`` and to any whose place is not known; the M-values and
+        plans of one no longer listened to are forgotten (it is avoided as the disc of what it
+        can reach from its pose)."""
+        comm = self.scenario.communication
+        if comm.kind != "radius":
+            return None
+        me = self._own_position()
+        heard = frozenset(
+            a.id
+            for a in self.scenario.agents
+            if a.id != self.agent_id
+            and comm.heard(me, self._position_of(a.id), self.heard is None or a.id in self.heard)
+        )
+        for j in (self.heard or frozenset()) - heard:
+            self.mvalues.pop(j, None)
+            self.plans.pop(j, None)
+            self._paths.pop(j, None)
+            self.stale_since.pop(j, None)
+        self.heard = heard
+        return heard
+
+    def bidders(self) -> list[int]:
+        """The live agents an "n agents" command is allocated among: the whole fleet, whatever
+        the graph (a person's "one agent" means one of the fleet, and bids are sent once per
+        command, not per step)."""
+        return sorted(self.live)
 
     def state(self, t: float) -> tuple[np.ndarray | None, str]:
         pose = self.poses.get(self.body)
@@ -590,7 +657,7 @@ class AgentNode:
 
     def _decide_allocations(self, t: float) -> list[Message]:
         out: list[Message] = []
-        nb = self.neighbours()
+        nb = self.bidders()
         for cid in list(self.pending):
             p = self.pending[cid]
             got = self.bids.get(cid, {})
@@ -735,6 +802,7 @@ class AgentNode:
     def begin_step(self, step: int, t: float) -> list[Message]:
         """Step 1 of Fig. 2: compute and share M_i; take in human commands (bids, acks)."""
         self.step_index = step
+        self._update_links(t)
         x, _why = self.state(t)
         out: list[Message] = []
         if x is not None:
@@ -790,10 +858,11 @@ class AgentNode:
         plans = tuple(
             j for j in mvalues if step > 0 and j in self.plans and self.plans[j].step < step - 1
         )
+        bidders = self.bidders()
         bids = tuple(
             cid
             for cid, p in self.pending.items()
-            if t < p.deadline and not all(j in self.bids.get(cid, {}) for j in nb)
+            if t < p.deadline and not all(j in self.bids.get(cid, {}) for j in bidders)
         )
         return Readiness(self.has_pose(t), mvalues, plans, bids)
 

@@ -17,6 +17,11 @@ mission (the first solves and the first builds of each problem size fall in the 
 The centralized planner (one joint P3, in one process) solves ``--central-steps`` steps of the
 same scenario for as long as a step stays under ``--central-limit`` seconds.
 
+``--graph radius,complete`` runs each N with both communication graphs of the generator: a
+radius graph (an agent listens only to the robots that can come near within the horizon) and the
+complete graph (every agent hears every other); the first one given is the one plotted and the
+largest N is judged on.
+
 ``--network loopback,netns`` runs each N on both networks: ``netns`` puts every agent in a
 Linux network namespace of its own, joined to the simulator's by a veth pair and a bridge (the
 benchmark creates and removes them; root), so the exchange crosses a real network stack;
@@ -25,8 +30,8 @@ benchmark creates and removes them; root), so the exchange crosses a real networ
 Prints a table, writes JSON with one entry per N and plots time against N (PNG).
 
     python benchmarks/scale.py [--agents 3,6,10,16,32] [--steps 250] [--warmup 5] [--seed 0]
-        [--network loopback[,netns]] [--runs DIR] [--json benchmarks/results/scale.json]
-        [--png benchmarks/results/scale.png]
+        [--network loopback[,netns]] [--graph radius[,complete]] [--runs DIR]
+        [--json benchmarks/results/scale.json] [--png benchmarks/results/scale.png]
 """
 
 from __future__ import annotations
@@ -49,7 +54,7 @@ from rich.table import Table
 
 from stlfleet.launcher.run import run_fleet
 from stlfleet.planner.evaluation import percentiles
-from stlfleet.planner.generate import generate
+from stlfleet.planner.generate import GRAPHS, generate
 from stlfleet.planner.scenario import load_scenario
 from stlfleet.protocol import codec
 from stlfleet.protocol.messages import Clock, CmdVel, MValue, Plan, Pose
@@ -112,7 +117,13 @@ def run_in_namespaces(path: Path, out: Path, steps: int, n: int) -> dict[str, An
 
 
 def run_distributed(
-    path: Path, out: Path, steps: int, n: int, warmup: float, network: str = "loopback"
+    path: Path,
+    out: Path,
+    steps: int,
+    n: int,
+    warmup: float,
+    network: str = "loopback",
+    graph: str = "radius",
 ) -> dict[str, Any]:
     sc = load_scenario(path)
     t0 = time.perf_counter()
@@ -133,6 +144,7 @@ def run_distributed(
     entry: dict[str, Any] = {
         "agents": n,
         "network": network,
+        "graph": graph,
         "dt_s": sc.nmpc.dt,
         "steps": steps,
         "rows": len(rows),
@@ -195,6 +207,8 @@ def plot(entries: list[dict[str, Any]], png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    graph = entries[0].get("graph", "radius") if entries else "radius"
+    entries = [e for e in entries if e.get("graph", "radius") == graph]
     netns = [e for e in entries if e.get("network") == "netns"]
     entries = [e for e in entries if e.get("network", "loopback") == "loopback"]
     ns = [e["agents"] for e in entries]
@@ -221,7 +235,9 @@ def plot(entries: list[dict[str, Any]], png: Path) -> None:
     bx.set_xlabel("agents N")
     bx.set_ylabel("fleet steps over Δt (%)")
     bx.grid(True, alpha=0.3)
-    fig.suptitle("distributed fleet in real time (processes over Zenoh) vs centralized")
+    fig.suptitle(
+        f"distributed fleet in real time (processes over Zenoh, {graph} graph) vs centralized"
+    )
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=150)
@@ -233,6 +249,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
     cols = (
         "N",
         "network",
+        "graph",
         "solve p50/p99",
         "step p50/p99",
         "exchange p99",
@@ -251,6 +268,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
         t.add_row(
             str(e["agents"]),
             e.get("network", "loopback"),
+            e.get("graph", "radius"),
             f"{e['solve_ms']['p50']:.2f}/{e['solve_ms']['p99']:.2f}",
             f"{e['step_ms']['p50']:.2f}/{e['step_ms']['p99']:.2f}",
             f"{e['exchange_ms']['p99']:.2f}",
@@ -281,6 +299,9 @@ def main() -> None:
         "--network", default="loopback", help="comma-separated: loopback, netns (see above)"
     )
     ap.add_argument(
+        "--graph", default="radius", help="comma-separated: radius, complete (see above)"
+    )
+    ap.add_argument(
         "--runs",
         type=Path,
         default=None,
@@ -293,39 +314,45 @@ def main() -> None:
     networks = [w.strip() for w in args.network.split(",") if w.strip()]
     if not networks or set(networks) - {"loopback", "netns"}:
         ap.error(f"--network takes loopback and/or netns, not {args.network!r}")
+    graphs = [g.strip() for g in args.graph.split(",") if g.strip()]
+    if not graphs or set(graphs) - set(GRAPHS):
+        ap.error(f"--graph takes {' and/or '.join(GRAPHS)}, not {args.graph!r}")
+    # the variants of each N; the first is the one the centralized planner joins and the plot
+    # and the largest N are of
+    variants = [(w, g) for g in graphs for w in networks]
     entries = []
     console = Console()
     if args.runs is not None:
         args.runs.mkdir(parents=True, exist_ok=True)
     with contextlib.nullcontext(args.runs) if args.runs else tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
-            path = Path(tmp) / f"gen-{n}.toml"
-            path.write_text(generate(n, args.seed))
-            for network in networks[1:]:
-                console.print(f"N = {n}: real-time fleet on {network}, {args.steps} steps …")
-                out = Path(tmp) / f"dist-{n}-{network}"
-                entries.append(run_distributed(path, out, args.steps, n, args.warmup, network))
+            for k, (network, graph) in enumerate(variants):
+                path = Path(tmp) / f"gen-{n}-{graph}.toml"
+                if not path.exists():
+                    path.write_text(generate(n, args.seed, graph))
+                tag = "" if k == 0 else f"-{network}-{graph}"
+                console.print(
+                    f"N = {n}: real-time fleet on {network}, {graph} graph, {args.steps} steps …"
+                )
+                out = Path(tmp) / f"dist-{n}{tag}"
+                entry = run_distributed(path, out, args.steps, n, args.warmup, network, graph)
+                if k == 0 and not args.no_centralized:
+                    # a joint problem slower than the limit at N is slower still at larger N
+                    over = any("centralized_solve_ms" in e and not e["centralized_solve_ms"]
+                               for e in entries)  # fmt: skip
+                    console.print(f"N = {n}: centralized, {args.central_steps} steps …")
+                    entry["centralized_solve_ms"] = None if over else run_centralized(
+                        path, Path(tmp) / f"cent-{n}", args.central_steps, args.central_limit
+                    )  # fmt: skip
+                entries.append(entry)
                 console.print(table(entries[-1:]))
-            console.print(f"N = {n}: real-time fleet on {networks[0]}, {args.steps} steps …")
-            out = Path(tmp) / f"dist-{n}"
-            entry = run_distributed(path, out, args.steps, n, args.warmup, networks[0])
-            if not args.no_centralized:
-                # a joint problem slower than the limit at N is slower still at larger N
-                over = any("centralized_solve_ms" in e and not e["centralized_solve_ms"]
-                           for e in entries)  # fmt: skip
-                console.print(f"N = {n}: centralized, {args.central_steps} steps …")
-                entry["centralized_solve_ms"] = None if over else run_centralized(
-                    path, Path(tmp) / f"cent-{n}", args.central_steps, args.central_limit
-                )  # fmt: skip
-            entries.append(entry)
-            console.print(table(entries[-1:]))
     console.print(table(entries))
     ok = [
         e["agents"]
         for e in entries
         if e["steady_deadline_miss_rate"] < 0.01
         and not e["run_failure"]
-        and e["network"] == networks[0]
+        and (e["network"], e["graph"]) == variants[0]
     ]
     largest = max(ok) if ok else None
     console.print(

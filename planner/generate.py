@@ -37,6 +37,8 @@ from stlfleet.planner.guidance import Disc, RoadMap
 
 __all__ = [
     "COMMAND_TIME",
+    "GRAPHS",
+    "LINK_RADIUS",
     "MARGIN",
     "GenerateError",
     "arena_blocks",
@@ -70,6 +72,10 @@ WINDOW = 15.0
 MARGIN = 2.0
 """Every shelf window closes at least MARGIN × the top-speed travel time after the robot can
 leave the place before."""
+HORIZON_S = 3.0
+"""s: the NMPC's horizon written into the scenario (30 steps of 0.1 s)."""
+LINK_RADIUS = round(2 * U_MAX[0] * HORIZON_S + AGENT_SAFE + 0.2, 2)
+"""m: the radius graph's radius, 2·v_max·T + d_safe and a margin (3.6 m)."""
 COMMAND_MARGIN = 1.25
 """The same for the 15 s of "go to my position now": from agent 1's and 2's shelves before 45 s
 to the person, and from the person to agent 1's next shelf."""
@@ -464,8 +470,15 @@ def _pair(p: Sequence[float]) -> str:
     return f"[{_num(p[0])}, {_num(p[1])}]"
 
 
-def generate(n_agents: int, seed: int) -> str:
-    """The TOML text of a generated scenario for ``n_agents`` ≥ 2 robots and ``seed`` ≥ 0."""
+GRAPHS = ("radius", "complete")
+"""The communication graphs a generated scenario can have (the layout does not depend on it)."""
+
+
+def generate(n_agents: int, seed: int, graph: str = "radius") -> str:
+    """The TOML text of a generated scenario for ``n_agents`` ≥ 2 robots and ``seed`` ≥ 0, with
+    a radius communication graph of :data:`LINK_RADIUS` (or ``graph="complete"``)."""
+    if graph not in GRAPHS:
+        raise GenerateError(f"the graph is one of {', '.join(GRAPHS)}, got {graph!r}")
     if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 2:
         raise GenerateError(f"needs at least 2 agents, got {n_agents!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -479,11 +492,13 @@ def generate(n_agents: int, seed: int) -> str:
         except GenerateError as exc:
             last = exc
             continue
-        return _render(plan, agents, end, n_agents, seed)
+        return _render(plan, agents, end, n_agents, seed, graph)
     raise GenerateError(f"no scenario for {n_agents} agents, seed {seed}: {last}")
 
 
-def _render(plan: _Plan, agents: dict[int, _Agent], end: float, n: int, seed: int) -> str:
+def _render(
+    plan: _Plan, agents: dict[int, _Agent], end: float, n: int, seed: int, graph: str
+) -> str:
     b = plan.b
     duration = 10.0 * math.ceil((end + 20.0) / 10.0)
     out: list[str] = []
@@ -546,7 +561,11 @@ def _render(plan: _Plan, agents: dict[int, _Agent], end: float, n: int, seed: in
         add(f'text = "{text}"')
     add("")
     add("[communication]")
-    add('graph = "complete"')
+    # neighbours are the robots that can come within d_safe of each other over the horizon
+    # (both at top speed), plus a margin; any other is avoided as a disc that cannot bind
+    add(f'graph = "{graph}"')
+    if graph == "radius":
+        add(f"radius = {_num(LINK_RADIUS)}")
     add("")
     add("[nmpc]")
     add("dt = 0.1")

@@ -113,15 +113,31 @@ class ScriptedCommand:
 
 @dataclass(frozen=True)
 class Communication:
-    """The graph G of section III-C: "complete", explicit undirected ``edges``, or ``radius``."""
+    """The graph G of section III-C: "complete", explicit undirected ``edges``, or ``radius``.
+
+    A radius graph links two robots within ``radius`` of each other, as motion capture sees
+    them; a link holds until they are :data:`LINK_HYSTERESIS` farther apart, so that a pair at
+    the rim does not flicker in and out. An agent listens to a robot's M-values from
+    ``radius + listen_margin`` on: a robot that comes near has been heard for a few steps when it
+    links, so its M-value of the step is in. A robot that is not a neighbour is avoided as the
+    disc of what it can reach (``agents.node``); with ``radius`` ≥ 2·v_max·T + d_safe that disc
+    cannot bind within the horizon, so what the graph leaves out costs nothing."""
 
     kind: str = "complete"
     edges: tuple[tuple[int, int], ...] = ()
     radius: float = math.inf
+    listen_margin: float = 0.5
 
     def linked(
-        self, i: int, j: int, pi: Sequence[float] | None = None, pj: Sequence[float] | None = None
+        self,
+        i: int,
+        j: int,
+        pi: Sequence[float] | None = None,
+        pj: Sequence[float] | None = None,
+        was: bool = False,
     ) -> bool:
+        """Whether i and j are neighbours, at positions ``pi`` and ``pj`` for a radius graph
+        (``was``: they were linked the step before)."""
         if i == j:
             return False
         if self.kind == "complete":
@@ -130,7 +146,22 @@ class Communication:
             return (i, j) in self.edges or (j, i) in self.edges
         if pi is None or pj is None:
             return False
-        return math.dist(pi[:2], pj[:2]) <= self.radius
+        return math.dist(pi[:2], pj[:2]) <= self.radius + (LINK_HYSTERESIS if was else 0.0)
+
+    def heard(
+        self, pi: Sequence[float] | None, pj: Sequence[float] | None, was: bool = False
+    ) -> bool:
+        """Radius graph: whether an agent at ``pi`` listens to the M-values of the robot at
+        ``pj`` (``was``: it listened already). A robot whose place is not known is heard."""
+        if self.kind != "radius" or pi is None or pj is None:
+            return True
+        reach = self.radius + self.listen_margin + (LINK_HYSTERESIS if was else 0.0)
+        return math.dist(pi[:2], pj[:2]) <= reach
+
+
+LINK_HYSTERESIS = 0.2
+"""m: how much farther apart than the radius two linked robots (or a robot listened to) move
+before the link (or the listening) ends."""
 
 
 OPEN_ENDED_DURATION = 86_400.0
@@ -499,6 +530,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
                 )
             edges.append((e[0], e[1]))
     radius = comm_t.number("radius", positive=True) if kind == "radius" else math.inf
+    margin = comm_t.number("listen_margin", 0.5, lo=0.0) if kind == "radius" else 0.5
     comm_t.finish()
 
     nmpc = _dataclass_from(NmpcConfig, root.table("nmpc"))
@@ -549,7 +581,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
         agents=tuple(agents),
         human=human,
         commands=tuple(sorted(cmds, key=lambda c: c.t)),
-        communication=Communication(kind, tuple(edges), radius),
+        communication=Communication(kind, tuple(edges), radius, margin),
         nmpc=nmpc,
         cbf=cbf,
         priority=prio,

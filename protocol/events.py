@@ -94,6 +94,22 @@ class NeighbourLost(RunEvent):
 
 
 @dataclass(frozen=True)
+class NeighbourLink(RunEvent):
+    """A radius graph linked (``linked``) or unlinked this agent and ``neighbour``, ``distance``
+    m apart (−1: a place not known)."""
+
+    KIND: ClassVar[str] = "neighbour_link"
+    LEVEL: ClassVar[str] = "DEBUG"
+    neighbour: int
+    linked: bool
+    distance: float
+
+    def describe(self) -> str:
+        how = "linked to" if self.linked else "unlinked from"
+        return f"{self.who} {how} agent {self.neighbour} at {self.distance:.2f} m"
+
+
+@dataclass(frozen=True)
 class NeighbourStale(RunEvent):
     """A live neighbour's plan went stale: it is now avoided as the disc of what it can reach
     from where it was last seen (``source``: plan, mvalue or pose, ``age`` s before ``t``)."""
@@ -469,6 +485,7 @@ class TasksRecovered(RunEvent):
 AGENT_EVENTS: tuple[type[RunEvent], ...] = (
     NeighbourJoined,
     NeighbourLost,
+    NeighbourLink,
     NeighbourStale,
     NeighbourFresh,
     CommandUnderstood,

@@ -210,10 +210,19 @@ def generate(
     out: Annotated[Path, typer.Option("--out", "-o", help="The scenario file to write (.toml).")],
     seed: Annotated[int, typer.Option("--seed", "-s", help="Seed of the layout and tasks.")] = 0,
     force: Annotated[bool, typer.Option("--force", help="Overwrite OUT if it exists.")] = False,
+    graph: Annotated[
+        str,
+        typer.Option(
+            "--graph",
+            help="Communication graph: radius (robots that can come near within the horizon "
+            "are neighbours) or complete (every robot).",
+        ),
+    ] = "radius",
 ) -> None:
     """Write a generated vineyard scenario for N robots: an arena that grows with N, rows of
     poles, shelves beside them, per-robot tasks, a walking person and the two human commands.
-    The same N and seed give the same file; it is checked like `stlfleet check` before writing."""
+    The same N, seed and graph give the same file; it is checked like `stlfleet check` before
+    writing."""
     import tomllib
 
     from stlfleet.planner.generate import GenerateError
@@ -240,7 +249,7 @@ def generate(
         console.print(f"[red]{out} exists[/red]; not overwriting it (use --force)")
         raise typer.Exit(2)
     try:
-        text = build(agents, seed)
+        text = build(agents, seed, graph)
         sc = parse_scenario(tomllib.loads(text), str(out))
         problems = scenario_problems(sc)
         if problems:

@@ -3,6 +3,7 @@ one generated fleet simulated and judged from its trajectories."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -14,7 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stlfleet.planner.generate import COMMAND_TIME, GenerateError, generate, travel_time
+from stlfleet.planner.generate import (
+    COMMAND_TIME,
+    LINK_RADIUS,
+    GenerateError,
+    generate,
+    travel_time,
+)
 from stlfleet.planner.guidance import roadmap_for
 from stlfleet.planner.scenario import Scenario, parse_scenario
 from stlfleet.planner.validation import obstacle_discs, scenario_problems
@@ -129,6 +136,19 @@ def test_bad_arguments_are_refused() -> None:
             generate(bad, 0)
     with pytest.raises(GenerateError, match="seed"):
         generate(3, -1)
+    with pytest.raises(GenerateError, match="graph"):
+        generate(3, 0, "mesh")
+
+
+def test_the_graph_links_robots_that_can_meet_within_the_horizon_or_every_robot() -> None:
+    complete = parse_scenario(tomllib.loads(generate(6, 0, "complete")), "generated-6-0.toml")
+    radius = scenario(6, 0)
+    c = radius.communication
+    # both at top speed over the horizon, plus d_safe and a margin
+    v, horizon = radius.agents[0].u_max[0], radius.nmpc.horizon * radius.nmpc.dt
+    assert c.kind == "radius" and c.radius == LINK_RADIUS >= 2 * v * horizon + radius.agent_safe
+    assert complete.communication.kind == "complete"
+    assert dataclasses.replace(complete, communication=c) == radius  # nothing else differs
 
 
 def stlfleet(*args: str) -> subprocess.CompletedProcess[str]:

@@ -28,6 +28,7 @@ from stlfleet.protocol.events import (
     HardViolation,
     NeighbourFresh,
     NeighbourJoined,
+    NeighbourLink,
     NeighbourLost,
     NeighbourStale,
     PriorityChanged,
@@ -53,6 +54,7 @@ BIDS = {"1": 1806.55, "2": 1419.0, "3": 1741.6}
 SAMPLES: dict[type[RunEvent], tuple[RunEvent, str]] = {
     NeighbourJoined: (NeighbourJoined(0.0, 1, 3), "agent 1 joined by neighbour 3"),
     NeighbourLost: (NeighbourLost(12.3, 1, 3), "agent 1 lost neighbour 3"),
+    NeighbourLink: (NeighbourLink(4.2, 1, 3, True, 3.58), "agent 1 linked to agent 3 at 3.58 m"),
     NeighbourStale: (
         NeighbourStale(12.3, 2, 1, 1.1, "pose"),
         "agent 2: no fresh plan from neighbour 1; avoiding everything it can reach from its pose "
@@ -137,6 +139,7 @@ LEVELS = {
     NeighbourLost: "WARN",
     NeighbourStale: "WARN",
     CommandRejected: "WARN",
+    NeighbourLink: "DEBUG",
     TasksUpdated: "DEBUG",
     Stopped: "WARN",
     Fallback: "WARN",
