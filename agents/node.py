@@ -100,7 +100,7 @@ from stlfleet.planner.prediction import (
 from stlfleet.planner.priority import Rank, higher_priority, rank_with_hysteresis, settle_pairs
 from stlfleet.planner.scenario import Scenario
 from stlfleet.planner.stl import Predicate, Task
-from stlfleet.planner.tunnel import PredictedPath, Sighting, last_known
+from stlfleet.planner.tunnel import PredictedPath, Sighting, last_known, out_of_reach
 from stlfleet.protocol import events as ev
 from stlfleet.protocol.messages import (
     COMMAND_HOLD,
@@ -244,6 +244,8 @@ class AgentNode:
         # radius graph: the robots linked now (updated at each step's start), and those whose
         # M-values this agent listens to (None: all of them, the key's wildcard)
         self.near: set[int] = set()
+        self._far_at: tuple[float, frozenset[int]] | None = None  # (t, robots out of reach)
+        self.d_safe = sc.agent_safe
         self.heard: frozenset[int] | None = None
         self.stale_since: dict[int, float] = {}  # neighbour → when its plans went stale
         self.poses: dict[str, Pose] = {}
@@ -485,6 +487,8 @@ class AgentNode:
             if a.id in nb:
                 out.append(MeasuredBody(a.body, (pose.x, pose.y)))
                 continue
+            if a.id in self._far(t):
+                continue  # it cannot come near within the horizon: nothing to filter against
             track = _recent(self.tracks[a.body], window)
             v = track_velocity(track[:, 0], track[:, 1:], window)
             out.append(MeasuredBody(a.body, (pose.x, pose.y), (v[0], v[1]), cooperative=False))
@@ -544,11 +548,36 @@ class AgentNode:
             if a.id == self.agent_id or a.id in nb:
                 continue
             pose = self.poses.get(a.body)
-            if pose is not None and t - pose.t <= self.timing.pose_max_age:
+            fresh = pose is not None and t - pose.t <= self.timing.pose_max_age
+            if fresh and a.id not in self._far(t):
                 out.append(
                     PredictedPath.reachable(a.body, pose.t, (pose.x, pose.y), self.top_speed[a.id])
                 )
         return out
+
+    def _far(self, t: float) -> frozenset[int]:
+        """The robots whose poses say they cannot come within d_safe of this robot within the
+        horizon (and the longest a command may act) even at both top speeds
+        (``planner.tunnel.out_of_reach``): they need no row of P3 and none of the safety
+        filter, so a robot far away costs nothing. Worked out once per step time."""
+        if self._far_at is not None and self._far_at[0] == t:
+            return self._far_at[1]
+        me = self.poses.get(self.body)
+        far: set[int] = set()
+        if me is not None:
+            nmpc = self.scenario.nmpc
+            horizon = nmpc.horizon * nmpc.dt + self.timing.command_hold
+            speed = self.planner.dynamics.max_speed
+            for a in self.scenario.agents:
+                pose = self.poses.get(a.body)
+                if a.id == self.agent_id or pose is None:
+                    continue
+                d = math.hypot(pose.x - me.x, pose.y - me.y)
+                age = t - pose.t
+                if out_of_reach(d, age, speed, self.top_speed[a.id], horizon, self.d_safe):
+                    far.add(a.id)
+        self._far_at = (t, frozenset(far))
+        return self._far_at[1]
 
     # -- human commands ------------------------------------------------------------------------
     def _ack(
@@ -1115,7 +1144,11 @@ class AgentNode:
         persons: dict[str, PersonPrediction] = {}
         if (pp := self.person_prediction(t)) is not None:
             persons[pp.path.body] = pp
+        named = self.planner.tasks.tracked
+        far = self._far(t)
         for j in self.live:
+            if j not in paths and j in far and f"agent{j}" not in named:
+                continue  # out of reach and no task tracks it: nothing needs its path
             if (pj := paths[j] if j in paths else self.neighbour_path(j, t)) is not None:
                 bodies[pj.body] = pj
         if self.scenario.method.deadlock:

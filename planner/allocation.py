@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 from stlfleet.planner.priority import PriorityWeights, m_value_eq35, rank
 from stlfleet.planner.stl import Task
@@ -38,6 +39,11 @@ class TaskSets:
 
     def all(self) -> tuple[Task, ...]:
         return self.hard + self.soft
+
+    @cached_property
+    def tracked(self) -> frozenset[str]:
+        """The bodies the tasks' predicates track (a person, another robot)."""
+        return frozenset(k.predicate.body for k in self.all() if k.predicate.body)
 
 
 def work_end(soft: Sequence[Task], t_h: float) -> float:

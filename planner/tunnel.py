@@ -127,6 +127,22 @@ def reach_margin(path: PredictedPath, p: Sequence[float], t: float, d_safe: floa
     return d - d_safe - float(path.extra_radius(t)[0])
 
 
+def out_of_reach(
+    distance: float, age: float, speed: float, speed_j: float, horizon: float, d_safe: float
+) -> bool:
+    """True when a body ``distance`` m away, last seen ``age`` s ago and moving at up to
+    ``speed_j``, cannot come within d_safe of a robot that moves at up to ``speed`` within
+    ``horizon`` s: the grown eq. 24 CBF of its disc (:meth:`PredictedPath.reachable`) at the
+    horizon's end, ‖p − p_j‖ − d_safe − v̄_j (age + T), less the robot's own travel v T, is still
+    above :data:`REACH_SLACK`. Such a body binds no stage, so it needs no row at all."""
+    grown = distance - d_safe - speed_j * (max(age, 0.0) + horizon)
+    return grown - speed * horizon > REACH_SLACK
+
+
+REACH_SLACK = 0.1
+"""m: the margin of :func:`out_of_reach` (above the CBFs' γ∞ and the slot filter's 5 cm)."""
+
+
 def tunnel_tasks(
     path: PredictedPath, t_c: float, dt: float, horizon: int, d_safe: float
 ) -> list[Task]:

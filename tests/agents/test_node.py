@@ -169,6 +169,17 @@ def test_silent_robots_are_avoided_where_mocap_sees_them(scenario) -> None:
     assert silent[0].growth == pytest.approx(0.5)  # it may drive off at its top speed
 
 
+def test_a_silent_robot_that_cannot_come_near_within_the_horizon_is_left_out(scenario) -> None:
+    node = node_at(scenario)
+    # a lane swap in a long site: agent 3 is 4.5 m away (farther than both robots can close in
+    # the 3 s horizon plus d_safe and the slack), agent 1 is 2 m away
+    feed_poses(node, 0.0, dict(START, agent1=(0.5, 2.9, 0.0), agent3=(0.5, 5.4, 0.0)))
+    for j in (1, 3):
+        node.set_live(j, False, 0.0)
+    assert [p.body for p in node.silent_robots(0.0)] == ["agent1"]
+    assert [r.body for r in node.measured_robots(0.0)] == ["agent1"]
+
+
 def test_measured_robots_extrapolate_only_the_silent_ones(scenario) -> None:
     node = node_at(scenario)
     for k in range(4):  # agent 3 drives along x at 0.2 m/s, agent 1 stands

@@ -11,9 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stlfleet.planner.tunnel import (
+    REACH_SLACK,
     PredictedPath,
     Sighting,
     last_known,
+    out_of_reach,
     reach_margin,
     tunnel_stage_centres,
     tunnel_tasks,
@@ -181,3 +183,16 @@ def test_reach_margin_is_the_grown_collision_cbf_now():
     assert reach_margin(r, (1.0, 0.0), 10.4, 0.4) == pytest.approx(0.4)
     assert reach_margin(r, (1.0, 0.0), 11.2, 0.4) == pytest.approx(0.0)
     assert reach_margin(r, (1.0, 0.0), 12.0, 0.4) == pytest.approx(-0.4)
+
+
+def test_a_disc_is_out_of_reach_only_if_no_stage_can_meet_it() -> None:
+    # a robot at up to 0.5 m/s; a body 3.55 m away seen 0.2 s ago, at up to 0.5 m/s: over a 3 s
+    # horizon its disc grows to 1.6 m and the robot covers 1.5 m, so 3.55 − 0.4 − 1.6 − 1.5 =
+    # 0.05 m are left, less than the slack: it may bind
+    assert not out_of_reach(3.55, 0.2, 0.5, 0.5, 3.0, 0.4)
+    assert out_of_reach(3.5 + 2 * REACH_SLACK, 0.2, 0.5, 0.5, 3.0, 0.4)
+    assert not out_of_reach(3.5 + 2 * REACH_SLACK, 1.2, 0.5, 0.5, 3.0, 0.4)  # seen 1 s earlier
+    # and it agrees with the grown CBF of the disc at the horizon's end
+    disc = PredictedPath.reachable("agent9", 9.8, (3.8, 0.0), 0.5)
+    assert reach_margin(disc, (0.0, 0.0), 13.0, 0.4) - 1.5 == pytest.approx(0.3)
+    assert out_of_reach(3.8, 0.2, 0.5, 0.5, 3.0, 0.4)
