@@ -43,8 +43,10 @@ def scenario(n: int, seed: int) -> Scenario:
     return parse_scenario(tomllib.loads(text(n, seed)), f"generated-{n}-{seed}.toml")
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("n", SIZES)
+# every seed at every size but the largest, whose layouts take 9–17 s each to check: one seed
+@pytest.mark.parametrize(
+    ("n", "seed"), [(n, s) for n in SIZES for s in SEEDS if n < SIZES[-1] or s == SEEDS[0]]
+)
 def test_generated_scenario_is_valid_and_feasible(n: int, seed: int) -> None:
     sc = scenario(n, seed)
     assert scenario_problems(sc) == []
