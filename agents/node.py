@@ -227,6 +227,7 @@ class AgentNode:
         self.history = CommandHistory(self.planner.dynamics, self.timing.command_hold)
         self._own_plan: Any = None  # the last plan shared: the track error is measured from it
         self.top_speed = {a.id: make_dynamics(a.dynamics, a.u_max).max_speed for a in sc.agents}
+        self._body_of = {a.id: a.body for a in sc.agents}
         self.tracks: dict[str, deque[tuple[float, float, float]]] = {}
         # a neighbour's plan as a path, kept until its next plan (read twice per step)
         self._paths: dict[int, tuple[Plan, PredictedPath]] = {}
@@ -384,6 +385,11 @@ class AgentNode:
         return [j for j in sorted(self.live) if comm.linked(self.agent_id, j)]
 
     def _position_of(self, j: int) -> tuple[float, float] | None:
+        """Where robot j is for the graph: motion capture's pose, else the freshest place its
+        messages gave (:meth:`last_seen`)."""
+        pose = self.poses.get(self._body_of[j])
+        if pose is not None:
+            return (pose.x, pose.y)
         seen = self.last_seen(j)
         return (seen.x, seen.y) if seen is not None else None
 
