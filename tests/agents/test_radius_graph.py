@@ -5,7 +5,6 @@ away neither wakes it nor holds its exchange; bids for a human command still go 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import pytest
 
@@ -14,18 +13,13 @@ from stlfleet.agents.node import AgentNode
 from stlfleet.planner.scenario import Communication, load_scenario
 from stlfleet.protocol.bus import MemoryBus
 from stlfleet.protocol.events import Allocation, NeighbourLink
-from stlfleet.protocol.keys import Keys
-from stlfleet.protocol.messages import Bid, Clock, HumanCommand, MValue, Pose
+from stlfleet.protocol.messages import Bid, HumanCommand, MValue, Pose
+from tests.agents import test_driver
 from tests.agents.paths import VINEYARD
+from tests.agents.test_driver import KEYS, sim_step
 
-KEYS = Keys("radius")
 # agent 2 at (0.5, 0.9): agent 3 is 0.53 m away, agent 1 1.7 m
-START = {
-    "agent1": (0.5, 2.6, 0.0),
-    "agent2": (0.5, 0.9, math.pi / 2),
-    "agent3": (0.9, 1.25, 0.0),
-    "human": (3.5, 4.4, 0.0),
-}
+START = dict(test_driver.START, agent1=(0.5, 2.6, 0.0))
 
 
 @pytest.fixture(scope="module")
@@ -111,15 +105,6 @@ def test_bids_are_awaited_from_the_whole_fleet_and_one_agent_wins_of_all(scenari
     node.finish_step(450, 45.0)
     alloc = next(e for e in node.take_events() if isinstance(e, Allocation))
     assert alloc.winners == (1,) and set(alloc.bids) == {"1", "2", "3"}
-
-
-def sim_step(bus: MemoryBus, k: int, bodies) -> Clock:
-    t = 0.1 * k
-    for body, (x, y, th) in bodies.items():
-        bus.publish(KEYS.pose(body), Pose(body, t, x, y, th, frame=k))
-    clock = Clock(t, k, 0.1)
-    bus.publish(KEYS.clock(), clock)
-    return clock
 
 
 def test_the_driver_subscribes_to_the_m_values_of_robots_within_reach_only(scenario) -> None:
