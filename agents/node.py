@@ -246,7 +246,6 @@ class AgentNode:
         # M-values this agent listens to (None: all of them, the key's wildcard)
         self.near: set[int] = set()
         self._far_at: tuple[float, frozenset[int]] | None = None  # (t, robots out of reach)
-        self.d_safe = sc.agent_safe
         self.heard: frozenset[int] | None = None
         self.stale_since: dict[int, float] = {}  # neighbour → when its plans went stale
         self.poses: dict[str, Pose] = {}
@@ -299,9 +298,7 @@ class AgentNode:
             self.emit(ev.NeighbourJoined(t, self.agent_id, agent_id))
         elif not alive and agent_id in self.live:
             self.live.discard(agent_id)
-            self.mvalues.pop(agent_id, None)
-            self.plans.pop(agent_id, None)
-            self.stale_since.pop(agent_id, None)
+            self._forget(agent_id)
             self.emit(ev.NeighbourLost(t, self.agent_id, agent_id))
             self._reallocate(agent_id, t)
 
@@ -435,12 +432,16 @@ class AgentNode:
             and comm.heard(me, self._position_of(a.id), self.heard is None or a.id in self.heard)
         )
         for j in (self.heard or frozenset()) - heard:
-            self.mvalues.pop(j, None)
-            self.plans.pop(j, None)
-            self._paths.pop(j, None)
-            self.stale_since.pop(j, None)
+            self._forget(j)
         self.heard = heard
         return heard
+
+    def _forget(self, j: int) -> None:
+        """Drop what agent j's messages said (it left, or is no longer listened to)."""
+        self.mvalues.pop(j, None)
+        self.plans.pop(j, None)
+        self._paths.pop(j, None)
+        self.stale_since.pop(j, None)
 
     def bidders(self) -> list[int]:
         """The live agents an "n agents" command is allocated among: the whole fleet, whatever
@@ -580,7 +581,8 @@ class AgentNode:
                     continue
                 d = math.hypot(pose.x - me.x, pose.y - me.y)
                 age = t - pose.t
-                if out_of_reach(d, age, speed, self.top_speed[a.id], horizon, self.d_safe):
+                v_j = self.top_speed[a.id]
+                if out_of_reach(d, age, speed, v_j, horizon, self.scenario.agent_safe):
                     far.add(a.id)
         self._far_at = (t, frozenset(far))
         return self._far_at[1]

@@ -72,8 +72,9 @@ WINDOW = 15.0
 MARGIN = 2.0
 """Every shelf window closes at least MARGIN × the top-speed travel time after the robot can
 leave the place before."""
+DT = 0.1
 HORIZON_S = 3.0
-"""s: the NMPC's horizon written into the scenario (30 steps of 0.1 s)."""
+"""s: the NMPC's step and horizon written into the scenario (30 steps of 0.1 s)."""
 LINK_RADIUS = round(2 * U_MAX[0] * HORIZON_S + AGENT_SAFE + 0.2, 2)
 """m: the radius graph's radius, 2·v_max·T + d_safe and a margin (3.6 m)."""
 COMMAND_MARGIN = 1.25
@@ -568,8 +569,8 @@ def _render(
         add(f"radius = {_num(LINK_RADIUS)}")
     add("")
     add("[nmpc]")
-    add("dt = 0.1")
-    add("horizon = 30")
+    add(f"dt = {_num(DT)}")
+    add(f"horizon = {round(HORIZON_S / DT)}")
     add("w_u1 = 1.0")
     add("w_u2 = 10.0")
     add("w_eps_h = 1e6")

@@ -530,7 +530,9 @@ def parse_scenario(data: Mapping[str, Any], source: str = "") -> Scenario:
                 )
             edges.append((e[0], e[1]))
     radius = comm_t.number("radius", positive=True) if kind == "radius" else math.inf
-    margin = comm_t.number("listen_margin", 0.5, lo=0.0) if kind == "radius" else 0.5
+    margin = Communication.listen_margin  # the default; a radius graph may set its own
+    if kind == "radius":
+        margin = comm_t.number("listen_margin", margin, lo=0.0)
     comm_t.finish()
 
     nmpc = _dataclass_from(NmpcConfig, root.table("nmpc"))
