@@ -75,6 +75,21 @@ class MeasuredBody:
 
 
 @dataclass(frozen=True)
+class _Geometry:
+    """What a task list fixes of its predicates (``AgentPlanner._geometry_of``): centres (NaN
+    for a tracked body), radii and signs as arrays, the tasks that track a body, and the static
+    avoid tasks — the only ones a step may leave out of P3's slots and the safety filter, when
+    they are beyond reach (:meth:`AgentPlanner._within_reach`)."""
+
+    tasks: tuple[Task, ...]
+    centres: np.ndarray  # (n, 2)
+    radius: np.ndarray  # (n,)
+    sign: np.ndarray  # (n,)
+    tracked: tuple[int, ...]
+    static_avoid: np.ndarray  # (n,) bool
+
+
+@dataclass(frozen=True)
 class StepResult:
     """What one control step decided."""
 
@@ -135,6 +150,7 @@ class AgentPlanner:
         self._map: tuple[tuple[Disc, ...], RoadMap] | None = None  # (person discs, their map)
         self._pending: tuple[Disc, ...] | None = None  # person discs whose map is not built yet
         self._queries: tuple[tuple[tuple[float, float], tuple[float, float], float], ...] = ()
+        self._geometries: dict[tuple[int, ...], _Geometry] = {}
 
     # -- priority --------------------------------------------------------------------------
     def m_value(self, t: float, x: np.ndarray) -> tuple[float, dict[str, float]]:
@@ -144,28 +160,72 @@ class AgentPlanner:
         )
 
     # -- CBF slots -------------------------------------------------------------------------
+    def _geometry_of(self, tasks: Sequence[Task]) -> _Geometry:
+        """The :class:`_Geometry` of ``tasks``, built once per task list (the task sets change
+        only with commands; the entry holds its tasks, so their ids stay theirs)."""
+        key = tuple(map(id, tasks))
+        geo = self._geometries.get(key)
+        if geo is not None:
+            return geo
+        if len(self._geometries) >= 8:  # lists of earlier task sets
+            self._geometries.clear()
+        preds = [task.predicate for task in tasks]
+        geo = _Geometry(
+            tuple(tasks),
+            np.array(
+                [(np.nan, np.nan) if pr.body is not None else pr.center for pr in preds], float
+            ).reshape(-1, 2),
+            np.array([pr.radius for pr in preds], float),
+            np.array([pr.sign for pr in preds], float),
+            tuple(k for k, pr in enumerate(preds) if pr.body is not None),
+            np.array([pr.kind == "avoid" and pr.body is None for pr in preds], bool),
+        )
+        self._geometries[key] = geo
+        return geo
+
     def _h_now(
         self, tasks: Sequence[Task], p: np.ndarray, bodies: Mapping[str, PredictedPath], t: float
     ) -> np.ndarray:
         """h_k(p) now of each task (Predicate.h, all at once); 1e3 for a body not known."""
-        n = len(tasks)
-        if n == 0:
+        if len(tasks) == 0:
             return np.empty(0)
-        preds = [task.predicate for task in tasks]
-        centres = np.array(
-            [
-                pred.center
-                if pred.body is None
-                else (c if (c := self._centre_now(pred, bodies, t)) is not None else p)
-                for pred in preds
-            ],
-            dtype=float,
-        )
-        radius = np.array([pred.radius for pred in preds])
-        sign = np.array([pred.sign for pred in preds], dtype=float)
-        known = np.array([pred.body is None or pred.body in bodies for pred in preds])
+        geo = self._geometry_of(tasks)
+        centres, known = geo.centres, True
+        if geo.tracked:
+            centres, known = centres.copy(), np.ones(len(tasks), bool)
+            for k in geo.tracked:
+                c = self._centre_now(tasks[k].predicate, bodies, t)
+                known[k] = c is not None
+                centres[k] = p if c is None else c
         d = np.linalg.norm(p - centres, axis=-1)  # ‖p − c‖ as Predicate.h takes it
-        return np.where(known, sign * (radius - d), 1e3)
+        return np.where(known, geo.sign * (geo.radius - d), 1e3)
+
+    def _within_reach(
+        self,
+        tasks: Sequence[Task],
+        h: np.ndarray,
+        g: np.ndarray,
+        lead: np.ndarray,
+        span: float,
+    ) -> np.ndarray:
+        """Which tasks can constrain this step (a mask): all but the static avoid tasks that
+        bind neither a stage of P3 — their margin h − γ_k exceeds, at every stage, what the
+        robot can travel by then (v_max · kΔt, as :meth:`_binding` judges a slot) — nor the
+        safety filter, whose rows of a hazard at margin h − γ∞ bind only within λ(h − γ∞) ≤
+        ‖D u‖ ≤ √2 v_max · span (``planner.safety``). Both tests are looser than the ones they
+        stand for, so leaving these out changes nothing but the work: a site of many obstacles
+        costs a step only the ones near the robot."""
+        geo = self._geometry_of(tasks)
+        if not geo.static_avoid.any():
+            return np.ones(len(tasks), bool)
+        v = self.dynamics.max_speed
+        margin = np.where(g > INACTIVE, h[:, None] - g, np.inf)
+        in_p3 = np.any(margin <= v * lead + 0.05 + 1e-6, axis=1)
+        decay = self.safety.decay
+        if decay <= 0.0:  # every hazard is a row then
+            return np.ones(len(tasks), bool)
+        in_filter = decay * (h - self.cbf.gamma_inf_avoid) <= 2.0 * v * span + 1e-6
+        return ~geo.static_avoid | in_p3 | in_filter
 
     @staticmethod
     def _centre_now(
@@ -657,7 +717,12 @@ class AgentPlanner:
             tunnel += self._tunnel_slots(
                 p, t, times, lower, stages=self.method.two_way_stages, pad=False
             )
-        static = self._fill(hard_tasks, g_hard, times, bodies, unknown, t=t, persons=persons)
+        span = max(dt, acts_for or 0.0)  # the longest the command may act (safety filter)
+        within = np.flatnonzero(self._within_reach(hard_tasks, h_hard, g_hard, times - t, span))
+        near_tasks = [hard_tasks[k] for k in within]
+        static = self._fill(
+            near_tasks, g_hard[within], times, bodies, unknown, t=t, persons=persons
+        )
         hard_slots = self._binding(tunnel + static, p, times - t)
         dropped_hard = max(0, len(hard_slots) - self.nmpc.n_hard)
         soft_slots = self._fill(soft_tasks, g_soft, times, bodies, unknown, guided=guided)
@@ -708,9 +773,8 @@ class AgentPlanner:
         u = self.dynamics.clip_u(u)
         safety, binding = "", ()
         if self.method.safety_filter:
-            span = max(dt, acts_for or 0.0)
             hazards = self._hazards(
-                hard_tasks, g_hard_all[:, 0] > INACTIVE, t, bodies, persons, robots, span
+                near_tasks, g_hard_all[within, 0] > INACTIVE, t, bodies, persons, robots, span
             )
             fr = safety_filter(self.dynamics, x, u, span, hazards, self._walls(p), self.safety)
             if fr.action != "nominal":

@@ -160,15 +160,67 @@ def smooth_min_sym(bs: Sequence[ca.SX], eta: float) -> ca.SX:
 
 
 @dataclass
+class _Layout:
+    """What a task list fixes for :meth:`CbfSchedule.gammas`: every task's anchor key,
+    engagement time and deadline, the set's last deadline, and each task's ramp (t0, γ0, t*, γ∞)
+    once anchored; ``open`` lists the tasks not anchored yet."""
+
+    tasks: tuple[Task, ...]
+    keys: list[tuple[str, float, float]]
+    engaged: np.ndarray  # (n,)
+    deadline: np.ndarray  # (n,)
+    last: float
+    ramp: np.ndarray  # (n, 4)
+    open: list[int]
+
+
+@dataclass
 class CbfSchedule:
     """The γ_k(t) of every task of one agent, anchored when each task engages.
 
     Stateful but clock-free: the owner passes mission time and the current position. A task
     whose window changes (time shifting of section IV) is re-anchored from the current state.
+    The ramps of a task list are kept between calls while the list holds the same tasks, so a
+    step costs array work only, whatever the number of tasks; only the tasks not engaged yet
+    are designed again (from the state of each call).
     """
 
     params: CbfParams = field(default_factory=CbfParams)
     _anchors: dict[tuple[str, float, float], Gamma] = field(default_factory=dict)
+    _layout: _Layout | None = field(default=None, repr=False)
+
+    def _layout_of(self, tasks: Sequence[Task]) -> _Layout:
+        """The layout of ``tasks``: the last one's if it holds the same task objects, else a new
+        one (and the anchors of tasks no longer in the list are dropped)."""
+        old = self._layout
+        if (
+            old is not None
+            and len(old.tasks) == len(tasks)
+            and all(a is b for a, b in zip(old.tasks, tasks, strict=True))
+        ):
+            return old
+        keys = [(task.uid or repr(task), task.a, task.b) for task in tasks]
+        live = set(keys)
+        for key in [key for key in self._anchors if key not in live]:
+            del self._anchors[key]
+        n = len(tasks)
+        layout = _Layout(
+            tuple(tasks),
+            keys,
+            np.array([engagement_time(task, tasks) for task in tasks], dtype=float),
+            np.array([task.b for task in tasks], dtype=float),
+            max(task.b for task in tasks),
+            np.empty((n, 4)),
+            [],
+        )
+        for k, key in enumerate(keys):
+            gamma = self._anchors.get(key)
+            if gamma is None:
+                layout.open.append(k)
+            else:
+                layout.ramp[k] = (gamma.t0, gamma.gamma0, gamma.t_star, gamma.gamma_inf)
+        self._layout = layout
+        return layout
 
     def gammas(
         self,
@@ -183,35 +235,26 @@ class CbfSchedule:
         times = np.asarray(times, dtype=float)
         if not tasks:
             return np.full((0, times.size), INACTIVE)
-        last = max(t.b for t in tasks)
-        live_keys = set()
-        # each task's ramp (t0, γ0, t*, γ∞), engagement time and deadline; then every γ_k(t)
-        # at once
-        ramp: list[tuple[float, float, float, float]] = []
-        engaged: list[float] = []
-        for k, task in enumerate(tasks):
-            key = (task.uid or repr(task), task.a, task.b)
-            live_keys.add(key)
-            e = engagement_time(task, tasks)
-            gamma = self._anchors.get(key)
-            if gamma is None:
-                if t_now >= e:
-                    gamma = design_gamma(task, float(h_now[k]), t_now, self.params)
-                    self._anchors[key] = gamma
-                else:  # provisional ramp for stage times after engagement, from today's state
-                    gamma = design_gamma(task, float(h_now[k]), e, self.params)
-            ramp.append((gamma.t0, gamma.gamma0, gamma.t_star, gamma.gamma_inf))
-            engaged.append(e)
-        for key in [key for key in self._anchors if key not in live_keys]:
-            del self._anchors[key]
-        t0, g0, t_star, g_inf = np.array(ramp, dtype=float).T[:, :, None]
-        deadline = np.array([task.b for task in tasks], dtype=float)
-        engaged_at = np.array(engaged, dtype=float)
+        lay = self._layout_of(tasks)
+        still_open = []
+        for k in lay.open:  # each ramp (t0, γ0, t*, γ∞): designed once the task engages
+            task, e = lay.tasks[k], float(lay.engaged[k])
+            if t_now >= e:
+                gamma = design_gamma(task, float(h_now[k]), t_now, self.params)
+                self._anchors[lay.keys[k]] = gamma
+            else:  # provisional ramp for stage times after engagement, from today's state
+                gamma = design_gamma(task, float(h_now[k]), e, self.params)
+                still_open.append(k)
+            lay.ramp[k] = (gamma.t0, gamma.gamma0, gamma.t_star, gamma.gamma_inf)
+        lay.open = still_open
+        t0, g0, t_star, g_inf = lay.ramp.T[:, :, None]
         flat = t_star <= t0  # Gamma.__call__: γ∞ throughout
         with np.errstate(divide="ignore", invalid="ignore"):
             frac = np.clip((times - t0) / (t_star - t0), 0.0, 1.0)
         values = np.where(flat, g_inf, g0 + (g_inf - g0) * frac)
-        active = switch_functions(deadline, times, last) & (times >= engaged_at[:, None] - 1e-9)
+        active = switch_functions(lay.deadline, times, lay.last) & (
+            times >= lay.engaged[:, None] - 1e-9
+        )
         return np.where(active, values, INACTIVE)
 
     def anchored(self, task: Task) -> Gamma | None:

@@ -431,3 +431,64 @@ def test_in_real_time_the_filter_keeps_the_margin_for_as_long_as_the_command_may
     ap = planner(soft=())
     monkeypatch.setattr(ap.solver, "solve", ahead(2, [0.5, 0.0]))
     assert ap.step(0.0, x, acts_for=0.05).u[0] == pytest.approx(0.5)
+
+
+# a row of poles across the top of the arena, 3 m from where the robots below start
+FAR_POLES = tuple(
+    Task("G", Predicate("avoid", (x, 4.1), 0.3), 0.0, 100.0, hard=True, uid=f"far{k}")
+    for k, x in enumerate(np.arange(0.4, 3.6, 0.4))
+)
+
+
+def test_obstacles_out_of_reach_change_nothing_but_are_still_reported():
+    """A site of many poles costs a step only the ones near the robot: with the far row of poles
+    the closed loop is the same to the last bit as without it, and every pole's CBF value is
+    still reported."""
+    alone, crowded = planner(Unicycle()), planner(Unicycle(), hard=(POLE, *FAR_POLES))
+    xa = xc = np.array([0.3, 0.8, 0.0])
+    for k in range(40):
+        ra, rc = alone.step(k * DT, xa), crowded.step(k * DT, xc)
+        assert np.array_equal(ra.u, rc.u) and np.array_equal(ra.plan.positions, rc.plan.positions)
+        assert ra.status == rc.status and ra.safety == rc.safety
+        assert set(rc.cbf) == {"pole", "goal", *(t.uid for t in FAR_POLES)}
+        assert rc.b_hard == ra.b_hard  # the nearest pole is the one that counts
+        xa, xc = alone.dynamics.step(xa, ra.u, DT), crowded.dynamics.step(xc, rc.u, DT)
+    assert xa[0] > 0.6  # it moved on towards the goal past the pole
+
+
+def test_the_reach_test_keeps_every_slot_and_hazard_that_can_bind():
+    """Wherever the robot is, the static tasks that the reach test leaves out are ones that
+    neither P3's slot filter nor the safety filter would have kept."""
+    from stlfleet.planner.cbf import INACTIVE
+    from stlfleet.planner.safety import safety_filter
+
+    rng = np.random.default_rng(3)
+    poles = tuple(
+        Task("G", Predicate("avoid", tuple(c), 0.3), 0.0, 100.0, hard=True, uid=f"p{k}")
+        for k, c in enumerate(rng.uniform((0.3, 0.3), (3.5, 4.3), size=(30, 2)).round(2))
+    )
+    ap = planner(Unicycle(), hard=poles)
+    times = DT * np.arange(1, N + 1)
+    left_out = 0
+    for p in rng.uniform((0.1, 0.1), (3.7, 4.5), size=(150, 2)):
+        h = ap._h_now(poles, p, {}, 0.0)
+        g = ap.hard_schedule.gammas(poles, h, 0.0, np.concatenate([[0.0], times]))
+        keep = ap._within_reach(poles, h, g[:, 1:], times, 0.25)
+        near = [t for t, k in zip(poles, keep, strict=True) if k]
+        left_out += len(poles) - len(near)
+        every = ap._binding(ap._fill(poles, g[:, 1:], times, {}, set()), p, times)
+        kept = ap._binding(ap._fill(near, g[keep, 1:], times, {}, set()), p, times)
+        assert [s[0][0].tolist() for s in every] == [s[0][0].tolist() for s in kept]
+        x = np.array([*p, rng.uniform(-np.pi, np.pi)])
+        u = np.array([0.5, rng.uniform(-0.5, 0.5)])
+        on = g[:, 0] > INACTIVE
+        walls = ap._walls(p)
+        full = safety_filter(
+            ap.dynamics, x, u, 0.25, ap._hazards(poles, on, 0.0, {}, {}, (), 0.25), walls
+        )
+        part = safety_filter(
+            ap.dynamics, x, u, 0.25, ap._hazards(near, on[keep], 0.0, {}, {}, (), 0.25), walls
+        )
+        assert np.array_equal(full.u, part.u) and full.action == part.action
+        assert full.binding == part.binding
+    assert left_out > 150 * 30 // 2  # most of the site is out of reach most of the time
