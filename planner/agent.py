@@ -59,6 +59,8 @@ _PLAN_DRIFT = 0.05  # m: a shifted plan is only used if the robot is where it pr
 HARD_TOLERANCE = 1e-3
 """m: a measured state whose hard CBF b = h − γ is below −HARD_TOLERANCE breaks it."""
 _PERSON_MOVED = 0.05  # m: a standing person's disc in the road map follows them past this
+# ... plus this much per metre that the person stands beyond the robot's reach over the horizon
+_PERSON_FAR_SLACK = 0.25
 
 
 @dataclass(frozen=True)
@@ -427,17 +429,23 @@ class AgentPlanner:
         return rows_lo, rows_hi
 
     # -- guidance beyond the horizon ------------------------------------------------------------
-    def roadmap(self, persons: Mapping[str, PersonPrediction]) -> RoadMap:
+    def roadmap(
+        self, persons: Mapping[str, PersonPrediction], p: np.ndarray | None = None
+    ) -> RoadMap:
         """The road map of the static obstacles and every standing person (a walking person is
         a moving obstacle, avoided through the prediction instead). A standing person's disc only
-        moves when they do by more than 5 cm, so motion-capture noise does not rebuild it.
+        moves when they do by more than 5 cm, so motion-capture noise does not rebuild it — and,
+        seen from a robot at ``p``, by 25 cm more per metre that they stand beyond what the robot
+        can reach over the horizon: the path far ahead need not follow every shuffle (the robot
+        replans it as it comes near), and a site's robots do not all rebuild their maps at the
+        same step for a person none of them is near.
 
         When the standing persons change, this call still returns the map of the persons as
         they were, and the new map is built by :meth:`prepare_guidance` between steps, or else
         by the next call: a person's new stop reaches the guidance one call later, whoever
         builds it, so results do not depend on when the shell has time. (Safety does not wait:
         the person's hard CBF and the safety filter use the prediction of every step.)"""
-        people = self._standing_people(persons)
+        people = self._standing_people(persons, p)
         if self._map is None or self._pending == people:
             self._build_map(people)
         elif self._map[0] != people:
@@ -463,15 +471,21 @@ class AgentPlanner:
         self._map, self._pending = (people, rm), None
         return rm
 
-    def _standing_people(self, persons: Mapping[str, PersonPrediction]) -> tuple[Disc, ...]:
-        """The road-map discs of the standing persons, each moved only past 5 cm."""
+    def _standing_people(
+        self, persons: Mapping[str, PersonPrediction], p: np.ndarray | None
+    ) -> tuple[Disc, ...]:
+        """The road-map discs of the standing persons, each moved only past its threshold
+        (:meth:`roadmap`)."""
+        reach = self.dynamics.max_speed * self.nmpc.horizon * self.nmpc.dt
         for body, pp in persons.items():
             if not pp.standing:
                 self._person_discs.pop(body, None)
                 continue
             c = pp.path.positions[-1]
             old = self._person_discs.get(body)
-            if old is None or float(np.hypot(*(np.asarray(old.centre) - c))) > _PERSON_MOVED:
+            far = 0.0 if p is None else float(np.hypot(*(c - p))) - reach
+            moved = _PERSON_MOVED + _PERSON_FAR_SLACK * max(far, 0.0)
+            if old is None or float(np.hypot(*(np.asarray(old.centre) - c))) > moved:
                 radius = next(
                     (
                         k.predicate.radius
@@ -508,7 +522,7 @@ class AgentPlanner:
         if not wanted:
             self._queries = ()  # nothing for prepare_guidance to build fields for
             return {}
-        rm = self.roadmap(persons)
+        rm = self.roadmap(persons, p)
         out: dict[int, Waypoint] = {}
         seen: dict[tuple[tuple[float, float], float], Waypoint | None] = {}
         for k in wanted:
@@ -545,7 +559,7 @@ class AgentPlanner:
     ) -> tuple[float, float] | None:
         """Where a yielding robot at p gets out of the way of the robot at ``other``: the road-map
         node at least ``clearance`` from it with the shortest path from p (None if none)."""
-        nodes, dist = self.roadmap(persons).nodes_from(p)
+        nodes, dist = self.roadmap(persons, p).nodes_from(p)
         if nodes.size == 0:
             return None
         away = np.hypot(*(nodes - np.asarray(other, float)).T) >= clearance

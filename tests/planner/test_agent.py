@@ -371,6 +371,25 @@ def test_a_persons_new_stop_reaches_the_road_map_one_call_later_whoever_builds_i
     assert built_between.roadmap(second) is built_next.roadmap(second)  # the same cached map
 
 
+def test_a_person_beyond_reach_moves_the_road_map_only_past_a_larger_shuffle():
+    """Seen from a robot that cannot reach them over the horizon, a standing person's disc in the
+    road map follows them past 5 cm plus 25 cm per metre beyond that reach; near, past 5 cm."""
+    ap = planner(Unicycle(), hard=(POLE, PERSON))  # reach over the horizon: 0.5 m/s · 1 s
+    far, near = np.array([0.3, 0.3]), np.array([2.0, 3.3])
+    assert _person_discs(ap.roadmap(_standing(2.0, 4.0), far)) == [(2.0, 4.0)]
+    # 3.5 m away and more, 3 m beyond reach: 0.05 + 0.25 · 3 = 0.8 m of shuffle is not followed
+    for y in (3.8, 3.6, 3.4):
+        ap.roadmap(_standing(2.0, y), far)
+        assert ap.prepare_guidance() is False
+    ap.roadmap(_standing(2.0, 3.0), far)  # a metre (0.05 + 0.25 · 2.7 m beyond reach): followed
+    assert ap.prepare_guidance()
+    assert _person_discs(ap.roadmap(_standing(2.0, 3.0), far)) == [(2.0, 3.0)]
+    # the robot beside them: 6 cm is followed
+    ap.roadmap(_standing(2.0, 2.94), near)
+    assert ap.prepare_guidance()
+    assert _person_discs(ap.roadmap(_standing(2.0, 2.94), near)) == [(2.0, 2.94)]
+
+
 def test_preparing_guidance_builds_the_goal_fields_the_last_step_asked_for():
     from stlfleet.planner.guidance import Disc
 
