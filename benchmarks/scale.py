@@ -27,10 +27,14 @@ Linux network namespace of its own, joined to the simulator's by a veth pair and
 benchmark creates and removes them; root), so the exchange crosses a real network stack;
 ``exchange_ms`` p99 then measures the protocol's overhead from the clock to the NMPC start.
 
-Prints a table, writes JSON with one entry per N and plots time against N (PNG).
+``--repeat K`` runs each of them K times: on a shared machine one run's miss rate swings with
+the load (the same 16-robot fleet missed 0 % and 25 % of its steps in runs minutes apart), so the
+largest N is judged on the median run, and the JSON says how many runs of each N were under 1 %.
+
+Prints a table, writes JSON with one entry per N (and run) and plots time against N (PNG).
 
     python benchmarks/scale.py [--agents 3,6,10,16,32] [--steps 250] [--warmup 5] [--seed 0]
-        [--network loopback[,netns]] [--graph radius[,complete]] [--runs DIR]
+        [--network loopback[,netns]] [--graph radius[,complete]] [--repeat K] [--runs DIR]
         [--json benchmarks/results/scale.json] [--png benchmarks/results/scale.png]
 """
 
@@ -201,6 +205,30 @@ def message_sizes(horizon: int) -> dict[str, int]:
     return {k: len(codec.encode(m)) for k, m in samples.items()}
 
 
+def realtime_runs(
+    entries: list[dict[str, Any]], variant: tuple[str, str]
+) -> dict[int, dict[str, Any]]:
+    """Per N, over the runs of ``variant`` (network, graph): how many runs, how many had under
+    1 % of their fleet steps missed after the warm-up, the median of that rate (the upper
+    median of an even count) and whether any run failed."""
+    rates: dict[int, list[float]] = defaultdict(list)
+    failed: dict[int, bool] = defaultdict(bool)
+    for e in entries:
+        if (e.get("network", "loopback"), e.get("graph", "radius")) != variant:
+            continue
+        rates[e["agents"]].append(float(e["steady_deadline_miss_rate"]))
+        failed[e["agents"]] |= bool(e["run_failure"])
+    return {
+        n: {
+            "runs": len(v),
+            "under_1pct": sum(x < 0.01 for x in v),
+            "median_steady_miss_rate": sorted(v)[len(v) // 2],
+            "failed": failed[n],
+        }
+        for n, v in rates.items()
+    }
+
+
 def plot(entries: list[dict[str, Any]], png: Path) -> None:
     import matplotlib
 
@@ -208,7 +236,9 @@ def plot(entries: list[dict[str, Any]], png: Path) -> None:
     import matplotlib.pyplot as plt
 
     graph = entries[0].get("graph", "radius") if entries else "radius"
-    entries = [e for e in entries if e.get("graph", "radius") == graph]
+    every = [e for e in entries if e.get("graph", "radius") == graph]
+    every = [e for e in every if e.get("network", "loopback") == "loopback"]
+    entries = [e for e in entries if e.get("graph", "radius") == graph and e.get("run", 1) == 1]
     netns = [e for e in entries if e.get("network") == "netns"]
     entries = [e for e in entries if e.get("network", "loopback") == "loopback"]
     ns = [e["agents"] for e in entries]
@@ -230,8 +260,15 @@ def plot(entries: list[dict[str, Any]], png: Path) -> None:
     ax.set_ylabel("ms per planning step")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
-    bx.plot(ns, [100 * e["deadline_miss_rate"] for e in entries], "o-")
+    bx.plot(ns, [100 * e["deadline_miss_rate"] for e in entries], "o-", label="all steps")
+    bx.plot(
+        [e["agents"] for e in every],
+        [100 * e["steady_deadline_miss_rate"] for e in every],
+        "x",
+        label="after the warm-up, every run",
+    )
     bx.axhline(1.0, color="grey", lw=0.8)
+    bx.legend(fontsize=7)
     bx.set_xlabel("agents N")
     bx.set_ylabel("fleet steps over Δt (%)")
     bx.grid(True, alpha=0.3)
@@ -266,7 +303,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
         cent = e.get("centralized_solve_ms")
         cent_cell = "—" if "centralized_solve_ms" not in e else "> limit"
         t.add_row(
-            str(e["agents"]),
+            str(e["agents"]) + (f" #{e['run']}" if e.get("run", 1) > 1 else ""),
             e.get("network", "loopback"),
             e.get("graph", "radius"),
             f"{e['solve_ms']['p50']:.2f}/{e['solve_ms']['p99']:.2f}",
@@ -307,6 +344,13 @@ def main() -> None:
         default=None,
         help="keep every run's artefacts and logs here (default: a temporary directory)",
     )
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="runs of each N (and network, graph): on a shared machine the miss rate of one run "
+        "swings with the load, so N counts as real time when the median run is under 1 %%",
+    )
     ap.add_argument("--json", type=Path, default=RESULTS / "scale.json")
     ap.add_argument("--png", type=Path, default=RESULTS / "scale.png")
     args = ap.parse_args()
@@ -320,6 +364,8 @@ def main() -> None:
     # the variants of each N; the first is the one the centralized planner joins and the plot
     # and the largest N are of
     variants = [(w, g) for g in graphs for w in networks]
+    if args.repeat < 1:
+        ap.error(f"--repeat takes a positive count, not {args.repeat}")
     entries = []
     console = Console()
     if args.runs is not None:
@@ -331,11 +377,18 @@ def main() -> None:
                 if not path.exists():
                     path.write_text(generate(n, args.seed, graph))
                 tag = "" if k == 0 else f"-{network}-{graph}"
-                console.print(
-                    f"N = {n}: real-time fleet on {network}, {graph} graph, {args.steps} steps …"
-                )
-                out = Path(tmp) / f"dist-{n}{tag}"
-                entry = run_distributed(path, out, args.steps, n, args.warmup, network, graph)
+                for r in range(args.repeat):
+                    again = f" (run {r + 1} of {args.repeat})" if args.repeat > 1 else ""
+                    console.print(
+                        f"N = {n}: real-time fleet on {network}, {graph} graph, "
+                        f"{args.steps} steps{again} …"
+                    )
+                    out = Path(tmp) / (f"dist-{n}{tag}" + (f"-run{r + 1}" if r else ""))
+                    entry = run_distributed(path, out, args.steps, n, args.warmup, network, graph)
+                    entry["run"] = r + 1
+                    if r + 1 < args.repeat:
+                        entries.append(entry)
+                        console.print(table(entries[-1:]))
                 if k == 0 and not args.no_centralized:
                     # a joint problem slower than the limit at N is slower still at larger N
                     over = any("centralized_solve_ms" in e and not e["centralized_solve_ms"]
@@ -347,16 +400,19 @@ def main() -> None:
                 entries.append(entry)
                 console.print(table(entries[-1:]))
     console.print(table(entries))
-    ok = [
-        e["agents"]
-        for e in entries
-        if e["steady_deadline_miss_rate"] < 0.01
-        and not e["run_failure"]
-        and (e["network"], e["graph"]) == variants[0]
-    ]
+    runs = realtime_runs(entries, variants[0])
+    for n, r in runs.items():
+        if r["runs"] > 1:
+            console.print(
+                f"N = {n}: {r['under_1pct']} of {r['runs']} runs under 1 % missed after warm-up, "
+                f"median {100 * r['median_steady_miss_rate']:.1f} %"
+            )
+    ok = [n for n, r in runs.items() if r["median_steady_miss_rate"] < 0.01 and not r["failed"]]
     largest = max(ok) if ok else None
+    median = " in the median run" if args.repeat > 1 else ""
     console.print(
-        f"largest N in real time with < 1 % missed deadlines after {args.warmup:g} s: {largest}"
+        f"largest N in real time with < 1 % missed deadlines after {args.warmup:g} s{median}: "
+        f"{largest}"
     )
     plot(entries, args.png)
     sizes_b = message_sizes(load_scenario(ROOT / "scenarios" / "vineyard.toml").nmpc.horizon)
@@ -366,6 +422,7 @@ def main() -> None:
         "cores": len(os.sched_getaffinity(0)),
         "seed": args.seed,
         "largest_realtime_n": largest,
+        "realtime_runs": {str(n): r for n, r in runs.items()},
         "entries": entries,
     }
     console.print(f"wrote {args.png}")
