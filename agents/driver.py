@@ -17,7 +17,9 @@ waits for (:meth:`AgentNode.readiness`):
    then plan (for viewers and recorders; the next M-value takes it to the neighbours), telemetry,
    acks and finally ``cmd_vel`` out (the simulator starts the next step once it has every command);
    after that, in the time until the next clock, the road map of a person's new stop
-   (:meth:`AgentPlanner.prepare_guidance <stlfleet.planner.agent.AgentPlanner.prepare_guidance>`).
+   (:meth:`AgentPlanner.prepare_guidance <stlfleet.planner.agent.AgentPlanner.prepare_guidance>`)
+   and, in real time, an NMPC instance a step queued (:meth:`NmpcSolver.build_pending
+   <stlfleet.planner.nmpc.NmpcSolver.build_pending>`).
 
 :meth:`~AgentDriver.run_step` puts the phases together with bounded waits for a process on its own
 (Zenoh); an in-process fleet calls the phases of all its agents in turn and delivers in between,
@@ -345,7 +347,7 @@ class AgentDriver:
         for j in sorted(self._held_losses):  # a new step: they did not leave for the end
             self.node.set_live(j, False, self.t)
         self._held_losses.clear()
-        if not clock.lockstep:  # builds off the step; never in lockstep (reproducible results)
+        if not clock.lockstep:  # builds between steps; never in lockstep (reproducible results)
             self.node.planner.solver.defer_builds()
 
     def readiness(self) -> Readiness:
@@ -409,6 +411,12 @@ class AgentDriver:
             if self.node.planner.prepare_guidance():
                 ms = 1e3 * (time.perf_counter() - t0)
                 log.debug("road map built between steps in %.1f ms", ms)
+            # and an NMPC instance a real-time step asked for, one at a time, on this thread
+            # (CasADi is not thread-safe: planner.nmpc)
+            t0 = time.perf_counter()
+            if not clock.lockstep and self.node.planner.solver.build_pending(limit=1):
+                ms = 1e3 * (time.perf_counter() - t0)
+                log.debug("NMPC instance built between steps in %.1f ms", ms)
         self.steps_done += 1
         self._between_steps = True
 

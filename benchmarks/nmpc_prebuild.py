@@ -8,29 +8,27 @@ process with the scenario's own settings) this measures:
    running (the least of three tries);
 2. **first need** — each agent's sequence replayed by a solver that builds on first use (as
    ``stlfleet simulate``) and by one that was prepared (full capacity built before) and defers
-   builds to a background thread: the wall time of ``solve`` at every step whose capacity had
-   not been needed before, the slowest step overall, and how many solves ran padded or while a
-   build was running. ``--period`` paces the replay like the 10 Hz loop (sleep to the next
-   period; 0: back to back, the worst case for the solving thread);
+   builds, one queued build after each solve (as an agent builds between steps): the wall time
+   of ``solve`` at every step whose capacity had not been needed before, the slowest step
+   overall, and how many solves ran padded or while a build was queued. ``--period`` paces the
+   replay like the 10 Hz loop (sleep to the next period; 0: back to back);
 3. **padded vs exact** — every instance solved by a solver with every capacity it needs built
    (exact) and by one that only has the full capacity (every input padded), side by side
    instance by instance, each warm-started from its own solutions: solve time (CasADi's and the
    wall time of ``solve``) p50/p90/p99/max and how far the padded solution is from the exact
    one (first input and the whole plan); with ``--refine SOLVER`` every instance is solved by
    that NLP solver alone (no RTI, no retry), as the guard's refine solves it;
-4. **concurrent build** — one instance solved again and again (warm) while a background thread
-   builds the full-capacity instance of every solver (niced like the builder of
-   ``defer_builds``, and at normal priority), against the same loop with no build.
-5. **fleet** (``--sections fleet``) — the scenario itself in process, as shipped and with every
+4. **fleet** (``--sections fleet``) — the scenario itself in process, as shipped and with every
    agent's solver prepared and deferring: the step time at each first need, every step's, and
-   whether the run passes (lockstep: nothing waits, so a background build competes with the
-   other agents' steps — the worst case for how long inputs stay padded).
+   whether the run passes (each agent builds one queued instance after every step).
+
+Builds never run on a second thread: CasADi is not thread-safe (``planner.nmpc``).
 
 An ``NmpcSolver`` without ``defer_builds`` (an older checkout on ``sys.path``) runs the baseline
 of 1. and 2. alone.
 
     python benchmarks/nmpc_prebuild.py [--scenario FILE] [--steps N] [--instances FILE.pkl]
-        [--period S] [--agents 0,2] [--limit N] [--sections build,first,padded,concurrent,fleet]
+        [--period S] [--agents 0,2] [--limit N] [--sections build,first,padded,fleet]
         [--refine fatrop|ipopt]
         [--out FILE.json]
 """
@@ -40,10 +38,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -107,11 +103,13 @@ def first_need(rec: dict, cfg: NmpcConfig, deferred: bool, period: float) -> dic
                 seen.add(key)
                 first.append({"capacity": key, "ms": ms})
             slow.append((ms, len(walls) - 1, busy, key))
+            if deferred:  # as an agent does after its command is out: one queued build
+                s.build_pending(limit=1)
             if period > 0:
                 due += period
                 time.sleep(max(0.0, due - time.perf_counter()))
         if deferred:
-            s.wait_builds(30.0)
+            s.build_pending(limit=len(s.pending_builds))
         padded += getattr(s, "padded_solves", 0)
         in_solve += getattr(s, "builds_in_solve", -1)  # -1: not counted (older NmpcSolver)
     return {
@@ -140,7 +138,7 @@ def padded_vs_exact(rec: dict, cfg: NmpcConfig) -> dict:
         exact, padded = NmpcSolver(dyn, cfg), NmpcSolver(dyn, cfg)
         exact.prepare(sorted({exact.capacity(inp) for inp in seq}))
         padded.prepare()
-        padded.defer_builds(background=False)  # never built: every input padded
+        padded.defer_builds()  # never built: every input padded
         for inp in seq:
             sols = {}
             for name, s in (("exact", exact), ("padded", padded)):
@@ -160,47 +158,6 @@ def padded_vs_exact(rec: dict, cfg: NmpcConfig) -> dict:
         "du0_padded_vs_exact": percentiles(du),
         "dX_padded_vs_exact": percentiles(dx),
     }
-
-
-def concurrent(rec: dict, cfg: NmpcConfig) -> dict:
-    """The same warm solve repeated: alone, then while another thread builds."""
-    dyn, seq = rec["agents"][0]
-    inp = max(seq, key=lambda i: i.hard.radius.size)
-    s = NmpcSolver(dyn, cfg)
-    s.variant(*s.capacity(inp))
-    for _ in range(20):
-        s.solve(inp)
-
-    def loop(while_alive: threading.Thread | None, n: int) -> list[float]:
-        ms = []
-        while (while_alive is not None and while_alive.is_alive()) or (
-            while_alive is None and len(ms) < n
-        ):
-            t = time.perf_counter()
-            s.solve(inp)
-            ms.append(1e3 * (time.perf_counter() - t))
-        return ms
-
-    out: dict = {"instance_capacity": s.capacity(inp)}
-    for mode in ("niced", "normal"):  # the builder is niced (NmpcSolver.defer_builds)
-        other = NmpcSolver(dyn, cfg)
-
-        def build(nice: bool = mode == "niced", other: NmpcSolver = other) -> None:
-            if nice:
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-            other.prepare()
-
-        t0 = time.perf_counter()
-        th = threading.Thread(target=build)
-        th.start()
-        during = loop(th, 0)
-        out[mode] = {
-            "during_build_ms": percentiles(during),
-            "solves_during_build": len(during),
-            "build_in_background_s": time.perf_counter() - t0,
-        }
-        out[mode]["alone_ms"] = percentiles(loop(None, max(50, len(during))))
-    return out
 
 
 def fleet(path: Path, deferred: bool, steps: int | None) -> dict:
@@ -235,6 +192,9 @@ def fleet(path: Path, deferred: bool, steps: int | None) -> dict:
             for k in range(n):
                 before = len(calls)
                 run.step()
+                if deferred:  # between steps, as each agent process does in real time
+                    for drv in run.drivers.values():
+                        drv.node.planner.solver.build_pending(limit=1)
                 for c in calls[before:]:
                     step_of.setdefault(c[0], []).append(k)
             summary = run.finish()
@@ -292,8 +252,6 @@ def show(con: Console, doc: dict) -> None:
         show_first(con, doc)
     if "padded_vs_exact" in doc:
         show_padded(con, doc)
-    if "concurrent" in doc:
-        show_concurrent(con, doc)
     if "fleet" in doc:
         show_fleet(con, doc)
 
@@ -353,19 +311,6 @@ def show_padded(con: Console, doc: dict) -> None:
     )
 
 
-def show_concurrent(con: Console, doc: dict) -> None:
-    cc = doc["concurrent"]
-    for mode in ("niced", "normal"):
-        r = cc[mode]
-        a, d = r["alone_ms"], r["during_build_ms"]
-        con.print(
-            f"solve of a {tuple(cc['instance_capacity'])} instance: alone p50 {a['p50']:.2f} "
-            f"p99 {a['p99']:.2f} max {a['max']:.1f} ms; while a {mode} thread builds the full "
-            f"capacity ({r['build_in_background_s']:.2f} s) p50 {d['p50']:.2f} p99 "
-            f"{d['p99']:.2f} max {d['max']:.1f} ms ({r['solves_during_build']} solves)"
-        )
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -382,9 +327,7 @@ def main() -> None:
         choices=("", "fatrop", "ipopt"),
         help="padded vs exact with this NLP solver alone, as the RTI guard's refine",
     )
-    ap.add_argument(
-        "--sections", default="build,first,padded,concurrent", help="which measurements"
-    )
+    ap.add_argument("--sections", default="build,first,padded", help="which measurements")
     ap.add_argument(
         "--out", type=Path, default=ROOT / "benchmarks" / "results" / "nmpc_prebuild.json"
     )
@@ -420,9 +363,6 @@ def main() -> None:
         pcfg = replace(cfg, rti=False, solver=args.refine, retry_solver="") if args.refine else cfg
         doc["padded_vs_exact"] = padded_vs_exact(rec, pcfg)
         doc["padded_vs_exact"]["solver"] = args.refine or "the scenario's chain"
-    if "concurrent" in want:
-        con.print("concurrent build …")
-        doc["concurrent"] = concurrent(rec, cfg)
     if "fleet" in want:  # the scenario itself, not the recorded instances
         con.print("the scenario in process …")
         doc["fleet"] = [fleet(args.scenario, d, args.steps) for d in (False, True)]

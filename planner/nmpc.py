@@ -40,19 +40,17 @@ built instance with room, its extra slots INACTIVE (the same problem: an inactiv
 slack by 10³, an inactive soft term adds e^{−η·10³} to the smooth min of eq. 7; the warm start's
 constraint multipliers are moved to the rows of whichever instance solves), and the exact one of
 the solver that needed it (RTI, or the NLP solver refining it: padded, a refine takes several
-times longer) is built off the step (a background thread, or :meth:`NmpcSolver.build_pending` in
-the caller's idle time) and used from the first solve after it is ready. Without
+times longer) is queued and built by :meth:`NmpcSolver.build_pending` in the caller's idle time
+after a step, on the solving thread (CasADi 3.7 is not thread-safe: a build on a second thread
+while the first solves crashes the process within seconds — libcasadi segfaults, on either
+thread), and used from the first solve after it is ready. Without
 ``defer_builds`` (``stlfleet simulate``, lockstep) every step uses its exact capacity, built on
 first use, so runs stay deterministic (``benchmarks/nmpc_prebuild.py`` measures both).
 """
 
 from __future__ import annotations
 
-import atexit
-import contextlib
 import functools
-import os
-import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -289,16 +287,6 @@ class _BufferedCall:
         return {n: r.copy() for n, r in zip(self._names_out, self._res, strict=True)}, stats, ms
 
 
-# solvers whose background builder runs, by id (the dataclass is not hashable)
-_BUILDERS: dict[int, NmpcSolver] = {}
-
-
-@atexit.register
-def _stop_all_builds() -> None:
-    for solver in list(_BUILDERS.values()):
-        solver._stop_builds(timeout=5.0)
-
-
 def _status_name(raw: object) -> str:
     """IPOPT reports names, fatrop integer codes (0 success, 1 iteration cap)."""
     if isinstance(raw, int):
@@ -354,10 +342,8 @@ class NmpcSolver:
         self._warm_t0: float | None = None  # the start time of the plan in _warm
         self._soft_floor = (0.0, 0)  # (ε_S the NLP last confirmed, solves it still holds for)
         self._pending: dict[tuple[str, int, int], Pending] = {}
-        # deferred builds (defer_builds): keys queued, built ones waiting to be taken in on
-        # the solving thread, the worker thread while it runs; _lock guards the three
+        # deferred builds (defer_builds): keys queued, and built ones waiting to be taken in
         self.deferred = False
-        self.background = True
         self.builds_in_solve = 0
         """Instances built inside :meth:`solve` (every first use unless builds are deferred;
         with deferral only when no built instance has room)."""
@@ -366,12 +352,8 @@ class NmpcSolver:
         self.failed_builds: set[tuple[str, int, int]] = set()
         self._queue: list[tuple[str, int, int]] = []
         self._ready: dict[tuple[str, int, int], tuple[_Variant, Pending | None]] = {}
-        self._worker: threading.Thread | None = None
-        self._lock = threading.Lock()
-        self._idle = threading.Condition(self._lock)
         self._pbuf: dict[tuple[int, int], np.ndarray] = {}
         self._problems: dict[tuple[int, int], tuple[dict, list[str], ca.Function]] = {}
-        self._problem_lock = threading.Lock()
         self._pbuf_pad: dict[tuple[int, int], np.ndarray] = {}
         self._calls: dict[int, _BufferedCall] = {}  # by id of the RTI solver Function
         self.codegen: CodegenCache | None = None
@@ -481,18 +463,14 @@ class NmpcSolver:
         cap = self.config.n_hard
         return tuple(sorted({self.bucket(n, cap) for n in range(cap + 1)} - {cap}))
 
-    def defer_builds(self, background: bool = True) -> None:
+    def defer_builds(self) -> None:
         """From now on :meth:`solve` builds nothing while a built instance has room: a capacity
-        not built yet is solved padded by the smallest built one that fits and queued. Queued
-        instances are built one at a time in a background thread (``background``; CasADi
-        releases the GIL while it creates a solver and its symbolics are thread-safe), or
-        only when the caller runs :meth:`build_pending` (its idle time between steps). The
-        exact instance is used from the first solve after it is built. Real time only: when
-        an instance is ready depends on the wall clock, so results are not reproducible."""
-        with self._lock:
-            self.deferred, self.background = True, background
-        if background:
-            self._start_worker()
+        not built yet is solved padded by the smallest built one that fits and queued, and
+        queued instances are built when the caller runs :meth:`build_pending` (its idle time
+        between steps, on the solving thread: see the module docstring). The exact instance is
+        used from the first solve after it is built. Real time only: when an instance is ready
+        depends on the wall clock, so results are not reproducible."""
+        self.deferred = True
 
     def built_sizes(self) -> tuple[tuple[str, int, int], ...]:
         """(solver, n_hard, n_soft) of every instance built so far."""
@@ -500,100 +478,42 @@ class NmpcSolver:
 
     @property
     def pending_builds(self) -> tuple[tuple[str, int, int], ...]:
-        """(solver, n_hard, n_soft) queued or being built, oldest first."""
-        with self._lock:
-            return tuple(self._queue)
+        """(solver, n_hard, n_soft) queued, oldest first."""
+        return tuple(self._queue)
 
     def build_pending(self, limit: int = 1) -> int:
-        """Build up to ``limit`` queued instances on the calling thread (with ``background``
-        False: call it in idle time after a step, one at a time — each blocks for tens of ms
-        to a few hundred on a loaded machine); they are used from the next solve. Returns how
-        many were built (0 while a background builder runs: it builds them)."""
+        """Build up to ``limit`` queued instances (call it in idle time after a step, one at a
+        time: each blocks for tens of ms to a few hundred on a loaded machine); they are used
+        from the next solve. Returns how many were built."""
         done = 0
-        while done < limit:
-            with self._lock:
-                if not self._queue or self._worker is not None:
-                    break
-                key = self._queue[0]
-            self._build_queued(key)
+        while done < limit and self._queue:
+            self._build_queued(self._queue[0])
             done += 1
         return done
 
-    def wait_builds(self, timeout: float | None = None) -> bool:
-        """Block until no queued build is left (tests, benchmarks) and take the built ones in;
-        True when the queue is empty."""
-        with self._idle:
-            self._idle.wait_for(lambda: not self._queue or self._worker is None, timeout)
-            empty = not self._queue
-        self._take_built()
-        return empty
-
     def _enqueue(self, key: tuple[str, int, int]) -> None:
-        with self._lock:
-            if key in self._queue or key in self._ready or key in self.failed_builds:
-                return
+        if key not in self._queue and key not in self._ready and key not in self.failed_builds:
             self._queue.append(key)
-            start = self.background
-        if start:
-            self._start_worker()
-
-    def _start_worker(self) -> None:
-        with self._lock:
-            if self._worker is not None or not self._queue:
-                return
-            self._worker = threading.Thread(target=self._work, name="nmpc-build", daemon=True)
-            _BUILDERS[id(self)] = self
-            self._worker.start()
-
-    def _work(self) -> None:
-        """The background builder: queued keys in order until the queue is empty. Niced, so
-        that on a busy machine the solving threads of this and other processes go first."""
-        with contextlib.suppress(AttributeError, OSError):  # elsewhere: normal priority
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
-        try:
-            while True:
-                with self._lock:
-                    if not self._queue:
-                        return
-                    key = self._queue[0]
-                self._build_queued(key)
-        finally:
-            with self._lock:
-                self._worker = None
-                _BUILDERS.pop(id(self), None)
-                self._idle.notify_all()
-
-    def _stop_builds(self, timeout: float) -> None:
-        """Drop the queue and wait (bounded) for a build under way: at interpreter exit, a
-        thread still inside CasADi would outlive the objects it uses."""
-        with self._lock:
-            self._queue[1:] = []
-            worker = self._worker
-        if worker is not None:
-            worker.join(timeout)
 
     def _build_queued(self, key: tuple[str, int, int]) -> None:
-        """Build ``key`` (whichever thread runs this) and hand it to the solving thread; one
-        that fails is not queued again (its inputs stay padded)."""
+        """Build ``key`` for the next solve to take in; one that fails is not queued again (its
+        inputs stay padded)."""
         try:
             built: tuple[_Variant, Pending | None] | None = self._build_and_request(key)
         except Exception:  # a build failing must not end the solving
             built = None
-        with self._lock:
-            if built is not None:
-                self._ready[key] = built
-            else:
-                self.failed_builds.add(key)
-            if key in self._queue:
-                self._queue.remove(key)
-            self._idle.notify_all()
+        if built is not None:
+            self._ready[key] = built
+        else:
+            self.failed_builds.add(key)
+        if key in self._queue:
+            self._queue.remove(key)
 
     def _take_built(self) -> None:
-        """Move instances built off the step into use (on the solving thread only)."""
+        """Move instances built between steps into use."""
         if not self._ready:
             return
-        with self._lock:
-            ready, self._ready = self._ready, {}
+        ready, self._ready = self._ready, {}
         for key, (var, pending) in ready.items():
             if key not in self._variants:
                 self._install(key, var, pending)
@@ -653,11 +573,10 @@ class NmpcSolver:
         """P3 with room for ``nH`` hard and ``nS`` soft slots as expressions (x, p, f, g), the
         kind of each row of g and g(w, p): formulated once per size and shared by the
         instances of every solver (formulating is over half of an instance's build time)."""
-        with self._problem_lock:
-            got = self._problems.get((nH, nS))
-            if got is None:
-                got = self._problems[(nH, nS)] = self._formulate(nH, nS)
-            return got
+        got = self._problems.get((nH, nS))
+        if got is None:
+            got = self._problems[(nH, nS)] = self._formulate(nH, nS)
+        return got
 
     def _formulate(self, nH: int, nS: int) -> tuple[dict, list[str], ca.Function]:
         d, c = self.dynamics, self.config

@@ -11,11 +11,8 @@ counts differ).
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import threading
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,7 +99,7 @@ def test_expressions_are_formulated_once_per_capacity(monkeypatch):
 def test_unbuilt_capacity_is_solved_padded_with_the_exact_solution(exact_run, monkeypatch):
     s = NmpcSolver(Unicycle(), CONFIG)
     s.prepare(FULL)
-    s.defer_builds(background=False)
+    s.defer_builds()
     builds = spy_builds(s, monkeypatch)
     run = closed_loop(s, 4)
     assert builds == []  # nothing was built, inside solve or elsewhere
@@ -128,7 +125,7 @@ def exact_nlp_run() -> list:
 def test_exact_instance_is_used_once_built_in_idle_time(exact_nlp_run, monkeypatch):
     s = NmpcSolver(Unicycle(), NLP_HEAD)
     s.prepare()
-    s.defer_builds(background=False)
+    s.defer_builds()
     builds = spy_builds(s, monkeypatch)
 
     def idle(k: int) -> None:  # after the second step, what a driver runs between steps
@@ -146,19 +143,19 @@ def test_exact_instance_is_used_once_built_in_idle_time(exact_nlp_run, monkeypat
         np.testing.assert_allclose(got.U, exact.U, atol=1e-4)
 
 
-def test_background_build_swaps_in_without_building_in_solve(exact_nlp_run, monkeypatch):
+def test_deferred_builds_start_no_thread(monkeypatch):
+    """CasADi is not thread-safe (a build on a second thread while the first solves crashes the
+    process): a deferred build waits in the queue for build_pending on the solving thread."""
     s = NmpcSolver(Unicycle(), NLP_HEAD)
     s.prepare()
     s.defer_builds()
-    builds = spy_builds(s, monkeypatch)
+    threads = threading.active_count()
     first = s.solve(needs_2_2(np.zeros(3)))
-    assert first.capacity == (4, 2)
-    assert s.wait_builds(timeout=60.0)
-    second = s.solve(needs_2_2(first.X[1]))
-    assert second.capacity == (2, 2)
-    assert builds and not any(inside for *_, inside in builds)
+    assert first.capacity == (4, 2) and s.pending_builds
+    assert threading.active_count() == threads
+    assert s.build_pending(limit=5) >= 1 and s.pending_builds == ()
+    assert s.solve(needs_2_2(first.X[1])).capacity == (2, 2)
     assert s.builds_in_solve == 0
-    np.testing.assert_allclose(second.U, exact_nlp_run[1].U, atol=1e-4)
 
 
 def test_with_rti_the_refining_solver_gets_its_exact_size_too(exact_run, monkeypatch):
@@ -167,7 +164,7 @@ def test_with_rti_the_refining_solver_gets_its_exact_size_too(exact_run, monkeyp
     input's size off the step, and used once built; the plans are those of exact instances."""
     s = NmpcSolver(Unicycle(), CONFIG)
     s.prepare(FULL)
-    s.defer_builds(background=False)
+    s.defer_builds()
     builds = spy_builds(s, monkeypatch)
     run = closed_loop(s, 4, between=lambda k: s.build_pending(limit=5))
     assert {(name, h, n) for name, h, n, _ in builds} == {("rti", 2, 2), ("fatrop", 2, 2)}
@@ -197,7 +194,7 @@ def test_a_prepared_real_time_step_is_solved_in_its_own_rti_instance(monkeypatch
         return inp if k else replace(inp, soft=Slots.empty(0, CONFIG.horizon))
 
     assert s.capacity(step_input(np.zeros(3), 0)) == (2, 0)  # fit, in lockstep
-    s.defer_builds(background=False)
+    s.defer_builds()
     assert s.capacity(step_input(np.zeros(3), 0)) == (2, 2)
     builds = spy_builds(s, monkeypatch)
     x, refined = np.zeros(3), 0
@@ -218,7 +215,7 @@ def test_a_prepared_real_time_step_is_solved_in_its_own_rti_instance(monkeypatch
 
 def test_deferred_but_unprepared_builds_what_it_needs():
     s = NmpcSolver(Unicycle(), CONFIG)
-    s.defer_builds(background=False)
+    s.defer_builds()
     sol = s.solve(needs_2_2(np.zeros(3)))
     assert sol.ok and sol.capacity == (2, 2)  # nothing had room: built in solve, counted
     assert s.builds_in_solve >= 1 and s.pending_builds == ()
@@ -245,7 +242,7 @@ def test_multipliers_move_between_capacities():
 def test_a_build_that_fails_leaves_the_input_padded(monkeypatch):
     s = NmpcSolver(Unicycle(), CONFIG)
     s.prepare(FULL)
-    s.defer_builds(background=False)
+    s.defer_builds()
     real_build = s._build
 
     def build(n_hard: int, n_soft: int, name: str):
@@ -260,34 +257,3 @@ def test_a_build_that_fails_leaves_the_input_padded(monkeypatch):
     run = closed_loop(s, 2)
     assert {sol.capacity for sol in run} == {(4, 2)}
     assert ("rti", 2, 2) not in s.pending_builds  # not queued again
-
-
-_EXIT_WHILE_BUILDING = """
-import numpy as np
-from stlfleet.planner.dynamics import Unicycle
-from stlfleet.planner.nmpc import NmpcConfig, NmpcInput, NmpcSolver, Slots
-N = 30
-s = NmpcSolver(Unicycle(), NmpcConfig(horizon=N, n_hard=16, n_soft=6))
-s.prepare([(16, 6)])
-s.defer_builds()
-hard = Slots.empty(9, N)
-hard.centers[:] = 5.0
-sol = s.solve(NmpcInput(np.zeros(3), np.zeros(2), hard, Slots.empty(1, N),
-                        np.full((N, 2), -9.0), np.full((N, 2), 9.0)))
-assert sol.capacity == (16, 6) and s.pending_builds, (sol.capacity, s.pending_builds)
-print("exiting")
-"""
-
-
-def test_the_process_exits_cleanly_while_a_build_runs():
-    # the builder is inside CasADi when the interpreter exits: it is waited for, not torn down
-    out = subprocess.run(
-        [sys.executable, "-c", _EXIT_WHILE_BUILDING],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        cwd=Path(__file__).resolve().parents[2],
-    )
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["exiting"]
