@@ -218,14 +218,12 @@ class AgentPlanner:
         stand for, so leaving these out changes nothing but the work: a site of many obstacles
         costs a step only the ones near the robot."""
         geo = self._geometry_of(tasks)
-        if not geo.static_avoid.any():
+        decay = self.safety.decay
+        if not geo.static_avoid.any() or decay <= 0.0:  # (with λ ≤ 0 every hazard is a row)
             return np.ones(len(tasks), bool)
         v = self.dynamics.max_speed
         margin = np.where(g > INACTIVE, h[:, None] - g, np.inf)
         in_p3 = np.any(margin <= v * lead + 0.05 + 1e-6, axis=1)
-        decay = self.safety.decay
-        if decay <= 0.0:  # every hazard is a row then
-            return np.ones(len(tasks), bool)
         in_filter = decay * (h - self.cbf.gamma_inf_avoid) <= 2.0 * v * span + 1e-6
         return ~geo.static_avoid | in_p3 | in_filter
 

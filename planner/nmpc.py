@@ -342,7 +342,7 @@ class NmpcSolver:
         self._warm_t0: float | None = None  # the start time of the plan in _warm
         self._soft_floor = (0.0, 0)  # (ε_S the NLP last confirmed, solves it still holds for)
         self._pending: dict[tuple[str, int, int], Pending] = {}
-        # deferred builds (defer_builds): keys queued, and built ones waiting to be taken in
+        # deferred builds (defer_builds): the keys queued for build_pending
         self.deferred = False
         self.builds_in_solve = 0
         """Instances built inside :meth:`solve` (every first use unless builds are deferred;
@@ -351,7 +351,6 @@ class NmpcSolver:
         """Solver calls answered by a larger instance than the input's capacity."""
         self.failed_builds: set[tuple[str, int, int]] = set()
         self._queue: list[tuple[str, int, int]] = []
-        self._ready: dict[tuple[str, int, int], tuple[_Variant, Pending | None]] = {}
         self._pbuf: dict[tuple[int, int], np.ndarray] = {}
         self._problems: dict[tuple[int, int], tuple[dict, list[str], ca.Function]] = {}
         self._pbuf_pad: dict[tuple[int, int], np.ndarray] = {}
@@ -394,7 +393,6 @@ class NmpcSolver:
         problems are built in a few sizes and the smallest that fits is used)."""
         name = solver or self.config.solver
         key = (name, n_hard, n_soft)
-        self._take_built()
         if key not in self._variants:
             var, pending = self._build_and_request(key)
             self._install(key, var, pending)
@@ -492,31 +490,19 @@ class NmpcSolver:
         return done
 
     def _enqueue(self, key: tuple[str, int, int]) -> None:
-        if key not in self._queue and key not in self._ready and key not in self.failed_builds:
+        if key not in self._queue and key not in self.failed_builds:
             self._queue.append(key)
 
     def _build_queued(self, key: tuple[str, int, int]) -> None:
-        """Build ``key`` for the next solve to take in; one that fails is not queued again (its
-        inputs stay padded)."""
+        """Build ``key`` for the next solve; one that fails is not queued again (its inputs stay
+        padded)."""
+        self._queue.remove(key)
         try:
-            built: tuple[_Variant, Pending | None] | None = self._build_and_request(key)
+            var, pending = self._build_and_request(key)
         except Exception:  # a build failing must not end the solving
-            built = None
-        if built is not None:
-            self._ready[key] = built
-        else:
             self.failed_builds.add(key)
-        if key in self._queue:
-            self._queue.remove(key)
-
-    def _take_built(self) -> None:
-        """Move instances built between steps into use."""
-        if not self._ready:
             return
-        ready, self._ready = self._ready, {}
-        for key, (var, pending) in ready.items():
-            if key not in self._variants:
-                self._install(key, var, pending)
+        self._install(key, var, pending)
 
     def _pick(self, name: str, key: tuple[int, int]) -> _Variant:
         """The instance of solver ``name`` to solve an input of capacity ``key`` with: the exact
@@ -927,7 +913,6 @@ class NmpcSolver:
         """Solve P3 for ``inp``; never raises for numeric trouble — check ``ok``."""
         c = self.config
         key = self.capacity(inp)
-        self._take_built()
         # the instance of the first solver called (RTI when on), the NLP's once it is needed
         head = self._pick("rti" if c.rti else c.solver, key)
         p = self._param_vector(inp, head)

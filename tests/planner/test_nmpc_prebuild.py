@@ -143,19 +143,24 @@ def test_exact_instance_is_used_once_built_in_idle_time(exact_nlp_run, monkeypat
         np.testing.assert_allclose(got.U, exact.U, atol=1e-4)
 
 
-def test_deferred_builds_start_no_thread(monkeypatch):
+def test_deferred_builds_start_no_thread(exact_nlp_run, monkeypatch):
     """CasADi is not thread-safe (a build on a second thread while the first solves crashes the
-    process): a deferred build waits in the queue for build_pending on the solving thread."""
+    process): a deferred build waits in the queue for build_pending on the solving thread, and
+    the instance it builds solves as the exact one does."""
     s = NmpcSolver(Unicycle(), NLP_HEAD)
     s.prepare()
     s.defer_builds()
+    builds = spy_builds(s, monkeypatch)
     threads = threading.active_count()
     first = s.solve(needs_2_2(np.zeros(3)))
     assert first.capacity == (4, 2) and s.pending_builds
     assert threading.active_count() == threads
     assert s.build_pending(limit=5) >= 1 and s.pending_builds == ()
-    assert s.solve(needs_2_2(first.X[1])).capacity == (2, 2)
+    second = s.solve(needs_2_2(first.X[1]))
+    assert second.capacity == (2, 2)
+    assert builds and not any(inside for *_, inside in builds)
     assert s.builds_in_solve == 0
+    np.testing.assert_allclose(second.U, exact_nlp_run[1].U, atol=1e-4)
 
 
 def test_with_rti_the_refining_solver_gets_its_exact_size_too(exact_run, monkeypatch):
