@@ -18,8 +18,10 @@ waits for (:meth:`AgentNode.readiness`):
    acks and finally ``cmd_vel`` out (the simulator starts the next step once it has every command);
    after that, in the time until the next clock, the road map of a person's new stop
    (:meth:`AgentPlanner.prepare_guidance <stlfleet.planner.agent.AgentPlanner.prepare_guidance>`)
-   and, in real time, an NMPC instance a step queued (:meth:`NmpcSolver.build_pending
-   <stlfleet.planner.nmpc.NmpcSolver.build_pending>`).
+   and, in real time, the soft-slack refinement of P3 the step put off while at least
+   :data:`REFINE_BEFORE` of Δt is left (:meth:`NmpcSolver.refine_pending
+   <stlfleet.planner.nmpc.NmpcSolver.refine_pending>`) and an NMPC instance a step queued
+   (:meth:`NmpcSolver.build_pending <stlfleet.planner.nmpc.NmpcSolver.build_pending>`).
 
 :meth:`~AgentDriver.run_step` puts the phases together with bounded waits for a process on its own
 (Zenoh); an in-process fleet calls the phases of all its agents in turn and delivers in between,
@@ -67,7 +69,15 @@ from stlfleet.protocol.routing import AGENT_TOPIC_TYPES, accept
 from stlfleet.protocol.transport import Inbox
 from stlfleet.runlog.tasks import records_of
 
-__all__ = ["ASK_EVERY", "ASK_TRIES", "TASKS_EVERY", "AgentDriver", "AgentTiming", "LeadEstimate"]
+__all__ = [
+    "ASK_EVERY",
+    "ASK_TRIES",
+    "REFINE_BEFORE",
+    "TASKS_EVERY",
+    "AgentDriver",
+    "AgentTiming",
+    "LeadEstimate",
+]
 
 log = logging.getLogger("stlfleet.agent")
 
@@ -78,6 +88,12 @@ ASK_EVERY = 0.5
 """s (wall clock) between asks of a neighbour's ledger that has not answered yet."""
 ASK_TRIES = 8
 """Asks of one appearing neighbour's ledger before giving up (it is logged)."""
+
+REFINE_BEFORE = 0.3
+"""Share of Δt that must be left until the next clock for a real-time agent to run, after its
+command, the soft-slack refinement its step put off (``NmpcSolver.defer_refines``): a refine
+takes 5–50 ms on a loaded two-core machine, and one that runs into the next step makes that
+step late; when less is left it is dropped and the next step's RTI point is judged again."""
 
 _IDLE = 0.25  # s: longest a wait blocks with nothing arriving (to see a stop, a due ledger ask)
 
@@ -347,8 +363,9 @@ class AgentDriver:
         for j in sorted(self._held_losses):  # a new step: they did not leave for the end
             self.node.set_live(j, False, self.t)
         self._held_losses.clear()
-        if not clock.lockstep:  # builds between steps; never in lockstep (reproducible results)
-            self.node.planner.solver.defer_builds()
+        if not clock.lockstep:  # builds and soft refines between steps; never in lockstep
+            self.node.planner.solver.defer_builds()  # (reproducible results)
+            self.node.planner.solver.defer_refines()
 
     def readiness(self) -> Readiness:
         """What the current step still waits for (see :meth:`AgentNode.readiness`)."""
@@ -411,6 +428,15 @@ class AgentDriver:
             if self.node.planner.prepare_guidance():
                 ms = 1e3 * (time.perf_counter() - t0)
                 log.debug("road map built between steps in %.1f ms", ms)
+            # the soft-slack refinement the step put off, while time is left before the next
+            # clock; its plan warm-starts the next step
+            solver = self.node.planner.solver
+            if not clock.lockstep and solver.refine_waiting:
+                t0 = time.perf_counter()
+                left = clock.dt - self.lead.behind(clock.t, time.monotonic())
+                if left >= REFINE_BEFORE * clock.dt and solver.refine_pending():
+                    ms = 1e3 * (time.perf_counter() - t0)
+                    log.debug("soft-slack refine ran after the command in %.1f ms", ms)
             # and an NMPC instance a real-time step asked for, one at a time, on this thread
             # (CasADi is not thread-safe: planner.nmpc)
             t0 = time.perf_counter()
@@ -481,10 +507,13 @@ class AgentDriver:
                 solver = self.node.planner.solver
                 log.info(
                     "NMPC: %d solves in a larger instance than their own (padded), "
-                    "%d instances built inside a step, %d sizes built",
+                    "%d instances built inside a step, %d sizes built; soft refines after "
+                    "the command: %d run, %d dropped",
                     solver.padded_solves,
                     solver.builds_in_solve,
                     len({k[1:] for k in solver.built_sizes()}),
+                    solver.deferred_refines,
+                    solver.dropped_refines,
                 )
                 break
             if c is not None:
@@ -524,10 +553,15 @@ class LeadEstimate:
         """A step's planning and publishing took ``seconds``."""
         self._work.append(max(0.0, seconds))
 
+    def behind(self, t: float, wall: float) -> float:
+        """Mission seconds from ``t`` to monotonic time ``wall`` (0 before any tick)."""
+        if not self._offsets:
+            return 0.0
+        return wall - min(self._offsets) - t
+
     def lead(self, t: float, dt: float, wall: float) -> float:
         """Seconds after ``t`` at which a command planned now acts (0 before any tick)."""
         if not self._offsets:
             return 0.0
-        now = wall - min(self._offsets)
         work = statistics.median(self._work) if self._work else 0.0
-        return min(max(now - t + work, 0.0), dt)
+        return min(max(self.behind(t, wall) + work, 0.0), dt)

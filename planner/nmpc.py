@@ -27,8 +27,13 @@ slack is within ``rti_soft_guard`` (soft rows that the QP leaves short are first
 ε_S, :meth:`NmpcSolver._rti_point`), else refined by ``solver``: fatrop (``mu_init`` 1e-2) or
 IPOPT, then ``retry_solver`` on failure. Without the soft-slack guard RTI missed tasks in the
 tight vineyard (a robot stalled behind a neighbour on a plan that one QP does not undo); with
-it the four bundled scenarios pass. ``codegen``: the functions as C compiled once per problem
-shape into a disk cache in the background (``planner.codegen``), interpreted until ready.
+it the four bundled scenarios pass. In real time (:meth:`NmpcSolver.defer_refines`) an RTI point
+whose only shortfall is that soft slack — it keeps every hard row and bound within ``rti_guard``
+and needs no hard slack — is taken as it is and its refinement runs after the command is out
+(:meth:`NmpcSolver.refine_pending`), warm-starting the next step; a refinement for a violation,
+hard slack or a failed QP still runs inside the step. ``codegen``: the functions as C compiled
+once per problem shape into a disk cache in the background (``planner.codegen``), interpreted
+until ready.
 
 Problem sizes: P3 is built in a few slot capacities (:meth:`NmpcSolver.bucket`), each on first
 use: the expressions once per capacity (shared by the rti, fatrop and ipopt instances), then one
@@ -233,6 +238,19 @@ class _Variant:
     soft_w: np.ndarray = field(default_factory=lambda: np.zeros((2, 0), int))
 
 
+@dataclass(frozen=True)
+class _Refine:
+    """A soft-slack refinement put off until after the step (:meth:`NmpcSolver.defer_refines`):
+    the step's input and capacity, the solver arguments with the RTI point as initial guess,
+    the constraint multipliers of the warm start and why the RTI point was not enough."""
+
+    inp: NmpcInput
+    key: tuple[int, int]
+    args: dict
+    lam_g: np.ndarray | None
+    reason: str
+
+
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 KEPT = 1e-6  # m: a stage-1 hard row that standing still keeps to within this has no slack
@@ -344,6 +362,13 @@ class NmpcSolver:
         self._pending: dict[tuple[str, int, int], Pending] = {}
         # deferred builds (defer_builds): the keys queued for build_pending
         self.deferred = False
+        # deferred soft refines (defer_refines): the one refine_pending runs, if any
+        self.defer_soft = False
+        self._refine: _Refine | None = None
+        self.deferred_refines = 0
+        """Soft-slack refinements run by :meth:`refine_pending` (after a step's command)."""
+        self.dropped_refines = 0
+        """Soft-slack refinements put off and then dropped: the next solve came first."""
         self.builds_in_solve = 0
         """Instances built inside :meth:`solve` (every first use unless builds are deferred;
         with deferral only when no built instance has room)."""
@@ -469,6 +494,40 @@ class NmpcSolver:
         used from the first solve after it is built. Real time only: when an instance is ready
         depends on the wall clock, so results are not reproducible."""
         self.deferred = True
+
+    def defer_refines(self) -> None:
+        """From now on an RTI point that falls short only on the soft guard (``rti_soft_guard``:
+        it meets every other row and bound within ``rti_guard`` and needs no hard slack, so it is
+        as safe as any accepted RTI step) is returned at once, and the NLP refinement that the
+        guard asks for is kept for :meth:`refine_pending`, to run in the caller's idle time after
+        the step's command is out. Its solution then warm-starts the next solve and confirms its
+        slack (``rti_soft_confirm``), as a refinement inside the step does; a refinement not run
+        before the next solve is dropped. Real time only (results depend on the wall clock)."""
+        self.defer_soft = True
+
+    @property
+    def refine_waiting(self) -> bool:
+        """Whether a soft-slack refinement waits for :meth:`refine_pending`."""
+        return self._refine is not None
+
+    def refine_pending(self) -> bool:
+        """Run the soft-slack refinement the last solve put off (:meth:`defer_refines`) from
+        that solve's RTI point; on success its solution becomes the warm start (the same plan
+        start time) and its ε_S the confirmed floor. On failure the RTI plan stays the warm
+        start (it was accepted safe). Returns whether a refinement ran."""
+        r, self._refine = self._refine, None
+        if r is None:
+            return False
+        c = self.config
+        var = self._pick(c.solver, r.key)
+        run = self._run(
+            var, self._args_for(var, r.args, self._param_vector(r.inp, var), r.lam_g), r.inp.hard
+        )
+        self.deferred_refines += 1
+        if run[0]:
+            self._soft_floor = (float(np.max(run[-1].eps_s)), c.rti_soft_confirm)
+            self._finish(run, r.key, var, 0.0, t0=r.inp.t0)
+        return True
 
     def built_sizes(self) -> tuple[tuple[str, int, int], ...]:
         """(solver, n_hard, n_soft) of every instance built so far."""
@@ -908,10 +967,14 @@ class NmpcSolver:
         self._warm_size = None
         self._warm_t0 = None
         self._soft_floor = (0.0, 0)
+        self._refine = None  # it would start from the plan forgotten here
 
     def solve(self, inp: NmpcInput) -> NmpcSolution:
         """Solve P3 for ``inp``; never raises for numeric trouble — check ``ok``."""
         c = self.config
+        if self._refine is not None:  # put off and not run: this solve starts from its RTI plan
+            self._refine = None
+            self.dropped_refines += 1
         key = self.capacity(inp)
         # the instance of the first solver called (RTI when on), the NLP's once it is needed
         head = self._pick("rti" if c.rti else c.solver, key)
@@ -964,23 +1027,26 @@ class NmpcSolver:
             # leans on the soft slack beyond what the NLP last confirmed (rti_soft_confirm)
             floor, holds = self._soft_floor
             self._soft_floor = (floor, holds - 1) if holds > 1 else (0.0, 0)
-            if (
-                step[0]
-                and viol <= c.rti_guard
-                and float(np.max(step[-1].eps_h)) <= c.tol
-                and float(np.max(step[-1].eps_s))
-                <= (floor if holds > 0 else 0.0) + c.rti_soft_guard
-            ):
-                sol = step[-1]
-                step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
-                return self._finish(step, key, rti, spent, t0=inp.t0)
-            # the guard: refine with the NLP solver from the RTI point when that point is finite
             slack = float(np.max(step[-1].eps_h)) if step[0] else np.inf
             soft = float(np.max(step[-1].eps_s)) if step[0] else np.inf
-            spent = spent + step[-1].solver_ms
+            safe = step[0] and viol <= c.rti_guard and slack <= c.tol
+            soft_ok = soft <= (floor if holds > 0 else 0.0) + c.rti_soft_guard
             before = f"rti violation {viol:.1e}, ε_H {slack:.1e}, ε_S {soft:.2f}"
             if w_rti.size and np.all(np.isfinite(w_rti)):
-                args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
+                refine_args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
+            else:
+                refine_args = args
+            if safe and (soft_ok or self.defer_soft):
+                sol = step[-1]
+                step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
+                out = self._finish(step, key, rti, spent, t0=inp.t0)
+                if not soft_ok:  # only the soft guard asks for more: after the command
+                    self._refine = _Refine(inp, key, refine_args, lam_g, before)
+                    out = replace(out, status=f"rti (soft refine after the step: {before})")
+                return out
+            # the guard: refine with the NLP solver from the RTI point when that point is finite
+            spent = spent + step[-1].solver_ms
+            args = refine_args
         var = self._pick(c.solver, key) if c.rti else head
         p_var = self._param_vector(inp, var)
         first = self._run(var, self._args_for(var, args, p_var, lam_g), inp.hard)

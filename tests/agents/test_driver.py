@@ -203,6 +203,61 @@ def test_only_a_real_time_clock_defers_solver_builds(scenario) -> None:
     assert drv.node.planner.solver.deferred
 
 
+def test_a_soft_refine_put_off_runs_after_the_command_while_time_is_left(
+    scenario, monkeypatch
+) -> None:
+    """A real-time step's soft-slack refinement (``NmpcSolver.defer_refines``) runs after the
+    step's ``cmd_vel`` is out while at least ``REFINE_BEFORE`` of Δt is left before the next
+    clock, and not when the step ends later than that; a lockstep step never puts one off."""
+    sim = MemoryBus()
+    out = listen(sim)
+    driver = AgentDriver(scenario, 2, sim.peer(), KEYS)
+    driver.start()
+    solver = driver.node.planner.solver
+    ran: list[tuple[int, bool]] = []  # per refinement run: step, was its command out
+    step = 0
+
+    def refine() -> bool:
+        ran.append((step, any(k == KEYS.cmd_vel(2) for k, _p in out.drain())))
+        solver._refine = None
+        return True
+
+    solve = solver.solve
+
+    def solve_leaving_a_refine(inp):  # as if every step's RTI point had left one
+        sol = solve(inp)
+        solver._refine = object()
+        return sol
+
+    monkeypatch.setattr(solver, "refine_pending", refine)
+    monkeypatch.setattr(solver, "solve", solve_leaving_a_refine)
+    driver.run_step(sim_step(sim, 0))  # lockstep: nothing is put off
+    assert not solver.defer_soft and ran == []
+    solver._refine = None
+    # step 1 builds the real-time instance (full soft room) and may overrun; 2 and 3 are on
+    # time; step 4's clock came in 80 ms after its tick: 20 ms left, under 30 % of Δt
+    for step in (1, 2, 3, 4):
+        t = 0.1 * step
+        for body, (x, y, th) in START.items():
+            sim.publish(KEYS.pose(body), Pose(body, t, x, y, th, frame=step))
+        sim.publish(KEYS.clock(), Clock(t, step, 0.1, lockstep=False))
+        driver.pump()
+        clock = driver.next_clock()
+        assert clock is not None and not clock.lockstep
+        if step == 4:
+            driver.lead = LeadEstimate()
+            driver.lead.clock_seen(t, time.monotonic() - 0.08)
+        out.drain()
+        driver.start_step(clock)
+        assert solver.defer_soft
+        driver.wait_until(lambda c=clock: driver.node.has_pose(c.t), 1.0)
+        driver.begin()
+        driver.finish()
+        if step > 1:
+            assert solver.refine_waiting == (step == 4)
+    assert [r for r in ran if r[0] > 1] == [(2, True), (3, True)]  # each after its cmd_vel
+
+
 def neighbours_lost(driver: AgentDriver) -> list:
     events = []
     driver.on_event = events.append

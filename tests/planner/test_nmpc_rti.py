@@ -278,3 +278,59 @@ def test_hpipm_gets_its_settings():
     s = NmpcSolver(Unicycle(), dataclasses.replace(RTI, hpipm_res_m=1e-6, hpipm_mu0=1e3))
     hpipm = s.variant(2, 2, solver="rti").opts["qpsol_options"]["hpipm"]
     assert (hpipm["res_m_max"], hpipm["mu0"]) == (1e-6, 1e3)
+
+
+def test_a_soft_refine_put_off_runs_after_the_step_and_warm_starts_the_next():
+    """``defer_refines`` (real time): the RTI point that only the soft guard rejects is returned
+    as it is, without NLP iterations; ``refine_pending`` then refines it from that point to the
+    plan the refinement inside the step gives, and the next solve of both is the same RTI step
+    from that plan, within the slack the refinement confirmed."""
+    x0 = [0.0, 0.0, 0.0]
+    cfg = dataclasses.replace(RTI, rti_soft_guard=0.05, rti_soft_confirm=3)
+    inside = NmpcSolver(Unicycle(), cfg)
+    later = NmpcSolver(Unicycle(), cfg)
+    later.defer_refines()
+    a = inside.solve(make_input(x0, soft=[GOAL]))
+    b = later.solve(make_input(x0, soft=[GOAL]))
+    assert a.ok and "after rti" in a.status and a.iterations > 2  # the NLP ran in the step
+    assert b.ok and b.status.startswith("rti (soft refine after the step") and b.iterations <= 2
+    assert b.eps_s.max() > 0.05  # what the guard would not take without a refinement
+    assert_finite(b)
+    assert later.refine_waiting and later.deferred_refines == 0
+    assert later.refine_pending()
+    assert not later.refine_waiting and later.deferred_refines == 1
+    assert not later.refine_pending()  # nothing left to run
+    np.testing.assert_allclose(later._warm[0], inside._warm[0], atol=1e-8)
+    a2 = inside.solve(make_input(x0, soft=[GOAL]))
+    b2 = later.solve(make_input(x0, soft=[GOAL]))
+    assert a2.status == b2.status == "rti"  # the confirmed slack: no refinement anywhere
+    np.testing.assert_allclose(b2.X, a2.X, atol=1e-8)
+    np.testing.assert_allclose(b2.U, a2.U, atol=1e-8)
+
+
+def test_a_refine_for_hard_slack_is_never_put_off():
+    """Only the soft guard's refinement waits: an RTI point that leans on hard slack (two hard
+    reach discs 6 m apart) is refined inside the step even with ``defer_refines``."""
+    hard = [((0.0, 3.0), 0.05, 0.2, 1.0), ((0.0, -3.0), 0.05, 0.2, 1.0)]
+    s = NmpcSolver(SingleIntegrator(), RTI)
+    s.defer_refines()
+    sol = s.solve(make_input([0.0, 0.0], hard=hard))
+    assert "ε_H" in sol.status and "after rti" in sol.status
+    assert not s.refine_waiting
+
+
+def test_a_soft_refine_not_run_before_the_next_solve_is_dropped():
+    """A refinement left waiting when the next solve starts is dropped (that solve starts from
+    the accepted RTI plan), and a reset forgets one, since it would start from the plan that the
+    reset forgot."""
+    x0 = [0.0, 0.0, 0.0]
+    s = NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_soft_guard=0.05, rti_soft_confirm=3))
+    s.defer_refines()
+    first = s.solve(make_input(x0, soft=[GOAL]))
+    assert s.refine_waiting
+    second = s.solve(make_input(x0, soft=[GOAL]))
+    assert s.dropped_refines == 1 and s.deferred_refines == 0
+    assert first.ok and second.ok and second.iterations <= 2  # RTI again, from the RTI plan
+    assert s.refine_waiting  # its slack was never confirmed: asked again
+    s.reset()
+    assert not s.refine_waiting and not s.refine_pending()
