@@ -18,8 +18,9 @@ waits for (:meth:`AgentNode.readiness`):
    acks and finally ``cmd_vel`` out (the simulator starts the next step once it has every command);
    after that, in the time until the next clock, the road map of a person's new stop
    (:meth:`AgentPlanner.prepare_guidance <stlfleet.planner.agent.AgentPlanner.prepare_guidance>`)
-   and, in real time, the soft-slack refinement of P3 the step put off while at least
-   :data:`REFINE_BEFORE` of Δt is left (:meth:`NmpcSolver.refine_pending
+   and, in real time, the soft-slack refinement of P3 that a late step (past
+   :data:`HURRY_AFTER` of Δt when it solved) put off, while at least :data:`REFINE_BEFORE` of
+   Δt is left (:meth:`NmpcSolver.refine_pending
    <stlfleet.planner.nmpc.NmpcSolver.refine_pending>`) and an NMPC instance a step queued
    (:meth:`NmpcSolver.build_pending <stlfleet.planner.nmpc.NmpcSolver.build_pending>`).
 
@@ -72,6 +73,7 @@ from stlfleet.runlog.tasks import records_of
 __all__ = [
     "ASK_EVERY",
     "ASK_TRIES",
+    "HURRY_AFTER",
     "REFINE_BEFORE",
     "TASKS_EVERY",
     "AgentDriver",
@@ -88,6 +90,11 @@ ASK_EVERY = 0.5
 """s (wall clock) between asks of a neighbour's ledger that has not answered yet."""
 ASK_TRIES = 8
 """Asks of one appearing neighbour's ledger before giving up (it is logged)."""
+
+HURRY_AFTER = 0.5
+"""Share of Δt after its clock's tick past which a real-time step that is only about to solve
+puts off the soft-slack refinement of P3 until its command is out (``NmpcSolver.
+defer_refines``): a refine then takes it past Δt. A step on time refines inside, as lockstep."""
 
 REFINE_BEFORE = 0.3
 """Share of Δt that must be left until the next clock for a real-time agent to run, after its
@@ -363,9 +370,8 @@ class AgentDriver:
         for j in sorted(self._held_losses):  # a new step: they did not leave for the end
             self.node.set_live(j, False, self.t)
         self._held_losses.clear()
-        if not clock.lockstep:  # builds and soft refines between steps; never in lockstep
-            self.node.planner.solver.defer_builds()  # (reproducible results)
-            self.node.planner.solver.defer_refines()
+        if not clock.lockstep:  # builds between steps; never in lockstep (reproducible results)
+            self.node.planner.solver.defer_builds()
 
     def readiness(self) -> Readiness:
         """What the current step still waits for (see :meth:`AgentNode.readiness`)."""
@@ -397,6 +403,9 @@ class AgentDriver:
                 )
             exchange_ms = self._elapsed_ms()
             lead = 0.0 if clock.lockstep else self.lead.lead(clock.t, clock.dt, time.monotonic())
+            if not clock.lockstep:  # a late step puts its soft-slack refinement off (nmpc)
+                behind = self.lead.behind(clock.t, time.monotonic())
+                self.node.planner.solver.defer_refines(behind > HURRY_AFTER * clock.dt)
             out = self.node.finish_step(clock.step, clock.t, lead=lead)
             self._flush_events()
             step_ms = self._elapsed_ms()

@@ -29,11 +29,11 @@ IPOPT, then ``retry_solver`` on failure. Without the soft-slack guard RTI missed
 tight vineyard (a robot stalled behind a neighbour on a plan that one QP does not undo); with
 it the four bundled scenarios pass. In real time (:meth:`NmpcSolver.defer_refines`) an RTI point
 whose only shortfall is that soft slack — it keeps every hard row and bound within ``rti_guard``
-and needs no hard slack — is taken as it is and its refinement runs after the command is out
-(:meth:`NmpcSolver.refine_pending`), warm-starting the next step; a refinement for a violation,
-hard slack or a failed QP still runs inside the step. ``codegen``: the functions as C compiled
-once per problem shape into a disk cache in the background (``planner.codegen``), interpreted
-until ready.
+and needs no hard slack — is taken as it is in a step that is already late, and its refinement
+runs after the command is out (:meth:`NmpcSolver.refine_pending`), warm-starting the next step;
+a refinement for a violation, hard slack or a failed QP still runs inside the step.
+``codegen``: the functions as C compiled once per problem shape into a disk cache in the
+background (``planner.codegen``), interpreted until ready.
 
 Problem sizes: P3 is built in a few slot capacities (:meth:`NmpcSolver.bucket`), each on first
 use: the expressions once per capacity (shared by the rti, fatrop and ipopt instances), then one
@@ -110,6 +110,10 @@ class NmpcConfig:
     # it is accepted (a task that cannot be met in time needs slack whatever the solver, and
     # refining it every step changed ε_S by under 2 % in 90 % of such steps at ten robots)
     rti_soft_confirm: int = 10
+    # in real time (NmpcSolver.defer_refines) the soft guard's refinement runs after the step;
+    # when that many in a row were dropped (no time left after the step), the next one runs in
+    # the step again: a robot that is always late still gets the NLP's plan once a second
+    rti_soft_defer: int = 10
     # hpipm's interior-point mode: speed_abs (the default) stops on the absolute complementarity
     # and skips the residual checks; balance and robust check residuals at ~2× the time. The
     # RTI guard judges the NLP's own constraint violation either way.
@@ -338,10 +342,10 @@ class NmpcSolver:
         for name in ("hpipm_res_m", "hpipm_mu0"):
             if not getattr(c, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(c, name)!r}")
-        if isinstance(c.rti_soft_confirm, bool) or not isinstance(c.rti_soft_confirm, int):
-            raise ValueError(f"rti_soft_confirm must be an int, got {c.rti_soft_confirm!r}")
-        if c.rti_soft_confirm < 0:
-            raise ValueError(f"rti_soft_confirm must be >= 0, got {c.rti_soft_confirm}")
+        for name in ("rti_soft_confirm", "rti_soft_defer"):
+            value = getattr(c, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {value!r}")
         if c.soft_room not in SOFT_ROOMS:
             raise ValueError(f"unknown soft_room {c.soft_room!r}; use {', '.join(SOFT_ROOMS)}")
         # stage-wise layout (what fatrop's structure detection needs, and fine for IPOPT):
@@ -369,6 +373,7 @@ class NmpcSolver:
         """Soft-slack refinements run by :meth:`refine_pending` (after a step's command)."""
         self.dropped_refines = 0
         """Soft-slack refinements put off and then dropped: the next solve came first."""
+        self._dropped_in_a_row = 0  # since the last refinement that ran (rti_soft_defer)
         self.builds_in_solve = 0
         """Instances built inside :meth:`solve` (every first use unless builds are deferred;
         with deferral only when no built instance has room)."""
@@ -495,15 +500,18 @@ class NmpcSolver:
         depends on the wall clock, so results are not reproducible."""
         self.deferred = True
 
-    def defer_refines(self) -> None:
-        """From now on an RTI point that falls short only on the soft guard (``rti_soft_guard``:
-        it meets every other row and bound within ``rti_guard`` and needs no hard slack, so it is
-        as safe as any accepted RTI step) is returned at once, and the NLP refinement that the
-        guard asks for is kept for :meth:`refine_pending`, to run in the caller's idle time after
-        the step's command is out. Its solution then warm-starts the next solve and confirms its
-        slack (``rti_soft_confirm``), as a refinement inside the step does; a refinement not run
-        before the next solve is dropped. Real time only (results depend on the wall clock)."""
-        self.defer_soft = True
+    def defer_refines(self, on: bool = True) -> None:
+        """From now on (until called with ``on`` False) an RTI point that falls short only on the
+        soft guard (``rti_soft_guard``: it meets every other row and bound within ``rti_guard``
+        and needs no hard slack, so it is as safe as any accepted RTI step) is returned at once,
+        and the NLP refinement that the guard asks for is kept for :meth:`refine_pending`, to
+        run in the caller's idle time after the step's command is out. Its solution then
+        warm-starts the next solve and confirms its slack (``rti_soft_confirm``), as a
+        refinement inside the step does; a refinement not run before the next solve is dropped,
+        and after ``rti_soft_defer`` dropped in a row the next one runs inside the step. For a
+        step that is already late (real time only: it depends on the wall clock); a step on
+        time refines inside, since a robot acting on the unrefined point makes less progress."""
+        self.defer_soft = on
 
     @property
     def refine_waiting(self) -> bool:
@@ -524,6 +532,7 @@ class NmpcSolver:
             var, self._args_for(var, r.args, self._param_vector(r.inp, var), r.lam_g), r.inp.hard
         )
         self.deferred_refines += 1
+        self._dropped_in_a_row = 0
         if run[0]:
             self._soft_floor = (float(np.max(run[-1].eps_s)), c.rti_soft_confirm)
             self._finish(run, r.key, var, 0.0, t0=r.inp.t0)
@@ -968,6 +977,7 @@ class NmpcSolver:
         self._warm_t0 = None
         self._soft_floor = (0.0, 0)
         self._refine = None  # it would start from the plan forgotten here
+        self._dropped_in_a_row = 0
 
     def solve(self, inp: NmpcInput) -> NmpcSolution:
         """Solve P3 for ``inp``; never raises for numeric trouble — check ``ok``."""
@@ -975,6 +985,7 @@ class NmpcSolver:
         if self._refine is not None:  # put off and not run: this solve starts from its RTI plan
             self._refine = None
             self.dropped_refines += 1
+            self._dropped_in_a_row += 1
         key = self.capacity(inp)
         # the instance of the first solver called (RTI when on), the NLP's once it is needed
         head = self._pick("rti" if c.rti else c.solver, key)
@@ -1036,7 +1047,8 @@ class NmpcSolver:
                 refine_args = {**args, "x0": np.clip(w_rti, lbw, ubw)}
             else:
                 refine_args = args
-            if safe and (soft_ok or self.defer_soft):
+            put_off = self.defer_soft and self._dropped_in_a_row < c.rti_soft_defer
+            if safe and (soft_ok or put_off):
                 sol = step[-1]
                 step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
                 out = self._finish(step, key, rti, spent, t0=inp.t0)
@@ -1050,6 +1062,7 @@ class NmpcSolver:
         var = self._pick(c.solver, key) if c.rti else head
         p_var = self._param_vector(inp, var)
         first = self._run(var, self._args_for(var, args, p_var, lam_g), inp.hard)
+        self._dropped_in_a_row = 0
         if c.rti and first[0]:
             self._soft_floor = (float(np.max(first[-1].eps_s)), c.rti_soft_confirm)
         if first[0] or not c.retry_solver or c.retry_solver == c.solver:

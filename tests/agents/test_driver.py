@@ -203,12 +203,14 @@ def test_only_a_real_time_clock_defers_solver_builds(scenario) -> None:
     assert drv.node.planner.solver.deferred
 
 
-def test_a_soft_refine_put_off_runs_after_the_command_while_time_is_left(
+def test_a_late_step_puts_its_soft_refine_off_until_after_the_command(
     scenario, monkeypatch
 ) -> None:
-    """A real-time step's soft-slack refinement (``NmpcSolver.defer_refines``) runs after the
-    step's ``cmd_vel`` is out while at least ``REFINE_BEFORE`` of Δt is left before the next
-    clock, and not when the step ends later than that; a lockstep step never puts one off."""
+    """A real-time step that is about to solve more than ``HURRY_AFTER`` of Δt after its tick
+    puts its soft-slack refinement off (``NmpcSolver.defer_refines``); that refinement runs
+    after the step's ``cmd_vel`` is out while at least ``REFINE_BEFORE`` of Δt is left before
+    the next clock, and is left waiting when less is. A step on time and a lockstep step put
+    nothing off."""
     sim = MemoryBus()
     out = listen(sim)
     driver = AgentDriver(scenario, 2, sim.peer(), KEYS)
@@ -223,39 +225,42 @@ def test_a_soft_refine_put_off_runs_after_the_command_while_time_is_left(
         return True
 
     solve = solver.solve
+    deferred: list[bool] = []
 
-    def solve_leaving_a_refine(inp):  # as if every step's RTI point had left one
+    def solve_leaving_a_refine(inp):  # as if every RTI point needed a soft refinement
         sol = solve(inp)
-        solver._refine = object()
+        deferred.append(solver.defer_soft)
+        solver._refine = object() if solver.defer_soft else None
         return sol
 
     monkeypatch.setattr(solver, "refine_pending", refine)
     monkeypatch.setattr(solver, "solve", solve_leaving_a_refine)
-    driver.run_step(sim_step(sim, 0))  # lockstep: nothing is put off
-    assert not solver.defer_soft and ran == []
-    solver._refine = None
-    # step 1 builds the real-time instance (full soft room) and may overrun; 2 and 3 are on
-    # time; step 4's clock came in 80 ms after its tick: 20 ms left, under 30 % of Δt
+    driver.run_step(sim_step(sim, 0))  # lockstep
+    # step 1 builds the real-time instance (full soft room) and may overrun; step 2 is about
+    # to solve 60 ms after its tick (40 ms left when its command is out), step 3 on time,
+    # step 4 80 ms after (20 ms left, under 30 % of Δt)
+    late = {2: 0.06, 3: 0.0, 4: 0.08}
     for step in (1, 2, 3, 4):
         t = 0.1 * step
         for body, (x, y, th) in START.items():
             sim.publish(KEYS.pose(body), Pose(body, t, x, y, th, frame=step))
         sim.publish(KEYS.clock(), Clock(t, step, 0.1, lockstep=False))
-        driver.pump()
+        driver.lead = LeadEstimate()  # the clocks here follow the steps, not a schedule:
+        driver.pump()  # each one's arrival is its tick
         clock = driver.next_clock()
         assert clock is not None and not clock.lockstep
-        if step == 4:
-            driver.lead = LeadEstimate()
-            driver.lead.clock_seen(t, time.monotonic() - 0.08)
-        out.drain()
         driver.start_step(clock)
-        assert solver.defer_soft
         driver.wait_until(lambda c=clock: driver.node.has_pose(c.t), 1.0)
         driver.begin()
+        if step in late:  # the tick as if it had come that long before the solve
+            driver.lead = LeadEstimate()
+            driver.lead.clock_seen(t, time.monotonic() - late[step])
         driver.finish()
         if step > 1:
             assert solver.refine_waiting == (step == 4)
-    assert [r for r in ran if r[0] > 1] == [(2, True), (3, True)]  # each after its cmd_vel
+    assert deferred[0] is False  # lockstep
+    assert deferred[2:] == [True, False, True]
+    assert [r for r in ran if r[0] > 1] == [(2, True)]  # after its cmd_vel
 
 
 def neighbours_lost(driver: AgentDriver) -> list:

@@ -334,3 +334,28 @@ def test_a_soft_refine_not_run_before_the_next_solve_is_dropped():
     assert s.refine_waiting  # its slack was never confirmed: asked again
     s.reset()
     assert not s.refine_waiting and not s.refine_pending()
+
+
+def test_after_a_few_soft_refines_dropped_in_a_row_the_next_runs_in_the_step():
+    """``rti_soft_defer``: a robot that never has time left after its step still gets the NLP's
+    plan: with 2, the third solve in a row that needs a soft refinement runs it in the step;
+    the refinement then confirms its slack for ``rti_soft_confirm`` solves, and the count
+    starts again."""
+    x0 = [0.0, 0.0, 0.0]
+    cfg = dataclasses.replace(RTI, rti_soft_guard=0.05, rti_soft_confirm=2, rti_soft_defer=2)
+    s = NmpcSolver(Unicycle(), cfg)
+    s.defer_refines()
+    sols = [s.solve(make_input(x0, soft=[GOAL])) for _ in range(6)]
+    assert all(sol.ok for sol in sols)
+    put_off = [sol.status.startswith("rti (soft refine after the step") for sol in sols]
+    inside = ["after rti" in sol.status for sol in sols]
+    assert put_off == [True, True, False, False, False, True], put_off
+    assert inside == [False, False, True, False, False, False], inside
+    assert s.dropped_refines == 2 and s.deferred_refines == 0
+    assert s.refine_pending() and s.deferred_refines == 1
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True])
+def test_rti_soft_defer_must_be_a_count(value):
+    with pytest.raises(ValueError, match="rti_soft_defer"):
+        NmpcSolver(Unicycle(), dataclasses.replace(RTI, rti_soft_defer=value))
