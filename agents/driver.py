@@ -92,9 +92,10 @@ ASK_TRIES = 8
 """Asks of one appearing neighbour's ledger before giving up (it is logged)."""
 
 HURRY_AFTER = 0.5
-"""Share of Δt after its clock's tick past which a real-time step that is only about to solve
+"""Share of Δt: a real-time step that comes to its NMPC later than this after its clock's tick
 puts off the soft-slack refinement of P3 until its command is out (``NmpcSolver.
-defer_refines``): a refine then takes it past Δt. A step on time refines inside, as lockstep."""
+defer_refines``), since a refine would then take it past Δt. A step on time refines inside,
+as in lockstep."""
 
 REFINE_BEFORE = 0.3
 """Share of Δt that must be left until the next clock for a real-time agent to run, after its

@@ -246,13 +246,12 @@ class _Variant:
 class _Refine:
     """A soft-slack refinement put off until after the step (:meth:`NmpcSolver.defer_refines`):
     the step's input and capacity, the solver arguments with the RTI point as initial guess,
-    the constraint multipliers of the warm start and why the RTI point was not enough."""
+    and the constraint multipliers of the warm start."""
 
     inp: NmpcInput
     key: tuple[int, int]
     args: dict
     lam_g: np.ndarray | None
-    reason: str
 
 
 _FATROP_STATUS = {0: "Solve_Succeeded", 1: "Maximum_Iterations_Exceeded"}
@@ -1053,7 +1052,7 @@ class NmpcSolver:
                 step = (*step[:3], replace(sol, iterations=qps) if qps > 1 else sol)
                 out = self._finish(step, key, rti, spent, t0=inp.t0)
                 if not soft_ok:  # only the soft guard asks for more: after the command
-                    self._refine = _Refine(inp, key, refine_args, lam_g, before)
+                    self._refine = _Refine(inp, key, refine_args, lam_g)
                     out = replace(out, status=f"rti (soft refine after the step: {before})")
                 return out
             # the guard: refine with the NLP solver from the RTI point when that point is finite
