@@ -525,17 +525,27 @@ class NmpcSolver:
         r, self._refine = self._refine, None
         if r is None:
             return False
-        c = self.config
-        var = self._pick(c.solver, r.key)
-        run = self._run(
-            var, self._args_for(var, r.args, self._param_vector(r.inp, var), r.lam_g), r.inp.hard
-        )
+        var = self._pick(self.config.solver, r.key)
+        run = self._refine_with(var, r.inp, r.args, r.lam_g)
         self.deferred_refines += 1
-        self._dropped_in_a_row = 0
         if run[0]:
-            self._soft_floor = (float(np.max(run[-1].eps_s)), c.rti_soft_confirm)
             self._finish(run, r.key, var, 0.0, t0=r.inp.t0)
         return True
+
+    def _refine_with(
+        self, var: _Variant, inp: NmpcInput, args: dict, lam_g: np.ndarray | None
+    ) -> tuple[bool, np.ndarray, dict, NmpcSolution]:
+        """One call of the NLP solver ``var`` on ``inp`` from ``args`` (in the step or after it,
+        :meth:`refine_pending`); with RTI on, a success confirms its ε_S for the next
+        ``rti_soft_confirm`` solves."""
+        c = self.config
+        run = self._run(
+            var, self._args_for(var, args, self._param_vector(inp, var), lam_g), inp.hard
+        )
+        self._dropped_in_a_row = 0
+        if c.rti and run[0]:
+            self._soft_floor = (float(np.max(run[-1].eps_s)), c.rti_soft_confirm)
+        return run
 
     def built_sizes(self) -> tuple[tuple[str, int, int], ...]:
         """(solver, n_hard, n_soft) of every instance built so far."""
@@ -1059,11 +1069,7 @@ class NmpcSolver:
             spent = spent + step[-1].solver_ms
             args = refine_args
         var = self._pick(c.solver, key) if c.rti else head
-        p_var = self._param_vector(inp, var)
-        first = self._run(var, self._args_for(var, args, p_var, lam_g), inp.hard)
-        self._dropped_in_a_row = 0
-        if c.rti and first[0]:
-            self._soft_floor = (float(np.max(first[-1].eps_s)), c.rti_soft_confirm)
+        first = self._refine_with(var, inp, args, lam_g)
         if first[0] or not c.retry_solver or c.retry_solver == c.solver:
             return self._finish(first, key, var, spent, before, t0=inp.t0)
         # the fallback chain starts with a second solver on the same problem and initial guess:
