@@ -14,6 +14,11 @@ joined produced no command for it (it was still busy with an earlier step, so it
 one) or took longer than Δt; ``deadline_miss_rate`` is the missed fraction of the fleet steps
 after every agent's first step, ``steady_deadline_miss_rate`` the same after ``--warmup`` s of
 mission (the first solves and the first builds of each problem size fall in the warm-up).
+Before each run it measures how fast the machine plans (``speed_probe_ms``: the in-process
+agent step p50 of 40 steps of the vineyard, ``benchmarks/record.py``): a shared machine's speed
+swings by up to 2× with its host's load, and the probe tells runs measured at different speeds
+apart.
+
 On loopback the benchmark also reads from ``/proc`` the CPU that every process of the fleet
 used after the warm-up (``cpu``: the agents' cores, all processes' cores, the CPU of one agent
 step). It tells a fleet short of CPU from one held up by the protocol: every agent plans right
@@ -62,7 +67,7 @@ from typing import Any
 
 from fleet_ab import cpu_by_kind  # benchmarks/fleet_ab.py
 from fleet_ab import rows as telemetry_rows
-from record import write_json  # benchmarks/record.py
+from record import speed_probe, write_json  # benchmarks/record.py
 from rich.console import Console
 from rich.table import Table
 
@@ -189,6 +194,7 @@ def run_distributed(
     graph: str = "radius",
 ) -> dict[str, Any]:
     sc = load_scenario(path)
+    probe_ms = speed_probe()
     t0 = time.perf_counter()
     if network == "netns":
         summary = run_in_namespaces(path, out, steps, n)
@@ -221,6 +227,8 @@ def run_distributed(
         "graph": graph,
         "dt_s": sc.nmpc.dt,
         "steps": steps,
+        # the in-process vineyard agent step p50 just before the run: how fast the machine was
+        "speed_probe_ms": probe_ms,
         "rows": len(rows),
         "wall_s": wall,
         "solve_ms": percentiles(col("solve_ms")),
@@ -370,6 +378,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
         "missed",
         "missed after warm-up",
         "centralized p50",
+        "probe step",
     )
     for c in cols:
         t.add_column(c, justify="right")
@@ -391,6 +400,7 @@ def table(entries: list[dict[str, Any]]) -> Table:
             f"{e['deadline_misses']} ({100 * e['deadline_miss_rate']:.1f} %)",
             f"{e['steady_deadline_misses']} ({100 * e['steady_deadline_miss_rate']:.1f} %)",
             f"{cent['p50']:.1f}" if cent else cent_cell,
+            f"{e['speed_probe_ms']:.2f}" if "speed_probe_ms" in e else "—",
         )
     return t
 
