@@ -25,8 +25,8 @@ def speed_probe(steps: int = 40) -> float:
     step p50 (ms) of ``steps`` lockstep steps of the bundled vineyard (``stlfleet simulate``,
     about a second). A shared machine's speed swings by up to 2× with its host's load; a
     benchmark records the probe next to each figure, so figures measured minutes apart can be
-    told apart by the speed they were measured at. (A loop of plain Python does not show the
-    swing: it stays in the processor's cache, the planner does not.)"""
+    told apart by the speed they were measured at. It times the planner's own work, not a
+    stand-in for it."""
     from stlfleet.planner.scenario import load_scenario
     from stlfleet.scenarios import resolve
     from stlfleet.sim.inprocess import simulate

@@ -23,9 +23,12 @@ On loopback the benchmark also reads from ``/proc`` the CPU that every process o
 used after the warm-up (``cpu``: the agents' cores, all processes' cores, the CPU of one agent
 step). It tells a fleet short of CPU from one held up by the protocol: every agent plans right
 after the same tick, so N agents need N times the CPU of an agent step within each step, on the
-machine's cores, while the exchange of the slowest neighbours is still going on. At 3 agents the
-fleet used 0.16 of two cores and the exchange p99 was 4.8 ms; at 10 it used 0.66, at 5.5 ms of CPU
-per agent step (3.6 at 3 agents), and the exchange p99 was 41 ms.
+machine's cores, while the exchange of the slowest neighbours is still going on. In one run on
+this machine at full speed, at 3 agents the fleet used 0.16 of two cores and the exchange p99
+was 4.8 ms; at 10 it used 0.66, at 5.5 ms of CPU per agent step (3.6 at 3 agents), and the
+exchange p99 was 41 ms (about twice the CPU while the machine was slow: README, "How many robots
+one machine runs").
+
 The centralized planner (one joint P3, in one process) solves ``--central-steps`` steps of the
 same scenario for as long as a step stays under ``--central-limit`` seconds.
 
