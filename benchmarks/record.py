@@ -23,7 +23,7 @@ def write_json(path: Path, doc: dict[str, Any]) -> None:
 def speed_probe(steps: int = 40) -> float:
     """How fast this machine plans right now: the median over agents of the in-process agent
     step p50 (ms) of ``steps`` lockstep steps of the bundled vineyard (``stlfleet simulate``,
-    about a second). A shared machine's speed swings by up to 2× with its host's load; a
+    about a second). A shared machine's speed swings by 2× and more with its host's load; a
     benchmark records the probe next to each figure, so figures measured minutes apart can be
     told apart by the speed they were measured at. It times the planner's own work, not a
     stand-in for it."""

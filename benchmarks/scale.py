@@ -16,7 +16,7 @@ after every agent's first step, ``steady_deadline_miss_rate`` the same after ``-
 mission (the first solves and the first builds of each problem size fall in the warm-up).
 Before each run it measures how fast the machine plans (``speed_probe_ms``: the in-process
 agent step p50 of 40 steps of the vineyard, ``benchmarks/record.py``): a shared machine's speed
-swings by up to 2× with its host's load, and the probe tells runs measured at different speeds
+swings by 2× and more with its host's load, and the probe tells runs measured at different speeds
 apart.
 
 On loopback the benchmark also reads from ``/proc`` the CPU that every process of the fleet
