@@ -403,10 +403,12 @@ class AgentDriver:
                     "step %d: exchange deadline passed, missing %s", clock.step, missing.describe()
                 )
             exchange_ms = self._elapsed_ms()
-            lead = 0.0 if clock.lockstep else self.lead.lead(clock.t, clock.dt, time.monotonic())
+            lead = 0.0
             if not clock.lockstep:  # a late step puts its soft-slack refinement off (nmpc)
-                behind = self.lead.behind(clock.t, time.monotonic())
-                self.node.planner.solver.defer_refines(behind > HURRY_AFTER * clock.dt)
+                now = time.monotonic()
+                lead = self.lead.lead(clock.t, clock.dt, now)
+                late = self.lead.behind(clock.t, now) > HURRY_AFTER * clock.dt
+                self.node.planner.solver.defer_refines(late)
             out = self.node.finish_step(clock.step, clock.t, lead=lead)
             self._flush_events()
             step_ms = self._elapsed_ms()
